@@ -1,0 +1,101 @@
+//! Per-scene features before neighbour search: QCNet's preprocessed tensors (`QCNET_SPEC.md` §1) with
+//! LANet's map elements (`LANET.md` §1). Field names follow the reference's `inputs.safetensors`
+//! (`../shared/data/qcnet-golden/`), so the golden fixture loads into this type one to one.
+//!
+//! Coordinates are f32 relative to `origin` (the scene is recentred in f64 first, so f32 keeps
+//! centimetres even in city frames); the model only consumes relative geometry, so the origin never
+//! changes a forecast.
+
+/// How the map becomes polygons and points.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum MapStyle {
+    /// QCNet: one polygon per lane (points = left boundary, right boundary, centerline segments) and
+    /// every crosswalk twice (one per direction); road edges unused.
+    Qcnet,
+    /// LANet: centerlines, lane boundaries, road edges and crosswalks (both directions) as polygons of
+    /// their own, each owning only its own segments.
+    Lanet,
+}
+
+/// Features of one scene. `A` agents, `T` = 110 steps, `P` polygons, `Q` points, `E` topology edges.
+/// Per-agent-step arrays are agent-major: index `a * T + t`.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct SceneFeatures {
+    /// Global-frame point subtracted from every position below.
+    pub origin: [f64; 2],
+
+    // ---- agents ----
+    /// Track ids, in scene order (the order forecasts come back in).
+    pub agent_ids: Vec<String>,
+    /// [A] AV2 type index (`AgentType::index`).
+    pub agent_type: Vec<u8>,
+    /// [A] AV2 category code (0 fragment … 3 focal).
+    pub agent_category: Vec<u8>,
+    /// [A·T] positions (zero where unobserved).
+    pub agent_position: Vec<[f32; 2]>,
+    /// [A·T] headings in radians (zero where unobserved).
+    pub agent_heading: Vec<f32>,
+    /// [A·T] velocities (zero where unobserved).
+    pub agent_velocity: Vec<[f32; 2]>,
+    /// [A·T] QCNet's vector-validity rule: a history step is valid iff observed at t and t−1; future
+    /// steps carry the raw observed flag.
+    pub agent_valid: Vec<bool>,
+    /// [A·T] which future steps are regression targets (QCNet `predict_mask`).
+    pub agent_predict: Vec<bool>,
+
+    // ---- polygons (map elements) ----
+    /// [P] anchor (first point).
+    pub polygon_position: Vec<[f32; 2]>,
+    /// [P] heading of the first segment.
+    pub polygon_orientation: Vec<f32>,
+    /// [P] QCNet polygon type: VEHICLE 0, BIKE 1, BUS 2, PEDESTRIAN 3 (boundaries and road edges take
+    /// the type of their lane, road edges VEHICLE).
+    pub polygon_type: Vec<u8>,
+    /// [P] QCNet is_intersection: true 0, false 1, none 2.
+    pub polygon_is_intersection: Vec<u8>,
+    /// [P] LANet element kind (`ElementClass` order: centerline 0, boundary 1, road edge 2, crosswalk 3).
+    /// In `MapStyle::Qcnet` a lane polygon is 0 and a crosswalk 3.
+    pub polygon_kind: Vec<u8>,
+    /// [P] the id of the scene element a polygon comes from (a crosswalk's two polygons share it).
+    pub polygon_element: Vec<u64>,
+
+    // ---- points (one per polyline segment, at the segment's start) ----
+    /// [Q] segment start.
+    pub point_position: Vec<[f32; 2]>,
+    /// [Q] segment heading.
+    pub point_orientation: Vec<f32>,
+    /// [Q] segment length.
+    pub point_magnitude: Vec<f32>,
+    /// [Q] QCNet's 17 point types (15 mark types, CROSSWALK 15, CENTERLINE 16) plus LANet's
+    /// ROAD_EDGE 17.
+    pub point_type: Vec<u8>,
+    /// [Q] LEFT 0, RIGHT 1, CENTER 2.
+    pub point_side: Vec<u8>,
+    /// [Q] owning polygon (QCNet `map_point__to__map_polygon.edge_index` row 1; points are grouped by
+    /// polygon in polygon order).
+    pub point_polygon: Vec<u32>,
+
+    // ---- typed polygon → polygon relations ----
+    /// [E] (source, destination) polygon indices.
+    pub pl2pl_edges: Vec<[u32; 2]>,
+    /// [E] relation type. QCNet: NONE 0, PRED 1, SUCC 2, LEFT 3, RIGHT 4. LANet adds LEFT_BOUNDARY_OF 5,
+    /// RIGHT_BOUNDARY_OF 6 and ROAD_EDGE_NEAR 7 (the last one only on radius edges, set by the model).
+    pub pl2pl_type: Vec<u8>,
+}
+
+/// Number of time steps per agent in the feature arrays.
+pub const STEPS: usize = crate::scene::TOTAL_STEPS;
+
+impl SceneFeatures {
+    pub fn num_agents(&self) -> usize {
+        self.agent_type.len()
+    }
+
+    pub fn num_polygons(&self) -> usize {
+        self.polygon_type.len()
+    }
+
+    pub fn num_points(&self) -> usize {
+        self.point_type.len()
+    }
+}

@@ -1,0 +1,1 @@
+//! The synthetic driving world (in progress).
