@@ -6,7 +6,7 @@ use std::fmt;
 use super::{AgentCategory, AgentType, ElementClass, RelationKind, Scene};
 
 /// Counts that describe a scene at a glance.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct SceneSummary {
     pub scenario_id: String,
     pub city: String,

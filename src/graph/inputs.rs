@@ -1,0 +1,56 @@
+//! Model inputs of one scene (or of a batch of scenes): the features plus every neighbour list with its
+//! relative geometry, computed on the host (candle has no atan2, and graph building runs outside the
+//! model thread). The model turns these arrays into tensors and never looks at absolute positions.
+
+use super::SceneFeatures;
+
+/// One directed edge set: edge `e` carries a message from `src[e]` to `dst[e]`, described by
+/// `rel[e * width .. (e + 1) * width]` (distances, angles in the destination's frame, heading
+/// differences, time offsets — see the field docs of [`SceneInputs`]).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct EdgeSet {
+    pub src: Vec<u32>,
+    pub dst: Vec<u32>,
+    pub rel: Vec<f32>,
+    pub width: usize,
+}
+
+impl EdgeSet {
+    pub fn len(&self) -> usize {
+        self.src.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.src.is_empty()
+    }
+}
+
+/// Everything the model consumes for one scene or one collated batch.
+///
+/// Node sets: points `Q`, polygons `P`, agents `A`, agent-time nodes `A·H` (index `a * H + t`,
+/// H = 50 history steps), decoder targets (agents listed in `targets`, indexed by position in it).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct SceneInputs {
+    pub features: SceneFeatures,
+    /// Agents that are decoded (QCNet: any predict-mask step; serving: the requested agents).
+    pub targets: Vec<u32>,
+    /// point → its polygon; rel = [distance, angle, orientation difference] (QCNET_SPEC §3.1).
+    pub pt2pl: EdgeSet,
+    /// polygon → polygon (radius ∪ typed relations); rel as pt2pl; type per edge in `pl2pl_type`.
+    pub pl2pl: EdgeSet,
+    pub pl2pl_type: Vec<u8>,
+    /// LANet point → point kNN (LANET §2); rel = [distance, angle, orientation difference].
+    pub pt2pt: EdgeSet,
+    /// agent-time → agent-time within one agent; rel = [distance, angle, heading diff, time offset].
+    pub t2t: EdgeSet,
+    /// polygon → agent-time; rel = [distance, angle, heading diff].
+    pub pl2a: EdgeSet,
+    /// agent-time → agent-time at the same step; rel = [distance, angle, heading diff].
+    pub a2a: EdgeSet,
+    /// agent-time → target (own history window); rel = [distance, angle, heading diff, time offset].
+    pub t2m: EdgeSet,
+    /// polygon → target; rel = [distance, angle, heading diff].
+    pub pl2m: EdgeSet,
+    /// agent → target at the current step; rel = [distance, angle, heading diff].
+    pub a2m: EdgeSet,
+}
