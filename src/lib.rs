@@ -1,2 +1,4 @@
 pub mod graph;
 pub mod scene;
+pub mod model;
+pub mod serve;

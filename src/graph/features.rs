@@ -6,6 +6,8 @@
 //! centimetres even in city frames); the model only consumes relative geometry, so the origin never
 //! changes a forecast.
 
+use crate::scene::Scene;
+
 /// How the map becomes polygons and points.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum MapStyle {
@@ -42,6 +44,9 @@ pub struct SceneFeatures {
     pub agent_valid: Vec<bool>,
     /// [A·T] which future steps are regression targets (QCNet `predict_mask`).
     pub agent_predict: Vec<bool>,
+    /// [A·T] the raw observed flags (before the vector rule). Added by the graph builder: the
+    /// current-step flag decides which agents can be decoded (they need an anchor).
+    pub agent_observed: Vec<bool>,
 
     // ---- polygons (map elements) ----
     /// [P] anchor (first point).
@@ -87,6 +92,23 @@ pub struct SceneFeatures {
 pub const STEPS: usize = crate::scene::TOTAL_STEPS;
 
 impl SceneFeatures {
+    /// QCNet's preprocessing (QCNET_SPEC §1) of a scene, with the map in `style`, recentred on
+    /// [`scene_origin`](super::scene_origin) (computed in f64; every position below
+    /// is f32 relative to it). Never fails and never produces NaN on a validated scene; degenerate
+    /// pieces (zero-length segments, single-vertex polylines) are kept with heading 0 and length 0.
+    pub fn from_scene(scene: &Scene, style: MapStyle) -> SceneFeatures {
+        let mut out = SceneFeatures {
+            origin: super::agents::scene_origin(scene),
+            ..SceneFeatures::default()
+        };
+        super::agents::fill_agents(scene, &mut out);
+        match style {
+            MapStyle::Qcnet => super::qcnet_map::fill_map(&scene.map, &mut out),
+            MapStyle::Lanet => super::lanet_map::fill_map(&scene.map, &mut out),
+        }
+        out
+    }
+
     pub fn num_agents(&self) -> usize {
         self.agent_type.len()
     }

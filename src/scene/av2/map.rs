@@ -1,10 +1,13 @@
-//! The AV2 map archive (`log_map_archive_<id>.json`) as serde types, and its conversion to and from the
-//! scene's [`Map`](crate::scene::Map).
+//! The AV2 map archive (`log_map_archive_<id>.json`) as serde types, read and written as JSON. Its
+//! conversion to and from the scene's [`Map`](crate::scene::Map) is in `convert.rs`.
 
 use std::collections::BTreeMap;
+use std::io::{BufWriter, Write};
+use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use super::Av2Error;
 use crate::scene::{LaneType, MarkType, Point};
 
 /// A whole map archive. Keys are the element ids as strings, as in the files; unknown fields are ignored.
@@ -53,4 +56,63 @@ pub struct PedestrianCrossing {
 pub struct DrivableArea {
     pub id: u64,
     pub area_boundary: Vec<Point>,
+}
+
+/// Reads and checks a map archive: every table key must be its element's id, every lane boundary,
+/// centerline and crossing edge must have points, and every drivable area at least one.
+pub fn read_log_map(path: &Path) -> Result<LogMap, Av2Error> {
+    let bytes = std::fs::read(path).map_err(|e| Av2Error::io(path, e))?;
+    let map: LogMap = serde_json::from_slice(&bytes).map_err(|source| Av2Error::Json {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    map.check()
+        .map_err(|problem| Av2Error::content(path, problem))?;
+    Ok(map)
+}
+
+/// Writes `map` as JSON (compact; floats in their shortest exact form, so they read back bit for bit).
+pub fn write_log_map(map: &LogMap, path: &Path) -> Result<(), Av2Error> {
+    let file = std::fs::File::create(path).map_err(|e| Av2Error::io(path, e))?;
+    let mut out = BufWriter::new(file);
+    serde_json::to_writer(&mut out, map).map_err(|source| Av2Error::Json {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    out.flush().map_err(|e| Av2Error::io(path, e))
+}
+
+impl LogMap {
+    fn check(&self) -> Result<(), String> {
+        fn key(table: &str, key: &str, id: u64) -> Result<(), String> {
+            if key != id.to_string() {
+                return Err(format!("{table}[{key:?}] holds id {id}"));
+            }
+            Ok(())
+        }
+        fn points(what: &str, id: u64, points: &[Point]) -> Result<(), String> {
+            if points.is_empty() {
+                return Err(format!("{what} of {id} has no points"));
+            }
+            Ok(())
+        }
+        for (k, lane) in &self.lane_segments {
+            key("lane_segments", k, lane.id)?;
+            points("left_lane_boundary", lane.id, &lane.left_lane_boundary)?;
+            points("right_lane_boundary", lane.id, &lane.right_lane_boundary)?;
+            if let Some(centerline) = &lane.centerline {
+                points("centerline", lane.id, centerline)?;
+            }
+        }
+        for (k, crossing) in &self.pedestrian_crossings {
+            key("pedestrian_crossings", k, crossing.id)?;
+            points("edge1", crossing.id, &crossing.edge1)?;
+            points("edge2", crossing.id, &crossing.edge2)?;
+        }
+        for (k, area) in &self.drivable_areas {
+            key("drivable_areas", k, area.id)?;
+            points("area_boundary", area.id, &area.area_boundary)?;
+        }
+        Ok(())
+    }
 }

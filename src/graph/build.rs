@@ -1,0 +1,481 @@
+//! Neighbour search and relative geometry: [`SceneInputs::build`] turns one scene's features into every
+//! edge set the model consumes (QCNET_SPEC §3.1, §3.2, §4; LANET.md §2).
+//!
+//! Conventions:
+//! - Every edge set is sorted by (dst, src), so the model never depends on hash or search order.
+//! - Radius tests are strict (d² < r² in f32), like the reference's radius search. With more than
+//!   `max_neighbours` hits for one query the nearest are kept (ties by index) — the spec leaves the
+//!   choice open. The query side follows the reference: polygons for pl2a and pl2m (≤ 300 agents per
+//!   polygon), destinations for pl2pl, a2a and a2m (≤ 300 sources each), destinations for pt2pt (k).
+//! - Searches run over valid nodes only. The reference searches all agents (unobserved ones sit at the
+//!   city origin) and filters afterwards, so its cap can count agents that are then dropped; the
+//!   results differ only when a query has more than 300 candidates.
+
+use super::geometry::{angle_between, heading_vector, relative};
+use super::spatial::{Grid, Hit};
+use super::{EdgeSet, SceneFeatures, SceneInputs};
+use crate::scene::{CURRENT_STEP, HISTORY_STEPS, TOTAL_STEPS};
+
+/// Which agents the decoder forecasts.
+#[derive(Clone, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum Targets {
+    /// QCNet: every agent with at least one predict-mask step.
+    #[default]
+    PredictMask,
+    /// Every agent observed at the current step (serving: forecast everyone who is there).
+    CurrentObserved,
+    /// These agent indices. Indices out of range and agents not observed at the current step (they
+    /// have no anchor) are skipped; [`Targets::by_ids`] reports them as errors instead.
+    Agents(Vec<u32>),
+}
+
+/// Why a requested target cannot be decoded.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum TargetError {
+    #[error("target agent {0:?} is not an agent of the scene (or has no observed history)")]
+    Unknown(String),
+    #[error("target agent {0:?} is not observed at the current step")]
+    NotCurrent(String),
+}
+
+impl Targets {
+    /// The agents with these track ids, checked: each must be an agent observed at the current step.
+    pub fn by_ids<S: AsRef<str>>(
+        features: &SceneFeatures,
+        ids: &[S],
+    ) -> Result<Targets, TargetError> {
+        let mut out = Vec::with_capacity(ids.len());
+        for id in ids {
+            let id = id.as_ref();
+            let a = features
+                .agent_ids
+                .iter()
+                .position(|x| x == id)
+                .ok_or_else(|| TargetError::Unknown(id.to_string()))?;
+            if !features.agent_observed[a * TOTAL_STEPS + CURRENT_STEP] {
+                return Err(TargetError::NotCurrent(id.to_string()));
+            }
+            out.push(a as u32);
+        }
+        Ok(Targets::Agents(out))
+    }
+
+    fn select(&self, f: &SceneFeatures) -> Vec<u32> {
+        let agents = f.num_agents();
+        let current = |a: usize| f.agent_observed[a * TOTAL_STEPS + CURRENT_STEP];
+        let mut out: Vec<u32> = match self {
+            Targets::PredictMask => (0..agents)
+                .filter(|&a| {
+                    f.agent_predict[a * TOTAL_STEPS..(a + 1) * TOTAL_STEPS]
+                        .iter()
+                        .any(|&p| p)
+                })
+                .map(|a| a as u32)
+                .collect(),
+            Targets::CurrentObserved => (0..agents)
+                .filter(|&a| current(a))
+                .map(|a| a as u32)
+                .collect(),
+            Targets::Agents(list) => list
+                .iter()
+                .copied()
+                .filter(|&a| (a as usize) < agents && current(a as usize))
+                .collect(),
+        };
+        out.sort_unstable();
+        out.dedup();
+        out
+    }
+}
+
+/// Neighbour-search settings (QCNET_SPEC §8 defaults).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct GraphConfig {
+    pub pl2pl_radius: f32,
+    pub pl2a_radius: f32,
+    pub a2a_radius: f32,
+    pub pl2m_radius: f32,
+    pub a2m_radius: f32,
+    /// t2t: a step receives from the `time_span` steps before it.
+    pub time_span: usize,
+    /// t2m: the last `num_t2m_steps` history steps of a target send to it.
+    pub num_t2m_steps: usize,
+    /// Most sources kept per query (nearest first).
+    pub max_neighbours: usize,
+    /// LANet's point → point kNN (`None`: no pt2pt edges, the QCNet configuration).
+    pub pt2pt_k: Option<usize>,
+    pub targets: Targets,
+}
+
+impl GraphConfig {
+    /// The QCNet reference configuration (no pt2pt).
+    pub fn qcnet() -> GraphConfig {
+        GraphConfig {
+            pl2pl_radius: 150.0,
+            pl2a_radius: 50.0,
+            a2a_radius: 50.0,
+            pl2m_radius: 150.0,
+            a2m_radius: 150.0,
+            time_span: 10,
+            num_t2m_steps: 30,
+            max_neighbours: 300,
+            pt2pt_k: None,
+            targets: Targets::PredictMask,
+        }
+    }
+
+    /// LANet: QCNet's radii plus pt2pt with k = 16.
+    pub fn lanet() -> GraphConfig {
+        GraphConfig {
+            pt2pt_k: Some(16),
+            ..GraphConfig::qcnet()
+        }
+    }
+}
+
+impl Default for GraphConfig {
+    fn default() -> Self {
+        GraphConfig::lanet()
+    }
+}
+
+const H: usize = HISTORY_STEPS;
+const T: usize = TOTAL_STEPS;
+
+/// Edges as (dst, src), made into an [`EdgeSet`] in (dst, src) order.
+struct Pairs(Vec<(u32, u32)>);
+
+impl Pairs {
+    /// Stable counting sort by dst: callers emit each destination's sources in ascending order, so the
+    /// result is ordered by (dst, src) in O(E).
+    fn sorted_by_dst(self, num_dst: usize) -> Vec<(u32, u32)> {
+        let mut start = vec![0u32; num_dst + 1];
+        for &(d, _) in &self.0 {
+            start[d as usize + 1] += 1;
+        }
+        for i in 0..num_dst {
+            start[i + 1] += start[i];
+        }
+        let mut out = vec![(0, 0); self.0.len()];
+        for (d, s) in self.0 {
+            out[start[d as usize] as usize] = (d, s);
+            start[d as usize] += 1;
+        }
+        out
+    }
+}
+
+fn edge_set<const W: usize>(pairs: &[(u32, u32)], rel: impl Fn(u32, u32) -> [f32; W]) -> EdgeSet {
+    let mut set = EdgeSet {
+        src: Vec::with_capacity(pairs.len()),
+        dst: Vec::with_capacity(pairs.len()),
+        rel: Vec::with_capacity(pairs.len() * W),
+        width: W,
+    };
+    for &(d, s) in pairs {
+        set.src.push(s);
+        set.dst.push(d);
+        set.rel.extend_from_slice(&rel(s, d));
+    }
+    set
+}
+
+fn with_time(r: [f32; 3], dt: f32) -> [f32; 4] {
+    [r[0], r[1], r[2], dt]
+}
+
+impl SceneInputs {
+    /// Every edge set of one scene, with its relative features (see the field docs of
+    /// [`SceneInputs`] and the module docs for the conventions).
+    pub fn build(features: SceneFeatures, cfg: &GraphConfig) -> SceneInputs {
+        let f = &features;
+        let agents = f.num_agents();
+        let polygons = f.num_polygons();
+        let points = f.num_points();
+        let targets = cfg.targets.select(f);
+        let pos = |a: usize, t: usize| f.agent_position[a * T + t];
+        let head = |a: usize, t: usize| f.agent_heading[a * T + t];
+        let valid = |a: usize, t: usize| f.agent_valid[a * T + t];
+        let mut hits: Vec<Hit> = Vec::new();
+
+        let mut agent_input = Vec::with_capacity(agents * H);
+        for a in 0..agents {
+            for t in 0..H {
+                let observed = f.agent_observed[a * T + t];
+                let motion = if t > 0 && observed && f.agent_observed[a * T + t - 1] {
+                    let (p, q) = (pos(a, t), pos(a, t - 1));
+                    [p[0] - q[0], p[1] - q[1]]
+                } else {
+                    [0.0, 0.0]
+                };
+                let v = f.agent_velocity[a * T + t];
+                let h = heading_vector(head(a, t));
+                agent_input.push([
+                    motion[0].hypot(motion[1]),
+                    angle_between(h, motion),
+                    v[0].hypot(v[1]),
+                    angle_between(h, v),
+                ]);
+            }
+        }
+
+        // ---- map ----
+        let mut pt2pl_pairs: Vec<(u32, u32)> = (0..points)
+            .filter(|&q| (f.point_polygon[q] as usize) < polygons)
+            .map(|q| (f.point_polygon[q], q as u32))
+            .collect();
+        pt2pl_pairs.sort_unstable();
+        let pt2pl = edge_set(&pt2pl_pairs, |q, p| {
+            let (q, p) = (q as usize, p as usize);
+            relative(
+                f.point_position[q],
+                f.point_orientation[q],
+                f.polygon_position[p],
+                f.polygon_orientation[p],
+            )
+        });
+
+        let polygon_grid = Grid::new(&f.polygon_position, cfg.pl2pl_radius);
+        let mut typed: Vec<(u32, u32, u8)> = Vec::new();
+        for i in 0..polygons {
+            polygon_grid.within(
+                f.polygon_position[i],
+                cfg.pl2pl_radius,
+                Some(i as u32),
+                cfg.max_neighbours,
+                &mut hits,
+            );
+            typed.extend(hits.iter().map(|h| (i as u32, h.1, 0u8)));
+        }
+        for (e, &[s, d]) in f.pl2pl_edges.iter().enumerate() {
+            if (s as usize) < polygons && (d as usize) < polygons {
+                typed.push((d, s, f.pl2pl_type.get(e).copied().unwrap_or(0)));
+            }
+        }
+        // Duplicates merged keeping the largest type: a typed relation overrides the radius NONE.
+        typed.sort_unstable();
+        let mut pl2pl_pairs: Vec<(u32, u32)> = Vec::with_capacity(typed.len());
+        let mut pl2pl_type: Vec<u8> = Vec::with_capacity(typed.len());
+        for (d, s, k) in typed {
+            if pl2pl_pairs.last() == Some(&(d, s)) {
+                let last = pl2pl_type.len() - 1;
+                pl2pl_type[last] = pl2pl_type[last].max(k);
+            } else {
+                pl2pl_pairs.push((d, s));
+                pl2pl_type.push(k);
+            }
+        }
+        let polygon_rel = |s: u32, d: u32| {
+            let (s, d) = (s as usize, d as usize);
+            relative(
+                f.polygon_position[s],
+                f.polygon_orientation[s],
+                f.polygon_position[d],
+                f.polygon_orientation[d],
+            )
+        };
+        let pl2pl = edge_set(&pl2pl_pairs, polygon_rel);
+
+        let pt2pt = match cfg.pt2pt_k {
+            Some(k) if k > 0 && points > 1 => {
+                let grid = Grid::new(&f.point_position, knn_cell(&f.point_position, k));
+                let mut pairs = Vec::with_capacity(points * k);
+                for q in 0..points {
+                    grid.nearest(f.point_position[q], k, Some(q as u32), &mut hits);
+                    pairs.extend(hits.iter().map(|h| (q as u32, h.1)));
+                }
+                edge_set(&pairs, |s, d| {
+                    let (s, d) = (s as usize, d as usize);
+                    relative(
+                        f.point_position[s],
+                        f.point_orientation[s],
+                        f.point_position[d],
+                        f.point_orientation[d],
+                    )
+                })
+            }
+            _ => EdgeSet {
+                width: 3,
+                ..EdgeSet::default()
+            },
+        };
+
+        // ---- agent encoder ----
+        let node = |a: usize, t: usize| (a * H + t) as u32;
+        let mut t2t_pairs = Vec::new();
+        for a in 0..agents {
+            for t in 0..H {
+                if !valid(a, t) {
+                    continue;
+                }
+                for s in t.saturating_sub(cfg.time_span)..t {
+                    if valid(a, s) {
+                        t2t_pairs.push((node(a, t), node(a, s)));
+                    }
+                }
+            }
+        }
+        let node_rel = |n: u32| {
+            let (a, t) = (n as usize / H, n as usize % H);
+            (pos(a, t), head(a, t), t as f32)
+        };
+        let t2t = edge_set(&t2t_pairs, |s, d| {
+            let ((ps, hs, ts), (pd, hd, td)) = (node_rel(s), node_rel(d));
+            with_time(relative(ps, hs, pd, hd), ts - td)
+        });
+
+        let mut pl2a_pairs = Vec::new();
+        let mut a2a_pairs = Vec::new();
+        let mut step_agents: Vec<u32> = Vec::with_capacity(agents);
+        let mut step_pos: Vec<[f32; 2]> = Vec::with_capacity(agents);
+        for t in 0..H {
+            step_agents.clear();
+            step_pos.clear();
+            for a in (0..agents).filter(|&a| valid(a, t)) {
+                step_agents.push(a as u32);
+                step_pos.push(pos(a, t));
+            }
+            if step_agents.is_empty() {
+                continue;
+            }
+            let grid = Grid::new(&step_pos, cfg.pl2a_radius.max(cfg.a2a_radius));
+            for p in 0..polygons {
+                grid.within(
+                    f.polygon_position[p],
+                    cfg.pl2a_radius,
+                    None,
+                    cfg.max_neighbours,
+                    &mut hits,
+                );
+                for h in &hits {
+                    pl2a_pairs.push((node(step_agents[h.1 as usize] as usize, t), p as u32));
+                }
+            }
+            for (local, &a) in step_agents.iter().enumerate() {
+                grid.within(
+                    step_pos[local],
+                    cfg.a2a_radius,
+                    Some(local as u32),
+                    cfg.max_neighbours,
+                    &mut hits,
+                );
+                for h in &hits {
+                    a2a_pairs.push((
+                        node(a as usize, t),
+                        node(step_agents[h.1 as usize] as usize, t),
+                    ));
+                }
+            }
+        }
+        let nodes = agents * H;
+        let pl2a_pairs = Pairs(pl2a_pairs).sorted_by_dst(nodes);
+        let pl2a = edge_set(&pl2a_pairs, |p, n| {
+            let (pn, hn, _) = node_rel(n);
+            let p = p as usize;
+            relative(f.polygon_position[p], f.polygon_orientation[p], pn, hn)
+        });
+        let a2a_pairs = Pairs(a2a_pairs).sorted_by_dst(nodes);
+        let a2a = edge_set(&a2a_pairs, |s, d| {
+            let ((ps, hs, _), (pd, hd, _)) = (node_rel(s), node_rel(d));
+            relative(ps, hs, pd, hd)
+        });
+
+        // ---- decoder context, per target agent (the model broadcasts over the K modes) ----
+        let c = CURRENT_STEP;
+        let anchor = |k: u32| {
+            let a = targets[k as usize] as usize;
+            (pos(a, c), head(a, c))
+        };
+        let mut t2m_pairs = Vec::new();
+        for (k, &a) in targets.iter().enumerate() {
+            for t in H.saturating_sub(cfg.num_t2m_steps)..H {
+                if valid(a as usize, t) {
+                    t2m_pairs.push((k as u32, node(a as usize, t)));
+                }
+            }
+        }
+        let t2m = edge_set(&t2m_pairs, |n, k| {
+            let (pn, hn, tn) = node_rel(n);
+            let (pm, hm) = anchor(k);
+            with_time(relative(pn, hn, pm, hm), tn - c as f32)
+        });
+
+        let target_pos: Vec<[f32; 2]> = targets.iter().map(|&a| pos(a as usize, c)).collect();
+        let target_grid = Grid::new(&target_pos, cfg.pl2m_radius);
+        let mut pl2m_pairs = Vec::new();
+        for p in 0..polygons {
+            target_grid.within(
+                f.polygon_position[p],
+                cfg.pl2m_radius,
+                None,
+                cfg.max_neighbours,
+                &mut hits,
+            );
+            pl2m_pairs.extend(hits.iter().map(|h| (h.1, p as u32)));
+        }
+        let pl2m_pairs = Pairs(pl2m_pairs).sorted_by_dst(targets.len());
+        let pl2m = edge_set(&pl2m_pairs, |p, k| {
+            let (pm, hm) = anchor(k);
+            let p = p as usize;
+            relative(f.polygon_position[p], f.polygon_orientation[p], pm, hm)
+        });
+
+        // a2m sources: agents valid at the current step under the vector rule.
+        let sources: Vec<u32> = (0..agents)
+            .filter(|&a| valid(a, c))
+            .map(|a| a as u32)
+            .collect();
+        let source_pos: Vec<[f32; 2]> = sources.iter().map(|&a| pos(a as usize, c)).collect();
+        let source_grid = Grid::new(&source_pos, cfg.a2m_radius);
+        let mut a2m_pairs = Vec::new();
+        for (k, &a) in targets.iter().enumerate() {
+            let own = sources.binary_search(&a).ok().map(|i| i as u32);
+            source_grid.within(
+                pos(a as usize, c),
+                cfg.a2m_radius,
+                own,
+                cfg.max_neighbours,
+                &mut hits,
+            );
+            a2m_pairs.extend(hits.iter().map(|h| (k as u32, sources[h.1 as usize])));
+        }
+        let a2m = edge_set(&a2m_pairs, |j, k| {
+            let (pm, hm) = anchor(k);
+            let j = j as usize;
+            relative(pos(j, c), head(j, c), pm, hm)
+        });
+
+        SceneInputs {
+            agent_input,
+            targets,
+            pt2pl,
+            pl2pl,
+            pl2pl_type,
+            pt2pt,
+            t2t,
+            pl2a,
+            a2a,
+            t2m,
+            pl2m,
+            a2m,
+            features,
+        }
+    }
+}
+
+/// A grid cell for kNN over points: about k/2 points per cell at the scene's mean density.
+fn knn_cell(points: &[[f32; 2]], k: usize) -> f32 {
+    let mut min = [f32::INFINITY; 2];
+    let mut max = [f32::NEG_INFINITY; 2];
+    for p in points
+        .iter()
+        .filter(|p| p[0].is_finite() && p[1].is_finite())
+    {
+        for d in 0..2 {
+            min[d] = min[d].min(p[d]);
+            max[d] = max[d].max(p[d]);
+        }
+    }
+    let area = ((max[0] - min[0]).max(1.0) * (max[1] - min[1]).max(1.0)) as f64;
+    ((area * k as f64 / (2.0 * points.len().max(1) as f64)).sqrt() as f32).max(0.5)
+}

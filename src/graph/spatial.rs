@@ -1,0 +1,261 @@
+//! A uniform-grid spatial index over 2-D points: radius queries (strictly inside r, like the
+//! reference's radius search) and k-nearest queries. A grid rather than a kd-tree because it is exact,
+//! deterministic (ties broken by item index) and has no failure mode on many identical points, which
+//! real maps have (lanes sharing a start vertex) and synthetic ones can have in bulk.
+
+/// The index. Items are numbered by their position in the slice given to [`Grid::new`].
+pub struct Grid {
+    cell: f32,
+    min: [f32; 2],
+    nx: usize,
+    ny: usize,
+    /// Cell `c` holds `items[start[c]..start[c + 1]]`, in ascending item order.
+    start: Vec<u32>,
+    items: Vec<u32>,
+    points: Vec<[f32; 2]>,
+}
+
+/// A neighbour: squared distance and item index; orders by distance, then index.
+pub type Hit = (f32, u32);
+
+impl Grid {
+    /// Builds the index with cells of about `cell` metres. The cell grows when the points spread so far
+    /// that the grid would have more than ~4 cells per point (outliers must not blow up memory).
+    /// Non-finite points are never returned by a query.
+    pub fn new(points: &[[f32; 2]], cell: f32) -> Grid {
+        let finite = |p: &[f32; 2]| p[0].is_finite() && p[1].is_finite();
+        let mut min = [f32::INFINITY; 2];
+        let mut max = [f32::NEG_INFINITY; 2];
+        for p in points.iter().filter(|p| finite(p)) {
+            for d in 0..2 {
+                min[d] = min[d].min(p[d]);
+                max[d] = max[d].max(p[d]);
+            }
+        }
+        if min[0] > max[0] {
+            min = [0.0; 2];
+            max = [0.0; 2];
+        }
+        let extent = [(max[0] - min[0]) as f64, (max[1] - min[1]) as f64];
+        let budget = (4 * points.len()).max(16) as f64;
+        let mut cell = if cell.is_finite() && cell > 0.0 {
+            cell as f64
+        } else {
+            1.0
+        };
+        let cells = |c: f64| ((extent[0] / c).floor() + 1.0) * ((extent[1] / c).floor() + 1.0);
+        if cells(cell) > budget {
+            // Solve (e0/c)(e1/c) ≈ budget, then step up until the floors agree.
+            cell = cell
+                .max(((extent[0] * extent[1]) / budget).sqrt())
+                .max((extent[0].max(extent[1])) / budget);
+            while cells(cell) > budget {
+                cell *= 1.25;
+            }
+        }
+        let cell = cell as f32;
+        let nx = ((extent[0] / cell as f64).floor() as usize) + 1;
+        let ny = ((extent[1] / cell as f64).floor() as usize) + 1;
+        let mut grid = Grid {
+            cell,
+            min,
+            nx,
+            ny,
+            start: vec![0; nx * ny + 1],
+            items: Vec::with_capacity(points.len()),
+            points: points.to_vec(),
+        };
+        let cell_of: Vec<Option<usize>> = points
+            .iter()
+            .map(|p| finite(p).then(|| grid.cell_index(*p)))
+            .collect();
+        for c in cell_of.iter().flatten() {
+            grid.start[c + 1] += 1;
+        }
+        for c in 0..nx * ny {
+            grid.start[c + 1] += grid.start[c];
+        }
+        let mut fill = grid.start.clone();
+        grid.items.resize(grid.start[nx * ny] as usize, 0);
+        for (i, c) in cell_of.iter().enumerate() {
+            if let Some(c) = c {
+                grid.items[fill[*c] as usize] = i as u32;
+                fill[*c] += 1;
+            }
+        }
+        grid
+    }
+
+    fn coord(&self, v: f32, d: usize) -> isize {
+        ((v - self.min[d]) / self.cell).floor() as isize
+    }
+
+    fn cell_index(&self, p: [f32; 2]) -> usize {
+        let cx = self.coord(p[0], 0).clamp(0, self.nx as isize - 1) as usize;
+        let cy = self.coord(p[1], 1).clamp(0, self.ny as isize - 1) as usize;
+        cy * self.nx + cx
+    }
+
+    fn cell_items(&self, cx: usize, cy: usize) -> &[u32] {
+        let c = cy * self.nx + cx;
+        &self.items[self.start[c] as usize..self.start[c + 1] as usize]
+    }
+
+    /// Every item other than `exclude` strictly within `radius` of `q` (squared distance < radius², in
+    /// f32), as (d², index), sorted by index. With more than `max` hits only the `max` nearest are kept
+    /// (ties by index).
+    pub fn within(
+        &self,
+        q: [f32; 2],
+        radius: f32,
+        exclude: Option<u32>,
+        max: usize,
+        out: &mut Vec<Hit>,
+    ) {
+        out.clear();
+        if !(q[0].is_finite() && q[1].is_finite()) || self.items.is_empty() {
+            return;
+        }
+        let r2 = radius * radius;
+        let x0 = self.coord(q[0] - radius, 0).max(0);
+        let x1 = self.coord(q[0] + radius, 0).min(self.nx as isize - 1);
+        let y0 = self.coord(q[1] - radius, 1).max(0);
+        let y1 = self.coord(q[1] + radius, 1).min(self.ny as isize - 1);
+        for cy in y0..=y1 {
+            for cx in x0..=x1 {
+                for &i in self.cell_items(cx as usize, cy as usize) {
+                    let d2 = super::geometry::dist2(self.points[i as usize], q);
+                    if d2 < r2 && Some(i) != exclude {
+                        out.push((d2, i));
+                    }
+                }
+            }
+        }
+        if out.len() > max {
+            out.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            out.truncate(max);
+        }
+        out.sort_unstable_by_key(|h| h.1);
+    }
+
+    /// The `k` nearest items to `q` other than `exclude` (ties by index), as (d², index) sorted by
+    /// index. Rings of cells are visited outwards until no unvisited cell can hold a closer item.
+    pub fn nearest(&self, q: [f32; 2], k: usize, exclude: Option<u32>, out: &mut Vec<Hit>) {
+        out.clear();
+        if k == 0 || !(q[0].is_finite() && q[1].is_finite()) || self.items.is_empty() {
+            return;
+        }
+        let cx = self.coord(q[0], 0);
+        let cy = self.coord(q[1], 1);
+        let by_distance = |a: &Hit, b: &Hit| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
+        let max_ring =
+            self.nx.max(self.ny) as isize + cx.unsigned_abs().max(cy.unsigned_abs()) as isize;
+        for ring in 0..=max_ring {
+            for y in (cy - ring)..=(cy + ring) {
+                if y < 0 || y >= self.ny as isize {
+                    continue;
+                }
+                let on_edge = y == cy - ring || y == cy + ring;
+                let step = if on_edge || ring == 0 {
+                    1
+                } else {
+                    2 * ring as usize
+                };
+                let mut x = cx - ring;
+                while x <= cx + ring {
+                    if x >= 0 && x < self.nx as isize {
+                        for &i in self.cell_items(x as usize, y as usize) {
+                            if Some(i) != exclude {
+                                out.push((super::geometry::dist2(self.points[i as usize], q), i));
+                            }
+                        }
+                    }
+                    x += step as isize;
+                }
+            }
+            if out.len() >= k {
+                out.select_nth_unstable_by(k - 1, by_distance);
+                out.truncate(k);
+                // An item in a cell beyond ring R is at least R cells away from the query (which
+                // lies inside the ring-0 cell). Strict: an unvisited item at exactly the current worst
+                // distance could still win the tie by a smaller index.
+                let reach = ring as f32 * self.cell;
+                let worst = out.iter().map(|h| h.0).fold(0.0f32, f32::max);
+                if worst < reach * reach {
+                    break;
+                }
+            }
+        }
+        out.sort_unstable_by_key(|h| h.1);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn brute_within(points: &[[f32; 2]], q: [f32; 2], r: f32) -> Vec<u32> {
+        (0..points.len() as u32)
+            .filter(|&i| super::super::geometry::dist2(points[i as usize], q) < r * r)
+            .collect()
+    }
+
+    #[test]
+    fn queries_agree_with_brute_force() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let mut points: Vec<[f32; 2]> = (0..600)
+            .map(|_| {
+                [
+                    rng.random_range(-300.0..300.0),
+                    rng.random_range(-200.0..250.0),
+                ]
+            })
+            .collect();
+        // Duplicates and an outlier.
+        points.extend(std::iter::repeat_n([5.0, 5.0], 80));
+        points.push([1.0e5, -3.0e4]);
+        let grid = Grid::new(&points, 30.0);
+        let mut hits = Vec::new();
+        for qi in 0..points.len() {
+            let q = points[qi];
+            grid.within(q, 50.0, None, usize::MAX, &mut hits);
+            let got: Vec<u32> = hits.iter().map(|h| h.1).collect();
+            assert_eq!(got, brute_within(&points, q, 50.0));
+
+            grid.nearest(q, 16, Some(qi as u32), &mut hits);
+            let mut all: Vec<Hit> = (0..points.len() as u32)
+                .filter(|&i| i != qi as u32)
+                .map(|i| (super::super::geometry::dist2(points[i as usize], q), i))
+                .collect();
+            all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            let mut want: Vec<u32> = all[..16].iter().map(|h| h.1).collect();
+            want.sort();
+            let got: Vec<u32> = hits.iter().map(|h| h.1).collect();
+            assert_eq!(got, want, "query {qi}");
+        }
+        // The cap keeps the nearest.
+        grid.within([5.0, 5.0], 50.0, Some(81), 10, &mut hits);
+        assert_eq!(hits.len(), 10);
+        assert!(hits.iter().all(|h| h.0 == 0.0));
+    }
+
+    #[test]
+    fn empty_and_degenerate_inputs_do_not_panic() {
+        let grid = Grid::new(&[], 10.0);
+        let mut hits = vec![(1.0, 1)];
+        grid.within([0.0, 0.0], 5.0, None, 300, &mut hits);
+        assert!(hits.is_empty());
+        grid.nearest([0.0, 0.0], 3, None, &mut hits);
+        assert!(hits.is_empty());
+        let grid = Grid::new(&[[1.0, 1.0]; 5], 10.0);
+        grid.nearest([1.0, 1.0], 16, Some(0), &mut hits);
+        assert_eq!(
+            hits.iter().map(|h| h.1).collect::<Vec<_>>(),
+            vec![1, 2, 3, 4]
+        );
+        let grid = Grid::new(&[[f32::NAN, 0.0], [0.0, 0.0]], 10.0);
+        grid.within([0.0, 0.0], 5.0, None, 300, &mut hits);
+        assert_eq!(hits, vec![(0.0, 1)]);
+    }
+}

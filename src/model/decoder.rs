@@ -1,0 +1,295 @@
+//! Decoder (QCNET_SPEC §4): K learned mode queries per target agent attend to the agent's history
+//! (t2m), the map (pl2m, optionally pruned by CAIP) and neighbouring agents (a2m), then to each
+//! other (m2m); a recurrent propose stage emits the trajectory in R chunks, a GRU embeds it, and a
+//! refine stage predicts a residual, Laplace scales and the mode logits (plus, with the heading head,
+//! headings and von Mises concentrations).
+//!
+//! Query nodes are `target · K + mode`; context edges are per target (one embedding per agent edge,
+//! broadcast over the K modes inside the attention layer).
+
+use super::attention::{AttentionLayer, Flavour};
+use super::caip::Caip;
+use super::config::Config;
+use super::edges::{upload, Edges};
+use super::fourier::FourierEmbedding;
+use super::gru::Gru;
+use super::layers::MlpHead;
+use super::map_encoder::{embed_rel, MapEncoding};
+use super::CaipCounts;
+use crate::graph::SceneInputs;
+use crate::scene::HISTORY_STEPS;
+use candle_core::{Device, Module, Result, Tensor, D};
+use candle_nn::{Init, VarBuilder};
+use std::f64::consts::PI;
+
+/// Agent-frame outputs for the target agents, T = number of targets.
+#[derive(Debug)]
+pub struct DecoderOutput {
+    /// [T, K, F, 2] each.
+    pub loc_propose_pos: Tensor,
+    pub scale_propose_pos: Tensor,
+    pub loc_refine_pos: Tensor,
+    pub scale_refine_pos: Tensor,
+    /// [T, K] mode logits.
+    pub pi: Tensor,
+    /// With the heading head: [T, K, F] each.
+    pub heading: Option<HeadingOutput>,
+    pub caip: Option<CaipCounts>,
+    pub caip_mean_weight: Option<Tensor>,
+}
+
+#[derive(Debug)]
+pub struct HeadingOutput {
+    pub loc_propose_head: Tensor,
+    pub conc_propose_head: Tensor,
+    pub loc_refine_head: Tensor,
+    pub conc_refine_head: Tensor,
+}
+
+/// One stage's layer stack: num_dec_layers × (t2m, pl2m, a2m) and one m2m layer.
+#[derive(Clone, Debug)]
+struct Stage {
+    t2m: Vec<AttentionLayer>,
+    pl2m: Vec<AttentionLayer>,
+    a2m: Vec<AttentionLayer>,
+    m2m: AttentionLayer,
+}
+
+/// Context shared by every layer of both stages.
+struct Context<'a> {
+    x_t: &'a Tensor,
+    x_pl: &'a Tensor,
+    x_a_now: &'a Tensor,
+    t2m: (Edges, Option<Tensor>),
+    pl2m: (Edges, Option<Tensor>),
+    a2m: (Edges, Option<Tensor>),
+    m2m: Edges,
+    modes: usize,
+}
+
+impl Stage {
+    fn new(vb: &VarBuilder, cfg: &Config, stage: &str) -> Result<Self> {
+        let layer = |name: String, flavour, has_r| {
+            AttentionLayer::new(&vb.pp(name), cfg.hidden_dim, cfg.num_heads, cfg.head_dim, cfg.dropout, flavour, has_r)
+        };
+        let stack = |kind: &str| -> Result<Vec<AttentionLayer>> {
+            (0..cfg.num_dec_layers).map(|i| layer(format!("{kind}_{stage}_attn_layers.{i}"), Flavour::Bipartite, true)).collect()
+        };
+        Ok(Self {
+            t2m: stack("t2m")?,
+            pl2m: stack("pl2m")?,
+            a2m: stack("a2m")?,
+            m2m: layer(format!("m2m_{stage}_attn_layer"), Flavour::SelfAttn, false)?,
+        })
+    }
+
+    /// The context layers (one pass), without m2m.
+    fn context(&self, m: Tensor, c: &Context, train: bool) -> Result<Tensor> {
+        let mut m = m;
+        for ((t2m, pl2m), a2m) in self.t2m.iter().zip(&self.pl2m).zip(&self.a2m) {
+            m = t2m.forward_bipartite(c.x_t, &m, c.t2m.1.as_ref(), &c.t2m.0, c.modes, train)?;
+            m = pl2m.forward_bipartite(c.x_pl, &m, c.pl2m.1.as_ref(), &c.pl2m.0, c.modes, train)?;
+            m = a2m.forward_bipartite(c.x_a_now, &m, c.a2m.1.as_ref(), &c.a2m.0, c.modes, train)?;
+        }
+        Ok(m)
+    }
+
+    fn modes(&self, m: &Tensor, c: &Context, train: bool) -> Result<Tensor> {
+        self.m2m.forward_self(m, None, &c.m2m, train)
+    }
+}
+
+#[derive(Clone, Debug)]
+struct HeadingHeads {
+    loc_propose: MlpHead,
+    conc_propose: MlpHead,
+    loc_refine: MlpHead,
+    conc_refine: MlpHead,
+}
+
+#[derive(Clone, Debug)]
+pub struct Decoder {
+    mode_emb: Tensor,
+    r_t2m_emb: FourierEmbedding,
+    r_pl2m_emb: FourierEmbedding,
+    r_a2m_emb: FourierEmbedding,
+    y_emb: FourierEmbedding,
+    traj_emb: Gru,
+    traj_emb_h0: Tensor,
+    propose: Stage,
+    refine: Stage,
+    to_loc_propose_pos: MlpHead,
+    to_scale_propose_pos: MlpHead,
+    to_loc_refine_pos: MlpHead,
+    to_scale_refine_pos: MlpHead,
+    to_pi: MlpHead,
+    heading: Option<HeadingHeads>,
+    caip: Option<Caip>,
+    modes: usize,
+    recurrent_steps: usize,
+    future_steps: usize,
+    hidden: usize,
+}
+
+/// wrap(a) = a − 2π·floor((a + π) / 2π) ∈ [−π, π) (QCNET_SPEC §2.1).
+pub fn wrap_angle(a: &Tensor) -> Result<Tensor> {
+    let turns = ((a + PI)? / (2.0 * PI))?.floor()?;
+    a - (turns * (2.0 * PI))?
+}
+
+impl Decoder {
+    pub fn new(vb: &VarBuilder, cfg: &Config) -> Result<Self> {
+        let d = cfg.hidden_dim;
+        let fb = cfg.num_freq_bands;
+        let chunk = cfg.steps_per_recurrence();
+        let f = cfg.num_future_steps;
+        let heading = if cfg.output_head {
+            Some(HeadingHeads {
+                loc_propose: MlpHead::new(&vb.pp("to_loc_propose_head"), d, d, chunk)?,
+                conc_propose: MlpHead::new(&vb.pp("to_conc_propose_head"), d, d, chunk)?,
+                loc_refine: MlpHead::new(&vb.pp("to_loc_refine_head"), d, d, f)?,
+                conc_refine: MlpHead::new(&vb.pp("to_conc_refine_head"), d, d, f)?,
+            })
+        } else {
+            None
+        };
+        let caip = match &cfg.caip {
+            Some(c) => Some(Caip::new(&vb.pp("caip_pl2m"), c.hidden, c.theta, c.tau, cfg.pl2m_radius)?),
+            None => None,
+        };
+        Ok(Self {
+            mode_emb: vb.pp("mode_emb").get_with_hints((cfg.num_modes, d), "weight", Init::Randn { mean: 0.0, stdev: 0.02 })?,
+            r_t2m_emb: FourierEmbedding::new(&vb.pp("r_t2m_emb"), 4, d, fb)?,
+            r_pl2m_emb: FourierEmbedding::new(&vb.pp("r_pl2m_emb"), 3, d, fb)?,
+            r_a2m_emb: FourierEmbedding::new(&vb.pp("r_a2m_emb"), 3, d, fb)?,
+            y_emb: FourierEmbedding::new(&vb.pp("y_emb"), cfg.output_dim + usize::from(cfg.output_head), d, fb)?,
+            traj_emb: Gru::new(&vb.pp("traj_emb"), d, d)?,
+            traj_emb_h0: vb.get_with_hints((1, d), "traj_emb_h0", Init::Const(0.0))?,
+            propose: Stage::new(vb, cfg, "propose")?,
+            refine: Stage::new(vb, cfg, "refine")?,
+            to_loc_propose_pos: MlpHead::new(&vb.pp("to_loc_propose_pos"), d, d, chunk * cfg.output_dim)?,
+            to_scale_propose_pos: MlpHead::new(&vb.pp("to_scale_propose_pos"), d, d, chunk * cfg.output_dim)?,
+            to_loc_refine_pos: MlpHead::new(&vb.pp("to_loc_refine_pos"), d, d, f * cfg.output_dim)?,
+            to_scale_refine_pos: MlpHead::new(&vb.pp("to_scale_refine_pos"), d, d, f * cfg.output_dim)?,
+            to_pi: MlpHead::new(&vb.pp("to_pi"), d, d, 1)?,
+            heading,
+            caip,
+            modes: cfg.num_modes,
+            recurrent_steps: cfg.num_recurrent_steps,
+            future_steps: f,
+            hidden: d,
+        })
+    }
+
+    /// `x_a`: [A·H, D] agent-time embeddings.
+    pub fn forward(&self, inputs: &SceneInputs, map: &MapEncoding, x_a: &Tensor, dev: &Device, train: bool) -> Result<DecoderOutput> {
+        let a = inputs.features.num_agents();
+        let t = inputs.targets.len();
+        let (k, d, f) = (self.modes, self.hidden, self.future_steps);
+        if let Some(&bad) = inputs.targets.iter().find(|&&i| i as usize >= a) {
+            candle_core::bail!("targets: agent {bad} out of range (< {a})");
+        }
+        let p = map.num_polygons()?;
+        let x_a_now = x_a.reshape((a, HISTORY_STEPS, d))?.narrow(1, HISTORY_STEPS - 1, 1)?.squeeze(1)?.contiguous()?;
+
+        let (t2m, rel) = upload("t2m", &inputs.t2m, 4, a * HISTORY_STEPS, t, dev)?;
+        let r_t2m = embed_rel(&self.r_t2m_emb, &t2m, &rel, &[])?;
+        let (pl2m, rel) = upload("pl2m", &inputs.pl2m, 3, p, t, dev)?;
+        let (pl2m, rel, caip, caip_mean_weight) = match &self.caip {
+            Some(c) => {
+                let pr = c.apply("pl2m", pl2m, rel, &inputs.pl2m.src, p, train)?;
+                (pr.edges, pr.rel, Some(CaipCounts { kept: pr.kept, pruned: pr.pruned }), pr.mean_weight)
+            }
+            None => (pl2m, rel, None, None),
+        };
+        let r_pl2m = embed_rel(&self.r_pl2m_emb, &pl2m, &rel, &[])?;
+        let (a2m, rel) = upload("a2m", &inputs.a2m, 3, a, t, dev)?;
+        let r_a2m = embed_rel(&self.r_a2m_emb, &a2m, &rel, &[])?;
+        // m2m: every mode of a target attends to every mode of the same target, itself included.
+        let mut src = Vec::with_capacity(t * k * k);
+        let mut dst = Vec::with_capacity(t * k * k);
+        for i in 0..t as u32 {
+            for to in 0..k as u32 {
+                for from in 0..k as u32 {
+                    src.push(i * k as u32 + from);
+                    dst.push(i * k as u32 + to);
+                }
+            }
+        }
+        let m2m = Edges::new("m2m", &src, &dst, t * k, t * k, dev)?;
+        let ctx = Context {
+            x_t: x_a,
+            x_pl: &map.x_pl,
+            x_a_now: &x_a_now,
+            t2m: (t2m, r_t2m),
+            pl2m: (pl2m, r_pl2m),
+            a2m: (a2m, r_a2m),
+            m2m,
+            modes: k,
+        };
+
+        // ---- propose ----
+        let mut m = self.mode_emb.unsqueeze(0)?.broadcast_as((t, k, d))?.contiguous()?.reshape((t * k, d))?;
+        let (mut locs, mut scales, mut heads, mut concs) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..self.recurrent_steps {
+            m = self.propose.context(m, &ctx, train)?;
+            m = self.propose.modes(&m, &ctx, train)?;
+            locs.push(self.to_loc_propose_pos.forward(&m)?);
+            scales.push(self.to_scale_propose_pos.forward(&m)?);
+            if let Some(hh) = &self.heading {
+                heads.push(hh.loc_propose.forward(&m)?);
+                concs.push(hh.conc_propose.forward(&m)?);
+            }
+        }
+        // Chunks along time, then per-step displacements → positions.
+        let loc_propose = Tensor::cat(&locs, 1)?.reshape((t * k, f, 2))?.cumsum(1)?;
+        let scale_propose = ((Tensor::cat(&scales, 1)?.reshape((t * k, f, 2))?.elu(1.0)? + 1.0)?.cumsum(1)? + 0.1)?;
+        let head_propose = if self.heading.is_some() {
+            let loc = (Tensor::cat(&heads, 1)?.tanh()? * PI)?.cumsum(D::Minus1)?;
+            let conc = ((Tensor::cat(&concs, 1)?.elu(1.0)? + 1.0)?.cumsum(D::Minus1)? + 0.02)?.recip()?;
+            Some((loc, conc))
+        } else {
+            None
+        };
+
+        // ---- refine ----
+        let traj = match &head_propose {
+            Some((loc_h, _)) => Tensor::cat(&[&loc_propose.detach(), &wrap_angle(&loc_h.detach())?.unsqueeze(2)?], 2)?,
+            None => loc_propose.detach(),
+        };
+        let width = traj.dim(2)?;
+        let y = self.y_emb.forward(Some(&traj.reshape((t * k * f, width))?), &[])?.reshape((t * k, f, d))?;
+        let h0 = self.traj_emb_h0.broadcast_as((t * k, d))?.contiguous()?;
+        let m = self.traj_emb.forward(&y, &h0)?;
+        let m = self.refine.context(m, &ctx, train)?;
+        let m = self.refine.modes(&m, &ctx, train)?;
+        let loc_refine = (self.to_loc_refine_pos.forward(&m)?.reshape((t * k, f, 2))? + loc_propose.detach())?;
+        let scale_refine = ((self.to_scale_refine_pos.forward(&m)?.reshape((t * k, f, 2))?.elu(1.0)? + 1.0)? + 0.1)?;
+        let pi = self.to_pi.forward(&m)?.reshape((t, k))?;
+        let heading = match (&self.heading, head_propose) {
+            (Some(hh), Some((loc_p, conc_p))) => {
+                let loc_r = ((hh.loc_refine.forward(&m)?.tanh()? * PI)? + loc_p.detach())?;
+                let conc_r = ((hh.conc_refine.forward(&m)?.elu(1.0)? + 1.0)? + 0.02)?.recip()?;
+                let shape = (t, k, f);
+                Some(HeadingOutput {
+                    loc_propose_head: loc_p.reshape(shape)?,
+                    conc_propose_head: conc_p.reshape(shape)?,
+                    loc_refine_head: loc_r.reshape(shape)?,
+                    conc_refine_head: conc_r.reshape(shape)?,
+                })
+            }
+            _ => None,
+        };
+        let shape = (t, k, f, 2);
+        Ok(DecoderOutput {
+            loc_propose_pos: loc_propose.reshape(shape)?,
+            scale_propose_pos: scale_propose.reshape(shape)?,
+            loc_refine_pos: loc_refine.reshape(shape)?,
+            scale_refine_pos: scale_refine.reshape(shape)?,
+            pi,
+            heading,
+            caip,
+            caip_mean_weight,
+        })
+    }
+}

@@ -1,0 +1,72 @@
+//! Host edge lists (`graph::EdgeSet`) → tensors, with the checks that keep a malformed input from
+//! reaching candle's indexing (which would panic or read garbage): every index in range, `rel` of the
+//! expected width.
+
+use crate::graph::EdgeSet;
+use candle_core::{Device, Result, Tensor};
+
+/// One edge set on the device: `src[e] → dst[e]`, `num_dst` destination nodes, and the host copy of
+/// `dst` that the segment softmax needs for its per-destination maximum.
+#[derive(Clone, Debug)]
+pub struct Edges {
+    pub src: Tensor,
+    pub dst: Tensor,
+    pub dst_host: Vec<u32>,
+    pub num_dst: usize,
+    /// Additive attention-logit bias per edge, [E] (CAIP's log w during training).
+    pub bias: Option<Tensor>,
+}
+
+impl Edges {
+    pub fn len(&self) -> usize {
+        self.dst_host.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.dst_host.is_empty()
+    }
+
+    /// From plain index lists; `name` is used in error messages.
+    pub fn new(name: &str, src: &[u32], dst: &[u32], num_src: usize, num_dst: usize, dev: &Device) -> Result<Self> {
+        if src.len() != dst.len() {
+            candle_core::bail!("edge set {name}: {} sources but {} destinations", src.len(), dst.len());
+        }
+        if let Some(&s) = src.iter().find(|&&s| s as usize >= num_src) {
+            candle_core::bail!("edge set {name}: source index {s} out of range (< {num_src})");
+        }
+        if let Some(&d) = dst.iter().find(|&&d| d as usize >= num_dst) {
+            candle_core::bail!("edge set {name}: destination index {d} out of range (< {num_dst})");
+        }
+        Ok(Self {
+            src: Tensor::from_slice(src, src.len(), dev)?,
+            dst: Tensor::from_slice(dst, dst.len(), dev)?,
+            dst_host: dst.to_vec(),
+            num_dst,
+            bias: None,
+        })
+    }
+
+    /// The edges whose positions are listed in `keep` (in that order).
+    pub fn subset(&self, name: &str, src_host: &[u32], keep: &[u32], num_src: usize, dev: &Device) -> Result<Self> {
+        let s: Vec<u32> = keep.iter().map(|&e| src_host[e as usize]).collect();
+        let d: Vec<u32> = keep.iter().map(|&e| self.dst_host[e as usize]).collect();
+        Self::new(name, &s, &d, num_src, self.num_dst, dev)
+    }
+}
+
+/// Checks an [`EdgeSet`] against its node counts and expected feature width and uploads it:
+/// (edges, rel [E, width]).
+pub fn upload(name: &str, set: &EdgeSet, width: usize, num_src: usize, num_dst: usize, dev: &Device) -> Result<(Edges, Tensor)> {
+    if set.width != width && !set.is_empty() {
+        candle_core::bail!("edge set {name}: feature width {} (expected {width})", set.width);
+    }
+    if set.rel.len() != set.len() * width {
+        candle_core::bail!("edge set {name}: {} features for {} edges of width {width}", set.rel.len(), set.len());
+    }
+    if let Some(i) = set.rel.iter().position(|v| !v.is_finite()) {
+        candle_core::bail!("edge set {name}: non-finite feature at edge {}", i / width.max(1));
+    }
+    let edges = Edges::new(name, &set.src, &set.dst, num_src, num_dst, dev)?;
+    let rel = Tensor::from_slice(&set.rel, (set.len(), width), dev)?;
+    Ok((edges, rel))
+}

@@ -1,0 +1,210 @@
+//! The top-level model: map encoder → agent encoder → decoder, plus the conversion of agent-frame
+//! outputs to global-frame forecasts.
+
+use super::agent_encoder::AgentEncoder;
+use super::config::Config;
+use super::decoder::{Decoder, HeadingOutput};
+use super::map_encoder::{MapEncoder, MapEncoding};
+use super::CaipCounts;
+use crate::graph::features::STEPS;
+use crate::graph::SceneInputs;
+use crate::scene::CURRENT_STEP;
+use candle_core::{Device, Result, Tensor};
+use candle_nn::VarBuilder;
+
+#[derive(Clone, Debug)]
+pub struct LaNet {
+    cfg: Config,
+    map_encoder: MapEncoder,
+    agent_encoder: AgentEncoder,
+    decoder: Decoder,
+    device: Device,
+    train: bool,
+}
+
+/// CAIP counts of one forward, per pruned edge set (`None` where CAIP does not run).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct CaipStats {
+    pub pl2a: Option<CaipCounts>,
+    pub pl2m: Option<CaipCounts>,
+}
+
+/// Everything one forward produces, in the agents' own frames (x forward, y left, origin at the
+/// current position): what training consumes. T = `targets.len()`, K modes, F future steps.
+#[derive(Debug)]
+pub struct ModelOutput {
+    /// The decoded agents (indices into the features), in output row order.
+    pub targets: Vec<u32>,
+    /// [T, K, F, 2].
+    pub loc_propose_pos: Tensor,
+    pub scale_propose_pos: Tensor,
+    pub loc_refine_pos: Tensor,
+    pub scale_refine_pos: Tensor,
+    /// [T, K] mode logits.
+    pub pi: Tensor,
+    /// [T, K, F] headings (relative to the current heading) and von Mises concentrations.
+    pub heading: Option<HeadingOutput>,
+    pub caip: CaipStats,
+    /// Mean CAIP soft weight over all scored edges (training only): the sparsity term's input.
+    pub caip_mean_weight: Option<Tensor>,
+    /// The map encoding used (fresh or the one passed in).
+    pub map: MapEncoding,
+    /// [A·H, D] agent encoder output.
+    pub x_a: Tensor,
+}
+
+/// Global-frame forecast of one target agent.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Forecast {
+    /// Index of the agent in the scene features.
+    pub agent: u32,
+    pub agent_id: String,
+    /// [K][F] positions in the global frame (features' origin added back).
+    pub positions: Vec<Vec<[f64; 2]>>,
+    /// [K][F] headings in the global frame, wrapped to [−π, π). From the heading head when the model
+    /// has one, otherwise the direction of travel between consecutive predicted positions.
+    pub headings: Vec<Vec<f64>>,
+    /// [K][F] Laplace scales of the refined positions, along the agent's own x/y axes.
+    pub scales: Vec<Vec<[f32; 2]>>,
+    /// [K] mode probabilities, softmax(pi).
+    pub probabilities: Vec<f32>,
+}
+
+impl LaNet {
+    /// Builds the model from a `VarBuilder` (safetensors for inference, a `VarMap` for training —
+    /// see [`super::weights`]). Starts in eval mode.
+    pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        cfg.validate().map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            map_encoder: MapEncoder::new(&vb.pp("encoder.map_encoder"), cfg)?,
+            agent_encoder: AgentEncoder::new(&vb.pp("encoder.agent_encoder"), cfg)?,
+            decoder: Decoder::new(&vb.pp("decoder"), cfg)?,
+            device: vb.device().clone(),
+            train: false,
+        })
+    }
+
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Training mode: dropout on, CAIP re-weights instead of pruning.
+    pub fn set_train(&mut self, train: bool) {
+        self.train = train;
+    }
+
+    pub fn is_train(&self) -> bool {
+        self.train
+    }
+
+    /// The agent-independent part; cache it per map and pass it to [`LaNet::forward`].
+    pub fn encode_map(&self, inputs: &SceneInputs) -> Result<MapEncoding> {
+        self.map_encoder.forward(inputs, &self.device, self.train)
+    }
+
+    /// Full forward. `map`: an encoding of exactly this input's polygon set computed earlier, or
+    /// `None` to compute it now.
+    pub fn forward(&self, inputs: &SceneInputs, map: Option<&MapEncoding>) -> Result<ModelOutput> {
+        let map = match map {
+            Some(m) => m.clone(),
+            None => self.encode_map(inputs)?,
+        };
+        let enc = self.agent_encoder.forward(inputs, &map, &self.device, self.train)?;
+        let dec = self.decoder.forward(inputs, &map, &enc.x_a, &self.device, self.train)?;
+        let caip_mean_weight = match (enc.caip_mean_weight, dec.caip_mean_weight) {
+            (Some(a), Some(b)) => Some(((a + b)? * 0.5)?),
+            (a, b) => a.or(b),
+        };
+        Ok(ModelOutput {
+            targets: inputs.targets.clone(),
+            loc_propose_pos: dec.loc_propose_pos,
+            scale_propose_pos: dec.scale_propose_pos,
+            loc_refine_pos: dec.loc_refine_pos,
+            scale_refine_pos: dec.scale_refine_pos,
+            pi: dec.pi,
+            heading: dec.heading,
+            caip: CaipStats { pl2a: enc.caip, pl2m: dec.caip },
+            caip_mean_weight,
+            map,
+            x_a: enc.x_a,
+        })
+    }
+}
+
+fn wrap(a: f64) -> f64 {
+    use std::f64::consts::PI;
+    (a + PI).rem_euclid(2.0 * PI) - PI
+}
+
+impl ModelOutput {
+    /// Global-frame forecasts of the target agents (refined trajectories).
+    pub fn forecasts(&self, inputs: &SceneInputs) -> Result<Vec<Forecast>> {
+        let f = &inputs.features;
+        if self.targets != inputs.targets {
+            candle_core::bail!("forecasts: outputs were computed for other targets than these inputs");
+        }
+        let (t, k, steps, _) = self.loc_refine_pos.dims4()?;
+        let loc = self.loc_refine_pos.flatten_all()?.to_vec1::<f32>()?;
+        let scale = self.scale_refine_pos.flatten_all()?.to_vec1::<f32>()?;
+        let prob = candle_nn::ops::softmax(&self.pi, 1)?.flatten_all()?.to_vec1::<f32>()?;
+        let head = match &self.heading {
+            Some(h) => Some(h.loc_refine_head.flatten_all()?.to_vec1::<f32>()?),
+            None => None,
+        };
+        let mut out = Vec::with_capacity(t);
+        for (row, &agent) in self.targets.iter().enumerate() {
+            let cur = agent as usize * STEPS + CURRENT_STEP;
+            let (Some(p0), Some(&psi)) = (f.agent_position.get(cur), f.agent_heading.get(cur)) else {
+                candle_core::bail!("forecasts: agent {agent} has no current state in the features");
+            };
+            let (c, s) = ((psi as f64).cos(), (psi as f64).sin());
+            let origin = [p0[0] as f64 + f.origin[0], p0[1] as f64 + f.origin[1]];
+            let mut positions = Vec::with_capacity(k);
+            let mut headings = Vec::with_capacity(k);
+            let mut scales = Vec::with_capacity(k);
+            for mode in 0..k {
+                let base = (row * k + mode) * steps;
+                let mut pos = Vec::with_capacity(steps);
+                let mut hd = Vec::with_capacity(steps);
+                let mut sc = Vec::with_capacity(steps);
+                let (mut prev, mut prev_heading) = ([0.0f64, 0.0], 0.0f64);
+                for step in 0..steps {
+                    let i = base + step;
+                    let (x, y) = (loc[2 * i] as f64, loc[2 * i + 1] as f64);
+                    pos.push([origin[0] + c * x - s * y, origin[1] + s * x + c * y]);
+                    sc.push([scale[2 * i], scale[2 * i + 1]]);
+                    let local = match &head {
+                        Some(h) => h[i] as f64,
+                        None => {
+                            // Direction of travel; a standing agent keeps its last heading.
+                            let (dx, dy) = (x - prev[0], y - prev[1]);
+                            if dx.hypot(dy) > 1e-3 {
+                                prev_heading = dy.atan2(dx);
+                            }
+                            prev_heading
+                        }
+                    };
+                    prev = [x, y];
+                    hd.push(wrap(local + psi as f64));
+                }
+                positions.push(pos);
+                headings.push(hd);
+                scales.push(sc);
+            }
+            out.push(Forecast {
+                agent,
+                agent_id: f.agent_ids.get(agent as usize).cloned().unwrap_or_default(),
+                positions,
+                headings,
+                scales,
+                probabilities: prob[row * k..(row + 1) * k].to_vec(),
+            });
+        }
+        Ok(out)
+    }
+}

@@ -1,0 +1,175 @@
+//! Training objective (QCNET_SPEC §5): winner-take-all Laplace regression for the propose and refine
+//! stages, mixture NLL at the final step for the mode logits, von Mises NLL for headings when the
+//! heading head is on, and CAIP's sparsity term λ·mean(w).
+
+use super::lanet::ModelOutput;
+use crate::graph::features::STEPS;
+use crate::graph::SceneInputs;
+use crate::scene::{CURRENT_STEP, FUTURE_STEPS, HISTORY_STEPS};
+use candle_core::{DType, Device, Result, Tensor, D};
+
+/// The forward clamps scales at this value (the clamp passes gradients through unchanged, as the
+/// reference's in-place `no_grad` clamp does).
+pub const SCALE_EPS: f64 = 1e-6;
+
+/// Regression targets of the decoded agents, in their own frames.
+#[derive(Debug)]
+pub struct Targets {
+    /// [T, F, 2] future positions, agent frame.
+    pub pos: Tensor,
+    /// [T, F] future headings relative to the current heading, wrapped.
+    pub head: Tensor,
+    /// [T, F] 1.0 where the step is a regression target (predict mask), else 0.0.
+    pub mask: Tensor,
+}
+
+impl Targets {
+    /// From the features' future states and predict mask, for `inputs.targets` in order.
+    pub fn from_inputs(inputs: &SceneInputs, dev: &Device) -> Result<Self> {
+        let f = &inputs.features;
+        let a = f.num_agents();
+        if f.agent_predict.len() != a * STEPS || f.agent_position.len() != a * STEPS || f.agent_heading.len() != a * STEPS {
+            candle_core::bail!("features: agent arrays do not hold {a} agents × {STEPS} steps");
+        }
+        let t = inputs.targets.len();
+        let (mut pos, mut head, mut mask) = (Vec::with_capacity(t * FUTURE_STEPS * 2), Vec::new(), Vec::new());
+        for &agent in &inputs.targets {
+            let i = agent as usize;
+            if i >= a {
+                candle_core::bail!("targets: agent {agent} out of range (< {a})");
+            }
+            let cur = i * STEPS + CURRENT_STEP;
+            let o = f.agent_position[cur];
+            let psi = f.agent_heading[cur] as f64;
+            let (c, s) = (psi.cos(), psi.sin());
+            for step in 0..FUTURE_STEPS {
+                let k = i * STEPS + HISTORY_STEPS + step;
+                let (dx, dy) = ((f.agent_position[k][0] - o[0]) as f64, (f.agent_position[k][1] - o[1]) as f64);
+                pos.push((c * dx + s * dy) as f32);
+                pos.push((-s * dx + c * dy) as f32);
+                let dh = f.agent_heading[k] as f64 - psi;
+                head.push(((dh + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI) as f32);
+                mask.push(if f.agent_predict[k] { 1f32 } else { 0.0 });
+            }
+        }
+        Ok(Self {
+            pos: Tensor::from_vec(pos, (t, FUTURE_STEPS, 2), dev)?,
+            head: Tensor::from_vec(head, (t, FUTURE_STEPS), dev)?,
+            mask: Tensor::from_vec(mask, (t, FUTURE_STEPS), dev)?,
+        })
+    }
+}
+
+/// Scalar loss terms.
+#[derive(Debug)]
+pub struct LossParts {
+    pub total: Tensor,
+    pub reg_propose: Tensor,
+    pub reg_refine: Tensor,
+    pub cls: Tensor,
+    /// λ·mean(w) when CAIP ran in training mode.
+    pub caip_sparsity: Option<Tensor>,
+}
+
+/// `scale` with its values clamped to ≥ eps in the forward pass but the gradient of the identity.
+fn clamp_pass_through(scale: &Tensor, eps: f64) -> Result<Tensor> {
+    scale + (scale.clamp(eps, f64::INFINITY)? - scale)?.detach()
+}
+
+/// Elementwise Laplace NLL log(2b) + |y − μ| / b.
+pub fn laplace_nll(y: &Tensor, loc: &Tensor, scale: &Tensor) -> Result<Tensor> {
+    let b = clamp_pass_through(scale, SCALE_EPS)?;
+    (b.affine(2.0, 0.0)?.log()? + (y - loc)?.abs()?.div(&b)?)?.contiguous()
+}
+
+/// log I0(x) for x ≥ 0 by the classic two-branch polynomial approximation (Abramowitz & Stegun
+/// 9.8.1/9.8.2), each branch evaluated on its own clamped argument so that neither overflows.
+pub fn log_i0(x: &Tensor) -> Result<Tensor> {
+    let small = x.clamp(0.0, 3.75)?;
+    let t = (small / 3.75)?.sqr()?;
+    let mut p = (t.ones_like()? * 0.0045813)?;
+    for c in [0.0360768, 0.2659732, 1.2067492, 3.0899424, 3.5156229, 1.0] {
+        p = ((p * &t)? + c)?;
+    }
+    let small_val = p.log()?;
+    let large = x.clamp(3.75, f64::INFINITY)?;
+    let u = (large.recip()? * 3.75)?;
+    let mut q = (u.ones_like()? * 0.00392377)?;
+    for c in [-0.01647633, 0.02635537, -0.02057706, 0.00916281, -0.00157565, 0.00225319, 0.01328592, 0.39894228] {
+        q = ((q * &u)? + c)?;
+    }
+    let large_val = ((&large - (large.log()? * 0.5)?)? + q.log()?)?;
+    x.lt(3.75)?.where_cond(&small_val, &large_val)
+}
+
+/// Elementwise von Mises NLL −κ cos(ψ − μ) + log 2π + log I0(κ).
+pub fn von_mises_nll(y: &Tensor, loc: &Tensor, conc: &Tensor) -> Result<Tensor> {
+    let k = clamp_pass_through(conc, SCALE_EPS)?;
+    ((k.mul(&(y - loc)?.cos()?)?.neg()? + (2.0 * std::f64::consts::PI).ln())? + log_i0(&k)?)?.contiguous()
+}
+
+/// Σ_t [ Σ_i mask·n / max(1, Σ_i mask) ] / F for n, mask [T, F].
+fn masked_step_mean(n: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    // Sum over agents with the agent axis last (fast reduction axis).
+    let num = (n * mask)?.t()?.contiguous()?.sum(D::Minus1)?;
+    let den = mask.t()?.contiguous()?.sum(D::Minus1)?.clamp(1.0, f64::INFINITY)?;
+    num.div(&den)?.mean_all()
+}
+
+/// The full objective for one forward. `caip_lambda`: the sparsity weight (config `caip.lambda`).
+pub fn qcnet_loss(out: &ModelOutput, tg: &Targets, caip_lambda: Option<f32>) -> Result<LossParts> {
+    let (t, k, f, _) = out.loc_propose_pos.dims4()?;
+    let dev = out.loc_propose_pos.device();
+    // 1. Winner-take-all mode from the proposals: argmin_k Σ_t mask · ‖loc − y‖.
+    let diff = out.loc_propose_pos.detach().broadcast_sub(&tg.pos.unsqueeze(1)?)?;
+    let dist = diff.sqr()?.sum(D::Minus1)?.sqrt()?.broadcast_mul(&tg.mask.unsqueeze(1)?)?.sum(D::Minus1)?;
+    let best = dist.argmin(D::Minus1)?.to_dtype(DType::U32)?.to_vec1::<u32>()?;
+    let rows: Vec<u32> = best.iter().enumerate().map(|(i, &b)| i as u32 * k as u32 + b).collect();
+    let rows = Tensor::from_vec(rows, t, dev)?;
+    let pick = |x: &Tensor, last: usize| -> Result<Tensor> {
+        let shape: Vec<usize> = if last == 0 { vec![t * k, f] } else { vec![t * k, f, last] };
+        x.reshape(shape)?.index_select(&rows, 0)
+    };
+    // 2. Regression per stage on the chosen mode.
+    let stage = |loc: &Tensor, scale: &Tensor, head: Option<(&Tensor, &Tensor)>| -> Result<Tensor> {
+        let mut n = laplace_nll(&tg.pos, &pick(loc, 2)?, &pick(scale, 2)?)?.sum(D::Minus1)?;
+        if let Some((hl, hc)) = head {
+            n = (n + von_mises_nll(&tg.head, &pick(hl, 0)?, &pick(hc, 0)?)?)?;
+        }
+        masked_step_mean(&n, &tg.mask)
+    };
+    let h = out.heading.as_ref();
+    let reg_propose = stage(
+        &out.loc_propose_pos,
+        &out.scale_propose_pos,
+        h.map(|h| (&h.loc_propose_head, &h.conc_propose_head)),
+    )?;
+    let reg_refine = stage(&out.loc_refine_pos, &out.scale_refine_pos, h.map(|h| (&h.loc_refine_head, &h.conc_refine_head)))?;
+    // 3. Mixture NLL at the last step, refine trajectories detached (only pi learns from it).
+    let last = |x: &Tensor| -> Result<Tensor> { x.narrow(2, f - 1, 1)?.squeeze(2)?.detach().contiguous() };
+    let y_last = tg.pos.narrow(1, f - 1, 1)?; // [T, 1, 2]
+    let mask_last = tg.mask.narrow(1, f - 1, 1)?; // [T, 1]
+    let mut nll = laplace_nll(&y_last.broadcast_as((t, k, 2))?.contiguous()?, &last(&out.loc_refine_pos)?, &last(&out.scale_refine_pos)?)?
+        .sum(D::Minus1)?;
+    if let Some(h) = h {
+        let yh = tg.head.narrow(1, f - 1, 1)?.broadcast_as((t, k))?.contiguous()?;
+        let lh = h.loc_refine_head.narrow(2, f - 1, 1)?.squeeze(2)?.detach();
+        let ch = h.conc_refine_head.narrow(2, f - 1, 1)?.squeeze(2)?.detach();
+        nll = (nll + von_mises_nll(&yh, &lh, &ch)?)?;
+    }
+    let nll = nll.broadcast_mul(&mask_last)?;
+    let log_pi = candle_nn::ops::log_softmax(&out.pi, D::Minus1)?;
+    let per_agent = (log_pi - nll)?.log_sum_exp(D::Minus1)?.neg()?; // [T]
+    let m = mask_last.squeeze(1)?;
+    let cls = ((per_agent * &m)?.sum_all()? / m.sum_all()?.clamp(1.0, f64::INFINITY)?)?;
+    let mut total = ((&reg_propose + &reg_refine)? + &cls)?;
+    let caip_sparsity = match (&out.caip_mean_weight, caip_lambda) {
+        (Some(w), Some(l)) => {
+            let s = (w * l as f64)?;
+            total = (total + &s)?;
+            Some(s)
+        }
+        _ => None,
+    };
+    Ok(LossParts { total, reg_propose, reg_refine, cls, caip_sparsity })
+}

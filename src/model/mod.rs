@@ -1,0 +1,29 @@
+//! The LANet model in candle: QCNet's query-centric encoder/decoder (`QCNET_SPEC.md`) with LANet's
+//! map elements, point-to-point attention and CAIP (`LANET.md`). One file per module; weights load
+//! from safetensors under the reference parameter names (§9), so QCNet checkpoints load directly.
+
+pub mod agent_encoder;
+pub mod attention;
+pub mod caip;
+pub mod config;
+pub mod decoder;
+pub mod edges;
+pub mod fourier;
+pub mod golden;
+pub mod gru;
+pub mod lanet;
+pub mod layers;
+pub mod loss;
+pub mod map_encoder;
+pub mod weights;
+
+pub use config::{CaipConfig, Config, Pt2ptConfig};
+pub use lanet::{Forecast, LaNet, ModelOutput};
+pub use map_encoder::MapEncoding;
+
+/// Edges CAIP kept and removed in one forward (one edge set, whole batch).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct CaipCounts {
+    pub kept: usize,
+    pub pruned: usize,
+}

@@ -1,0 +1,135 @@
+//! Weights: loading a safetensors checkpoint under the reference names (strict: a missing, extra or
+//! mis-shaped tensor is an error naming it) and building a freshly initialised `VarMap` for training.
+
+use super::config::Config;
+use super::gru::Gru;
+use super::lanet::LaNet;
+use candle_core::{DType, Device, Result, Shape, Tensor};
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::{Init, VarBuilder, VarMap};
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+use std::collections::{HashMap, HashSet};
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+
+/// A tensor map that remembers which names the model asked for, so that leftovers can be refused.
+struct Tracking {
+    file: String,
+    tensors: Arc<HashMap<String, Tensor>>,
+    used: Arc<Mutex<HashSet<String>>>,
+}
+
+impl SimpleBackend for Tracking {
+    fn get(&self, s: Shape, name: &str, _: Init, dtype: DType, dev: &Device) -> Result<Tensor> {
+        let t = self.get_unchecked(name, dtype, dev)?;
+        if t.shape() != &s {
+            candle_core::bail!("{}: tensor {name} has shape {:?}, the model expects {:?}", self.file, t.dims(), s.dims());
+        }
+        Ok(t)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> Result<Tensor> {
+        let Some(t) = self.tensors.get(name) else {
+            candle_core::bail!("{}: missing tensor {name}", self.file);
+        };
+        self.used.lock().map_err(|_| candle_core::Error::Msg("weight loader lock poisoned".into()))?.insert(name.to_string());
+        t.to_dtype(dtype)?.to_device(dev)
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.tensors.contains_key(name)
+    }
+}
+
+/// In the reference's self-attention layers `attn_prenorm_x_dst` is the same module as
+/// `attn_prenorm_x_src`, saved under both names; our self layers read only the `_src` name.
+fn alias_of(name: &str) -> Option<String> {
+    name.contains(".attn_prenorm_x_dst.").then(|| name.replace(".attn_prenorm_x_dst.", ".attn_prenorm_x_src."))
+}
+
+/// Loads `path` (safetensors, reference names) into a model of configuration `cfg`.
+pub fn load(cfg: &Config, path: &Path, dev: &Device) -> Result<LaNet> {
+    let file = path.display().to_string();
+    let tensors = candle_core::safetensors::load(path, dev).map_err(|e| candle_core::Error::Msg(format!("{file}: {e}")))?;
+    from_tensors(cfg, tensors, &file, dev)
+}
+
+/// Builds a model from named tensors (`file` names the source in errors), refusing missing, extra
+/// and mis-shaped tensors.
+pub fn from_tensors(cfg: &Config, tensors: HashMap<String, Tensor>, file: &str, dev: &Device) -> Result<LaNet> {
+    let tensors = Arc::new(tensors);
+    let used = Arc::new(Mutex::new(HashSet::new()));
+    let backend = Tracking { file: file.to_string(), tensors: tensors.clone(), used: used.clone() };
+    let model = LaNet::new(cfg, VarBuilder::from_backend(Box::new(backend), DType::F32, dev.clone()))?;
+    let used = used.lock().map_err(|_| candle_core::Error::Msg("weight loader lock poisoned".into()))?;
+    let mut extra = Vec::new();
+    for (name, t) in tensors.iter() {
+        if used.contains(name) {
+            continue;
+        }
+        match alias_of(name) {
+            Some(src) if used.contains(&src) => {
+                let diff = (t - &tensors[&src])?.abs()?.max_all()?.to_scalar::<f32>()?;
+                if diff != 0.0 {
+                    candle_core::bail!("{file}: {name} differs from {src}, but a self-attention layer has one pre-norm");
+                }
+            }
+            _ => extra.push(name.clone()),
+        }
+    }
+    if !extra.is_empty() {
+        extra.sort();
+        candle_core::bail!("{file}: {} tensor(s) the model does not use: {}", extra.len(), extra.join(", "));
+    }
+    Ok(model)
+}
+
+/// A freshly initialised model whose parameters live in `varmap` (for training), with the
+/// reference initialisation: xavier-uniform Linear weights, zero biases, N(0, 0.02²) embeddings and
+/// frequencies, LayerNorm 1/0, GRU recurrent weights orthogonal per gate block (seeded by `seed`).
+pub fn init(cfg: &Config, varmap: &VarMap, dev: &Device, seed: u64) -> Result<LaNet> {
+    let model = LaNet::new(cfg, VarBuilder::from_varmap(varmap, DType::F32, dev))?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let data = varmap.data().lock().map_err(|_| candle_core::Error::Msg("varmap lock poisoned".into()))?;
+    for (name, var) in data.iter() {
+        if name.ends_with(Gru::RECURRENT_WEIGHT) {
+            let (rows, cols) = var.dims2()?;
+            let mut blocks = Vec::with_capacity(rows * cols);
+            for _ in 0..rows / cols {
+                blocks.extend(orthogonal(cols, &mut rng));
+            }
+            var.set(&Tensor::from_vec(blocks, (rows, cols), dev)?)?;
+        }
+    }
+    Ok(model)
+}
+
+/// A random n × n orthogonal matrix (row-major): Gram–Schmidt on a Gaussian matrix, in f64.
+fn orthogonal(n: usize, rng: &mut rand_chacha::ChaCha8Rng) -> Vec<f32> {
+    let mut rows: Vec<Vec<f64>> = Vec::with_capacity(n);
+    while rows.len() < n {
+        let mut v: Vec<f64> = (0..n).map(|_| StandardNormal.sample(rng)).collect();
+        for _ in 0..2 {
+            // Two passes of modified Gram–Schmidt keep the rows orthogonal to f64 precision.
+            for r in &rows {
+                let dot: f64 = v.iter().zip(r).map(|(a, b)| a * b).sum();
+                v.iter_mut().zip(r).for_each(|(a, b)| *a -= dot * b);
+            }
+        }
+        let norm = v.iter().map(|a| a * a).sum::<f64>().sqrt();
+        if norm > 1e-6 {
+            rows.push(v.into_iter().map(|a| a / norm).collect());
+        }
+    }
+    rows.into_iter().flatten().map(|a| a as f32).collect()
+}
+
+/// Number of scalar parameters in `varmap`, in total and for names starting with `prefix`.
+pub fn count_parameters(varmap: &VarMap, prefix: &str) -> usize {
+    match varmap.data().lock() {
+        Ok(data) => data.iter().filter(|(n, _)| n.starts_with(prefix)).map(|(_, v)| v.elem_count()).sum(),
+        // A poisoned lock means a panic elsewhere already; report nothing rather than panic again.
+        Err(_) => 0,
+    }
+}

@@ -1,0 +1,87 @@
+//! The narrow interface between the service and a forecasting model.
+//!
+//! Two halves, because they run on different threads: [`Prepare`] turns a validated scene into model
+//! input on the tokio blocking pool (graph building is CPU work that must not wait for the model), and
+//! [`Backend`] runs whole batches on the engine's own OS thread. The service never sees tensors: it
+//! hands over prepared inputs and gets forecasts in the caller's frame back.
+
+use crate::scene::Scene;
+
+/// What a server says about its model (`GetModelInfo`, the `lanet_model_info` gauge, every response).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ModelInfo {
+    /// Name and a digest of the weights, e.g. `lanet-small@3f2a…`.
+    pub model_id: String,
+    pub name: String,
+    pub preset: String,
+    pub parameter_count: u64,
+    /// Trajectories per agent (K).
+    pub num_modes: usize,
+    /// Future steps per trajectory.
+    pub horizon_steps: usize,
+    /// CAIP pruning threshold θ, `None` without CAIP.
+    pub caip_theta: Option<f64>,
+    /// Whether trajectories carry Laplace scales.
+    pub has_scales: bool,
+}
+
+/// One forecast mode of one agent, in the caller's frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Mode {
+    pub probability: f64,
+    /// `[x, y, heading]` per future step.
+    pub states: Vec<[f64; 3]>,
+    /// Laplace scales `[b_x, b_y]` per future step, when the model predicts them.
+    pub scales: Option<Vec<[f64; 2]>>,
+}
+
+/// The forecast of one target agent: its K modes, most probable first.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AgentForecast {
+    /// Index of the agent in `Scene::agents`.
+    pub agent: usize,
+    pub modes: Vec<Mode>,
+}
+
+/// Builds model input from a validated scene. Called concurrently from the blocking pool.
+pub trait Prepare: Send + Sync + 'static {
+    type Input: Send + 'static;
+    /// `targets` are indices into `scene.agents`, each observed at the current step; the backend must
+    /// answer them in this order.
+    fn prepare(&self, scene: &Scene, targets: &[usize]) -> anyhow::Result<Self::Input>;
+}
+
+/// One scene of a batch: its input and, when the map-encoding cache holds its map, the encoding.
+pub struct Work<'a, I, M> {
+    pub input: &'a I,
+    pub cached_map: Option<&'a M>,
+}
+
+/// The answer for one scene of a batch.
+pub struct SceneOutput<M> {
+    /// One forecast per target, in the order of the targets given to [`Prepare::prepare`].
+    pub agents: Vec<AgentForecast>,
+    /// The map encoding computed for this scene, for the cache; `None` when a cached one was used.
+    pub map_encoding: Option<M>,
+}
+
+/// The answer for a batch, plus what the batch did (for telemetry).
+pub struct BatchOutput<M> {
+    /// One entry per scene, in batch order.
+    pub scenes: Vec<SceneOutput<M>>,
+    /// Interaction edges CAIP kept and pruned over the batch (0 and 0 without CAIP).
+    pub caip_kept: u64,
+    pub caip_pruned: u64,
+}
+
+/// Runs the model on batches of prepared scenes; owned by the engine thread.
+pub trait Backend: Send + 'static {
+    type Input: Send + 'static;
+    /// The map encoder's output for one scene's map, cached by map content hash: a scene whose map is
+    /// cached skips the map encoder.
+    type MapEncoding: Clone + Send + 'static;
+    fn forecast(
+        &mut self,
+        batch: &[Work<'_, Self::Input, Self::MapEncoding>],
+    ) -> anyhow::Result<BatchOutput<Self::MapEncoding>>;
+}

@@ -1,0 +1,153 @@
+//! Service configuration: flags of `lanet serve`, each also read from a `LANET_*` environment
+//! variable (a flag wins over the variable), with defaults that serve a single machine sensibly.
+
+use std::net::SocketAddr;
+use std::time::Duration;
+
+use crate::scene::Limits;
+
+use super::queue::BatchPolicy;
+
+#[derive(Clone, Debug, clap::Args)]
+pub struct ServeConfig {
+    /// gRPC listen address.
+    #[arg(long, env = "LANET_ADDR", default_value = "0.0.0.0:50051")]
+    pub addr: SocketAddr,
+    /// Prometheus `/metrics` listen address.
+    #[arg(long, env = "LANET_METRICS_ADDR", default_value = "0.0.0.0:9090")]
+    pub metrics_addr: SocketAddr,
+    /// Most scenes in one model batch.
+    #[arg(long, env = "LANET_MAX_BATCH_SCENES", default_value_t = 16, value_parser = clap::value_parser!(u32).range(1..))]
+    pub max_batch_scenes: u32,
+    /// Most agents in one model batch (a single larger scene still runs, alone).
+    #[arg(long, env = "LANET_MAX_BATCH_AGENTS", default_value_t = 1024, value_parser = clap::value_parser!(u32).range(1..))]
+    pub max_batch_agents: u32,
+    /// Milliseconds a scene may wait for a fuller batch while the model is idle (0: none; batches
+    /// still grow while the model is busy).
+    #[arg(long, env = "LANET_MAX_WAIT_MS", default_value_t = 1)]
+    pub max_wait_ms: u64,
+    /// Scenes the queue holds; a scene arriving at a full queue is refused at once with
+    /// RESOURCE_EXHAUSTED.
+    #[arg(long, env = "LANET_QUEUE_CAPACITY", default_value_t = 256, value_parser = clap::value_parser!(u32).range(1..))]
+    pub queue_capacity: u32,
+    /// Maps kept for `map_id` references (least recently used forgotten first).
+    #[arg(long, env = "LANET_MAP_STORE_CAPACITY", default_value_t = 256)]
+    pub map_store_capacity: u32,
+    /// Map encodings kept by the model thread (a cached map skips the map encoder).
+    #[arg(long, env = "LANET_MAP_CACHE_CAPACITY", default_value_t = 64)]
+    pub map_cache_capacity: u32,
+    /// RPC calls handled at once over all connections; beyond it calls are shed with
+    /// RESOURCE_EXHAUSTED (a stream counts while its call is being set up).
+    #[arg(long, env = "LANET_MAX_CONCURRENT_REQUESTS", default_value_t = 512, value_parser = clap::value_parser!(u32).range(1..))]
+    pub max_concurrent_requests: u32,
+    /// Scenes of one `Predict` stream in flight at once; the stream is read no further until one
+    /// is answered (backpressure through HTTP/2 flow control).
+    #[arg(long, env = "LANET_STREAM_IN_FLIGHT", default_value_t = 32, value_parser = clap::value_parser!(u32).range(1..))]
+    pub stream_in_flight: u32,
+    /// Longest unary call, seconds (a shorter grpc-timeout from the client wins).
+    #[arg(long, env = "LANET_REQUEST_TIMEOUT_S", default_value_t = 30.0)]
+    pub request_timeout_s: f64,
+    /// On SIGTERM / Ctrl-C: seconds to wait for open calls and queued scenes before exiting anyway.
+    #[arg(long, env = "LANET_DRAIN_TIMEOUT_S", default_value_t = 30.0)]
+    pub drain_timeout_s: f64,
+    /// Largest accepted request message, MiB.
+    #[arg(long, env = "LANET_MAX_MESSAGE_MIB", default_value_t = 64)]
+    pub max_message_mib: u32,
+    /// Most agents in one scene.
+    #[arg(long, env = "LANET_MAX_AGENTS", default_value_t = Limits::default().max_agents)]
+    pub max_agents: usize,
+    /// Most map elements in one scene.
+    #[arg(long, env = "LANET_MAX_MAP_ELEMENTS", default_value_t = Limits::default().max_elements)]
+    pub max_map_elements: usize,
+    /// Most map points in one scene.
+    #[arg(long, env = "LANET_MAX_MAP_POINTS", default_value_t = Limits::default().max_points)]
+    pub max_map_points: usize,
+}
+
+impl Default for ServeConfig {
+    fn default() -> Self {
+        let limits = Limits::default();
+        ServeConfig {
+            addr: SocketAddr::from(([0, 0, 0, 0], 50051)),
+            metrics_addr: SocketAddr::from(([0, 0, 0, 0], 9090)),
+            max_batch_scenes: 16,
+            max_batch_agents: 1024,
+            max_wait_ms: 1,
+            queue_capacity: 256,
+            map_store_capacity: 256,
+            map_cache_capacity: 64,
+            max_concurrent_requests: 512,
+            stream_in_flight: 32,
+            request_timeout_s: 30.0,
+            drain_timeout_s: 30.0,
+            max_message_mib: 64,
+            max_agents: limits.max_agents,
+            max_map_elements: limits.max_elements,
+            max_map_points: limits.max_points,
+        }
+    }
+}
+
+impl ServeConfig {
+    pub fn policy(&self) -> BatchPolicy {
+        BatchPolicy {
+            max_scenes: self.max_batch_scenes as usize,
+            max_agents: self.max_batch_agents as usize,
+            max_wait: Duration::from_millis(self.max_wait_ms),
+        }
+    }
+
+    pub fn limits(&self) -> Limits {
+        Limits {
+            max_agents: self.max_agents,
+            max_elements: self.max_map_elements,
+            max_points: self.max_map_points,
+            ..Limits::default()
+        }
+    }
+
+    /// Checks what clap's parsers cannot (durations given as seconds).
+    pub fn check(&self) -> anyhow::Result<()> {
+        for (name, value) in [
+            ("--request-timeout-s", self.request_timeout_s),
+            ("--drain-timeout-s", self.drain_timeout_s),
+        ] {
+            if !(value.is_finite() && value > 0.0 && value < 1.0e6) {
+                anyhow::bail!("{name}: {value} is not a positive number of seconds below 1e6");
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        config: ServeConfig,
+    }
+
+    #[test]
+    fn the_defaults_of_the_flags_and_of_default_agree() {
+        let parsed = Cli::try_parse_from(["lanet"]).unwrap().config;
+        let default = ServeConfig::default();
+        assert_eq!(format!("{parsed:?}"), format!("{default:?}"));
+        assert!(default.check().is_ok());
+    }
+
+    #[test]
+    fn bad_values_are_refused_with_the_flag_name() {
+        assert!(Cli::try_parse_from(["lanet", "--max-batch-scenes", "0"]).is_err());
+        let mut c = ServeConfig::default();
+        c.drain_timeout_s = f64::NAN;
+        assert!(c
+            .check()
+            .unwrap_err()
+            .to_string()
+            .contains("--drain-timeout-s"));
+    }
+}

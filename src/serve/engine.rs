@@ -1,0 +1,161 @@
+//! The engine: one dedicated OS thread that pops batches from the queue, runs the backend on them and
+//! routes each result back to its request. The model never runs on a tokio worker.
+//!
+//! Batching and compute share the thread on purpose: the next batch is formed at the moment the model
+//! becomes free, from everything that queued meanwhile (from all clients), so batches grow exactly
+//! while the model is busy. A batch formed earlier (prefetched) would be frozen smaller.
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::Arc;
+use std::time::Instant;
+
+use tonic::Code;
+
+use super::backend::{Backend, BatchOutput, Work};
+use super::error::ServeError;
+use super::lru::Lru;
+use super::queue::{BatchPolicy, Done, Entry, Popped, Queue};
+use super::telemetry::Telemetry;
+
+pub struct Engine<B: Backend> {
+    backend: B,
+    queue: Arc<Queue<B::Input>>,
+    policy: BatchPolicy,
+    /// Map encodings by map content hash.
+    cache: Lru<String, B::MapEncoding>,
+    telemetry: Arc<Telemetry>,
+    next_batch: u64,
+}
+
+impl<B: Backend> Engine<B> {
+    pub fn new(
+        backend: B,
+        queue: Arc<Queue<B::Input>>,
+        policy: BatchPolicy,
+        cache_capacity: usize,
+        telemetry: Arc<Telemetry>,
+    ) -> Self {
+        Engine {
+            backend,
+            queue,
+            policy,
+            cache: Lru::new(cache_capacity),
+            telemetry,
+            next_batch: 0,
+        }
+    }
+
+    /// Runs until the queue is closed and drained.
+    pub fn run(mut self) {
+        while let Some(popped) = self.queue.pop(&self.policy) {
+            self.telemetry.queue_depth.set(self.queue.len() as f64);
+            let Popped {
+                batch,
+                expired,
+                cancelled,
+            } = popped;
+            self.telemetry.dropped_cancelled.increment(cancelled as u64);
+            self.telemetry
+                .dropped_deadline
+                .increment(expired.len() as u64);
+            for entry in expired {
+                let waited = entry.enqueued.elapsed().as_secs_f64();
+                let _ = entry.reply.send(Err(ServeError::new(
+                    Code::DeadlineExceeded,
+                    format!("the deadline passed after {waited:.3} s in the queue, before compute"),
+                )));
+            }
+            if !batch.is_empty() {
+                self.run_batch(batch);
+            }
+        }
+        tracing::info!("engine stopped: queue closed and drained");
+    }
+
+    fn run_batch(&mut self, batch: Vec<Entry<B::Input>>) {
+        let id = self.next_batch;
+        self.next_batch += 1;
+        let scenes = batch.len();
+        let agents: usize = batch.iter().map(|e| e.agents).sum();
+        let span = tracing::info_span!("batch", batch_id = id, scenes, agents);
+        let _entered = span.enter();
+        let started = Instant::now();
+        for e in &batch {
+            self.telemetry
+                .queue_seconds
+                .record(started.duration_since(e.enqueued).as_secs_f64());
+        }
+        let cached: Vec<Option<B::MapEncoding>> = batch
+            .iter()
+            .map(|e| self.cache.get(&e.map_id).cloned())
+            .collect();
+        let hits = cached.iter().filter(|c| c.is_some()).count();
+        self.telemetry.map_cache_hits.increment(hits as u64);
+        self.telemetry
+            .map_cache_misses
+            .increment((scenes - hits) as u64);
+        let work: Vec<Work<'_, B::Input, B::MapEncoding>> = batch
+            .iter()
+            .zip(&cached)
+            .map(|(e, c)| Work {
+                input: &e.input,
+                cached_map: c.as_ref(),
+            })
+            .collect();
+        // A panicking model must fail its batch, not the thread every later request needs.
+        let result = catch_unwind(AssertUnwindSafe(|| self.backend.forecast(&work)));
+        drop(work);
+        let model_seconds = started.elapsed().as_secs_f64();
+        self.telemetry.model_seconds.record(model_seconds);
+        self.telemetry.batches.increment(1);
+        self.telemetry.batch_scenes.record(scenes as f64);
+        self.telemetry.batch_agents.record(agents as f64);
+        tracing::debug!(model_seconds, hits, "batch done");
+
+        let output = match result {
+            Ok(Ok(output)) if output.scenes.len() == scenes => output,
+            Ok(Ok(output)) => {
+                return fail(
+                    batch,
+                    format!(
+                        "the model answered {} scenes for a batch of {scenes}",
+                        output.scenes.len()
+                    ),
+                )
+            }
+            Ok(Err(e)) => return fail(batch, format!("the model failed: {e:#}")),
+            Err(_) => return fail(batch, "the model panicked".to_string()),
+        };
+        let BatchOutput {
+            scenes: outputs,
+            caip_kept,
+            caip_pruned,
+        } = output;
+        self.telemetry.caip_kept.increment(caip_kept);
+        self.telemetry.caip_pruned.increment(caip_pruned);
+        for ((entry, out), cached) in batch.into_iter().zip(outputs).zip(cached) {
+            if let Some(encoding) = out.map_encoding {
+                self.cache.insert(entry.map_id.clone(), encoding);
+            }
+            let done = Done {
+                agents: out.agents,
+                queue_seconds: started.duration_since(entry.enqueued).as_secs_f64(),
+                model_seconds,
+                batch_scenes: scenes,
+                batch_agents: agents,
+                map_cache_hit: cached.is_some(),
+            };
+            // The client may have gone meanwhile; nothing to do then.
+            let _ = entry.reply.send(Ok(done));
+        }
+    }
+}
+
+/// Answers every scene of a failed batch with the same INTERNAL error (as TEI fans errors out).
+fn fail<I>(batch: Vec<Entry<I>>, problem: String) {
+    tracing::error!(%problem, scenes = batch.len(), "batch failed");
+    let error = ServeError::new(Code::Internal, problem);
+    for entry in batch {
+        let _ = entry.reply.send(Err(error.clone()));
+    }
+}

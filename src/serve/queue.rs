@@ -1,0 +1,342 @@
+//! The bounded queue between the request handlers and the engine thread, and the batching policy.
+//!
+//! Handlers push without waiting (a full queue is refused at once: RESOURCE_EXHAUSTED); the engine pops
+//! a batch only when the model is free, so batches grow while the model is busy (as in TEI) and the
+//! optional `max_wait` lets a lone scene wait briefly for company (as Triton's queue delay).
+
+use std::collections::VecDeque;
+use std::sync::{Condvar, Mutex, MutexGuard, PoisonError};
+use std::time::{Duration, Instant};
+
+use tokio::sync::oneshot;
+
+use super::backend::AgentForecast;
+use super::error::ServeError;
+
+/// How the engine forms batches.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BatchPolicy {
+    /// Most scenes in one batch.
+    pub max_scenes: usize,
+    /// Most agents in one batch (a single larger scene still runs, alone).
+    pub max_agents: usize,
+    /// How long the oldest queued scene may wait for a fuller batch while the model is idle.
+    pub max_wait: Duration,
+}
+
+/// What the engine reports back for one scene that ran.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Done {
+    pub agents: Vec<AgentForecast>,
+    pub queue_seconds: f64,
+    pub model_seconds: f64,
+    pub batch_scenes: usize,
+    pub batch_agents: usize,
+    pub map_cache_hit: bool,
+}
+
+/// The reply channel of one scene.
+pub type Reply = oneshot::Sender<Result<Done, ServeError>>;
+
+/// One queued scene.
+pub struct Entry<I> {
+    pub input: I,
+    /// Content hash of the scene's map (the map-encoding cache key).
+    pub map_id: String,
+    /// Agents in the scene (what `max_agents` counts).
+    pub agents: usize,
+    pub enqueued: Instant,
+    /// Dropped with DEADLINE_EXCEEDED if its compute cannot start before this.
+    pub deadline: Option<Instant>,
+    pub reply: Reply,
+}
+
+impl<I> Entry<I> {
+    fn expired(&self, now: Instant) -> bool {
+        self.deadline.is_some_and(|d| d <= now)
+    }
+}
+
+/// Why a push was refused; the entry comes back so that its reply can be answered.
+pub enum PushError<I> {
+    Full(Entry<I>),
+    Closed(Entry<I>),
+}
+
+/// A popped batch and the entries dropped on the way.
+pub struct Popped<I> {
+    pub batch: Vec<Entry<I>>,
+    /// Entries whose deadline passed before compute (to be answered DEADLINE_EXCEEDED).
+    pub expired: Vec<Entry<I>>,
+    /// Entries whose client went away (nobody to answer).
+    pub cancelled: usize,
+}
+
+struct State<I> {
+    entries: VecDeque<Entry<I>>,
+    closed: bool,
+}
+
+/// A bounded multi-producer queue with one consumer (the engine).
+pub struct Queue<I> {
+    state: Mutex<State<I>>,
+    changed: Condvar,
+    capacity: usize,
+}
+
+impl<I> Queue<I> {
+    pub fn new(capacity: usize) -> Self {
+        Queue {
+            state: Mutex::new(State {
+                entries: VecDeque::new(),
+                closed: false,
+            }),
+            changed: Condvar::new(),
+            capacity,
+        }
+    }
+
+    // A panic while holding the lock cannot leave the queue inconsistent (every change is one
+    // VecDeque call), so a poisoned lock is used as it is.
+    fn lock(&self) -> MutexGuard<'_, State<I>> {
+        self.state.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    /// Enqueues at once or refuses: never waits.
+    pub fn push(&self, entry: Entry<I>) -> Result<usize, PushError<I>> {
+        let mut state = self.lock();
+        if state.closed {
+            return Err(PushError::Closed(entry));
+        }
+        if state.entries.len() >= self.capacity {
+            return Err(PushError::Full(entry));
+        }
+        state.entries.push_back(entry);
+        let depth = state.entries.len();
+        drop(state);
+        self.changed.notify_one();
+        Ok(depth)
+    }
+
+    pub fn len(&self) -> usize {
+        self.lock().entries.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Refuses further pushes; [`Queue::pop`] still drains what is queued, then returns `None`.
+    pub fn close(&self) {
+        self.lock().closed = true;
+        self.changed.notify_all();
+    }
+
+    /// Waits for the next batch. Dead entries (deadline passed, client gone) are removed first and
+    /// reported, never computed. Returns `None` once the queue is closed and empty.
+    pub fn pop(&self, policy: &BatchPolicy) -> Option<Popped<I>> {
+        let mut state = self.lock();
+        let mut popped = Popped {
+            batch: Vec::new(),
+            expired: Vec::new(),
+            cancelled: 0,
+        };
+        loop {
+            Self::remove_dead(&mut state, &mut popped);
+            if let Some(oldest) = state.entries.front() {
+                // Wait for company only while the queue is open and the batch is not full yet.
+                let until = oldest.enqueued + policy.max_wait;
+                let now = Instant::now();
+                if state.closed || now >= until || Self::full(&state.entries, policy) {
+                    break;
+                }
+                state = self
+                    .changed
+                    .wait_timeout(state, until - now)
+                    .unwrap_or_else(PoisonError::into_inner)
+                    .0;
+                continue;
+            }
+            if state.closed {
+                return (!popped.expired.is_empty() || popped.cancelled > 0).then_some(popped);
+            }
+            if !popped.expired.is_empty() || popped.cancelled > 0 {
+                // Report the drops now rather than holding them until the next scene arrives.
+                return Some(popped);
+            }
+            state = self
+                .changed
+                .wait(state)
+                .unwrap_or_else(PoisonError::into_inner);
+        }
+        let mut agents = 0;
+        while let Some(next) = state.entries.front() {
+            let fits = popped.batch.is_empty()
+                || (popped.batch.len() < policy.max_scenes
+                    && agents + next.agents <= policy.max_agents);
+            if !fits {
+                break;
+            }
+            agents += next.agents;
+            if let Some(entry) = state.entries.pop_front() {
+                popped.batch.push(entry);
+            }
+        }
+        Some(popped)
+    }
+
+    fn full(entries: &VecDeque<Entry<I>>, policy: &BatchPolicy) -> bool {
+        let mut agents = 0;
+        for (n, e) in entries.iter().enumerate() {
+            agents += e.agents;
+            if n + 1 >= policy.max_scenes || agents >= policy.max_agents {
+                return true;
+            }
+        }
+        false
+    }
+
+    fn remove_dead(state: &mut State<I>, popped: &mut Popped<I>) {
+        let now = Instant::now();
+        let mut kept = VecDeque::with_capacity(state.entries.len());
+        for entry in state.entries.drain(..) {
+            if entry.reply.is_closed() {
+                popped.cancelled += 1;
+            } else if entry.expired(now) {
+                popped.expired.push(entry);
+            } else {
+                kept.push_back(entry);
+            }
+        }
+        state.entries = kept;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    type Rx = oneshot::Receiver<Result<Done, ServeError>>;
+
+    fn entry(id: u32, agents: usize) -> (Entry<u32>, Rx) {
+        let (tx, rx) = oneshot::channel();
+        let e = Entry {
+            input: id,
+            map_id: String::new(),
+            agents,
+            enqueued: Instant::now(),
+            deadline: None,
+            reply: tx,
+        };
+        (e, rx)
+    }
+
+    fn policy(max_scenes: usize, max_agents: usize) -> BatchPolicy {
+        BatchPolicy {
+            max_scenes,
+            max_agents,
+            max_wait: Duration::ZERO,
+        }
+    }
+
+    fn ids(p: &Popped<u32>) -> Vec<u32> {
+        p.batch.iter().map(|e| e.input).collect()
+    }
+
+    #[test]
+    fn a_full_queue_refuses_at_once_and_a_closed_one_drains_then_ends() {
+        let q = Queue::new(2);
+        let mut keep = Vec::new();
+        for i in 0..2 {
+            let (e, rx) = entry(i, 1);
+            assert!(q.push(e).is_ok());
+            keep.push(rx);
+        }
+        let (e, _rx) = entry(9, 1);
+        assert!(matches!(q.push(e), Err(PushError::Full(e)) if e.input == 9));
+        q.close();
+        let (e, _rx) = entry(10, 1);
+        assert!(matches!(q.push(e), Err(PushError::Closed(_))));
+        let p = q.pop(&policy(8, 100)).unwrap();
+        assert_eq!(ids(&p), vec![0, 1]);
+        assert!(q.pop(&policy(8, 100)).is_none());
+    }
+
+    #[test]
+    fn batches_respect_max_scenes_and_max_agents_in_arrival_order() {
+        let q = Queue::new(16);
+        let mut keep = Vec::new();
+        for (i, agents) in [3, 3, 3, 10, 1].into_iter().enumerate() {
+            let (e, rx) = entry(i as u32, agents);
+            assert!(q.push(e).is_ok());
+            keep.push(rx);
+        }
+        let p = policy(2, 7);
+        assert_eq!(ids(&q.pop(&p).unwrap()), vec![0, 1]); // max_scenes
+        assert_eq!(ids(&q.pop(&p).unwrap()), vec![2]); // 3 + 10 > 7
+        assert_eq!(ids(&q.pop(&p).unwrap()), vec![3]); // alone over the limit still runs
+        assert_eq!(ids(&q.pop(&p).unwrap()), vec![4]);
+        assert!(q.is_empty());
+    }
+
+    #[test]
+    fn expired_and_cancelled_entries_are_dropped_before_compute() {
+        let q = Queue::new(16);
+        let (mut late, _late_rx) = entry(0, 1);
+        late.deadline = Some(Instant::now() - Duration::from_millis(1));
+        let (gone, gone_rx) = entry(1, 1);
+        drop(gone_rx);
+        let (live, _live_rx) = entry(2, 1);
+        for e in [late, gone, live] {
+            assert!(q.push(e).is_ok());
+        }
+        let p = q.pop(&policy(8, 100)).unwrap();
+        assert_eq!(ids(&p), vec![2]);
+        assert_eq!(
+            p.expired.iter().map(|e| e.input).collect::<Vec<_>>(),
+            vec![0]
+        );
+        assert_eq!(p.cancelled, 1);
+    }
+
+    #[test]
+    fn max_wait_holds_a_lone_scene_for_company_but_not_longer() {
+        let q = std::sync::Arc::new(Queue::new(16));
+        let p = BatchPolicy {
+            max_scenes: 2,
+            max_agents: 100,
+            max_wait: Duration::from_millis(300),
+        };
+        let (e, _rx0) = entry(0, 1);
+        assert!(q.push(e).is_ok());
+        let pusher = {
+            let q = q.clone();
+            std::thread::spawn(move || {
+                std::thread::sleep(Duration::from_millis(30));
+                let (e, rx) = entry(1, 1);
+                assert!(q.push(e).is_ok());
+                rx
+            })
+        };
+        let started = Instant::now();
+        let popped = q.pop(&p).unwrap();
+        let _rx1 = pusher.join().unwrap();
+        // The second scene joined, and the full batch left without waiting out max_wait.
+        assert_eq!(ids(&popped), vec![0, 1]);
+        assert!(
+            started.elapsed() < Duration::from_millis(250),
+            "{:?}",
+            started.elapsed()
+        );
+
+        let (e, _rx2) = entry(2, 1);
+        assert!(q.push(e).is_ok());
+        let started = Instant::now();
+        assert_eq!(ids(&q.pop(&p).unwrap()), vec![2]);
+        assert!(
+            started.elapsed() >= Duration::from_millis(250),
+            "{:?}",
+            started.elapsed()
+        );
+    }
+}

@@ -1,0 +1,225 @@
+//! Starting and stopping a server: the engine thread, the gRPC server with its tower layers, health,
+//! reflection, and `/metrics`; graceful shutdown.
+
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use anyhow::Context;
+use tokio::net::TcpListener;
+use tokio::sync::oneshot;
+use tokio::task::JoinHandle;
+use tonic::server::NamedService;
+use tonic::transport::server::TcpIncoming;
+use tonic_health::server::HealthReporter;
+use tonic_health::ServingStatus;
+
+use super::backend::{Backend, ModelInfo, Prepare};
+use super::config::ServeConfig;
+use super::engine::Engine;
+use super::lru::Lru;
+use super::pb;
+use super::queue::Queue;
+use super::service::{PredictorService, Shared};
+use super::telemetry::{serve_metrics, Telemetry};
+
+/// The health service names this server reports: the whole server, and the Predictor service.
+const HEALTH_NAMES: [&str; 2] = [
+    "",
+    <pb::predictor_server::PredictorServer<()> as NamedService>::NAME,
+];
+
+/// A running server. Dropping it does not stop it: call [`Server::shutdown`].
+pub struct Server {
+    addr: SocketAddr,
+    metrics_addr: SocketAddr,
+    telemetry: Arc<Telemetry>,
+    stop: Option<oneshot::Sender<()>>,
+    done: JoinHandle<anyhow::Result<()>>,
+}
+
+async fn set_health(reporter: &HealthReporter, status: ServingStatus) {
+    for name in HEALTH_NAMES {
+        reporter.set_service_status(name, status).await;
+    }
+}
+
+impl Server {
+    /// Binds both listeners, starts the engine thread with `backend` and serves until
+    /// [`Server::shutdown`]. Health is NOT_SERVING until the engine runs, then SERVING.
+    pub async fn start<P, B>(
+        config: &ServeConfig,
+        prepare: P,
+        backend: B,
+        info: ModelInfo,
+    ) -> anyhow::Result<Server>
+    where
+        P: Prepare,
+        B: Backend<Input = P::Input>,
+    {
+        config.check()?;
+        let telemetry = Telemetry::new(&info)?;
+        let listener = TcpListener::bind(config.addr)
+            .await
+            .with_context(|| format!("cannot listen for gRPC on {}", config.addr))?;
+        let metrics_listener = TcpListener::bind(config.metrics_addr)
+            .await
+            .with_context(|| format!("cannot listen for /metrics on {}", config.metrics_addr))?;
+        let addr = listener.local_addr()?;
+        let metrics_addr = metrics_listener.local_addr()?;
+
+        let (reporter, health) = tonic_health::server::health_reporter();
+        set_health(&reporter, ServingStatus::NotServing).await;
+
+        let queue = Arc::new(Queue::new(config.queue_capacity as usize));
+        let engine = Engine::new(
+            backend,
+            queue.clone(),
+            config.policy(),
+            config.map_cache_capacity as usize,
+            telemetry.clone(),
+        );
+        let engine = std::thread::Builder::new()
+            .name("lanet-engine".into())
+            .spawn(move || engine.run())
+            .context("cannot start the engine thread")?;
+
+        let shared = Arc::new(Shared {
+            prepare,
+            queue: queue.clone(),
+            maps: Mutex::new(Lru::new(config.map_store_capacity as usize)),
+            limits: config.limits(),
+            info: info.clone(),
+            telemetry: telemetry.clone(),
+            draining: AtomicBool::new(false),
+            stream_in_flight: config.stream_in_flight as usize,
+        });
+        let max_message = (config.max_message_mib as usize).saturating_mul(1 << 20);
+        let predictor =
+            pb::predictor_server::PredictorServer::new(PredictorService::new(shared.clone()))
+                .max_decoding_message_size(max_message)
+                .max_encoding_message_size(max_message);
+        let reflection = tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+            .build_v1()
+            .context("cannot build the reflection service")?;
+
+        // Layers are built once and cloned per connection, so the limit is global. Load shedding sits
+        // outside the limit: a call over the limit is refused at once (RESOURCE_EXHAUSTED), not queued.
+        let layers = tower::ServiceBuilder::new()
+            .load_shed()
+            .concurrency_limit(config.max_concurrent_requests as usize);
+        let (tonic_stop, tonic_stopped) = oneshot::channel::<()>();
+        let router = tonic::transport::Server::builder()
+            .timeout(Duration::from_secs_f64(config.request_timeout_s))
+            .trace_fn(|request| tracing::info_span!("grpc", path = %request.uri().path()))
+            .layer(layers)
+            .add_service(health)
+            .add_service(reflection)
+            .add_service(predictor);
+        // Without TCP_NODELAY every small response waits for Nagle (~40 ms).
+        let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+        let mut grpc = tokio::spawn(router.serve_with_incoming_shutdown(incoming, async {
+            let _ = tonic_stopped.await;
+        }));
+        let metrics = tokio::spawn(serve_metrics(metrics_listener, telemetry.clone()));
+        set_health(&reporter, ServingStatus::Serving).await;
+        tracing::info!(%addr, %metrics_addr, model = %info.model_id, "serving");
+
+        let (stop, stopped) = oneshot::channel::<()>();
+        let drain = Duration::from_secs_f64(config.drain_timeout_s);
+        let done = tokio::spawn(async move {
+            // Shutdown: report NOT_SERVING, refuse new scenes, stop accepting calls and let open ones
+            // finish (bounded by the drain timeout), then let the engine finish what is queued.
+            let _ = stopped.await;
+            tracing::info!("shutting down: draining");
+            set_health(&reporter, ServingStatus::NotServing).await;
+            shared.draining.store(true, Ordering::Release);
+            let _ = tonic_stop.send(());
+            let served = match tokio::time::timeout(drain, &mut grpc).await {
+                Ok(joined) => joined
+                    .context("the gRPC server task failed")?
+                    .context("the gRPC server failed"),
+                Err(_) => {
+                    tracing::warn!(
+                        ?drain,
+                        "calls still open after the drain timeout: closing them"
+                    );
+                    grpc.abort();
+                    Ok(())
+                }
+            };
+            queue.close();
+            tokio::task::spawn_blocking(move || engine.join())
+                .await
+                .context("cannot join the engine thread")?
+                .map_err(|_| anyhow::anyhow!("the engine thread panicked"))?;
+            metrics.abort();
+            tracing::info!("stopped");
+            served
+        });
+        Ok(Server {
+            addr,
+            metrics_addr,
+            telemetry,
+            stop: Some(stop),
+            done,
+        })
+    }
+
+    /// The bound gRPC address (the real port when the config asked for port 0).
+    pub fn addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    /// The bound `/metrics` address.
+    pub fn metrics_addr(&self) -> SocketAddr {
+        self.metrics_addr
+    }
+
+    /// The server's metrics, rendered as `/metrics` serves them.
+    pub fn render_metrics(&self) -> String {
+        self.telemetry.run_upkeep();
+        self.telemetry.render()
+    }
+
+    /// Graceful shutdown: NOT_SERVING, stop accepting, finish open calls and queued scenes, stop.
+    pub async fn shutdown(mut self) -> anyhow::Result<()> {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        self.done.await.context("the shutdown task failed")?
+    }
+
+    /// Serves until SIGTERM or Ctrl-C, then shuts down gracefully.
+    pub async fn run_until_signal(self) -> anyhow::Result<()> {
+        shutdown_signal().await;
+        self.shutdown().await
+    }
+}
+
+/// Resolves on Ctrl-C (SIGINT) or SIGTERM.
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        if tokio::signal::ctrl_c().await.is_err() {
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => tracing::info!("Ctrl-C received"),
+        _ = term => tracing::info!("SIGTERM received"),
+    }
+}

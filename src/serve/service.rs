@@ -1,0 +1,467 @@
+//! The `lanet.v1.Predictor` gRPC service: requests in, scenes through decode → validate → prepare (on
+//! the blocking pool) → queue → engine, forecasts out.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::{Duration, Instant};
+
+use futures_util::stream::{FuturesOrdered, StreamExt};
+use tokio::sync::{mpsc, oneshot};
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Code, Request, Response, Status, Streaming};
+use tracing::Instrument;
+
+use super::backend::{ModelInfo, Prepare};
+use super::convert::{self, MapSource};
+use super::error::ServeError;
+use super::lru::Lru;
+use super::pb;
+use super::queue::{Done, Entry, PushError, Queue};
+use super::telemetry::Telemetry;
+use crate::scene::{Limits, Map};
+
+/// State shared by every call.
+pub struct Shared<P: Prepare> {
+    pub prepare: P,
+    pub queue: Arc<Queue<P::Input>>,
+    /// Accepted (validated) maps by content hash, for `map_id` references.
+    pub maps: Mutex<Lru<String, Arc<Map>>>,
+    pub limits: Limits,
+    pub info: ModelInfo,
+    pub telemetry: Arc<Telemetry>,
+    /// Set when shutdown begins: new scenes are answered UNAVAILABLE, queued ones still run.
+    pub draining: AtomicBool,
+    pub stream_in_flight: usize,
+}
+
+/// A scene ready for the queue.
+struct Prepared<I> {
+    input: I,
+    map_id: String,
+    /// Ids of the targets, in the order the backend answers them.
+    target_ids: Vec<String>,
+    targets: Vec<usize>,
+    agents: usize,
+}
+
+impl<P: Prepare> Shared<P> {
+    fn stored_map(&self, id: &str) -> Option<Arc<Map>> {
+        let mut maps = self.maps.lock().unwrap_or_else(PoisonError::into_inner);
+        maps.get(&id.to_string()).cloned()
+    }
+
+    fn store_map(&self, id: String, map: Arc<Map>) {
+        let mut maps = self.maps.lock().unwrap_or_else(PoisonError::into_inner);
+        maps.insert(id, map);
+    }
+
+    /// Decode, validate and build model input: CPU work, run on the blocking pool.
+    fn prepare_scene(&self, req: &pb::SceneRequest) -> Result<Prepared<P::Input>, ServeError> {
+        use pb::scene_request::MapSource as Source;
+        let (map, map_id, source, stored) = match &req.map_source {
+            None => {
+                return Err(ServeError::invalid(
+                    "map_source",
+                    "neither map nor map_id is set",
+                ))
+            }
+            Some(Source::Map(m)) => {
+                let id = convert::map_id(m);
+                match self.stored_map(&id) {
+                    // The same content was accepted before: skip decoding it again.
+                    Some(stored) => ((*stored).clone(), id, MapSource::Inline, true),
+                    None => (
+                        convert::map_from_proto(m, "map")?,
+                        id,
+                        MapSource::Inline,
+                        false,
+                    ),
+                }
+            }
+            Some(Source::MapId(id)) => match self.stored_map(id) {
+                Some(stored) => ((*stored).clone(), id.clone(), MapSource::Reference, true),
+                None => return Err(ServeError {
+                    code: Code::NotFound,
+                    field: "map_id".into(),
+                    problem: format!(
+                        "no map with id {id:?} is stored (never sent, or forgotten to make room): \
+                             send the map inline or with PutMap"
+                    ),
+                }),
+            },
+        };
+        let decoded = convert::scene_from_request(req, map, source, &self.limits)?;
+        if !stored {
+            self.store_map(map_id.clone(), Arc::new(decoded.scene.map.clone()));
+        }
+        let input = self
+            .prepare
+            .prepare(&decoded.scene, &decoded.targets)
+            .map_err(|e| {
+                ServeError::new(Code::Internal, format!("graph building failed: {e:#}"))
+            })?;
+        Ok(Prepared {
+            input,
+            map_id,
+            target_ids: decoded
+                .targets
+                .iter()
+                .map(|&i| decoded.scene.agents[i].id.clone())
+                .collect(),
+            targets: decoded.targets,
+            agents: decoded.scene.agents.len(),
+        })
+    }
+}
+
+/// Runs one scene end to end. `deadline` is the call's; the request's own `timeout_ms` may shorten it.
+async fn forecast_scene<P: Prepare>(
+    shared: Arc<Shared<P>>,
+    req: pb::SceneRequest,
+    call_deadline: Option<Instant>,
+) -> Result<pb::SceneResponse, ServeError> {
+    let arrival = Instant::now();
+    if shared.draining.load(Ordering::Acquire) {
+        return Err(ServeError::new(
+            Code::Unavailable,
+            "the server is shutting down",
+        ));
+    }
+    let own =
+        (req.timeout_ms > 0).then(|| arrival + Duration::from_millis(u64::from(req.timeout_ms)));
+    let deadline = match (call_deadline, own) {
+        (Some(a), Some(b)) => Some(a.min(b)),
+        (a, b) => a.or(b),
+    };
+    let include_scales = req.include_scales;
+    let request_id = req.request_id.clone();
+    let worker = shared.clone();
+    let prepared = tokio::task::spawn_blocking(move || worker.prepare_scene(&req))
+        .await
+        .map_err(|e| ServeError::new(Code::Internal, format!("scene preparation failed: {e}")))??;
+    let prepare_seconds = arrival.elapsed().as_secs_f64();
+    shared.telemetry.prepare_seconds.record(prepare_seconds);
+    let Prepared {
+        input,
+        map_id,
+        target_ids,
+        targets,
+        agents,
+    } = prepared;
+
+    let (reply, answer) = oneshot::channel();
+    let entry = Entry {
+        input,
+        map_id: map_id.clone(),
+        agents,
+        enqueued: Instant::now(),
+        deadline,
+        reply,
+    };
+    match shared.queue.push(entry) {
+        Ok(depth) => shared.telemetry.queue_depth.set(depth as f64),
+        Err(PushError::Full(_)) => {
+            return Err(ServeError::new(
+                Code::ResourceExhausted,
+                format!(
+                    "the queue is full ({} scenes waiting); retry later",
+                    shared.queue.len()
+                ),
+            ))
+        }
+        Err(PushError::Closed(_)) => {
+            return Err(ServeError::new(
+                Code::Unavailable,
+                "the server is shutting down",
+            ))
+        }
+    }
+    let done = answer
+        .await
+        .map_err(|_| ServeError::new(Code::Internal, "the engine stopped before answering"))??;
+    response(
+        &shared.info,
+        request_id,
+        map_id,
+        &target_ids,
+        &targets,
+        done,
+        include_scales,
+        prepare_seconds,
+        arrival,
+    )
+}
+
+#[allow(clippy::too_many_arguments)]
+fn response(
+    info: &ModelInfo,
+    request_id: String,
+    map_id: String,
+    target_ids: &[String],
+    targets: &[usize],
+    done: Done,
+    include_scales: bool,
+    prepare_seconds: f64,
+    arrival: Instant,
+) -> Result<pb::SceneResponse, ServeError> {
+    let answered: Vec<usize> = done.agents.iter().map(|a| a.agent).collect();
+    if answered != targets {
+        return Err(ServeError::new(
+            Code::Internal,
+            format!("the model answered agents {answered:?} for targets {targets:?}"),
+        ));
+    }
+    let agents = done
+        .agents
+        .iter()
+        .zip(target_ids)
+        .map(|(forecast, id)| pb::AgentForecast {
+            agent_id: id.clone(),
+            trajectories: forecast
+                .modes
+                .iter()
+                .map(|m| {
+                    let scales = m
+                        .scales
+                        .as_deref()
+                        .filter(|_| include_scales)
+                        .unwrap_or_default();
+                    pb::Trajectory {
+                        probability: m.probability,
+                        x: m.states.iter().map(|s| s[0]).collect(),
+                        y: m.states.iter().map(|s| s[1]).collect(),
+                        heading: m.states.iter().map(|s| s[2]).collect(),
+                        scale_x: scales.iter().map(|s| s[0]).collect(),
+                        scale_y: scales.iter().map(|s| s[1]).collect(),
+                    }
+                })
+                .collect(),
+        })
+        .collect();
+    Ok(pb::SceneResponse {
+        request_id,
+        model_id: info.model_id.clone(),
+        map_id,
+        agents,
+        timings: Some(pb::Timings {
+            total_seconds: arrival.elapsed().as_secs_f64(),
+            prepare_seconds,
+            queue_seconds: done.queue_seconds,
+            model_seconds: done.model_seconds,
+            batch_scenes: u32::try_from(done.batch_scenes).unwrap_or(u32::MAX),
+            batch_agents: u32::try_from(done.batch_agents).unwrap_or(u32::MAX),
+            map_cache_hit: done.map_cache_hit,
+        }),
+        error: None,
+    })
+}
+
+/// Counts one answered scene and its latency.
+fn record_scene<P: Prepare>(
+    shared: &Shared<P>,
+    rpc: &'static str,
+    started: Instant,
+    result: &Result<pb::SceneResponse, ServeError>,
+) {
+    let code = match result {
+        Ok(r) => {
+            shared.telemetry.agents.increment(r.agents.len() as u64);
+            Code::Ok
+        }
+        Err(e) => {
+            tracing::info!(code = ?e.code, error = %e, "scene refused");
+            e.code
+        }
+    };
+    shared.telemetry.scenes(rpc, code).increment(1);
+    shared
+        .telemetry
+        .request_seconds(rpc)
+        .record(started.elapsed().as_secs_f64());
+}
+
+/// The deadline a client set with `grpc-timeout` (`<digits><H|M|S|m|u|n>`), if any.
+pub fn grpc_deadline(metadata: &tonic::metadata::MetadataMap) -> Option<Instant> {
+    let text = metadata.get("grpc-timeout")?.to_str().ok()?;
+    let (digits, unit) = text.split_at(text.len().checked_sub(1)?);
+    let value: u64 = digits.parse().ok()?;
+    let timeout = match unit {
+        "H" => Duration::from_secs(value.checked_mul(3600)?),
+        "M" => Duration::from_secs(value.checked_mul(60)?),
+        "S" => Duration::from_secs(value),
+        "m" => Duration::from_millis(value),
+        "u" => Duration::from_micros(value),
+        "n" => Duration::from_nanos(value),
+        _ => return None,
+    };
+    Instant::now().checked_add(timeout)
+}
+
+pub struct PredictorService<P: Prepare> {
+    shared: Arc<Shared<P>>,
+}
+
+impl<P: Prepare> PredictorService<P> {
+    pub fn new(shared: Arc<Shared<P>>) -> Self {
+        PredictorService { shared }
+    }
+}
+
+/// The response stream of a `Predict` call.
+pub type ResponseStream = ReceiverStream<Result<pb::SceneResponse, Status>>;
+
+#[tonic::async_trait]
+impl<P: Prepare> pb::predictor_server::Predictor for PredictorService<P> {
+    type PredictStream = ResponseStream;
+
+    async fn predict(
+        &self,
+        request: Request<Streaming<pb::SceneRequest>>,
+    ) -> Result<Response<Self::PredictStream>, Status> {
+        let deadline = grpc_deadline(request.metadata());
+        let shared = self.shared.clone();
+        let in_flight = shared.stream_in_flight;
+        let (tx, rx) = mpsc::channel(in_flight);
+        let span = tracing::info_span!("stream", rpc = "Predict");
+        tokio::spawn(
+            async move {
+                let code = pump(
+                    shared.clone(),
+                    request.into_inner(),
+                    deadline,
+                    tx,
+                    in_flight,
+                )
+                .await;
+                shared.telemetry.requests("Predict", code).increment(1);
+            }
+            .instrument(span),
+        );
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    async fn predict_one(
+        &self,
+        request: Request<pb::SceneRequest>,
+    ) -> Result<Response<pb::SceneResponse>, Status> {
+        let started = Instant::now();
+        let deadline = grpc_deadline(request.metadata());
+        let req = request.into_inner();
+        let span = tracing::info_span!("scene", rpc = "PredictOne", request_id = %req.request_id);
+        let result = forecast_scene(self.shared.clone(), req, deadline)
+            .instrument(span)
+            .await;
+        record_scene(&self.shared, "PredictOne", started, &result);
+        let code = result.as_ref().err().map_or(Code::Ok, |e| e.code);
+        self.shared
+            .telemetry
+            .requests("PredictOne", code)
+            .increment(1);
+        result.map(Response::new).map_err(|e| e.to_status())
+    }
+
+    async fn put_map(
+        &self,
+        request: Request<pb::PutMapRequest>,
+    ) -> Result<Response<pb::PutMapResponse>, Status> {
+        let shared = self.shared.clone();
+        let result = tokio::task::spawn_blocking(move || {
+            let map = request.into_inner().map.unwrap_or_default();
+            let id = convert::map_id(&map);
+            let decoded = convert::map_from_proto(&map, "map")?;
+            let valid = convert::validate_map(decoded, &shared.limits)?;
+            shared.store_map(id.clone(), Arc::new(valid));
+            Ok::<_, ServeError>(id)
+        })
+        .await
+        .unwrap_or_else(|e| {
+            Err(ServeError::new(
+                Code::Internal,
+                format!("map decoding failed: {e}"),
+            ))
+        });
+        let code = result.as_ref().err().map_or(Code::Ok, |e| e.code);
+        self.shared.telemetry.requests("PutMap", code).increment(1);
+        match result {
+            Ok(map_id) => Ok(Response::new(pb::PutMapResponse { map_id })),
+            Err(e) => Err(e.to_status()),
+        }
+    }
+
+    async fn get_model_info(
+        &self,
+        _request: Request<pb::GetModelInfoRequest>,
+    ) -> Result<Response<pb::ModelInfo>, Status> {
+        self.shared
+            .telemetry
+            .requests("GetModelInfo", Code::Ok)
+            .increment(1);
+        let info = &self.shared.info;
+        let limits = &self.shared.limits;
+        let clamp = |n: usize| u32::try_from(n).unwrap_or(u32::MAX);
+        Ok(Response::new(pb::ModelInfo {
+            model_id: info.model_id.clone(),
+            name: info.name.clone(),
+            preset: info.preset.clone(),
+            parameter_count: info.parameter_count,
+            num_modes: clamp(info.num_modes),
+            horizon_steps: clamp(info.horizon_steps),
+            caip_theta: info.caip_theta,
+            has_scales: info.has_scales,
+            max_agents: clamp(limits.max_agents),
+            max_map_elements: clamp(limits.max_elements),
+            max_map_points: clamp(limits.max_points),
+        }))
+    }
+}
+
+/// Reads a `Predict` stream and answers each scene in order, with at most `in_flight` scenes
+/// outstanding. Ends when the client closes its side and every scene is answered, or when the client
+/// goes away (dropping the outstanding scenes, which the engine then skips). Returns the call's code.
+async fn pump<P: Prepare>(
+    shared: Arc<Shared<P>>,
+    mut inbound: Streaming<pb::SceneRequest>,
+    deadline: Option<Instant>,
+    tx: mpsc::Sender<Result<pb::SceneResponse, Status>>,
+    in_flight: usize,
+) -> Code {
+    let mut pending = FuturesOrdered::new();
+    let mut inbound_open = true;
+    loop {
+        if !inbound_open && pending.is_empty() {
+            return Code::Ok;
+        }
+        tokio::select! {
+            message = inbound.message(), if inbound_open && pending.len() < in_flight => match message {
+                Ok(Some(req)) => {
+                    let shared = shared.clone();
+                    let span = tracing::info_span!("scene", rpc = "Predict", request_id = %req.request_id);
+                    pending.push_back(async move {
+                        let started = Instant::now();
+                        let request_id = req.request_id.clone();
+                        let result = forecast_scene(shared.clone(), req, deadline).await;
+                        record_scene(&shared, "Predict", started, &result);
+                        result.unwrap_or_else(|e| pb::SceneResponse {
+                            request_id,
+                            model_id: shared.info.model_id.clone(),
+                            error: Some(e.to_proto()),
+                            ..pb::SceneResponse::default()
+                        })
+                    }.instrument(span));
+                }
+                Ok(None) => inbound_open = false,
+                Err(status) => {
+                    // The client's side broke (reset, bad frame): nobody to answer.
+                    tracing::info!(%status, "stream closed by the client");
+                    return status.code();
+                }
+            },
+            Some(response) = pending.next(), if !pending.is_empty() => {
+                if tx.send(Ok(response)).await.is_err() {
+                    return Code::Cancelled;
+                }
+            }
+            _ = tx.closed() => return Code::Cancelled,
+        }
+    }
+}

@@ -1,0 +1,818 @@
+//! `lanet::graph` against the reference: QCNet's own preprocessing of the real AV2 scenario
+//! `0a1e6f0a-…` (`tests/data/qcnet-golden/inputs.safetensors`), the reference's edge counts on that
+//! scene (QCNET_SPEC §9), and the invariances the model relies on (rotation/translation, agent order,
+//! batching), plus degenerate scenes.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use lanet::graph::{
+    Batch, EdgeSet, GraphConfig, MapStyle, SceneFeatures, SceneInputs, TargetError, Targets,
+};
+use lanet::scene::av2::read_scenario_dir;
+use lanet::scene::{
+    Agent, AgentCategory, AgentType, ElementKind, LaneType, Limits, Map, MapElement, MarkType,
+    Point, Relation, RelationKind, Scene, State, FUTURE_STEPS, HISTORY_STEPS,
+};
+
+const SAMPLE: &str = "0a1e6f0a-1817-4a98-b02e-db8c9327d151";
+const T: usize = 110;
+
+fn data(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data")
+        .join(rel)
+}
+
+fn scene(id: &str) -> Scene {
+    let mut s = read_scenario_dir(&data(&format!("av2/scenarios/{id}"))).unwrap();
+    s.validate(&Limits::default()).unwrap();
+    s
+}
+
+// ---- a minimal safetensors reader (candle has no bool dtype) ----
+
+struct Tensor {
+    dtype: String,
+    shape: Vec<usize>,
+    bytes: Vec<u8>,
+}
+
+impl Tensor {
+    fn f32(&self) -> Vec<f32> {
+        assert_eq!(self.dtype, "F32");
+        self.bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    }
+    fn u8(&self) -> Vec<u8> {
+        assert!(self.dtype == "U8" || self.dtype == "BOOL", "{}", self.dtype);
+        self.bytes.clone()
+    }
+    fn i64(&self) -> Vec<i64> {
+        assert_eq!(self.dtype, "I64");
+        self.bytes
+            .chunks_exact(8)
+            .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    }
+}
+
+fn load_safetensors(path: &Path) -> HashMap<String, Tensor> {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let body = &bytes[8 + n..];
+    let mut out = HashMap::new();
+    for (name, v) in header.as_object().unwrap() {
+        if name == "__metadata__" {
+            continue;
+        }
+        let offsets: Vec<usize> = v["data_offsets"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_u64().unwrap() as usize)
+            .collect();
+        let shape = v["shape"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_u64().unwrap() as usize)
+            .collect();
+        out.insert(
+            name.clone(),
+            Tensor {
+                dtype: v["dtype"].as_str().unwrap().to_string(),
+                shape,
+                bytes: body[offsets[0]..offsets[1]].to_vec(),
+            },
+        );
+    }
+    out
+}
+
+fn angle_diff(a: f32, b: f32) -> f32 {
+    let d = (a - b).rem_euclid(2.0 * std::f32::consts::PI);
+    d.min(2.0 * std::f32::consts::PI - d)
+}
+
+/// Max |ours + origin − golden| over the rows of a [N, 3] golden position tensor.
+fn max_position_error(ours: &[[f32; 2]], origin: [f64; 2], golden: &[f32], rows: &[usize]) -> f64 {
+    let mut worst: f64 = 0.0;
+    for &i in rows {
+        for d in 0..2 {
+            let g = golden[i * 3 + d] as f64;
+            worst = worst.max((ours[i][d] as f64 + origin[d] - g).abs());
+        }
+    }
+    worst
+}
+
+#[test]
+fn qcnet_features_match_the_reference_preprocessing() {
+    let golden = load_safetensors(&data("qcnet-golden/inputs.safetensors"));
+    let g = |name: &str| {
+        golden
+            .get(name)
+            .unwrap_or_else(|| panic!("golden tensor {name} missing"))
+    };
+    let f = SceneFeatures::from_scene(&scene(SAMPLE), MapStyle::Qcnet);
+
+    // ---- agents ----
+    let a = f.num_agents();
+    assert_eq!(g("agent.position").shape, vec![a, T, 3]);
+    assert_eq!(f.agent_type, g("agent.type").u8());
+    assert_eq!(f.agent_category, g("agent.category").u8());
+    let valid: Vec<bool> = g("agent.valid_mask").u8().iter().map(|&v| v != 0).collect();
+    let predict: Vec<bool> = g("agent.predict_mask")
+        .u8()
+        .iter()
+        .map(|&v| v != 0)
+        .collect();
+    assert_eq!(f.agent_valid, valid, "valid_mask");
+    assert_eq!(f.agent_predict, predict, "predict_mask");
+    let observed: Vec<usize> = (0..a * T).filter(|&i| f.agent_observed[i]).collect();
+    let gpos = g("agent.position").f32();
+    let gvel = g("agent.velocity").f32();
+    let ghead = g("agent.heading").f32();
+    let pos_err = max_position_error(&f.agent_position, f.origin, &gpos, &observed);
+    let mut head_err: f32 = 0.0;
+    let mut vel_err: f32 = 0.0;
+    for i in 0..a * T {
+        if f.agent_observed[i] {
+            head_err = head_err.max((f.agent_heading[i] - ghead[i]).abs());
+            for d in 0..2 {
+                vel_err = vel_err.max((f.agent_velocity[i][d] - gvel[i * 3 + d]).abs());
+            }
+        } else {
+            // The reference stores zeros where a track has no row.
+            assert_eq!([gpos[i * 3], gpos[i * 3 + 1], ghead[i]], [0.0; 3], "{i}");
+        }
+    }
+    println!("agents: position {pos_err:.2e} m, heading {head_err:.2e}, velocity {vel_err:.2e}");
+    assert!(pos_err < 1e-3 && head_err < 1e-6 && vel_err < 1e-5);
+
+    // ---- polygons ----
+    let p = f.num_polygons();
+    assert_eq!(p, 83);
+    assert_eq!(f.polygon_type, g("map_polygon.type").u8());
+    assert_eq!(
+        f.polygon_is_intersection,
+        g("map_polygon.is_intersection").u8()
+    );
+    let all: Vec<usize> = (0..p).collect();
+    let pl_err = max_position_error(
+        &f.polygon_position,
+        f.origin,
+        &g("map_polygon.position").f32(),
+        &all,
+    );
+    let gorient = g("map_polygon.orientation").f32();
+    let pl_orient_err = (0..p)
+        .map(|i| angle_diff(f.polygon_orientation[i], gorient[i]))
+        .fold(0.0, f32::max);
+    println!("polygons: position {pl_err:.2e} m, orientation {pl_orient_err:.2e} rad");
+    assert!(pl_err < 1e-3 && pl_orient_err < 1e-3);
+
+    // ---- points ----
+    let q = f.num_points();
+    assert_eq!(q, 1479);
+    let e = g("map_point__to__map_polygon.edge_index").i64();
+    assert_eq!(e[..q], (0..q as i64).collect::<Vec<_>>()[..]);
+    let owner: Vec<u32> = e[q..].iter().map(|&x| x as u32).collect();
+    assert_eq!(f.point_polygon, owner, "point → polygon");
+    assert_eq!(f.point_type, g("map_point.type").u8(), "point types");
+    assert_eq!(f.point_side, g("map_point.side").u8(), "point sides");
+    let all: Vec<usize> = (0..q).collect();
+    let pt_err = max_position_error(
+        &f.point_position,
+        f.origin,
+        &g("map_point.position").f32(),
+        &all,
+    );
+    let gmag = g("map_point.magnitude").f32();
+    let gorient = g("map_point.orientation").f32();
+    let mag_err = (0..q)
+        .map(|i| (f.point_magnitude[i] - gmag[i]).abs())
+        .fold(0.0, f32::max);
+    // A heading error is only meaningful in proportion to the segment's length (the reference computes
+    // it from f32 city coordinates, ~1e-4 m apart): compare the lateral offset it implies.
+    let orient_err = (0..q)
+        .map(|i| angle_diff(f.point_orientation[i], gorient[i]) * gmag[i].max(1e-3))
+        .fold(0.0, f32::max);
+    let orient_rad = (0..q)
+        .map(|i| angle_diff(f.point_orientation[i], gorient[i]))
+        .fold(0.0, f32::max);
+    println!(
+        "points: position {pt_err:.2e} m, magnitude {mag_err:.2e} m, orientation {orient_rad:.2e} rad \
+         (× length {orient_err:.2e} m)"
+    );
+    assert!(pt_err < 1e-3 && mag_err < 1e-3 && orient_err < 1e-3);
+
+    // ---- topology ----
+    let te = g("map_polygon__to__map_polygon.edge_index").i64();
+    let n = te.len() / 2;
+    assert_eq!(n, 200);
+    let edges: Vec<[u32; 2]> = (0..n).map(|i| [te[i] as u32, te[n + i] as u32]).collect();
+    assert_eq!(
+        f.pl2pl_edges, edges,
+        "topology edges, in the reference's order"
+    );
+    assert_eq!(f.pl2pl_type, g("map_polygon__to__map_polygon.type").u8());
+}
+
+#[test]
+fn edge_counts_match_the_reference_on_the_sample_scene() {
+    let f = SceneFeatures::from_scene(&scene(SAMPLE), MapStyle::Qcnet);
+    let x = SceneInputs::build(f, &GraphConfig::qcnet());
+    let counts = [
+        ("pt2pl", x.pt2pl.len(), 1_479),
+        ("pl2pl", x.pl2pl.len(), 6_252),
+        ("t2t", x.t2t.len(), 8_913),
+        ("pl2a", x.pl2a.len(), 24_531),
+        ("a2a", x.a2a.len(), 10_356),
+        ("t2m", x.t2m.len() * 6, 3_402),
+        ("pl2m", x.pl2m.len() * 6, 10_212),
+        ("a2m", x.a2m.len() * 6, 3_432),
+    ];
+    for (name, ours, reference) in counts {
+        println!("{name}: {ours} (reference {reference})");
+        assert_eq!(ours, reference, "{name}");
+    }
+    assert_eq!(x.targets.len(), 25);
+    assert!(x.pt2pt.is_empty());
+    // Every topology edge survives the merge with its type.
+    assert_eq!(x.pl2pl_type.iter().filter(|&&t| t > 0).count(), 200);
+    check_well_formed(&x);
+}
+
+/// Structural checks every built SceneInputs must pass.
+fn check_well_formed(x: &SceneInputs) {
+    let f = &x.features;
+    let (a, p, q) = (f.num_agents(), f.num_polygons(), f.num_points());
+    let nodes = a * HISTORY_STEPS;
+    let m = x.targets.len();
+    let sets: [(&str, &EdgeSet, usize, usize, usize); 9] = [
+        ("pt2pl", &x.pt2pl, q, p, 3),
+        ("pl2pl", &x.pl2pl, p, p, 3),
+        ("pt2pt", &x.pt2pt, q, q, 3),
+        ("t2t", &x.t2t, nodes, nodes, 4),
+        ("pl2a", &x.pl2a, p, nodes, 3),
+        ("a2a", &x.a2a, nodes, nodes, 3),
+        ("t2m", &x.t2m, nodes, m, 4),
+        ("pl2m", &x.pl2m, p, m, 3),
+        ("a2m", &x.a2m, a, m, 3),
+    ];
+    for (name, e, n_src, n_dst, width) in sets {
+        assert_eq!(e.width, width, "{name} width");
+        assert_eq!(e.src.len(), e.dst.len(), "{name}");
+        assert_eq!(e.rel.len(), e.len() * width, "{name} rel");
+        assert!(
+            e.src.iter().all(|&s| (s as usize) < n_src),
+            "{name} src range"
+        );
+        assert!(
+            e.dst.iter().all(|&d| (d as usize) < n_dst),
+            "{name} dst range"
+        );
+        assert!(
+            e.rel.iter().all(|v| v.is_finite()),
+            "{name} has a non-finite feature"
+        );
+        let keys: Vec<(u32, u32)> = e.dst.iter().copied().zip(e.src.iter().copied()).collect();
+        assert!(
+            keys.windows(2).all(|w| w[0] < w[1]),
+            "{name} not strictly sorted by (dst, src)"
+        );
+    }
+    assert_eq!(x.pl2pl_type.len(), x.pl2pl.len());
+    assert_eq!(x.agent_input.len(), nodes);
+    assert!(x.agent_input.iter().flatten().all(|v| v.is_finite()));
+    for arr in [
+        &f.point_orientation,
+        &f.point_magnitude,
+        &f.polygon_orientation,
+    ] {
+        assert!(arr.iter().all(|v| v.is_finite()));
+    }
+    assert!(f.point_position.iter().flatten().all(|v| v.is_finite()));
+    assert!(f.polygon_position.iter().flatten().all(|v| v.is_finite()));
+}
+
+// ---- invariances ----
+
+fn transform(scene: &Scene, theta: f64, shift: [f64; 2]) -> Scene {
+    let (s, c) = theta.sin_cos();
+    let rot = |x: f64, y: f64| [c * x - s * y + shift[0], s * x + c * y + shift[1]];
+    let mut out = scene.clone();
+    for a in &mut out.agents {
+        let states = a.history.iter_mut().chain(a.future.iter_mut().flatten());
+        for st in states.filter(|st| st.observed) {
+            let [x, y] = rot(st.x, st.y);
+            let (vx, vy) = (c * st.vx - s * st.vy, s * st.vx + c * st.vy);
+            *st = State {
+                x,
+                y,
+                heading: st.heading + theta,
+                vx,
+                vy,
+                observed: true,
+            };
+        }
+    }
+    let point = |p: &mut Point| {
+        let [x, y] = rot(p.x, p.y);
+        p.x = x;
+        p.y = y;
+    };
+    for e in &mut out.map.elements {
+        e.points.iter_mut().for_each(point);
+        if let ElementKind::Crosswalk { edge2 } = &mut e.kind {
+            edge2.iter_mut().for_each(point);
+        }
+    }
+    out
+}
+
+fn edge_sets(x: &SceneInputs) -> [(&'static str, &EdgeSet); 9] {
+    [
+        ("pt2pl", &x.pt2pl),
+        ("pl2pl", &x.pl2pl),
+        ("pt2pt", &x.pt2pt),
+        ("t2t", &x.t2t),
+        ("pl2a", &x.pl2a),
+        ("a2a", &x.a2a),
+        ("t2m", &x.t2m),
+        ("pl2m", &x.pl2m),
+        ("a2m", &x.a2m),
+    ]
+}
+
+/// Max deviation between two rel arrays of one edge set: the offset vector in the destination's
+/// frame (distance and angle together, metres), the heading difference (mod 2π) and the time offset.
+fn rel_deviation(a: &EdgeSet, b: &EdgeSet) -> f32 {
+    let w = a.width;
+    let mut worst: f32 = 0.0;
+    for (ra, rb) in a.rel.chunks_exact(w).zip(b.rel.chunks_exact(w)) {
+        let (sa, ca) = ra[1].sin_cos();
+        let (sb, cb) = rb[1].sin_cos();
+        worst = worst
+            .max((ra[0] * ca - rb[0] * cb).abs())
+            .max((ra[0] * sa - rb[0] * sb).abs())
+            .max((ra[0] - rb[0]).abs())
+            .max(angle_diff(ra[2], rb[2]));
+        if w == 4 {
+            worst = worst.max((ra[3] - rb[3]).abs());
+        }
+    }
+    worst
+}
+
+#[test]
+fn rotating_and_translating_the_scene_changes_no_relative_feature() {
+    let base = scene(SAMPLE);
+    for style in [MapStyle::Qcnet, MapStyle::Lanet] {
+        let cfg = GraphConfig::lanet();
+        let x0 = SceneInputs::build(SceneFeatures::from_scene(&base, style), &cfg);
+        check_well_formed(&x0);
+        for (theta, shift) in [(0.7, [1234.5, -987.25]), (-2.9, [-5.0e3, 3.0e3])] {
+            let moved = transform(&base, theta, shift);
+            let x1 = SceneInputs::build(SceneFeatures::from_scene(&moved, style), &cfg);
+            assert_eq!(x1.targets, x0.targets);
+            assert_eq!(x1.pl2pl_type, x0.pl2pl_type);
+            for ((name, a), (_, b)) in edge_sets(&x0).into_iter().zip(edge_sets(&x1)) {
+                assert_eq!(a.src, b.src, "{style:?} {name} sources");
+                assert_eq!(a.dst, b.dst, "{style:?} {name} destinations");
+                let dev = rel_deviation(a, b);
+                assert!(dev < 1e-4, "{style:?} {name}: rel deviates by {dev}");
+            }
+            let mut input_dev: f32 = 0.0;
+            for (u, v) in x0.agent_input.iter().zip(&x1.agent_input) {
+                input_dev = input_dev
+                    .max((u[0] - v[0]).abs())
+                    .max((u[2] - v[2]).abs())
+                    .max(angle_diff(u[1], v[1]) * u[0].min(1.0))
+                    .max(angle_diff(u[3], v[3]) * u[2].min(1.0));
+            }
+            assert!(
+                input_dev < 1e-4,
+                "{style:?} agent inputs deviate by {input_dev}"
+            );
+        }
+    }
+}
+
+#[test]
+fn reordering_agents_permutes_the_edges_consistently() {
+    let base = scene(SAMPLE);
+    let mut shuffled = base.clone();
+    shuffled.agents.reverse();
+    shuffled.agents.rotate_left(7);
+    let cfg = GraphConfig::lanet();
+    let x0 = SceneInputs::build(SceneFeatures::from_scene(&base, MapStyle::Lanet), &cfg);
+    let x1 = SceneInputs::build(SceneFeatures::from_scene(&shuffled, MapStyle::Lanet), &cfg);
+    let f0 = &x0.features;
+    let f1 = &x1.features;
+    assert_eq!(f0.origin, f1.origin);
+    // new index of each old agent
+    let new_of: Vec<u32> = f0
+        .agent_ids
+        .iter()
+        .map(|id| f1.agent_ids.iter().position(|x| x == id).unwrap() as u32)
+        .collect();
+    let h = HISTORY_STEPS as u32;
+    let node = |n: u32| new_of[(n / h) as usize] * h + n % h;
+    let agent = |a: u32| new_of[a as usize];
+    let same = |n: u32| n;
+    let target_new: Vec<u32> = x0
+        .targets
+        .iter()
+        .map(|&a| x1.targets.binary_search(&new_of[a as usize]).unwrap() as u32)
+        .collect();
+    let target = |k: u32| target_new[k as usize];
+    assert_eq!(x0.targets.len(), x1.targets.len());
+
+    type Map = dyn Fn(u32) -> u32;
+    let cases: [(&str, &EdgeSet, &EdgeSet, &Map, &Map); 9] = [
+        ("pt2pl", &x0.pt2pl, &x1.pt2pl, &same, &same),
+        ("pl2pl", &x0.pl2pl, &x1.pl2pl, &same, &same),
+        ("pt2pt", &x0.pt2pt, &x1.pt2pt, &same, &same),
+        ("t2t", &x0.t2t, &x1.t2t, &node, &node),
+        ("pl2a", &x0.pl2a, &x1.pl2a, &same, &node),
+        ("a2a", &x0.a2a, &x1.a2a, &node, &node),
+        ("t2m", &x0.t2m, &x1.t2m, &node, &target),
+        ("pl2m", &x0.pl2m, &x1.pl2m, &same, &target),
+        ("a2m", &x0.a2m, &x1.a2m, &agent, &target),
+    ];
+    for (name, e0, e1, map_src, map_dst) in cases {
+        assert_eq!(e0.len(), e1.len(), "{name}");
+        let w = e0.width;
+        let index: HashMap<(u32, u32), usize> =
+            (0..e1.len()).map(|i| ((e1.src[i], e1.dst[i]), i)).collect();
+        for i in 0..e0.len() {
+            let key = (map_src(e0.src[i]), map_dst(e0.dst[i]));
+            let j = *index
+                .get(&key)
+                .unwrap_or_else(|| panic!("{name}: edge {i} has no image"));
+            assert_eq!(
+                e0.rel[i * w..(i + 1) * w],
+                e1.rel[j * w..(j + 1) * w],
+                "{name} edge {i}"
+            );
+        }
+    }
+    for (a, &b) in new_of.iter().enumerate() {
+        let (a, b) = (a * HISTORY_STEPS, b as usize * HISTORY_STEPS);
+        assert_eq!(
+            x0.agent_input[a..a + HISTORY_STEPS],
+            x1.agent_input[b..b + HISTORY_STEPS]
+        );
+    }
+}
+
+#[test]
+fn a_batch_is_its_scenes_side_by_side() {
+    let ids = [
+        SAMPLE,
+        "0a0a2bb7-c4f4-44cd-958a-9ee15cb34aca",
+        "0a0af725-fbc3-41de-b969-3be718f694e2",
+    ];
+    let cfg = GraphConfig::lanet();
+    let alone: Vec<SceneInputs> = ids
+        .iter()
+        .map(|id| SceneInputs::build(SceneFeatures::from_scene(&scene(id), MapStyle::Lanet), &cfg))
+        .collect();
+    let batch = Batch::collate(&alone);
+    check_well_formed(&batch.inputs);
+    assert_eq!(batch.scenes.len(), 3);
+    let b = &batch.inputs;
+    let h = HISTORY_STEPS;
+    for (s, x) in alone.iter().enumerate() {
+        let span = &batch.scenes[s];
+        let (a0, p0, q0, m0) = (
+            span.agents.start,
+            span.polygons.start,
+            span.points.start,
+            span.targets.start,
+        );
+        assert_eq!(span.origin, x.features.origin);
+        assert_eq!(span.agents.len(), x.features.num_agents());
+        assert_eq!(span.targets.len(), x.targets.len());
+        assert_eq!(
+            b.features.agent_ids[span.agents.clone()],
+            x.features.agent_ids[..]
+        );
+        assert_eq!(
+            b.features.point_position[span.points.clone()],
+            x.features.point_position[..]
+        );
+        let shifted: Vec<u32> = x.targets.iter().map(|&t| t + a0 as u32).collect();
+        assert_eq!(b.targets[span.targets.clone()], shifted[..]);
+        let ranges = |n_src: usize, n_dst: usize, s_off: usize, d_off: usize| {
+            (s_off..s_off + n_src, d_off..d_off + n_dst)
+        };
+        let f = &x.features;
+        let (a, p, q, m) = (
+            f.num_agents(),
+            f.num_polygons(),
+            f.num_points(),
+            x.targets.len(),
+        );
+        let cases = [
+            ("pt2pl", &x.pt2pl, &b.pt2pl, ranges(q, p, q0, p0)),
+            ("pl2pl", &x.pl2pl, &b.pl2pl, ranges(p, p, p0, p0)),
+            ("pt2pt", &x.pt2pt, &b.pt2pt, ranges(q, q, q0, q0)),
+            ("t2t", &x.t2t, &b.t2t, ranges(a * h, a * h, a0 * h, a0 * h)),
+            ("pl2a", &x.pl2a, &b.pl2a, ranges(p, a * h, p0, a0 * h)),
+            ("a2a", &x.a2a, &b.a2a, ranges(a * h, a * h, a0 * h, a0 * h)),
+            ("t2m", &x.t2m, &b.t2m, ranges(a * h, m, a0 * h, m0)),
+            ("pl2m", &x.pl2m, &b.pl2m, ranges(p, m, p0, m0)),
+            ("a2m", &x.a2m, &b.a2m, ranges(a, m, a0, m0)),
+        ];
+        for (name, e, be, (src_range, dst_range)) in cases {
+            // The batch edges whose destination lies in this scene are exactly this scene's edges,
+            // shifted, and their sources lie in this scene too (no edge between scenes).
+            let mine: Vec<usize> = (0..be.len())
+                .filter(|&i| dst_range.contains(&(be.dst[i] as usize)))
+                .collect();
+            assert_eq!(mine.len(), e.len(), "scene {s} {name}");
+            for (k, &i) in mine.iter().enumerate() {
+                assert!(
+                    src_range.contains(&(be.src[i] as usize)),
+                    "scene {s} {name}: cross-scene edge"
+                );
+                assert_eq!(be.src[i] as usize - src_range.start, e.src[k] as usize);
+                assert_eq!(be.dst[i] as usize - dst_range.start, e.dst[k] as usize);
+                let w = e.width;
+                assert_eq!(be.rel[i * w..(i + 1) * w], e.rel[k * w..(k + 1) * w]);
+            }
+        }
+    }
+    assert_eq!(
+        b.pl2a.len(),
+        alone.iter().map(|x| x.pl2a.len()).sum::<usize>()
+    );
+}
+
+// ---- LANet map style ----
+
+#[test]
+fn lanet_style_makes_every_element_a_polygon() {
+    let s = scene(SAMPLE);
+    let f = SceneFeatures::from_scene(&s, MapStyle::Lanet);
+    let count = |c| s.map.count(c);
+    use lanet::scene::ElementClass as C;
+    let crosswalks = count(C::Crosswalk);
+    assert_eq!(
+        f.num_polygons(),
+        count(C::LaneCenterline) + count(C::LaneBoundary) + count(C::RoadEdge) + 2 * crosswalks
+    );
+    // Kinds come in blocks: centerlines, boundaries, road edges, crosswalks.
+    assert!(f.polygon_kind.windows(2).all(|w| w[0] <= w[1]));
+    for (kind, class) in [
+        (0u8, C::LaneCenterline),
+        (1, C::LaneBoundary),
+        (2, C::RoadEdge),
+    ] {
+        assert_eq!(
+            f.polygon_kind.iter().filter(|&&k| k == kind).count(),
+            count(class)
+        );
+    }
+    assert!(f.point_type.contains(&17), "road-edge points");
+    // Each element's points are its own segments.
+    let polyline_points: usize = s
+        .map
+        .elements
+        .iter()
+        .filter(|e| !matches!(e.kind, ElementKind::Crosswalk { .. }))
+        .map(|e| e.points.len() - 1)
+        .sum();
+    let qcnet = SceneFeatures::from_scene(&s, MapStyle::Qcnet);
+    let crosswalk_points = qcnet.point_polygon.iter().filter(|&&p| p >= 71).count();
+    assert_eq!(f.num_points(), polyline_points + crosswalk_points);
+    // Every lane has a left and a right boundary relation in the AV2 map.
+    let lanes = count(C::LaneCenterline);
+    for t in [5u8, 6] {
+        assert_eq!(f.pl2pl_type.iter().filter(|&&k| k == t).count(), lanes);
+    }
+    // pt2pt: k per point, no self edge.
+    let x = SceneInputs::build(f, &GraphConfig::lanet());
+    check_well_formed(&x);
+    assert_eq!(x.pt2pt.len(), 16 * x.features.num_points());
+    assert!(x.pt2pt.src.iter().zip(&x.pt2pt.dst).all(|(s, d)| s != d));
+}
+
+// ---- degenerate scenes ----
+
+fn state(x: f64, y: f64) -> State {
+    State {
+        x,
+        y,
+        heading: 0.3,
+        vx: 1.0,
+        vy: 0.0,
+        observed: true,
+    }
+}
+
+fn agent(id: &str, category: AgentCategory, history: Vec<State>) -> Agent {
+    Agent {
+        id: id.into(),
+        agent_type: AgentType::Vehicle,
+        category,
+        history,
+        future: None,
+    }
+}
+
+fn p(x: f64, y: f64) -> Point {
+    Point::new(x, y)
+}
+
+#[test]
+fn degenerate_scenes_build_without_panic_or_nan() {
+    let unobserved = vec![State::default(); HISTORY_STEPS];
+    let mut single = unobserved.clone();
+    single[HISTORY_STEPS - 1] = state(3.0, 4.0);
+    let mut early = unobserved.clone();
+    early[10] = state(5.0, 5.0);
+    let full: Vec<State> = (0..HISTORY_STEPS).map(|t| state(t as f64, 0.0)).collect();
+    let parked = vec![state(7.0, 7.0); HISTORY_STEPS];
+    let agents = vec![
+        agent("single", AgentCategory::Focal, single),
+        agent("early", AgentCategory::Scored, early),
+        agent("full", AgentCategory::Unscored, full),
+        agent("parked", AgentCategory::Fragment, parked),
+        agent("never", AgentCategory::Fragment, unobserved),
+    ];
+    let lane = |id, points| MapElement {
+        id,
+        kind: ElementKind::LaneCenterline {
+            lane_type: LaneType::Vehicle,
+            is_intersection: false,
+        },
+        points,
+    };
+    let boundary = |id, points| MapElement {
+        id,
+        kind: ElementKind::LaneBoundary {
+            mark_type: MarkType::SolidWhite,
+        },
+        points,
+    };
+    let rel = |from, to, kind| Relation { from, to, kind };
+    let map = Map {
+        elements: vec![
+            // Zero-length first segment and a repeated vertex.
+            lane(
+                1,
+                vec![p(0.0, 0.0), p(0.0, 0.0), p(10.0, 0.0), p(10.0, 0.0)],
+            ),
+            // A lane of zero length.
+            lane(2, vec![p(10.0, 0.0), p(10.0, 0.0)]),
+            // A boundary that runs against its lane (shared, stored once).
+            boundary(3, vec![p(10.0, 1.5), p(0.0, 1.5)]),
+            boundary(4, vec![p(0.0, -1.5), p(0.0, -1.5)]),
+            MapElement {
+                id: 5,
+                kind: ElementKind::RoadEdge { area_id: 9 },
+                points: vec![p(-5.0, -5.0), p(-5.0, -5.0)],
+            },
+            // A crosswalk of zero length and one whose edges coincide.
+            MapElement {
+                id: 6,
+                kind: ElementKind::Crosswalk {
+                    edge2: vec![p(2.0, 2.0), p(2.0, 2.0)],
+                },
+                points: vec![p(2.0, 2.0), p(2.0, 2.0)],
+            },
+            MapElement {
+                id: 7,
+                kind: ElementKind::Crosswalk {
+                    edge2: vec![p(0.0, 5.0), p(6.0, 5.0)],
+                },
+                points: vec![p(0.0, 5.0), p(6.0, 5.0)],
+            },
+        ],
+        relations: vec![
+            rel(1, 2, RelationKind::Predecessor),
+            rel(2, 2, RelationKind::Successor),
+            rel(3, 1, RelationKind::LeftBoundaryOf),
+            rel(4, 1, RelationKind::RightBoundaryOf),
+            // Malformed: a boundary relation between lanes and a lane relation from a boundary.
+            rel(2, 1, RelationKind::LeftBoundaryOf),
+            rel(3, 2, RelationKind::Predecessor),
+        ],
+    };
+    let test_scene = Scene {
+        scenario_id: "degenerate".into(),
+        city: "synthetic".into(),
+        start_timestamp_ns: 0.0,
+        agents,
+        map,
+    };
+    let empty_map = Scene {
+        map: Map::default(),
+        ..test_scene.clone()
+    };
+    let no_agents = Scene {
+        agents: Vec::new(),
+        ..test_scene.clone()
+    };
+    for s in [&test_scene, &empty_map, &no_agents] {
+        for style in [MapStyle::Qcnet, MapStyle::Lanet] {
+            for cfg in [GraphConfig::qcnet(), GraphConfig::lanet()] {
+                let x = SceneInputs::build(SceneFeatures::from_scene(s, style), &cfg);
+                check_well_formed(&x);
+            }
+        }
+    }
+
+    let f = SceneFeatures::from_scene(&test_scene, MapStyle::Qcnet);
+    // "never" has no observed history: not an agent.
+    assert_eq!(f.agent_ids, ["single", "early", "full", "parked"]);
+    // Test split (no futures): current-valid, scored and focal agents predict the whole future.
+    let predicts = |a: usize| {
+        f.agent_predict[a * T..(a + 1) * T]
+            .iter()
+            .filter(|&&v| v)
+            .count()
+    };
+    assert_eq!(
+        (0..4).map(predicts).collect::<Vec<_>>(),
+        [FUTURE_STEPS, FUTURE_STEPS, FUTURE_STEPS, FUTURE_STEPS]
+    );
+    // A single observed step is never a valid node (no motion vector).
+    assert!(f.agent_valid[..T].iter().all(|&v| !v));
+    assert_eq!(
+        f.origin,
+        [3.0, 4.0],
+        "origin = focal agent's current position"
+    );
+    // Lane 1: its boundary 3 is turned round to run with the lane; polygon 0's first point is (0, 1.5).
+    assert_eq!(f.point_position[0], [-3.0, -2.5]);
+    assert_eq!(f.point_type[0], MarkType::SolidWhite.index() as u8);
+    // Zero-length segments are kept with heading 0 and length 0.
+    let zero: Vec<usize> = (0..f.num_points())
+        .filter(|&i| f.point_magnitude[i] == 0.0)
+        .collect();
+    assert!(!zero.is_empty());
+    assert!(zero.iter().all(|&i| f.point_orientation[i] == 0.0));
+    // Only the well-formed relations survive: 1 → 2 PRED and the self-loop 2 → 2 SUCC.
+    assert_eq!(f.pl2pl_edges, [[0, 1], [1, 1]]);
+    assert_eq!(f.pl2pl_type, [1, 2]);
+
+    let fl = SceneFeatures::from_scene(&test_scene, MapStyle::Lanet);
+    // boundary → lane edges, plus PRED and SUCC.
+    let mut types = fl.pl2pl_type.clone();
+    types.sort();
+    assert_eq!(types, [1, 2, 5, 6]);
+
+    // Serving targets by id.
+    let x = SceneInputs::build(
+        f.clone(),
+        &GraphConfig {
+            targets: Targets::by_ids(&f, &["parked", "single"]).unwrap(),
+            ..GraphConfig::qcnet()
+        },
+    );
+    assert_eq!(x.targets, [0, 3]);
+    assert_eq!(
+        Targets::by_ids(&f, &["early"]),
+        Err(TargetError::NotCurrent("early".into()))
+    );
+    assert_eq!(
+        Targets::by_ids(&f, &["never"]),
+        Err(TargetError::Unknown("never".into()))
+    );
+    // A target with one observed step has no t2m edge (its steps are not valid) but still receives
+    // map and agent context.
+    assert!(x.t2m.dst.iter().all(|&k| k != 0));
+    assert!(x.pl2m.dst.contains(&0));
+}
+
+#[test]
+fn many_identical_points_do_not_break_the_search() {
+    // 400 agents parked on one spot: the neighbour cap binds and keeps exactly 300.
+    let parked = vec![state(1.0, 1.0); HISTORY_STEPS];
+    let agents: Vec<Agent> = (0..400)
+        .map(|i| agent(&format!("a{i}"), AgentCategory::Scored, parked.clone()))
+        .collect();
+    let s = Scene {
+        scenario_id: "crowd".into(),
+        city: "synthetic".into(),
+        start_timestamp_ns: 0.0,
+        agents,
+        map: Map::default(),
+    };
+    let x = SceneInputs::build(
+        SceneFeatures::from_scene(&s, MapStyle::Lanet),
+        &GraphConfig::lanet(),
+    );
+    check_well_formed(&x);
+    assert_eq!(x.a2m.len(), 400 * 300);
+    assert_eq!(x.a2a.len(), 49 * 400 * 300);
+}
