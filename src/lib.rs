@@ -1,3 +1,4 @@
+pub mod eval;
 pub mod graph;
 pub mod scene;
 pub mod model;

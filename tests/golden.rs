@@ -235,3 +235,52 @@ fn golden_parity_stage_by_stage() {
     report("scale_refine_pos", &out.scale_refine_pos, &pick("pred.scale_refine_pos"), 1e-4, 1e-3);
     report("pi", &out.pi, &pick("pred.pi"), 1e-4, 1e-3);
 }
+
+#[test]
+fn debug_rows() {
+    let dev = Device::Cpu;
+    let cfg = Config::from_qcnet_json(&dir().join("config.json")).unwrap();
+    let base = golden_inputs(&cfg);
+    let net = model::weights::load(&cfg, &dir().join("weights.safetensors"), &dev).unwrap();
+    let gold = outputs();
+    let x_pl = gold["scene_enc.x_pl"].narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
+    let run = |name: &str, inputs: &SceneInputs| {
+        let m = net.encode_map(inputs).unwrap();
+        println!("{name}: {:?}", err(&m.x_pl, &x_pl));
+    };
+    run("base", &base);
+    let mut v = base.clone();
+    v.pl2pl_type.iter_mut().for_each(|t| *t = 0);
+    run("types0", &v);
+    let mut v = base.clone();
+    v.pl2pl.rel.chunks_mut(3).for_each(|c| c[1] = -c[1]);
+    run("neg angle pl2pl", &v);
+    let mut v = base.clone();
+    v.pt2pl.rel.chunks_mut(3).for_each(|c| c[1] = -c[1]);
+    run("neg angle pt2pl", &v);
+    let mut v = base.clone();
+    v.pt2pl.rel.chunks_mut(3).for_each(|c| c[2] = -c[2]);
+    run("neg orient pt2pl", &v);
+    let mut v = base.clone();
+    v.pl2pl.rel.chunks_mut(3).for_each(|c| c[2] = -c[2]);
+    run("neg orient pl2pl", &v);
+    let mut v = base.clone();
+    v.pl2pl = EdgeSet { width: 3, ..Default::default() };
+    v.pl2pl_type.clear();
+    run("no pl2pl edges", &v);
+    let mut v = base.clone();
+    let keep: Vec<usize> = (0..v.pl2pl.len()).filter(|&e| v.pl2pl_type[e] != 0).collect();
+    let old = v.pl2pl.clone();
+    v.pl2pl = EdgeSet { width: 3, ..Default::default() };
+    let ty = v.pl2pl_type.clone();
+    v.pl2pl_type.clear();
+    for &e in &keep { push(&mut v.pl2pl, old.src[e] as usize, old.dst[e] as usize, &old.rel[e*3..e*3+3]); v.pl2pl_type.push(ty[e]); }
+    run("topology only", &v);
+    let mut cfg2 = cfg.clone();
+    cfg2.pl2pl_radius = 1e9;
+    run("all pairs", &build_inputs(v.features.clone(), &cfg2));
+    cfg2.pl2pl_radius = 100.0;
+    run("r100", &build_inputs(v.features.clone(), &cfg2));
+    cfg2.pl2pl_radius = 50.0;
+    run("r50", &build_inputs(v.features.clone(), &cfg2));
+}

@@ -370,6 +370,64 @@ fn rel_deviation(a: &EdgeSet, b: &EdgeSet) -> f32 {
     worst
 }
 
+/// kNN under rotation: f32 rounding can reorder sources that are equally far from a destination
+/// (evenly spaced vertices on both sides of a point), so membership may differ exactly there. Checks
+/// that every destination keeps k sources, that any source in one list but not the other is within
+/// 1 mm of the k-th distance (a tie), and that the shared edges carry the same geometry. Returns the
+/// number of such flips.
+fn knn_tie_flips(a: &EdgeSet, b: &EdgeSet) -> usize {
+    let rows = |e: &EdgeSet| {
+        let mut m: HashMap<u32, Vec<(u32, usize)>> = HashMap::new();
+        for i in 0..e.len() {
+            m.entry(e.dst[i]).or_default().push((e.src[i], i));
+        }
+        m
+    };
+    let (ra, rb) = (rows(a), rows(b));
+    assert_eq!(ra.len(), rb.len());
+    let mut flips = 0;
+    for (dst, la) in &ra {
+        let lb = &rb[dst];
+        assert_eq!(la.len(), lb.len(), "dst {dst}");
+        let kth = |e: &EdgeSet, l: &[(u32, usize)]| {
+            l.iter().map(|&(_, i)| e.rel[i * 3]).fold(0.0f32, f32::max)
+        };
+        let (ka, kb) = (kth(a, la), kth(b, lb));
+        let ib: HashMap<u32, usize> = lb.iter().copied().collect();
+        let ia: HashMap<u32, usize> = la.iter().copied().collect();
+        for &(src, i) in la {
+            match ib.get(&src) {
+                Some(&j) => {
+                    let one = |e: &EdgeSet, i: usize| EdgeSet {
+                        src: vec![0],
+                        dst: vec![0],
+                        rel: e.rel[i * 3..i * 3 + 3].to_vec(),
+                        width: 3,
+                    };
+                    let dev = rel_deviation(&one(a, i), &one(b, j));
+                    assert!(dev < 1e-4, "pt2pt {src} → {dst}: rel deviates by {dev}");
+                }
+                None => {
+                    flips += 1;
+                    assert!(
+                        (a.rel[i * 3] - ka).abs() < 1e-3,
+                        "pt2pt {src} → {dst} lost, not a tie"
+                    );
+                }
+            }
+        }
+        for &(src, j) in lb {
+            if !ia.contains_key(&src) {
+                assert!(
+                    (b.rel[j * 3] - kb).abs() < 1e-3,
+                    "pt2pt {src} → {dst} gained, not a tie"
+                );
+            }
+        }
+    }
+    flips
+}
+
 #[test]
 fn rotating_and_translating_the_scene_changes_no_relative_feature() {
     let base = scene(SAMPLE);
@@ -383,8 +441,13 @@ fn rotating_and_translating_the_scene_changes_no_relative_feature() {
             assert_eq!(x1.targets, x0.targets);
             assert_eq!(x1.pl2pl_type, x0.pl2pl_type);
             for ((name, a), (_, b)) in edge_sets(&x0).into_iter().zip(edge_sets(&x1)) {
-                assert_eq!(a.src, b.src, "{style:?} {name} sources");
-                assert_eq!(a.dst, b.dst, "{style:?} {name} destinations");
+                if name == "pt2pt" {
+                    let flips = knn_tie_flips(a, b);
+                    println!("{style:?} θ = {theta}: pt2pt membership flips at near-ties: {flips}");
+                    continue;
+                }
+                assert!(a.src == b.src, "{style:?} {name}: sources differ");
+                assert!(a.dst == b.dst, "{style:?} {name}: destinations differ");
                 let dev = rel_deviation(a, b);
                 assert!(dev < 1e-4, "{style:?} {name}: rel deviates by {dev}");
             }
@@ -434,8 +497,8 @@ fn reordering_agents_permutes_the_edges_consistently() {
     let target = |k: u32| target_new[k as usize];
     assert_eq!(x0.targets.len(), x1.targets.len());
 
-    type Map = dyn Fn(u32) -> u32;
-    let cases: [(&str, &EdgeSet, &EdgeSet, &Map, &Map); 9] = [
+    type IndexMap<'a> = dyn Fn(u32) -> u32 + 'a;
+    let cases: [(&str, &EdgeSet, &EdgeSet, &IndexMap, &IndexMap); 9] = [
         ("pt2pl", &x0.pt2pl, &x1.pt2pl, &same, &same),
         ("pl2pl", &x0.pl2pl, &x1.pl2pl, &same, &same),
         ("pt2pt", &x0.pt2pt, &x1.pt2pt, &same, &same),
@@ -815,4 +878,151 @@ fn many_identical_points_do_not_break_the_search() {
     check_well_formed(&x);
     assert_eq!(x.a2m.len(), 400 * 300);
     assert_eq!(x.a2a.len(), 49 * 400 * 300);
+}
+
+// ---- speed (run with `--ignored --nocapture`; timings are printed, not asserted) ----
+
+/// QCNET_SPEC §9's synthetic dense scene: 50 agents (all targets) in a 150 m box, 150 lanes of
+/// 16 + 16 + 16 segments (7,200 QCNet points), with boundaries and topology.
+fn dense_scene() -> Scene {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let mut elements = Vec::new();
+    let mut relations = Vec::new();
+    let rel = |from, to, kind| Relation { from, to, kind };
+    for i in 0..150u64 {
+        let (row, col) = ((i / 10) as f64, (i % 10) as f64);
+        let (x0, y0) = (col * 16.0 - 80.0, row * 10.0 - 75.0);
+        let line = |dy: f64| -> Vec<Point> {
+            (0..17)
+                .map(|k| p(x0 + k as f64 * 0.9, y0 + dy + (k as f64 * 0.3).sin() * 0.2))
+                .collect()
+        };
+        let id = i + 1;
+        elements.push(MapElement {
+            id,
+            kind: ElementKind::LaneCenterline {
+                lane_type: LaneType::Vehicle,
+                is_intersection: i % 7 == 0,
+            },
+            points: line(0.0),
+        });
+        for (side, dy, kind) in [
+            (1000, 1.75, RelationKind::LeftBoundaryOf),
+            (2000, -1.75, RelationKind::RightBoundaryOf),
+        ] {
+            elements.push(MapElement {
+                id: id + side,
+                kind: ElementKind::LaneBoundary {
+                    mark_type: MarkType::DashedWhite,
+                },
+                points: line(dy),
+            });
+            relations.push(rel(id + side, id, kind));
+        }
+        if i % 10 != 0 {
+            relations.push(rel(id - 1, id, RelationKind::Predecessor));
+            relations.push(rel(id, id - 1, RelationKind::Successor));
+        }
+    }
+    let agents = (0..50)
+        .map(|i| {
+            let (x, y) = (rng.random_range(-75.0..75.0), rng.random_range(-75.0..75.0));
+            let heading: f64 = rng.random_range(-3.1..3.1);
+            let speed = rng.random_range(0.0..12.0);
+            let at = |t: usize| {
+                let d = speed * (t as f64 - 49.0) / 10.0;
+                State {
+                    x: x + d * heading.cos(),
+                    y: y + d * heading.sin(),
+                    heading,
+                    vx: speed * heading.cos(),
+                    vy: speed * heading.sin(),
+                    observed: true,
+                }
+            };
+            Agent {
+                id: format!("{i}"),
+                agent_type: AgentType::Vehicle,
+                category: if i == 0 {
+                    AgentCategory::Focal
+                } else {
+                    AgentCategory::Scored
+                },
+                history: (0..HISTORY_STEPS).map(at).collect(),
+                future: Some(
+                    (HISTORY_STEPS..HISTORY_STEPS + FUTURE_STEPS)
+                        .map(at)
+                        .collect(),
+                ),
+            }
+        })
+        .collect();
+    Scene {
+        scenario_id: "dense".into(),
+        city: "synthetic".into(),
+        start_timestamp_ns: 0.0,
+        agents,
+        map: Map {
+            elements,
+            relations,
+        },
+    }
+}
+
+fn median_ms(mut f: impl FnMut(), runs: usize) -> f64 {
+    let mut times: Vec<f64> = (0..runs)
+        .map(|_| {
+            let t = std::time::Instant::now();
+            f();
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    times[runs / 2]
+}
+
+#[test]
+#[ignore = "timing; run with --ignored --nocapture"]
+fn graph_building_speed() {
+    let scenes = [
+        ("AV2 sample 0a1e6f0a", scene(SAMPLE)),
+        (
+            "AV2 densest fff0dc7c",
+            scene("fff0dc7c-2001-4393-a24e-bdbc4eab4fb0"),
+        ),
+        ("synthetic dense", dense_scene()),
+    ];
+    for (name, s) in &scenes {
+        for (style, cfg) in [
+            (MapStyle::Qcnet, GraphConfig::qcnet()),
+            (MapStyle::Lanet, GraphConfig::lanet()),
+        ] {
+            let f = SceneFeatures::from_scene(s, style);
+            let x = SceneInputs::build(f.clone(), &cfg);
+            let features_ms = median_ms(|| drop(SceneFeatures::from_scene(s, style)), 31);
+            let build_ms = median_ms(|| drop(SceneInputs::build(f.clone(), &cfg)), 31);
+            let edges: usize = edge_sets(&x).iter().map(|(_, e)| e.len()).sum();
+            println!(
+                "{name} {style:?}: A {} P {} Q {} targets {} edges {edges} (pt2pt {}) — \
+                 features {features_ms:.2} ms, build {build_ms:.2} ms (median of 31)",
+                f.num_agents(),
+                f.num_polygons(),
+                f.num_points(),
+                x.targets.len(),
+                x.pt2pt.len(),
+            );
+        }
+    }
+    let three: Vec<SceneInputs> = scenes
+        .iter()
+        .map(|(_, s)| {
+            SceneInputs::build(
+                SceneFeatures::from_scene(s, MapStyle::Lanet),
+                &GraphConfig::lanet(),
+            )
+        })
+        .collect();
+    let collate_ms = median_ms(|| drop(Batch::collate(&three)), 31);
+    println!("collate of the 3 LANet scenes: {collate_ms:.2} ms");
 }

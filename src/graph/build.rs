@@ -11,7 +11,7 @@
 //!   city origin) and filters afterwards, so its cap can count agents that are then dropped; the
 //!   results differ only when a query has more than 300 candidates.
 
-use super::geometry::{angle_between, heading_vector, relative};
+use super::geometry::{angle_between, relative, Pose};
 use super::spatial::{Grid, Hit};
 use super::{EdgeSet, SceneFeatures, SceneInputs};
 use crate::scene::{CURRENT_STEP, HISTORY_STEPS, TOTAL_STEPS};
@@ -197,6 +197,16 @@ impl SceneInputs {
         let head = |a: usize, t: usize| f.agent_heading[a * T + t];
         let valid = |a: usize, t: usize| f.agent_valid[a * T + t];
         let mut hits: Vec<Hit> = Vec::new();
+        let poses = |p: &[[f32; 2]], h: &[f32]| -> Vec<Pose> {
+            p.iter().zip(h).map(|(&p, &h)| Pose::new(p, h)).collect()
+        };
+        let point_poses = poses(&f.point_position, &f.point_orientation);
+        let polygon_poses = poses(&f.polygon_position, &f.polygon_orientation);
+        // Agent-time nodes (a * H + t).
+        let nodes: Vec<Pose> = (0..agents)
+            .flat_map(|a| (0..H).map(move |t| (a, t)))
+            .map(|(a, t)| Pose::new(pos(a, t), head(a, t)))
+            .collect();
 
         let mut agent_input = Vec::with_capacity(agents * H);
         for a in 0..agents {
@@ -209,11 +219,11 @@ impl SceneInputs {
                     [0.0, 0.0]
                 };
                 let v = f.agent_velocity[a * T + t];
-                let h = heading_vector(head(a, t));
+                let h = nodes[a * H + t].dir;
                 agent_input.push([
-                    motion[0].hypot(motion[1]),
+                    (motion[0] * motion[0] + motion[1] * motion[1]).sqrt(),
                     angle_between(h, motion),
-                    v[0].hypot(v[1]),
+                    (v[0] * v[0] + v[1] * v[1]).sqrt(),
                     angle_between(h, v),
                 ]);
             }
@@ -226,13 +236,7 @@ impl SceneInputs {
             .collect();
         pt2pl_pairs.sort_unstable();
         let pt2pl = edge_set(&pt2pl_pairs, |q, p| {
-            let (q, p) = (q as usize, p as usize);
-            relative(
-                f.point_position[q],
-                f.point_orientation[q],
-                f.polygon_position[p],
-                f.polygon_orientation[p],
-            )
+            relative(&point_poses[q as usize], &polygon_poses[p as usize])
         });
 
         let polygon_grid = Grid::new(&f.polygon_position, cfg.pl2pl_radius);
@@ -265,16 +269,9 @@ impl SceneInputs {
                 pl2pl_type.push(k);
             }
         }
-        let polygon_rel = |s: u32, d: u32| {
-            let (s, d) = (s as usize, d as usize);
-            relative(
-                f.polygon_position[s],
-                f.polygon_orientation[s],
-                f.polygon_position[d],
-                f.polygon_orientation[d],
-            )
-        };
-        let pl2pl = edge_set(&pl2pl_pairs, polygon_rel);
+        let pl2pl = edge_set(&pl2pl_pairs, |s, d| {
+            relative(&polygon_poses[s as usize], &polygon_poses[d as usize])
+        });
 
         let pt2pt = match cfg.pt2pt_k {
             Some(k) if k > 0 && points > 1 => {
@@ -285,13 +282,7 @@ impl SceneInputs {
                     pairs.extend(hits.iter().map(|h| (q as u32, h.1)));
                 }
                 edge_set(&pairs, |s, d| {
-                    let (s, d) = (s as usize, d as usize);
-                    relative(
-                        f.point_position[s],
-                        f.point_orientation[s],
-                        f.point_position[d],
-                        f.point_orientation[d],
-                    )
+                    relative(&point_poses[s as usize], &point_poses[d as usize])
                 })
             }
             _ => EdgeSet {
@@ -315,13 +306,10 @@ impl SceneInputs {
                 }
             }
         }
-        let node_rel = |n: u32| {
-            let (a, t) = (n as usize / H, n as usize % H);
-            (pos(a, t), head(a, t), t as f32)
-        };
+        let step_of = |n: u32| (n as usize % H) as f32;
         let t2t = edge_set(&t2t_pairs, |s, d| {
-            let ((ps, hs, ts), (pd, hd, td)) = (node_rel(s), node_rel(d));
-            with_time(relative(ps, hs, pd, hd), ts - td)
+            let r = relative(&nodes[s as usize], &nodes[d as usize]);
+            with_time(r, step_of(s) - step_of(d))
         });
 
         let mut pl2a_pairs = Vec::new();
@@ -359,6 +347,7 @@ impl SceneInputs {
                     cfg.max_neighbours,
                     &mut hits,
                 );
+                hits.sort_unstable_by_key(|h| h.1);
                 for h in &hits {
                     a2a_pairs.push((
                         node(a as usize, t),
@@ -367,25 +356,18 @@ impl SceneInputs {
                 }
             }
         }
-        let nodes = agents * H;
-        let pl2a_pairs = Pairs(pl2a_pairs).sorted_by_dst(nodes);
+        let pl2a_pairs = Pairs(pl2a_pairs).sorted_by_dst(nodes.len());
         let pl2a = edge_set(&pl2a_pairs, |p, n| {
-            let (pn, hn, _) = node_rel(n);
-            let p = p as usize;
-            relative(f.polygon_position[p], f.polygon_orientation[p], pn, hn)
+            relative(&polygon_poses[p as usize], &nodes[n as usize])
         });
-        let a2a_pairs = Pairs(a2a_pairs).sorted_by_dst(nodes);
+        let a2a_pairs = Pairs(a2a_pairs).sorted_by_dst(nodes.len());
         let a2a = edge_set(&a2a_pairs, |s, d| {
-            let ((ps, hs, _), (pd, hd, _)) = (node_rel(s), node_rel(d));
-            relative(ps, hs, pd, hd)
+            relative(&nodes[s as usize], &nodes[d as usize])
         });
 
         // ---- decoder context, per target agent (the model broadcasts over the K modes) ----
         let c = CURRENT_STEP;
-        let anchor = |k: u32| {
-            let a = targets[k as usize] as usize;
-            (pos(a, c), head(a, c))
-        };
+        let anchor = |k: u32| &nodes[targets[k as usize] as usize * H + c];
         let mut t2m_pairs = Vec::new();
         for (k, &a) in targets.iter().enumerate() {
             for t in H.saturating_sub(cfg.num_t2m_steps)..H {
@@ -395,9 +377,8 @@ impl SceneInputs {
             }
         }
         let t2m = edge_set(&t2m_pairs, |n, k| {
-            let (pn, hn, tn) = node_rel(n);
-            let (pm, hm) = anchor(k);
-            with_time(relative(pn, hn, pm, hm), tn - c as f32)
+            let r = relative(&nodes[n as usize], anchor(k));
+            with_time(r, step_of(n) - c as f32)
         });
 
         let target_pos: Vec<[f32; 2]> = targets.iter().map(|&a| pos(a as usize, c)).collect();
@@ -415,9 +396,7 @@ impl SceneInputs {
         }
         let pl2m_pairs = Pairs(pl2m_pairs).sorted_by_dst(targets.len());
         let pl2m = edge_set(&pl2m_pairs, |p, k| {
-            let (pm, hm) = anchor(k);
-            let p = p as usize;
-            relative(f.polygon_position[p], f.polygon_orientation[p], pm, hm)
+            relative(&polygon_poses[p as usize], anchor(k))
         });
 
         // a2m sources: agents valid at the current step under the vector rule.
@@ -437,12 +416,11 @@ impl SceneInputs {
                 cfg.max_neighbours,
                 &mut hits,
             );
+            hits.sort_unstable_by_key(|h| h.1);
             a2m_pairs.extend(hits.iter().map(|h| (k as u32, sources[h.1 as usize])));
         }
         let a2m = edge_set(&a2m_pairs, |j, k| {
-            let (pm, hm) = anchor(k);
-            let j = j as usize;
-            relative(pos(j, c), head(j, c), pm, hm)
+            relative(&nodes[j as usize * H + c], anchor(k))
         });
 
         SceneInputs {

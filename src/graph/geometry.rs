@@ -5,10 +5,19 @@
 use std::f32::consts::PI;
 
 /// Wraps an angle to [−π, π) with a floor modulo, as the reference's `wrap_angle` (torch `%`).
+/// Differences of two wrapped headings take the one-step path (no `fmod`, the hot case).
 pub fn wrap_angle(angle: f32) -> f32 {
-    let wrapped = -PI + (angle + PI).rem_euclid(2.0 * PI);
-    // rem_euclid can round up to exactly 2π for inputs a hair below a multiple of 2π; fold that
-    // back so the result really stays in [−π, π).
+    let mut wrapped = angle;
+    if wrapped >= PI {
+        wrapped -= 2.0 * PI;
+    } else if wrapped < -PI {
+        wrapped += 2.0 * PI;
+    }
+    if !(-PI..PI).contains(&wrapped) {
+        wrapped = -PI + (angle + PI).rem_euclid(2.0 * PI);
+    }
+    // Rounding can land exactly on π (e.g. rem_euclid rounding up to 2π); fold that back so the
+    // result really stays in [−π, π).
     if wrapped >= PI {
         wrapped - 2.0 * PI
     } else {
@@ -30,15 +39,34 @@ pub fn heading_vector(heading: f32) -> [f32; 2] {
     [cos, sin]
 }
 
+/// A node's position and heading, with the heading's unit vector computed once (every edge into the
+/// node needs it).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Pose {
+    pub pos: [f32; 2],
+    pub heading: f32,
+    pub dir: [f32; 2],
+}
+
+impl Pose {
+    pub fn new(pos: [f32; 2], heading: f32) -> Pose {
+        Pose {
+            pos,
+            heading,
+            dir: heading_vector(heading),
+        }
+    }
+}
+
 /// The 3 relative features shared by every spatial edge set, for a message from `src` to `dst`:
 /// [|p_src − p_dst|, angle of (p_src − p_dst) in the destination's heading frame,
 /// wrap(ψ_src − ψ_dst)].
-pub fn relative(src_pos: [f32; 2], src_heading: f32, dst_pos: [f32; 2], dst_heading: f32) -> [f32; 3] {
-    let d = [src_pos[0] - dst_pos[0], src_pos[1] - dst_pos[1]];
+pub fn relative(src: &Pose, dst: &Pose) -> [f32; 3] {
+    let d = [src.pos[0] - dst.pos[0], src.pos[1] - dst.pos[1]];
     [
-        d[0].hypot(d[1]),
-        angle_between(heading_vector(dst_heading), d),
-        wrap_angle(src_heading - dst_heading),
+        (d[0] * d[0] + d[1] * d[1]).sqrt(),
+        angle_between(dst.dir, d),
+        wrap_angle(src.heading - dst.heading),
     ]
 }
 
@@ -59,6 +87,8 @@ mod tests {
         assert_eq!(wrap_angle(-PI), -PI);
         assert!((wrap_angle(3.0 * PI / 2.0) + PI / 2.0).abs() < 1e-6);
         assert!((wrap_angle(-7.0) - (-7.0 + 2.0 * PI)).abs() < 1e-5);
+        assert!((wrap_angle(20.0) - (20.0 - 6.0 * PI)).abs() < 1e-5);
+        assert!((wrap_angle(-3.0 * PI - 0.5) - (PI - 0.5)).abs() < 1e-5);
         for i in -2000..2000 {
             let w = wrap_angle(i as f32 * 0.01 - 1e-7);
             assert!((-PI..PI).contains(&w), "{w}");
@@ -71,7 +101,10 @@ mod tests {
         assert!((angle_between([1.0, 0.0], [0.0, 2.0]) - PI / 2.0).abs() < 1e-6);
         assert!((angle_between([0.0, 1.0], [1.0, 0.0]) + PI / 2.0).abs() < 1e-6);
         assert_eq!(angle_between([0.0, 0.0], [0.0, 0.0]), 0.0);
-        let r = relative([0.0, 3.0], 0.5, [0.0, 0.0], PI / 2.0);
+        let r = relative(
+            &Pose::new([0.0, 3.0], 0.5),
+            &Pose::new([0.0, 0.0], PI / 2.0),
+        );
         assert!((r[0] - 3.0).abs() < 1e-6 && r[1].abs() < 1e-6);
         assert!((r[2] - (0.5 - PI / 2.0)).abs() < 1e-6);
     }

@@ -122,7 +122,10 @@ mod tests {
         assert_eq!(p.len(), 5);
         let expect = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [1.0, 2.0], [1.0, 3.0]];
         for (a, e) in p.iter().zip(expect) {
-            assert!((a[0] - e[0]).abs() < 1e-12 && (a[1] - e[1]).abs() < 1e-12, "{a:?}");
+            assert!(
+                (a[0] - e[0]).abs() < 1e-12 && (a[1] - e[1]).abs() < 1e-12,
+                "{a:?}"
+            );
         }
     }
 

@@ -102,8 +102,8 @@ impl Grid {
     }
 
     /// Every item other than `exclude` strictly within `radius` of `q` (squared distance < radius², in
-    /// f32), as (d², index), sorted by index. With more than `max` hits only the `max` nearest are kept
-    /// (ties by index).
+    /// f32), as (d², index) in no particular order. With more than `max` hits only the `max` nearest
+    /// are kept (ties by index).
     pub fn within(
         &self,
         q: [f32; 2],
@@ -135,7 +135,6 @@ impl Grid {
             out.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
             out.truncate(max);
         }
-        out.sort_unstable_by_key(|h| h.1);
     }
 
     /// The `k` nearest items to `q` other than `exclude` (ties by index), as (d², index) sorted by
@@ -220,6 +219,7 @@ mod tests {
         for qi in 0..points.len() {
             let q = points[qi];
             grid.within(q, 50.0, None, usize::MAX, &mut hits);
+            hits.sort_unstable_by_key(|h| h.1);
             let got: Vec<u32> = hits.iter().map(|h| h.1).collect();
             assert_eq!(got, brute_within(&points, q, 50.0));
 

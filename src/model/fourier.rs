@@ -94,3 +94,69 @@ impl FourierEmbedding {
         h.apply(&self.out_norm)?.relu()?.apply(&self.out)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    fn v2(vm: &VarMap, n: &str) -> Vec<Vec<f64>> {
+        let t = vm.data().lock().unwrap()[n].as_tensor().to_dtype(DType::F64).unwrap();
+        if t.rank() == 1 {
+            vec![t.to_vec1().unwrap()]
+        } else {
+            t.to_vec2().unwrap()
+        }
+    }
+
+    fn lin(x: &[f64], w: &[Vec<f64>], b: &[Vec<f64>]) -> Vec<f64> {
+        w.iter().enumerate().map(|(o, r)| r.iter().zip(x).map(|(a, b)| a * b).sum::<f64>() + b[0][o]).collect()
+    }
+
+    fn ln_relu(x: &[f64], w: &[Vec<f64>], b: &[Vec<f64>]) -> Vec<f64> {
+        let n = x.len() as f64;
+        let m = x.iter().sum::<f64>() / n;
+        let v = x.iter().map(|a| (a - m).powi(2)).sum::<f64>() / n;
+        x.iter().enumerate().map(|(i, a)| ((a - m) / (v + 1e-5).sqrt() * w[0][i] + b[0][i]).max(0.0)).collect()
+    }
+
+    /// FE(3) with one categorical embedding against QCNET_SPEC §2.2 written out in f64.
+    #[test]
+    fn matches_hand_computed_embedding() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let (din, d, fb) = (3, 8, 4);
+        let fe = FourierEmbedding::new(&vb.pp("fe"), din, d, fb).unwrap();
+        // Larger frequencies than the init so that cos/sin vary.
+        for (name, var) in vm.data().lock().unwrap().iter() {
+            if name.contains("freqs") || name.contains(".1.") || name.contains("to_out.0") {
+                var.set(&(var.as_tensor() + Tensor::randn(0f32, 0.5, var.shape(), &dev).unwrap()).unwrap()).unwrap();
+            }
+        }
+        let u = Tensor::new(&[[1.5f32, -0.3, 2.0], [0.0, 0.7, -1.2]], &dev).unwrap();
+        let cat = Tensor::randn(0f32, 1.0, (2, d), &dev).unwrap();
+        let ours = fe.forward(Some(&u), &[&cat]).unwrap().to_dtype(DType::F64).unwrap().to_vec2::<f64>().unwrap();
+        let g = |n: &str| v2(&vm, &format!("fe.{n}"));
+        let freqs = g("freqs.weight");
+        let uu = u.to_dtype(DType::F64).unwrap().to_vec2::<f64>().unwrap();
+        let cc = cat.to_dtype(DType::F64).unwrap().to_vec2::<f64>().unwrap();
+        for row in 0..2 {
+            let mut h = cc[row].clone();
+            for dim in 0..din {
+                let x = uu[row][dim];
+                let mut z: Vec<f64> = freqs[dim].iter().map(|f| (2.0 * std::f64::consts::PI * x * f).cos()).collect();
+                z.extend(freqs[dim].iter().map(|f| (2.0 * std::f64::consts::PI * x * f).sin()));
+                z.push(x);
+                let h1 = ln_relu(&lin(&z, &g(&format!("mlps.{dim}.0.weight")), &g(&format!("mlps.{dim}.0.bias"))), &g(&format!("mlps.{dim}.1.weight")), &g(&format!("mlps.{dim}.1.bias")));
+                let h2 = lin(&h1, &g(&format!("mlps.{dim}.3.weight")), &g(&format!("mlps.{dim}.3.bias")));
+                h.iter_mut().zip(h2).for_each(|(a, b)| *a += b);
+            }
+            let o = lin(&ln_relu(&h, &g("to_out.0.weight"), &g("to_out.0.bias")), &g("to_out.2.weight"), &g("to_out.2.bias"));
+            for c in 0..d {
+                assert!((ours[row][c] - o[c]).abs() < 1e-4, "row {row} ch {c}: {} vs {}", ours[row][c], o[c]);
+            }
+        }
+    }
+}

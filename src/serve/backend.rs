@@ -31,7 +31,8 @@ pub struct Mode {
     pub probability: f64,
     /// `[x, y, heading]` per future step.
     pub states: Vec<[f64; 3]>,
-    /// Laplace scales `[b_x, b_y]` per future step, when the model predicts them.
+    /// Laplace scales per future step along the agent's own axes at the current step
+    /// (`[forward, left]`), when the model predicts them.
     pub scales: Option<Vec<[f64; 2]>>,
 }
 
@@ -51,15 +52,17 @@ pub trait Prepare: Send + Sync + 'static {
     fn prepare(&self, scene: &Scene, targets: &[usize]) -> anyhow::Result<Self::Input>;
 }
 
-/// One scene of a batch: its input and, when the map-encoding cache holds its map, the encoding.
-pub struct Work<'a, I, M> {
-    pub input: &'a I,
-    pub cached_map: Option<&'a M>,
+/// One scene of a batch: its input (handed over, so that collating moves rather than copies) and,
+/// when the map-encoding cache holds its map, the encoding.
+pub struct Work<I, M> {
+    pub input: I,
+    pub cached_map: Option<M>,
 }
 
 /// The answer for one scene of a batch.
 pub struct SceneOutput<M> {
-    /// One forecast per target, in the order of the targets given to [`Prepare::prepare`].
+    /// One forecast per target, in the order of the targets given to [`Prepare::prepare`], each with
+    /// its modes most probable first.
     pub agents: Vec<AgentForecast>,
     /// The map encoding computed for this scene, for the cache; `None` when a cached one was used.
     pub map_encoding: Option<M>,
@@ -82,6 +85,6 @@ pub trait Backend: Send + 'static {
     type MapEncoding: Clone + Send + 'static;
     fn forecast(
         &mut self,
-        batch: &[Work<'_, Self::Input, Self::MapEncoding>],
+        batch: Vec<Work<Self::Input, Self::MapEncoding>>,
     ) -> anyhow::Result<BatchOutput<Self::MapEncoding>>;
 }

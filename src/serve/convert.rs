@@ -391,15 +391,19 @@ mod tests {
     use crate::scene::CURRENT_STEP;
 
     fn scene() -> Scene {
+        // Unobserved states are zeros, as every reader stores them.
         let moving = |x0: f64| -> Vec<State> {
             (0..HISTORY_STEPS)
-                .map(|t| State {
-                    x: x0 + t as f64,
-                    y: 2.0,
-                    heading: 0.1,
-                    vx: 10.0,
-                    vy: 0.0,
-                    observed: t >= 5,
+                .map(|t| match t >= 5 {
+                    true => State {
+                        x: x0 + t as f64,
+                        y: 2.0,
+                        heading: 0.1,
+                        vx: 10.0,
+                        vy: 0.0,
+                        observed: true,
+                    },
+                    false => State::default(),
                 })
                 .collect()
         };
@@ -476,7 +480,10 @@ mod tests {
     fn a_scene_round_trips_through_its_request() {
         let s = scene();
         let decoded = decode(&request_from_scene(&s, "r1")).unwrap();
-        assert_eq!(decoded.scene, s);
+        assert!(
+            decoded.scene == s,
+            "the scene changed on its way through a request"
+        );
         // Default targets: agents observed at the current step ("b" is not).
         assert_eq!(decoded.targets, vec![0]);
     }

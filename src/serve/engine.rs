@@ -14,7 +14,7 @@ use tonic::Code;
 use super::backend::{Backend, BatchOutput, Work};
 use super::error::ServeError;
 use super::lru::Lru;
-use super::queue::{BatchPolicy, Done, Entry, Popped, Queue};
+use super::queue::{BatchPolicy, Done, Entry, Popped, Queue, Reply};
 use super::telemetry::Telemetry;
 
 pub struct Engine<B: Backend> {
@@ -85,26 +85,28 @@ impl<B: Backend> Engine<B> {
                 .queue_seconds
                 .record(started.duration_since(e.enqueued).as_secs_f64());
         }
-        let cached: Vec<Option<B::MapEncoding>> = batch
-            .iter()
-            .map(|e| self.cache.get(&e.map_id).cloned())
-            .collect();
-        let hits = cached.iter().filter(|c| c.is_some()).count();
+        let mut work = Vec::with_capacity(scenes);
+        let mut waiting = Vec::with_capacity(scenes);
+        for e in batch {
+            let cached_map = self.cache.get(&e.map_id).cloned();
+            waiting.push(Waiting {
+                map_id: e.map_id,
+                enqueued: e.enqueued,
+                reply: e.reply,
+                cache_hit: cached_map.is_some(),
+            });
+            work.push(Work {
+                input: e.input,
+                cached_map,
+            });
+        }
+        let hits = waiting.iter().filter(|w| w.cache_hit).count();
         self.telemetry.map_cache_hits.increment(hits as u64);
         self.telemetry
             .map_cache_misses
             .increment((scenes - hits) as u64);
-        let work: Vec<Work<'_, B::Input, B::MapEncoding>> = batch
-            .iter()
-            .zip(&cached)
-            .map(|(e, c)| Work {
-                input: &e.input,
-                cached_map: c.as_ref(),
-            })
-            .collect();
         // A panicking model must fail its batch, not the thread every later request needs.
-        let result = catch_unwind(AssertUnwindSafe(|| self.backend.forecast(&work)));
-        drop(work);
+        let result = catch_unwind(AssertUnwindSafe(|| self.backend.forecast(work)));
         let model_seconds = started.elapsed().as_secs_f64();
         self.telemetry.model_seconds.record(model_seconds);
         self.telemetry.batches.increment(1);
@@ -116,15 +118,15 @@ impl<B: Backend> Engine<B> {
             Ok(Ok(output)) if output.scenes.len() == scenes => output,
             Ok(Ok(output)) => {
                 return fail(
-                    batch,
+                    waiting,
                     format!(
                         "the model answered {} scenes for a batch of {scenes}",
                         output.scenes.len()
                     ),
                 )
             }
-            Ok(Err(e)) => return fail(batch, format!("the model failed: {e:#}")),
-            Err(_) => return fail(batch, "the model panicked".to_string()),
+            Ok(Err(e)) => return fail(waiting, format!("the model failed: {e:#}")),
+            Err(_) => return fail(waiting, "the model panicked".to_string()),
         };
         let BatchOutput {
             scenes: outputs,
@@ -133,29 +135,37 @@ impl<B: Backend> Engine<B> {
         } = output;
         self.telemetry.caip_kept.increment(caip_kept);
         self.telemetry.caip_pruned.increment(caip_pruned);
-        for ((entry, out), cached) in batch.into_iter().zip(outputs).zip(cached) {
+        for (w, out) in waiting.into_iter().zip(outputs) {
             if let Some(encoding) = out.map_encoding {
-                self.cache.insert(entry.map_id.clone(), encoding);
+                self.cache.insert(w.map_id, encoding);
             }
             let done = Done {
                 agents: out.agents,
-                queue_seconds: started.duration_since(entry.enqueued).as_secs_f64(),
+                queue_seconds: started.duration_since(w.enqueued).as_secs_f64(),
                 model_seconds,
                 batch_scenes: scenes,
                 batch_agents: agents,
-                map_cache_hit: cached.is_some(),
+                map_cache_hit: w.cache_hit,
             };
             // The client may have gone meanwhile; nothing to do then.
-            let _ = entry.reply.send(Ok(done));
+            let _ = w.reply.send(Ok(done));
         }
     }
 }
 
+/// What the engine keeps of a scene while its input is with the backend.
+struct Waiting {
+    map_id: String,
+    enqueued: Instant,
+    reply: Reply,
+    cache_hit: bool,
+}
+
 /// Answers every scene of a failed batch with the same INTERNAL error (as TEI fans errors out).
-fn fail<I>(batch: Vec<Entry<I>>, problem: String) {
+fn fail(batch: Vec<Waiting>, problem: String) {
     tracing::error!(%problem, scenes = batch.len(), "batch failed");
     let error = ServeError::new(Code::Internal, problem);
-    for entry in batch {
-        let _ = entry.reply.send(Err(error.clone()));
+    for w in batch {
+        let _ = w.reply.send(Err(error.clone()));
     }
 }

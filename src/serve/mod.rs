@@ -17,6 +17,7 @@ pub mod config;
 pub mod convert;
 pub mod engine;
 pub mod error;
+pub mod lanet_backend;
 pub mod lru;
 pub mod pb;
 pub mod queue;

@@ -231,8 +231,8 @@ fn response(
                         x: m.states.iter().map(|s| s[0]).collect(),
                         y: m.states.iter().map(|s| s[1]).collect(),
                         heading: m.states.iter().map(|s| s[2]).collect(),
-                        scale_x: scales.iter().map(|s| s[0]).collect(),
-                        scale_y: scales.iter().map(|s| s[1]).collect(),
+                        scale_forward: scales.iter().map(|s| s[0]).collect(),
+                        scale_left: scales.iter().map(|s| s[1]).collect(),
                     }
                 })
                 .collect(),

@@ -101,8 +101,8 @@ impl<'a> Columns<'a> {
             values
                 .enumerate()
                 .map(|(i, v)| {
-                    // 2⁶³ is exact in f64; anything at or beyond it does not fit.
-                    if v.fract() == 0.0 && v.abs() < 9.223_372_036_854_775_808e18 {
+                    // `i64::MAX as f64` rounds to 2⁶³, the first float that does not fit.
+                    if v.fract() == 0.0 && v.abs() < i64::MAX as f64 {
                         Ok(v as i64)
                     } else {
                         Err(not_whole(i, v))

@@ -226,6 +226,7 @@ pub fn point_in_ring(p: V2, ring: &[V2]) -> bool {
 }
 
 /// Signed area of an open ring (> 0 when counter-clockwise).
+#[cfg(test)]
 pub fn ring_area(ring: &[V2]) -> f64 {
     let n = ring.len();
     (0..n)

@@ -98,8 +98,6 @@ pub struct Network {
     pub crosswalks: Vec<Crosswalk>,
     /// Signal groups (one per intersection arm; one for a road's mid-block crossing).
     pub groups: usize,
-    /// The drivable area: one open counter-clockwise ring around all road surface.
-    pub ring: Vec<V2>,
     pub log_map: LogMap,
 }
 
@@ -601,7 +599,7 @@ pub fn build(rng: &mut ChaCha8Rng, config: &SynthConfig) -> Network {
         let cw_w = b.rng.random_range(3.0..4.5);
         for &k in &present {
             let theta = base + k as f64 * std::f64::consts::FRAC_PI_2 + b.rng.random_range(-0.14..0.14);
-            let len = b.rng.random_range(75.0..120.0);
+            let len = b.rng.random_range(85.0..130.0);
             let kappa = if b.rng.random_bool(0.4) {
                 b.rng.random_range(-0.35..0.35) / len
             } else {
@@ -705,7 +703,6 @@ pub fn build(rng: &mut ChaCha8Rng, config: &SynthConfig) -> Network {
         arms,
         crosswalks,
         groups,
-        ring,
         log_map,
     }
 }
@@ -773,6 +770,97 @@ fn connect_arms(b: &mut Builder, arms: &[Arm], road_a: &RoadSpec, road_b: &RoadS
                     b.connector(fa[0], tbk[0], turn, bw, LaneType::Bike);
                 }
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::synth::geom::{point_in_ring, ring_area};
+
+    /// Proper crossing with a tolerance, so that collinear neighbours on a straight edge do not count.
+    fn properly_cross(a: V2, b: V2, c: V2, d: V2) -> bool {
+        let e = 1e-6;
+        let d1 = (b - a).cross(c - a);
+        let d2 = (b - a).cross(d - a);
+        let d3 = (d - c).cross(a - c);
+        let d4 = (d - c).cross(b - c);
+        ((d1 > e && d2 < -e) || (d1 < -e && d2 > e)) && ((d3 > e && d4 < -e) || (d3 < -e && d4 > e))
+    }
+    use rand::SeedableRng;
+
+    fn ring_of(net: &Network) -> Vec<V2> {
+        let area = net.log_map.drivable_areas.values().next().unwrap();
+        area.area_boundary.iter().map(V2::of).collect()
+    }
+
+    #[test]
+    fn drivable_rings_are_simple_counter_clockwise_and_hold_every_lane() {
+        for seed in 0..300 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let net = build(&mut rng, &SynthConfig::default());
+            let ring = ring_of(&net);
+            assert!(ring_area(&ring) > 0.0, "seed {seed}: ring is clockwise");
+            let n = ring.len();
+            for i in 0..n {
+                for j in i + 2..n {
+                    if i == 0 && j == n - 1 {
+                        continue;
+                    }
+                    let (a, b) = (ring[i], ring[(i + 1) % n]);
+                    let (c, d) = (ring[j], ring[(j + 1) % n]);
+                    assert!(!properly_cross(a, b, c, d), "seed {seed}: ring crosses itself at {i}/{j}");
+                }
+            }
+            for lane in &net.lanes {
+                // Vertices ~1–2 m apart, and every lane on the road surface (ends may touch the edge).
+                for w in lane.path.pts.windows(2) {
+                    assert!((w[1] - w[0]).norm() <= 2.0, "seed {seed}: sparse centerline");
+                }
+                for p in &lane.path.pts[1..lane.path.pts.len() - 1] {
+                    assert!(point_in_ring(*p, &ring), "seed {seed}: lane {} off the road", lane.id);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn neighbours_share_identical_boundaries_and_links_are_symmetric() {
+        for seed in 0..100 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let net = build(&mut rng, &SynthConfig::default());
+            let segs = &net.log_map.lane_segments;
+            for l in segs.values() {
+                if let Some(r) = l.right_neighbor_id {
+                    let r = &segs[&r.to_string()];
+                    // Same direction: the right neighbour's left boundary is this lane's right one.
+                    assert_eq!(r.left_lane_boundary, l.right_lane_boundary);
+                    assert_eq!(r.left_lane_mark_type, l.right_lane_mark_type);
+                }
+                if let Some(o) = l.left_neighbor_id {
+                    let o = &segs[&o.to_string()];
+                    let mut rev = o.left_lane_boundary.clone();
+                    rev.reverse();
+                    let same_dir = o.right_lane_boundary == l.left_lane_boundary;
+                    // Either a same-direction neighbour or the opposite lane across the centre line.
+                    assert!(same_dir || rev == l.left_lane_boundary, "seed {seed}: lane {}", l.id);
+                }
+                for s in &l.successors {
+                    assert!(segs[&s.to_string()].predecessors.contains(&l.id));
+                    let next = &segs[&s.to_string()];
+                    let a = l.centerline.as_ref().unwrap().last().unwrap();
+                    let b = &next.centerline.as_ref().unwrap()[0];
+                    assert!((a.x - b.x).hypot(a.y - b.y) < 1e-6, "seed {seed}: gap between lanes");
+                }
+            }
+            let lengths: Vec<f64> = net
+                .lanes
+                .iter()
+                .filter(|l| !l.is_intersection)
+                .map(|l| l.path.length())
+                .collect();
+            assert!(lengths.iter().all(|&x| (9.0..35.0).contains(&x)), "{lengths:?}");
         }
     }
 }

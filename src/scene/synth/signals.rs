@@ -83,10 +83,6 @@ impl Signals {
     pub fn align_green_end(&mut self, g: usize, t: f64) {
         self.align_green_start(g, t - self.green[g]);
     }
-
-    pub fn green_length(&self, g: usize) -> f64 {
-        self.green[g]
-    }
 }
 
 #[cfg(test)]

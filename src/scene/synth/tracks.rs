@@ -86,7 +86,7 @@ fn windows(visible: &[bool], full: bool, rng: &mut ChaCha8Rng) -> Vec<(usize, us
         return vec![best];
     }
     let len_dist = LogNormal::new(18f64.ln(), 0.9).expect("valid lognormal");
-    let mut len = |rng: &mut ChaCha8Rng| (len_dist.sample(rng).round() as usize).clamp(2, run);
+    let len = |rng: &mut ChaCha8Rng| (len_dist.sample(rng).round() as usize).clamp(2, run);
     let l1 = len(rng);
     let s1 = best.0 + rng.random_range(0..=run - l1);
     let mut out = vec![(s1, s1 + l1)];

@@ -119,7 +119,6 @@ impl Mover {
 pub struct Chain {
     pub lanes: Vec<usize>,
     pub arm: usize,
-    pub incoming: bool,
     pub bike: bool,
     /// Starts at the edge of the map: traffic flows in here.
     pub entry: bool,
@@ -173,7 +172,6 @@ pub fn chains(net: &Network) -> Vec<Chain> {
             out.push(Chain {
                 lanes: c.clone(),
                 arm: ai,
-                incoming: false,
                 bike,
                 entry: road,
             });
@@ -187,7 +185,6 @@ pub fn chains(net: &Network) -> Vec<Chain> {
             out.push(Chain {
                 lanes: c.iter().rev().copied().collect(),
                 arm: ai,
-                incoming: true,
                 bike,
                 entry: true,
             });
@@ -248,9 +245,9 @@ impl<'a> Traffic<'a> {
 
     fn vehicle_type(rng: &mut ChaCha8Rng) -> AgentType {
         let x: f64 = rng.random();
-        if x < 0.04 {
+        if x < 0.025 {
             AgentType::Bus
-        } else if x < 0.07 {
+        } else if x < 0.035 {
             AgentType::Motorcyclist
         } else {
             AgentType::Vehicle

@@ -132,14 +132,14 @@ fn crosser(net: &Network, cw: usize, signals: &Signals, rng: &mut ChaCha8Rng) ->
 /// All off-lane actors of a scene; `density` scales their numbers.
 pub fn populate(net: &Network, signals: &Signals, density: f64, rng: &mut ChaCha8Rng) -> Vec<Actor> {
     let mut out = vec![];
-    let speed = Normal::new(1.3, 0.25).expect("valid normal");
+    let speed = Normal::new(1.4, 0.3).expect("valid normal");
     let count = |rng: &mut ChaCha8Rng, max: f64| (rng.random::<f64>() * max * density) as usize;
-    // Sidewalk pedestrians: about a third stand still (waiting, talking), as in real scenes.
+    // Sidewalk pedestrians: a fifth stand still (waiting, talking); crossers wait for the walk phase.
     for _ in 0..count(rng, 14.0) {
         let arm = &net.arms[rng.random_range(0..net.arms.len())];
         let u = sidewalk(arm, rng.random_bool(0.5), rng.random_range(1.5..4.5));
         let s0 = rng.random_range(2.0..arm.refl.length - 2.0);
-        let v = if rng.random_bool(0.35) {
+        let v = if rng.random_bool(0.2) {
             0.0
         } else {
             let v: f64 = speed.sample(rng);

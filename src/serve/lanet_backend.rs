@@ -1,0 +1,253 @@
+//! The real backend: [`LaNet`] on the CPU. Preparation builds the scene's graph inputs
+//! ([`SceneFeatures::from_scene`] + [`SceneInputs::build`]); a batch is [`Batch::collate`]d, its
+//! cached map encodings are concatenated (a cached map skips the map encoder), and the global-frame
+//! forecasts are split back per scene.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use anyhow::Context;
+use candle_core::{Device, Tensor};
+use sha2::{Digest, Sha256};
+
+use super::backend::{
+    AgentForecast, Backend, BatchOutput, Mode, ModelInfo, Prepare, SceneOutput, Work,
+};
+use crate::graph::{Batch, GraphConfig, SceneFeatures, SceneInputs, Targets};
+use crate::model::{weights, Config, LaNet, MapEncoding};
+use crate::scene::Scene;
+
+/// The graph settings a model was trained with (its radii, caps and pt2pt k), decoding `targets`.
+pub fn graph_config(cfg: &Config, targets: Targets) -> GraphConfig {
+    GraphConfig {
+        pl2pl_radius: cfg.pl2pl_radius,
+        pl2a_radius: cfg.pl2a_radius,
+        a2a_radius: cfg.a2a_radius,
+        pl2m_radius: cfg.pl2m_radius,
+        a2m_radius: cfg.a2m_radius,
+        time_span: cfg.time_span,
+        num_t2m_steps: cfg.num_t2m_steps,
+        max_neighbours: cfg.max_neighbors,
+        pt2pt_k: cfg.pt2pt.as_ref().map(|p| p.k),
+        targets,
+    }
+}
+
+/// A prepared scene: its graph inputs, and for each requested target (in request order) its index in
+/// the features (the features skip agents never observed, and the decoder orders targets by index).
+pub struct LanetInput {
+    pub inputs: SceneInputs,
+    /// `(scene agent index, feature agent index)` per requested target.
+    pub targets: Vec<(usize, u32)>,
+}
+
+/// Builds graph inputs with the model's graph settings.
+#[derive(Clone, Debug)]
+pub struct LanetPrepare {
+    cfg: Config,
+}
+
+impl LanetPrepare {
+    pub fn new(cfg: &Config) -> Self {
+        LanetPrepare { cfg: cfg.clone() }
+    }
+}
+
+impl Prepare for LanetPrepare {
+    type Input = LanetInput;
+
+    fn prepare(&self, scene: &Scene, targets: &[usize]) -> anyhow::Result<LanetInput> {
+        let features = SceneFeatures::from_scene(scene, self.cfg.map_style);
+        let mut mapped = Vec::with_capacity(targets.len());
+        for &t in targets {
+            let id = &scene.agents.get(t).context("target out of range")?.id;
+            let f = features
+                .agent_ids
+                .iter()
+                .position(|a| a == id)
+                .with_context(|| format!("target {id:?} has no features"))?;
+            mapped.push((t, u32::try_from(f)?));
+        }
+        let list = mapped.iter().map(|&(_, f)| f).collect();
+        let inputs = SceneInputs::build(features, &graph_config(&self.cfg, Targets::Agents(list)));
+        if inputs.targets.len() != mapped.len() {
+            anyhow::bail!(
+                "graph building decodes {} agents for {} targets",
+                inputs.targets.len(),
+                mapped.len()
+            );
+        }
+        Ok(LanetInput {
+            inputs,
+            targets: mapped,
+        })
+    }
+}
+
+pub struct LanetBackend {
+    model: LaNet,
+}
+
+impl LanetBackend {
+    pub fn new(model: LaNet) -> Self {
+        LanetBackend { model }
+    }
+}
+
+/// A model ready to serve: weights, what they are, and how their inputs are built.
+pub struct LoadedModel {
+    pub model: LaNet,
+    pub info: ModelInfo,
+}
+
+impl LoadedModel {
+    /// `dir/config.json` and `dir/model.safetensors`.
+    pub fn load(dir: &Path, name: &str, preset: &str) -> anyhow::Result<LoadedModel> {
+        let config_path = dir.join("config.json");
+        let weights_path = dir.join("model.safetensors");
+        let cfg = Config::load(&config_path)?;
+        let bytes = std::fs::read(&weights_path)
+            .with_context(|| format!("{}: cannot read", weights_path.display()))?;
+        let digest: String = Sha256::digest(&bytes)
+            .iter()
+            .take(6)
+            .map(|b| format!("{b:02x}"))
+            .collect();
+        let tensors: HashMap<String, Tensor> =
+            candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+                .with_context(|| format!("{}: not a safetensors file", weights_path.display()))?;
+        let parameters = tensors.values().map(|t| t.elem_count() as u64).sum();
+        let file = weights_path.display().to_string();
+        let model = weights::from_tensors(&cfg, tensors, &file, &Device::Cpu)?;
+        let info = model_info(&cfg, format!("{name}@{digest}"), name, preset, parameters);
+        Ok(LoadedModel { model, info })
+    }
+
+    /// Randomly initialised weights of `cfg` (seeded): for trying the service without trained weights.
+    pub fn random(cfg: &Config, preset: &str, seed: u64) -> anyhow::Result<LoadedModel> {
+        let varmap = candle_nn::VarMap::new();
+        let model = weights::init(cfg, &varmap, &Device::Cpu, seed)?;
+        let parameters = weights::count_parameters(&varmap, "") as u64;
+        let name = format!("lanet-{preset}-random");
+        let info = model_info(cfg, format!("{name}@seed{seed}"), &name, preset, parameters);
+        Ok(LoadedModel { model, info })
+    }
+
+    /// The three parts the server takes.
+    pub fn into_parts(self) -> (LanetPrepare, LanetBackend, ModelInfo) {
+        let prepare = LanetPrepare::new(self.model.config());
+        (prepare, LanetBackend::new(self.model), self.info)
+    }
+}
+
+fn model_info(
+    cfg: &Config,
+    model_id: String,
+    name: &str,
+    preset: &str,
+    parameters: u64,
+) -> ModelInfo {
+    ModelInfo {
+        model_id,
+        name: name.to_string(),
+        preset: preset.to_string(),
+        parameter_count: parameters,
+        num_modes: cfg.num_modes,
+        horizon_steps: cfg.num_future_steps,
+        caip_theta: cfg.caip.as_ref().map(|c| f64::from(c.theta)),
+        has_scales: true,
+    }
+}
+
+/// The global-frame forecasts of one scene's targets, in request order, modes most probable first.
+/// `origin` is added to the positions (a batch's forecasts are relative to each scene's origin).
+pub fn scene_forecasts(
+    forecasts: &[crate::model::Forecast],
+    feature_offset: u32,
+    origin: [f64; 2],
+    targets: &[(usize, u32)],
+) -> anyhow::Result<Vec<AgentForecast>> {
+    let mut out = Vec::with_capacity(targets.len());
+    for &(scene_index, feature_index) in targets {
+        let f = forecasts
+            .iter()
+            .find(|f| f.agent == feature_offset + feature_index)
+            .with_context(|| format!("no forecast for agent {scene_index}"))?;
+        let mut modes: Vec<Mode> = (0..f.probabilities.len())
+            .map(|k| Mode {
+                probability: f64::from(f.probabilities[k]),
+                states: f.positions[k]
+                    .iter()
+                    .zip(&f.headings[k])
+                    .map(|(p, &h)| [p[0] + origin[0], p[1] + origin[1], h])
+                    .collect(),
+                scales: Some(
+                    f.scales[k]
+                        .iter()
+                        .map(|s| [f64::from(s[0]), f64::from(s[1])])
+                        .collect(),
+                ),
+            })
+            .collect();
+        // Stable: equally probable modes keep the model's order.
+        modes.sort_by(|a, b| b.probability.total_cmp(&a.probability));
+        out.push(AgentForecast {
+            agent: scene_index,
+            modes,
+        });
+    }
+    Ok(out)
+}
+
+impl Backend for LanetBackend {
+    type Input = LanetInput;
+    type MapEncoding = MapEncoding;
+
+    fn forecast(
+        &mut self,
+        batch: Vec<Work<LanetInput, MapEncoding>>,
+    ) -> anyhow::Result<BatchOutput<MapEncoding>> {
+        let mut inputs = Vec::with_capacity(batch.len());
+        let mut targets = Vec::with_capacity(batch.len());
+        let mut encodings = Vec::with_capacity(batch.len());
+        let mut fresh = Vec::with_capacity(batch.len());
+        for w in batch {
+            let (encoding, computed) = match w.cached_map {
+                Some(m) => (m, false),
+                None => (self.model.encode_map(&w.input.inputs)?, true),
+            };
+            fresh.push(computed.then(|| encoding.clone()));
+            encodings.push(encoding);
+            inputs.push(w.input.inputs);
+            targets.push(w.input.targets);
+        }
+        let batch = Batch::collate(&inputs);
+        drop(inputs);
+        // Scenes are concatenated in order, so are their polygons and points.
+        let map = MapEncoding {
+            x_pl: Tensor::cat(&encodings.iter().map(|e| &e.x_pl).collect::<Vec<_>>(), 0)?,
+            x_pt: Tensor::cat(&encodings.iter().map(|e| &e.x_pt).collect::<Vec<_>>(), 0)?,
+        };
+        let output = self.model.forward(&batch.inputs, Some(&map))?;
+        let forecasts = output.forecasts(&batch.inputs)?;
+        let mut scenes = Vec::with_capacity(batch.scenes.len());
+        for ((span, targets), map_encoding) in batch.scenes.iter().zip(&targets).zip(fresh) {
+            let offset = u32::try_from(span.agents.start)?;
+            let agents = scene_forecasts(&forecasts, offset, span.origin, targets)?;
+            scenes.push(SceneOutput {
+                agents,
+                map_encoding,
+            });
+        }
+        let (mut kept, mut pruned) = (0u64, 0u64);
+        for c in [output.caip.pl2a, output.caip.pl2m].into_iter().flatten() {
+            kept += c.kept as u64;
+            pruned += c.pruned as u64;
+        }
+        Ok(BatchOutput {
+            scenes,
+            caip_kept: kept,
+            caip_pruned: pruned,
+        })
+    }
+}
