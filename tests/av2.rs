@@ -5,9 +5,11 @@ use std::collections::{BTreeMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use arrow_array::types::Int32Type;
 use arrow_array::{
-    Array, ArrayRef, BooleanArray, Float32Array, Float64Array, Int32Array, Int64Array, RecordBatch,
-    StringArray, UInt8Array,
+    Array, ArrayRef, BinaryArray, BooleanArray, DictionaryArray, Float32Array, Float64Array,
+    Int32Array, Int64Array, LargeStringArray, RecordBatch, StringArray, StringViewArray,
+    UInt8Array,
 };
 use lanet::scene::av2::{
     read_log_map, read_scenario, read_scenario_dir, read_tracks, scenario_files, write_scenario,
@@ -282,6 +284,12 @@ fn every_map_converts_with_plausible_counts() {
                 }
             }
         }
+        eprintln!(
+            "{name}: {lanes} lanes → {boundaries} boundaries, {} road edges, {} crosswalks, {} points",
+            rings.values().map(Vec::len).sum::<usize>(),
+            map.count(ElementClass::Crosswalk),
+            map.num_points()
+        );
         // The map alone passes validation (with one stand-in agent).
         let mut scene = Scene {
             scenario_id: "map".into(),
@@ -488,7 +496,7 @@ fn error_of(dir: &Path, columns: Vec<(&str, ArrayRef)>) -> String {
 }
 
 #[test]
-fn narrow_and_unsigned_integers_and_f32_read_like_the_usual_types() {
+fn other_integer_float_and_string_encodings_read_like_the_usual_ones() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("narrow.parquet");
     let mut cols = replaced("timestep", Arc::new(Int32Array::from(vec![49, 60])));
@@ -497,12 +505,44 @@ fn narrow_and_unsigned_integers_and_f32_read_like_the_usual_types() {
             "object_category" => *array = Arc::new(UInt8Array::from(vec![3, 3])),
             "position_x" => *array = Arc::new(Float32Array::from(vec![1.0, 2.0])),
             "velocity_y" => *array = Arc::new(Int64Array::from(vec![0, 0])),
+            "track_id" => *array = Arc::new(DictionaryArray::<Int32Type>::from_iter(["7", "7"])),
+            "object_type" => *array = Arc::new(BinaryArray::from_vec(vec![b"cyclist", b"cyclist"])),
+            "city" => *array = Arc::new(LargeStringArray::from(vec!["austin", "austin"])),
+            "scenario_id" => *array = Arc::new(StringViewArray::from(vec!["x", "x"])),
             _ => {}
         }
     }
     cols.push(("map_id", Arc::new(Int32Array::from(vec![1, 1]))));
     write_parquet(&path, cols);
+    // The encodings survive in the file (parquet keeps the arrow schema), so the reader meets them.
+    let builder =
+        ParquetRecordBatchReaderBuilder::try_new(std::fs::File::open(&path).unwrap()).unwrap();
+    let types: Vec<String> = ["track_id", "object_type", "city", "scenario_id", "timestep"]
+        .iter()
+        .map(|c| {
+            builder
+                .schema()
+                .field_with_name(c)
+                .unwrap()
+                .data_type()
+                .to_string()
+        })
+        .collect();
+    assert_eq!(
+        types,
+        [
+            "Dictionary(Int32, Utf8)",
+            "Binary",
+            "LargeUtf8",
+            "Utf8View",
+            "Int32"
+        ]
+    );
     let file = read_tracks(&path).unwrap();
+    assert_eq!(
+        (file.scenario_id.as_str(), file.city.as_str()),
+        ("x", "austin")
+    );
     assert!(file.has_future);
     let agents = file.into_agents();
     assert_eq!(agents.len(), 1);
@@ -769,4 +809,77 @@ fn expected_summary(scene: &Scene) -> serde_json::Value {
         "num_drivable_areas": archive.drivable_areas.len(),
         "drivable_area_vertices": archive.drivable_areas.values().map(|a| a.area_boundary.len()).sum::<usize>(),
     })
+}
+
+#[test]
+fn agents_follow_their_first_history_row_and_future_only_tracks_are_dropped() {
+    // Not sorted like AV2: "b" shows up first with a future row; "c" is only in the future.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("unsorted.parquet");
+    let ids = ["b", "c", "a", "b"];
+    let n = ids.len();
+    let s = |v: &str| Arc::new(StringArray::from(vec![v; n])) as ArrayRef;
+    let f = |v: f64| Arc::new(Float64Array::from(vec![v; n])) as ArrayRef;
+    write_parquet(
+        &path,
+        vec![
+            (
+                "track_id",
+                Arc::new(StringArray::from(ids.to_vec())) as ArrayRef,
+            ),
+            ("object_type", s("vehicle")),
+            (
+                "object_category",
+                Arc::new(Int64Array::from(vec![0, 0, 3, 0])),
+            ),
+            ("timestep", Arc::new(Int64Array::from(vec![70, 80, 10, 20]))),
+            ("position_x", f(1.0)),
+            ("position_y", f(2.0)),
+            ("heading", f(0.0)),
+            ("velocity_x", f(0.0)),
+            ("velocity_y", f(0.0)),
+            ("scenario_id", s("u")),
+            ("start_timestamp", f(5e16)),
+            ("focal_track_id", s("a")),
+            ("city", s("miami")),
+        ],
+    );
+    let file = read_tracks(&path).unwrap();
+    let order: Vec<&str> = file.tracks.iter().map(|t| t.id.as_str()).collect();
+    assert_eq!(order, ["b", "c", "a"]);
+    let agents = file.into_agents();
+    let order: Vec<&str> = agents.iter().map(|a| a.id.as_str()).collect();
+    assert_eq!(order, ["a", "b"]);
+    let b = &agents[1];
+    assert!(b.history[20].observed && b.future.as_ref().unwrap()[20].observed);
+}
+
+#[test]
+fn a_scenario_folder_prefers_the_files_named_after_it() {
+    let source = data().join("scenarios/0a0af725-fbc3-41de-b969-3be718f694e2");
+    let (parquet, map) = scenario_files(&source).unwrap();
+    let temp = tempfile::tempdir().unwrap();
+    let dir = temp.path().join("0a0af725-fbc3-41de-b969-3be718f694e2");
+    std::fs::create_dir(&dir).unwrap();
+    for (file, copy) in [
+        (&parquet, "scenario_other.parquet"),
+        (&map, "log_map_archive_other.json"),
+    ] {
+        std::fs::copy(file, dir.join(file.file_name().unwrap())).unwrap();
+        std::fs::copy(file, dir.join(copy)).unwrap();
+    }
+    assert_eq!(
+        scenario_files(&dir).unwrap(),
+        (
+            dir.join(parquet.file_name().unwrap()),
+            dir.join(map.file_name().unwrap())
+        )
+    );
+    let renamed = temp.path().join("renamed");
+    std::fs::rename(&dir, &renamed).unwrap();
+    let e = scenario_files(&renamed).unwrap_err().to_string();
+    assert!(
+        e.contains("2 files match scenario_<id>.parquet: scenario_0a0af725"),
+        "{e}"
+    );
 }

@@ -21,23 +21,34 @@ fn dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/qcnet-golden")
 }
 
-fn wrap(a: f64) -> f64 {
-    (a + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI
-}
-
+/// atan2(cross, dot) with the dot product summed from +0.0 as torch's reduction does: for a zero
+/// offset the reference gets dot = +0 and angle 0, while a plain `c·n` can give −0 and ±π.
 fn ang(c: [f64; 2], n: [f64; 2]) -> f64 {
-    (c[0] * n[1] - c[1] * n[0]).atan2(c[0] * n[0] + c[1] * n[1])
+    (c[0] * n[1] - c[1] * n[0]).atan2(0.0 + c[0] * n[0] + c[1] * n[1])
 }
 
 fn p64(p: [f32; 2]) -> [f64; 2] {
     [p[0] as f64, p[1] as f64]
 }
 
+/// The reference's wrap_angle op by op in f32 (x + π, floor-mod 2π, − π): a heading difference
+/// within an ulp of ±π (a crosswalk against its reversed twin) must land on the same side as in
+/// the reference, and f64 arithmetic can round it to the other one.
+fn wrap_f32(a: f32) -> f32 {
+    let tau = (2.0 * std::f64::consts::PI) as f32;
+    let x = a + std::f32::consts::PI;
+    let mut m = x % tau;
+    if m != 0.0 && m < 0.0 {
+        m += tau;
+    }
+    -std::f32::consts::PI + m
+}
+
 /// [distance, angle of (src − dst) in the dst frame, wrap(src heading − dst heading)].
 fn rel3(src: [f32; 2], src_h: f32, dst: [f32; 2], dst_h: f32) -> [f32; 3] {
     let d = [src[0] as f64 - dst[0] as f64, src[1] as f64 - dst[1] as f64];
     let h = [(dst_h as f64).cos(), (dst_h as f64).sin()];
-    [d[0].hypot(d[1]) as f32, ang(h, d) as f32, wrap(src_h as f64 - dst_h as f64) as f32]
+    [d[0].hypot(d[1]) as f32, ang(h, d) as f32, wrap_f32(src_h - dst_h)]
 }
 
 fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
@@ -134,7 +145,7 @@ fn build_inputs(f: SceneFeatures, cfg: &Config) -> SceneInputs {
             for j in capped(cands, cap) {
                 if valid(i, t) && valid(j, t) {
                     let r = rel3(pos(j, t), head(j, t), pos(i, t), head(i, t));
-                    push(&mut x.a2a, i.max(j) * 0 + j * H + t, i * H + t, &r);
+                    push(&mut x.a2a, j * H + t, i * H + t, &r);
                 }
             }
         }
@@ -222,12 +233,12 @@ fn golden_parity_stage_by_stage() {
     let report = |name: &str, ours: &Tensor, theirs: &Tensor, rel_tol: f32, abs_tol: f32| {
         let (abs, rel) = err(ours, theirs);
         println!("{name:>20}: max abs err {abs:.3e}, max rel err {rel:.3e}");
-        assert!(abs <= abs_tol || rel <= rel_tol, "{name}: max abs {abs:e}, rel {rel:e}");
+        assert!(abs <= abs_tol && rel <= rel_tol, "{name}: max abs {abs:e}, rel {rel:e}");
     };
-    report("scene_enc.x_pt", &out.map.x_pt, &gold["scene_enc.x_pt"], 1e-4, 1e-5);
+    report("scene_enc.x_pt", &out.map.x_pt, &gold["scene_enc.x_pt"], 1e-4, 1e-3);
     let x_pl = gold["scene_enc.x_pl"].narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
-    report("scene_enc.x_pl", &out.map.x_pl, &x_pl, 1e-4, 1e-5);
-    report("scene_enc.x_a", &out.x_a, &gold["scene_enc.x_a"].reshape(((), d)).unwrap(), 1e-4, 1e-5);
+    report("scene_enc.x_pl", &out.map.x_pl, &x_pl, 1e-4, 1e-3);
+    report("scene_enc.x_a", &out.x_a, &gold["scene_enc.x_a"].reshape(((), d)).unwrap(), 1e-4, 1e-3);
     let pick = |n: &str| gold[n].index_select(&targets, 0).unwrap();
     report("loc_propose_pos", &out.loc_propose_pos, &pick("pred.loc_propose_pos"), 1e-4, 1e-3);
     report("scale_propose_pos", &out.scale_propose_pos, &pick("pred.scale_propose_pos"), 1e-4, 1e-3);
@@ -236,51 +247,220 @@ fn golden_parity_stage_by_stage() {
     report("pi", &out.pi, &pick("pred.pi"), 1e-4, 1e-3);
 }
 
+fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+}
+
+/// Every parameter tensor of `cfg` gets a non-zero gradient from the training loss (FIELD_NOTES: a
+/// missing backward anywhere silently freezes the modules before it).
+fn check_all_gradients(cfg: &Config) {
+    let dev = Device::Cpu;
+    // The golden scene (a QCNet-style map is a valid LANet map with only lane and crosswalk kinds),
+    // with pt2pt kNN edges when the preset uses them.
+    let inputs = golden_inputs(cfg);
+    let vm = candle_nn::VarMap::new();
+    let mut net = model::weights::init(cfg, &vm, &dev, 7).unwrap();
+    net.set_train(true);
+    let out = net.forward(&inputs, None).unwrap();
+    let tg = model::loss::Targets::from_inputs(&inputs, &dev).unwrap();
+    let loss = model::loss::qcnet_loss(&out, &tg, cfg.caip.as_ref().map(|c| c.lambda)).unwrap();
+    assert!(loss.total.to_scalar::<f32>().unwrap().is_finite());
+    let grads = loss.total.backward().unwrap();
+    let data = vm.data().lock().unwrap();
+    let mut missing = Vec::new();
+    for (name, var) in data.iter() {
+        let ok = grads.get(var.as_tensor()).map(|g| {
+            let s = g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+            s > 0.0 && s.is_finite()
+        });
+        if ok != Some(true) {
+            missing.push(name.clone());
+        }
+    }
+    missing.sort();
+    println!("{} parameter tensors, {} without gradient", data.len(), missing.len());
+    assert!(missing.is_empty(), "no (or non-finite) gradient for: {missing:?}");
+}
+
 #[test]
-fn debug_rows() {
+fn paper_preset_every_parameter_gets_a_gradient() {
+    check_all_gradients(&Config::paper());
+}
+
+#[test]
+fn small_preset_every_parameter_gets_a_gradient() {
+    check_all_gradients(&Config::small());
+}
+
+/// CAIP that keeps every edge (θ = 1, τ small enough that w == 1.0 in f32) equals the model without
+/// CAIP bit for bit; θ = 0 prunes every pl2m edge and the counts say so.
+#[test]
+fn caip_keep_everything_equals_no_caip() {
+    let dev = Device::Cpu;
+    let base = Config::from_qcnet_json(&dir().join("config.json")).unwrap();
+    let inputs = golden_inputs(&base);
+    let caip = |theta: f32| Config {
+        caip: Some(model::CaipConfig { theta, tau: 0.01, lambda: 0.0, on_pl2a: true, hidden: 16 }),
+        ..base.clone()
+    };
+    let vm = candle_nn::VarMap::new();
+    let with = model::weights::init(&caip(1.0), &vm, &dev, 3).unwrap();
+    // Same VarMap: every shared weight is the same tensor, the CAIP scorers are simply unused.
+    let without = model::LaNet::new(&base, candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, &dev)).unwrap();
+    let a = with.forward(&inputs, None).unwrap();
+    let b = without.forward(&inputs, None).unwrap();
+    assert_eq!(a.caip.pl2m, Some(model::CaipCounts { kept: inputs.pl2m.len(), pruned: 0 }));
+    assert_eq!(a.caip.pl2a, Some(model::CaipCounts { kept: inputs.pl2a.len(), pruned: 0 }));
+    assert_eq!(b.caip.pl2m, None);
+    for (x, y) in [(&a.loc_refine_pos, &b.loc_refine_pos), (&a.scale_refine_pos, &b.scale_refine_pos), (&a.pi, &b.pi), (&a.x_a, &b.x_a)] {
+        assert_eq!(max_diff(x, y), 0.0);
+    }
+    let vm = candle_nn::VarMap::new();
+    let prune_all = model::weights::init(&caip(0.0), &vm, &dev, 3).unwrap();
+    let c = prune_all.forward(&inputs, None).unwrap();
+    assert_eq!(c.caip.pl2m, Some(model::CaipCounts { kept: 0, pruned: inputs.pl2m.len() }));
+    assert!(max_diff(&c.loc_refine_pos, &a.loc_refine_pos).is_finite());
+}
+
+/// Outputs are finite, probabilities sum to one, a cached map encoding changes nothing, and the
+/// global-frame forecast is the agent-frame output rotated by the current heading and moved to the
+/// current position.
+#[test]
+fn forecasts_are_consistent() {
     let dev = Device::Cpu;
     let cfg = Config::from_qcnet_json(&dir().join("config.json")).unwrap();
-    let base = golden_inputs(&cfg);
+    let inputs = golden_inputs(&cfg);
     let net = model::weights::load(&cfg, &dir().join("weights.safetensors"), &dev).unwrap();
+    let map = net.encode_map(&inputs).unwrap();
+    let cached = net.forward(&inputs, Some(&map)).unwrap();
+    let fresh = net.forward(&inputs, None).unwrap();
+    assert_eq!(max_diff(&cached.loc_refine_pos, &fresh.loc_refine_pos), 0.0);
+    assert_eq!(max_diff(&cached.pi, &fresh.pi), 0.0);
+    let fc = fresh.forecasts(&inputs).unwrap();
+    assert_eq!(fc.len(), inputs.targets.len());
+    let loc = fresh.loc_refine_pos.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let f = &inputs.features;
+    for (row, fcst) in fc.iter().enumerate() {
+        let s: f32 = fcst.probabilities.iter().sum();
+        assert!((s - 1.0).abs() < 1e-5, "probabilities sum to {s}");
+        assert_eq!(fcst.positions.len(), cfg.num_modes);
+        let a = fcst.agent as usize;
+        let (p0, psi) = (f.agent_position[a * T + H - 1], f.agent_heading[a * T + H - 1] as f64);
+        for (k, traj) in fcst.positions.iter().enumerate() {
+            assert_eq!(traj.len(), 60);
+            for (t, p) in traj.iter().enumerate() {
+                assert!(p[0].is_finite() && p[1].is_finite() && fcst.headings[k][t].is_finite());
+                let i = ((row * cfg.num_modes + k) * 60 + t) * 2;
+                let (x, y) = (loc[i] as f64, loc[i + 1] as f64);
+                let want = [p0[0] as f64 + psi.cos() * x - psi.sin() * y, p0[1] as f64 + psi.sin() * x + psi.cos() * y];
+                assert!((p[0] - want[0]).abs() < 1e-6 && (p[1] - want[1]).abs() < 1e-6);
+            }
+        }
+    }
+}
+
+/// A checkpoint with a tensor missing, one extra, or one of the wrong shape is refused with an
+/// error that names the tensor.
+#[test]
+fn strict_weight_loading() {
+    let dev = Device::Cpu;
+    let cfg = Config::from_qcnet_json(&dir().join("config.json")).unwrap();
+    let full = candle_core::safetensors::load(dir().join("weights.safetensors"), &dev).unwrap();
+    let name = "decoder.to_pi.mlp.3.weight";
+    let mut missing = full.clone();
+    missing.remove(name);
+    let e = model::weights::from_tensors(&cfg, missing, "w", &dev).unwrap_err().to_string();
+    assert!(e.contains("missing tensor") && e.contains(name), "{e}");
+    let mut extra = full.clone();
+    extra.insert("decoder.surplus.weight".into(), Tensor::zeros(3, candle_core::DType::F32, &dev).unwrap());
+    let e = model::weights::from_tensors(&cfg, extra, "w", &dev).unwrap_err().to_string();
+    assert!(e.contains("decoder.surplus.weight"), "{e}");
+    let mut shaped = full.clone();
+    shaped.insert(name.into(), Tensor::zeros((2, 32), candle_core::DType::F32, &dev).unwrap());
+    let e = model::weights::from_tensors(&cfg, shaped, "w", &dev).unwrap_err().to_string();
+    assert!(e.contains(name) && e.contains("shape"), "{e}");
+    let mut alias = full.clone();
+    let k = "encoder.map_encoder.pl2pl_layers.0.attn_prenorm_x_dst.weight";
+    alias.insert(k.into(), (&full[k] + 1.0).unwrap());
+    let e = model::weights::from_tensors(&cfg, alias, "w", &dev).unwrap_err().to_string();
+    assert!(e.contains(k), "{e}");
+    assert!(model::weights::from_tensors(&cfg, full, "w", &dev).is_ok());
+}
+
+/// The crate's graph builder (`graph::build`) on the fixture reproduces the reference as well.
+#[test]
+fn golden_parity_with_crate_graph_builder() {
+    let dev = Device::Cpu;
+    let cfg = Config::from_qcnet_json(&dir().join("config.json")).unwrap();
+    let f = model::golden::load_features(&dir().join("inputs.safetensors")).unwrap();
+    let inputs = SceneInputs::build(f, &lanet::graph::GraphConfig::qcnet());
+    let net = model::weights::load(&cfg, &dir().join("weights.safetensors"), &dev).unwrap();
+    let out = net.forward(&inputs, None).unwrap();
     let gold = outputs();
-    let x_pl = gold["scene_enc.x_pl"].narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
-    let run = |name: &str, inputs: &SceneInputs| {
-        let m = net.encode_map(inputs).unwrap();
-        println!("{name}: {:?}", err(&m.x_pl, &x_pl));
+    let targets = Tensor::from_slice(&inputs.targets, inputs.targets.len(), &dev).unwrap();
+    let (abs, rel) = err(&out.x_a, &gold["scene_enc.x_a"].reshape(((), cfg.hidden_dim)).unwrap());
+    println!("x_a: {abs:e} {rel:e}");
+    let (abs, rel) = err(&out.loc_refine_pos, &gold["pred.loc_refine_pos"].index_select(&targets, 0).unwrap());
+    println!("loc_refine_pos: {abs:e} {rel:e}");
+    assert!(abs < 1e-3 && rel < 1e-4);
+}
+
+/// Forward latency (eval, release). Run with
+/// `RAYON_NUM_THREADS=2 cargo test --release --test golden forward_timings -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn forward_timings() {
+    let dev = Device::Cpu;
+    let runs = 9;
+    let time = |name: &str, net: &model::LaNet, inputs: &SceneInputs| {
+        net.forward(inputs, None).unwrap();
+        let mut ms: Vec<f64> = (0..runs)
+            .map(|_| {
+                let t0 = std::time::Instant::now();
+                let out = net.forward(inputs, None).unwrap();
+                out.pi.to_vec2::<f32>().unwrap();
+                t0.elapsed().as_secs_f64() * 1e3
+            })
+            .collect();
+        ms.sort_by(f64::total_cmp);
+        let f = &inputs.features;
+        println!(
+            "{name:<34} A {:>3} P {:>4} Q {:>5} targets {:>3}: median {:7.1} ms, min {:7.1} ms",
+            f.num_agents(),
+            f.num_polygons(),
+            f.num_points(),
+            inputs.targets.len(),
+            ms[runs / 2],
+            ms[0]
+        );
     };
-    run("base", &base);
-    let mut v = base.clone();
-    v.pl2pl_type.iter_mut().for_each(|t| *t = 0);
-    run("types0", &v);
-    let mut v = base.clone();
-    v.pl2pl.rel.chunks_mut(3).for_each(|c| c[1] = -c[1]);
-    run("neg angle pl2pl", &v);
-    let mut v = base.clone();
-    v.pt2pl.rel.chunks_mut(3).for_each(|c| c[1] = -c[1]);
-    run("neg angle pt2pl", &v);
-    let mut v = base.clone();
-    v.pt2pl.rel.chunks_mut(3).for_each(|c| c[2] = -c[2]);
-    run("neg orient pt2pl", &v);
-    let mut v = base.clone();
-    v.pl2pl.rel.chunks_mut(3).for_each(|c| c[2] = -c[2]);
-    run("neg orient pl2pl", &v);
-    let mut v = base.clone();
-    v.pl2pl = EdgeSet { width: 3, ..Default::default() };
-    v.pl2pl_type.clear();
-    run("no pl2pl edges", &v);
-    let mut v = base.clone();
-    let keep: Vec<usize> = (0..v.pl2pl.len()).filter(|&e| v.pl2pl_type[e] != 0).collect();
-    let old = v.pl2pl.clone();
-    v.pl2pl = EdgeSet { width: 3, ..Default::default() };
-    let ty = v.pl2pl_type.clone();
-    v.pl2pl_type.clear();
-    for &e in &keep { push(&mut v.pl2pl, old.src[e] as usize, old.dst[e] as usize, &old.rel[e*3..e*3+3]); v.pl2pl_type.push(ty[e]); }
-    run("topology only", &v);
-    let mut cfg2 = cfg.clone();
-    cfg2.pl2pl_radius = 1e9;
-    run("all pairs", &build_inputs(v.features.clone(), &cfg2));
-    cfg2.pl2pl_radius = 100.0;
-    run("r100", &build_inputs(v.features.clone(), &cfg2));
-    cfg2.pl2pl_radius = 50.0;
-    run("r50", &build_inputs(v.features.clone(), &cfg2));
+    let golden_cfg = Config::from_qcnet_json(&dir().join("config.json")).unwrap();
+    let golden = model::weights::load(&golden_cfg, &dir().join("weights.safetensors"), &dev).unwrap();
+    time("golden config (488k params)", &golden, &golden_inputs(&golden_cfg));
+    for (name, cfg) in [("qcnet preset (7.66M)", Config::qcnet()), ("paper preset", Config::paper()), ("small preset", Config::small())] {
+        let vm = candle_nn::VarMap::new();
+        let net = model::weights::init(&cfg, &vm, &dev, 1).unwrap();
+        time(&format!("{name}, golden scene"), &net, &golden_inputs(&cfg));
+    }
+    // An AV2-size synthetic scene (LANet map style), built by the crate's graph builder.
+    let synth_cfg = lanet::scene::synth::SynthConfig::default();
+    let mut best: Option<(usize, SceneFeatures)> = None;
+    for seed in 0..40 {
+        let scene = lanet::scene::synth::generate(seed, &synth_cfg);
+        let f = SceneFeatures::from_scene(&scene, lanet::graph::MapStyle::Lanet);
+        let score = f.num_agents().abs_diff(50) * 3 + f.num_polygons().abs_diff(150);
+        if best.as_ref().is_none_or(|b| score < b.0) {
+            best = Some((score, f));
+        }
+    }
+    let f = best.unwrap().1;
+    for (name, cfg) in [("small preset, synthetic", Config::small()), ("paper preset, synthetic", Config::paper())] {
+        let mut gc = lanet::graph::GraphConfig::lanet();
+        gc.pt2pt_k = cfg.pt2pt.as_ref().map(|p| p.k);
+        gc.targets = lanet::graph::Targets::CurrentObserved;
+        let inputs = SceneInputs::build_with(f.clone(), &gc, lanet::graph::ZeroAngle::Zero);
+        let vm = candle_nn::VarMap::new();
+        let net = model::weights::init(&cfg, &vm, &dev, 1).unwrap();
+        time(name, &net, &inputs);
+    }
 }

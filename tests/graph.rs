@@ -8,12 +8,17 @@ use std::path::{Path, PathBuf};
 
 use lanet::graph::{
     Batch, EdgeSet, GraphConfig, MapStyle, SceneFeatures, SceneInputs, TargetError, Targets,
+    ZeroAngle,
 };
 use lanet::scene::av2::read_scenario_dir;
 use lanet::scene::{
     Agent, AgentCategory, AgentType, ElementKind, LaneType, Limits, Map, MapElement, MarkType,
     Point, Relation, RelationKind, Scene, State, FUTURE_STEPS, HISTORY_STEPS,
 };
+
+// As in the `lanet` binary: the default allocator's page faults would dominate the timings.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 const SAMPLE: &str = "0a1e6f0a-1817-4a98-b02e-db8c9327d151";
 const T: usize = 110;
@@ -366,6 +371,10 @@ fn rel_deviation(a: &EdgeSet, b: &EdgeSet) -> f32 {
         if w == 4 {
             worst = worst.max((ra[3] - rb[3]).abs());
         }
+        // Under ZeroAngle::Zero a coincident source has angle 0 whatever the frame.
+        if ra[0] == 0.0 && rb[0] == 0.0 {
+            worst = worst.max(angle_diff(ra[1], rb[1]));
+        }
     }
     worst
 }
@@ -433,11 +442,14 @@ fn rotating_and_translating_the_scene_changes_no_relative_feature() {
     let base = scene(SAMPLE);
     for style in [MapStyle::Qcnet, MapStyle::Lanet] {
         let cfg = GraphConfig::lanet();
-        let x0 = SceneInputs::build(SceneFeatures::from_scene(&base, style), &cfg);
+        let build = |s: &Scene| {
+            SceneInputs::build_with(SceneFeatures::from_scene(s, style), &cfg, ZeroAngle::Zero)
+        };
+        let x0 = build(&base);
         check_well_formed(&x0);
         for (theta, shift) in [(0.7, [1234.5, -987.25]), (-2.9, [-5.0e3, 3.0e3])] {
             let moved = transform(&base, theta, shift);
-            let x1 = SceneInputs::build(SceneFeatures::from_scene(&moved, style), &cfg);
+            let x1 = build(&moved);
             assert_eq!(x1.targets, x0.targets);
             assert_eq!(x1.pl2pl_type, x0.pl2pl_type);
             for ((name, a), (_, b)) in edge_sets(&x0).into_iter().zip(edge_sets(&x1)) {
@@ -453,11 +465,14 @@ fn rotating_and_translating_the_scene_changes_no_relative_feature() {
             }
             let mut input_dev: f32 = 0.0;
             for (u, v) in x0.agent_input.iter().zip(&x1.agent_input) {
+                // An angle is compared in proportion to its vector's length (ill-conditioned near 0),
+                // and exactly at length 0.
+                let scale = |len: f32| if len == 0.0 { 1.0 } else { len.min(1.0) };
                 input_dev = input_dev
                     .max((u[0] - v[0]).abs())
                     .max((u[2] - v[2]).abs())
-                    .max(angle_diff(u[1], v[1]) * u[0].min(1.0))
-                    .max(angle_diff(u[3], v[3]) * u[2].min(1.0));
+                    .max(angle_diff(u[1], v[1]) * scale(u[0]))
+                    .max(angle_diff(u[3], v[3]) * scale(u[2]));
             }
             assert!(
                 input_dev < 1e-4,
@@ -465,6 +480,46 @@ fn rotating_and_translating_the_scene_changes_no_relative_feature() {
             );
         }
     }
+}
+
+#[test]
+fn zero_offset_angles_follow_the_config() {
+    // Every target's own step-49 t2m edge has a zero offset. The reference's atan2 of signed zeros
+    // gives π there for headings in (−π, −π/2); ZeroAngle::Zero gives 0.
+    let f = SceneFeatures::from_scene(&scene(SAMPLE), MapStyle::Qcnet);
+    let third_quadrant: Vec<bool> = (0..f.num_agents())
+        .map(|a| {
+            let h = f.agent_heading[a * T + 49];
+            h.cos() < 0.0 && h.sin() < 0.0
+        })
+        .collect();
+    let step49 = |x: &SceneInputs| -> Vec<(u32, f32)> {
+        (0..x.t2m.len())
+            .filter(|&i| x.t2m.rel[i * 4 + 3] == 0.0)
+            .map(|i| (x.targets[x.t2m.dst[i] as usize], x.t2m.rel[i * 4 + 1]))
+            .collect()
+    };
+    let reference = SceneInputs::build(f.clone(), &GraphConfig::qcnet());
+    let zero = SceneInputs::build_with(f, &GraphConfig::qcnet(), ZeroAngle::Zero);
+    let r = step49(&reference);
+    assert_eq!(r.len(), 25);
+    let quirky = r
+        .iter()
+        .filter(|(a, _)| third_quadrant[*a as usize])
+        .count();
+    assert!(
+        quirky > 0,
+        "the sample scene has a target heading into the third quadrant"
+    );
+    for (a, angle) in r {
+        let expect = if third_quadrant[a as usize] {
+            std::f32::consts::PI
+        } else {
+            0.0
+        };
+        assert_eq!(angle.abs(), expect, "agent {a}");
+    }
+    assert!(step49(&zero).iter().all(|&(_, angle)| angle == 0.0));
 }
 
 #[test]
@@ -970,7 +1025,9 @@ fn dense_scene() -> Scene {
     }
 }
 
-fn median_ms(mut f: impl FnMut(), runs: usize) -> f64 {
+/// (min, median) wall time in ms over `runs` calls (the min is the number to compare on a shared,
+/// busy machine).
+fn time_ms(mut f: impl FnMut(), runs: usize) -> (f64, f64) {
     let mut times: Vec<f64> = (0..runs)
         .map(|_| {
             let t = std::time::Instant::now();
@@ -979,7 +1036,7 @@ fn median_ms(mut f: impl FnMut(), runs: usize) -> f64 {
         })
         .collect();
     times.sort_by(f64::total_cmp);
-    times[runs / 2]
+    (times[0], times[runs / 2])
 }
 
 #[test]
@@ -1000,12 +1057,14 @@ fn graph_building_speed() {
         ] {
             let f = SceneFeatures::from_scene(s, style);
             let x = SceneInputs::build(f.clone(), &cfg);
-            let features_ms = median_ms(|| drop(SceneFeatures::from_scene(s, style)), 31);
-            let build_ms = median_ms(|| drop(SceneInputs::build(f.clone(), &cfg)), 31);
+            let (features_min, features_med) =
+                time_ms(|| drop(SceneFeatures::from_scene(s, style)), 31);
+            let (build_min, build_med) = time_ms(|| drop(SceneInputs::build(f.clone(), &cfg)), 31);
             let edges: usize = edge_sets(&x).iter().map(|(_, e)| e.len()).sum();
             println!(
                 "{name} {style:?}: A {} P {} Q {} targets {} edges {edges} (pt2pt {}) — \
-                 features {features_ms:.2} ms, build {build_ms:.2} ms (median of 31)",
+                 features {features_min:.2} / {features_med:.2} ms, build {build_min:.2} / \
+                 {build_med:.2} ms (min / median of 31)",
                 f.num_agents(),
                 f.num_polygons(),
                 f.num_points(),
@@ -1023,6 +1082,8 @@ fn graph_building_speed() {
             )
         })
         .collect();
-    let collate_ms = median_ms(|| drop(Batch::collate(&three)), 31);
-    println!("collate of the 3 LANet scenes: {collate_ms:.2} ms");
+    let (collate_min, collate_med) = time_ms(|| drop(Batch::collate(&three)), 31);
+    println!(
+        "collate of the 3 LANet scenes: {collate_min:.2} / {collate_med:.2} ms (min / median)"
+    );
 }

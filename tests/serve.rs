@@ -6,11 +6,12 @@ use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Arc, Condvar, Mutex};
+use std::sync::{Arc, Condvar, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
+use candle_core::Device;
 use lanet::graph::{SceneFeatures, SceneInputs, Targets};
-use lanet::model::Config;
+use lanet::model::{weights, Config};
 use lanet::scene::{av2, synth, Scene};
 use lanet::serve::lanet_backend::{graph_config, LanetBackend, LanetInput, LoadedModel};
 use lanet::serve::pb::predictor_client::PredictorClient;
@@ -136,10 +137,28 @@ fn config() -> ServeConfig {
     }
 }
 
+/// The tiny model's weights, drawn once per test process and saved as `lanet serve` loads them
+/// (candle cannot seed its CPU generator, so the offline comparison must read the same file).
+fn model_dir() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
+            .join(format!("serve-tiny-model-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let varmap = candle_nn::VarMap::new();
+        weights::init(&tiny(), &varmap, &Device::Cpu, SEED).unwrap();
+        varmap.save(dir.join("model.safetensors")).unwrap();
+        tiny().save(&dir.join("config.json")).unwrap();
+        dir
+    })
+}
+
+fn loaded() -> LoadedModel {
+    LoadedModel::load(model_dir(), "lanet-tiny", "tiny").unwrap()
+}
+
 async fn start(config: &ServeConfig) -> Server {
-    let (prepare, backend, info) = LoadedModel::random(&tiny(), "tiny", SEED)
-        .unwrap()
-        .into_parts();
+    let (prepare, backend, info) = loaded().into_parts();
     Server::start(config, prepare, backend, info).await.unwrap()
 }
 
@@ -334,14 +353,36 @@ impl Backend for Gated {
 }
 
 async fn start_gated(config: &ServeConfig, gate: &Gate) -> Server {
-    let (prepare, backend, info) = LoadedModel::random(&tiny(), "tiny", SEED)
-        .unwrap()
-        .into_parts();
+    let (prepare, backend, info) = loaded().into_parts();
     let backend = Gated {
         inner: backend,
         gate: gate.clone(),
     };
     Server::start(config, prepare, backend, info).await.unwrap()
+}
+
+/// `req` cut down to a neighbourhood of its first current agent: at most `agents` agents observed now
+/// within 30 m, and the map elements with a point within 40 m (for tests that run many scenes).
+fn crop(req: &pb::SceneRequest, agents: usize) -> pb::SceneRequest {
+    let now = |a: &pb::Agent| a.history.last().filter(|s| !s.missing).map(|s| (s.x, s.y));
+    let (cx, cy) = req.agents.iter().find_map(now).unwrap();
+    let near = |x: f64, y: f64, r: f64| (x - cx).hypot(y - cy) < r;
+    let mut out = req.clone();
+    out.agents = req
+        .agents
+        .iter()
+        .filter(|a| now(a).is_some_and(|(x, y)| near(x, y, 30.0)))
+        .take(agents)
+        .cloned()
+        .collect();
+    let mut map = inline_map(req).clone();
+    map.elements
+        .retain(|e| e.points.iter().any(|p| near(p.x, p.y, 40.0)));
+    let ids: std::collections::HashSet<u64> = map.elements.iter().map(|e| e.id).collect();
+    map.relations
+        .retain(|r| ids.contains(&r.from_id) && ids.contains(&r.to_id));
+    out.map_source = Some(MapSource::Map(map));
+    out
 }
 
 /// A small recorded scene (the quickest to run).
@@ -359,7 +400,12 @@ fn small_scene() -> pb::SceneRequest {
 async fn every_recorded_scene_matches_the_offline_model() {
     let server = start(&config()).await;
     let mut c = client(server.addr()).await;
-    let offline = LoadedModel::random(&tiny(), "tiny", SEED).unwrap().model;
+    let offline = weights::load(
+        &tiny(),
+        &model_dir().join("model.safetensors"),
+        &Device::Cpu,
+    )
+    .unwrap();
     let sources: HashMap<String, Scene> = sources().into_iter().collect();
     for (name, req) in recorded() {
         let started = Instant::now();
@@ -367,7 +413,7 @@ async fn every_recorded_scene_matches_the_offline_model() {
         let served = started.elapsed();
         assert_eq!(response.request_id, name);
         assert!(
-            response.model_id.starts_with("lanet-tiny-random@seed7"),
+            response.model_id.starts_with("lanet-tiny@"),
             "{}",
             response.model_id
         );
@@ -439,11 +485,9 @@ async fn concurrent_streams_get_what_they_get_alone_and_batch_together() {
         ..config()
     })
     .await;
-    let scenes: Vec<pb::SceneRequest> = recorded()
-        .into_iter()
-        .filter(|(n, _)| n.starts_with("synth"))
-        .map(|(_, r)| r)
-        .collect();
+    // Distinct small scenes, so that the test measures batching rather than the model's speed.
+    let scenes: Vec<pb::SceneRequest> =
+        recorded().iter().take(6).map(|(_, r)| crop(r, 6)).collect();
     // Alone: one scene at a time.
     let mut c = client(server.addr()).await;
     let mut alone = Vec::new();
@@ -547,11 +591,11 @@ async fn deadlines_and_cancellation_drop_work_before_compute() {
         scene.timeout_ms = 50;
         tokio::spawn(async move { stream(&mut b, vec![scene]).await })
     };
-    // C: a unary call with a 100 ms grpc-timeout.
+    // C: a unary call whose grpc-timeout passes while it is queued.
     let mut c = client(addr).await;
     let timed_out = {
         let mut request = tonic::Request::new(scene.clone());
-        request.set_timeout(Duration::from_millis(100));
+        request.set_timeout(Duration::from_millis(1500));
         tokio::spawn(async move { bounded(c.predict_one(request)).await })
     };
     // D: a client that gives up (drops its call) while queued.
@@ -560,7 +604,17 @@ async fn deadlines_and_cancellation_drop_work_before_compute() {
         let scene = scene.clone();
         tokio::spawn(async move { predict_one(&mut d, scene).await })
     };
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    // Wait until A–D are prepared (each is queued right after), then let D go.
+    let deadline = Instant::now() + LIMIT;
+    while metric(
+        &get_metrics(server.metrics_addr()).await,
+        &["lanet_prepare_duration_seconds_count"],
+    ) < 4.0
+    {
+        assert!(Instant::now() < deadline, "the scenes were never prepared");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(100)).await;
     abandoned.abort();
     let status = bounded(timed_out).await.unwrap().unwrap_err();
     assert!(
@@ -680,12 +734,23 @@ async fn bad_scenes_are_refused_naming_the_field_and_the_server_keeps_serving() 
     let mut c = client(server.addr()).await;
     let good = small_scene();
 
+    // An observed state (a missing one's fields are ignored): the current step of the second
+    // agent observed now.
+    let (i, t) = good
+        .agents
+        .iter()
+        .enumerate()
+        .filter(|(_, a)| a.history.last().is_some_and(|s| !s.missing))
+        .map(|(i, a)| (i, a.history.len() - 1))
+        .nth(1)
+        .unwrap();
+    let field = format!("agents[{i}].history[{t}].x");
     let mut bad = good.clone();
-    bad.agents[1].history[7].x = f64::NAN;
+    bad.agents[i].history[t].x = f64::NAN;
     let status = predict_one(&mut c, bad.clone()).await.unwrap_err();
     assert_eq!(status.code(), Code::InvalidArgument);
     assert!(
-        status.message().starts_with("agents[1].history[7].x: "),
+        status.message().starts_with(&format!("{field}: ")),
         "{}",
         status.message()
     );
@@ -715,7 +780,7 @@ async fn bad_scenes_are_refused_naming_the_field_and_the_server_keeps_serving() 
     let responses = stream(&mut c, vec![bad, named]).await;
     let error = responses[0].error.as_ref().unwrap();
     assert_eq!(error.code, Code::InvalidArgument as i32);
-    assert_eq!(error.field, "agents[1].history[7].x");
+    assert_eq!(error.field, field);
     assert!(responses[0].agents.is_empty());
     assert_eq!(responses[1].request_id, "fine");
     assert!(responses[1].error.is_none() && !responses[1].agents.is_empty());
@@ -846,7 +911,7 @@ async fn health_reflection_model_info_and_metrics_before_the_first_request() {
     assert_eq!(
         metric(
             &text,
-            &["lanet_model_info", "preset=\"tiny\"", "caip_theta=\"0.7"]
+            &["lanet_model_info", "preset=\"tiny\"", "caip_theta=\"0.7\""]
         ),
         1.0
     );

@@ -88,6 +88,19 @@ impl Targets {
     }
 }
 
+/// The angle feature of a zero vector: an edge whose source sits exactly on its destination (every
+/// target's own step-49 t2m edge, duplicate map vertices, lanes sharing an anchor) or a stationary
+/// agent's motion and a zero velocity in the agent inputs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum ZeroAngle {
+    /// IEEE atan2 of signed zeros, as the reference computes it: 0, or π when the destination's heading
+    /// lies in (−π, −π/2). Needed for parity with the reference; not rotation invariant.
+    #[default]
+    Reference,
+    /// Always 0: rotation invariant (DESIGN invariant 1).
+    Zero,
+}
+
 /// Neighbour-search settings (QCNET_SPEC §8 defaults).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct GraphConfig {
@@ -165,7 +178,13 @@ impl Pairs {
     }
 }
 
-fn edge_set<const W: usize>(pairs: &[(u32, u32)], rel: impl Fn(u32, u32) -> [f32; W]) -> EdgeSet {
+/// The edge set of `pairs` with features `rel(src, dst)`; under [`ZeroAngle::Zero`] the angle (column
+/// 1) of a zero-length offset is set to 0.
+fn edge_set<const W: usize>(
+    pairs: &[(u32, u32)],
+    zero: ZeroAngle,
+    rel: impl Fn(u32, u32) -> [f32; W],
+) -> EdgeSet {
     let mut set = EdgeSet {
         src: Vec::with_capacity(pairs.len()),
         dst: Vec::with_capacity(pairs.len()),
@@ -175,7 +194,11 @@ fn edge_set<const W: usize>(pairs: &[(u32, u32)], rel: impl Fn(u32, u32) -> [f32
     for &(d, s) in pairs {
         set.src.push(s);
         set.dst.push(d);
-        set.rel.extend_from_slice(&rel(s, d));
+        let mut r = rel(s, d);
+        if zero == ZeroAngle::Zero && r[0] == 0.0 {
+            r[1] = 0.0;
+        }
+        set.rel.extend_from_slice(&r);
     }
     set
 }
@@ -186,8 +209,20 @@ fn with_time(r: [f32; 3], dt: f32) -> [f32; 4] {
 
 impl SceneInputs {
     /// Every edge set of one scene, with its relative features (see the field docs of
-    /// [`SceneInputs`] and the module docs for the conventions).
+    /// [`SceneInputs`] and the module docs for the conventions). Zero vectors get the reference's
+    /// angles ([`ZeroAngle::Reference`]), which the parity fixture needs.
     pub fn build(features: SceneFeatures, cfg: &GraphConfig) -> SceneInputs {
+        SceneInputs::build_with(features, cfg, ZeroAngle::Reference)
+    }
+
+    /// [`build`](Self::build) with a choice of zero-vector angle: [`ZeroAngle::Zero`] makes every
+    /// feature exactly rotation invariant (for models trained here rather than loaded from the
+    /// reference).
+    pub fn build_with(
+        features: SceneFeatures,
+        cfg: &GraphConfig,
+        zero_angle: ZeroAngle,
+    ) -> SceneInputs {
         let f = &features;
         let agents = f.num_agents();
         let polygons = f.num_polygons();
@@ -220,12 +255,16 @@ impl SceneInputs {
                 };
                 let v = f.agent_velocity[a * T + t];
                 let h = nodes[a * H + t].dir;
-                agent_input.push([
-                    (motion[0] * motion[0] + motion[1] * motion[1]).sqrt(),
-                    angle_between(h, motion),
-                    (v[0] * v[0] + v[1] * v[1]).sqrt(),
-                    angle_between(h, v),
-                ]);
+                let m_len = (motion[0] * motion[0] + motion[1] * motion[1]).sqrt();
+                let v_len = (v[0] * v[0] + v[1] * v[1]).sqrt();
+                let angle = |len: f32, u: [f32; 2]| {
+                    if len == 0.0 && zero_angle == ZeroAngle::Zero {
+                        0.0
+                    } else {
+                        angle_between(h, u)
+                    }
+                };
+                agent_input.push([m_len, angle(m_len, motion), v_len, angle(v_len, v)]);
             }
         }
 
@@ -235,7 +274,7 @@ impl SceneInputs {
             .map(|q| (f.point_polygon[q], q as u32))
             .collect();
         pt2pl_pairs.sort_unstable();
-        let pt2pl = edge_set(&pt2pl_pairs, |q, p| {
+        let pt2pl = edge_set(&pt2pl_pairs, zero_angle, |q, p| {
             relative(&point_poses[q as usize], &polygon_poses[p as usize])
         });
 
@@ -269,7 +308,7 @@ impl SceneInputs {
                 pl2pl_type.push(k);
             }
         }
-        let pl2pl = edge_set(&pl2pl_pairs, |s, d| {
+        let pl2pl = edge_set(&pl2pl_pairs, zero_angle, |s, d| {
             relative(&polygon_poses[s as usize], &polygon_poses[d as usize])
         });
 
@@ -281,7 +320,7 @@ impl SceneInputs {
                     grid.nearest(f.point_position[q], k, Some(q as u32), &mut hits);
                     pairs.extend(hits.iter().map(|h| (q as u32, h.1)));
                 }
-                edge_set(&pairs, |s, d| {
+                edge_set(&pairs, zero_angle, |s, d| {
                     relative(&point_poses[s as usize], &point_poses[d as usize])
                 })
             }
@@ -307,7 +346,7 @@ impl SceneInputs {
             }
         }
         let step_of = |n: u32| (n as usize % H) as f32;
-        let t2t = edge_set(&t2t_pairs, |s, d| {
+        let t2t = edge_set(&t2t_pairs, zero_angle, |s, d| {
             let r = relative(&nodes[s as usize], &nodes[d as usize]);
             with_time(r, step_of(s) - step_of(d))
         });
@@ -357,11 +396,11 @@ impl SceneInputs {
             }
         }
         let pl2a_pairs = Pairs(pl2a_pairs).sorted_by_dst(nodes.len());
-        let pl2a = edge_set(&pl2a_pairs, |p, n| {
+        let pl2a = edge_set(&pl2a_pairs, zero_angle, |p, n| {
             relative(&polygon_poses[p as usize], &nodes[n as usize])
         });
         let a2a_pairs = Pairs(a2a_pairs).sorted_by_dst(nodes.len());
-        let a2a = edge_set(&a2a_pairs, |s, d| {
+        let a2a = edge_set(&a2a_pairs, zero_angle, |s, d| {
             relative(&nodes[s as usize], &nodes[d as usize])
         });
 
@@ -376,7 +415,7 @@ impl SceneInputs {
                 }
             }
         }
-        let t2m = edge_set(&t2m_pairs, |n, k| {
+        let t2m = edge_set(&t2m_pairs, zero_angle, |n, k| {
             let r = relative(&nodes[n as usize], anchor(k));
             with_time(r, step_of(n) - c as f32)
         });
@@ -395,7 +434,7 @@ impl SceneInputs {
             pl2m_pairs.extend(hits.iter().map(|h| (h.1, p as u32)));
         }
         let pl2m_pairs = Pairs(pl2m_pairs).sorted_by_dst(targets.len());
-        let pl2m = edge_set(&pl2m_pairs, |p, k| {
+        let pl2m = edge_set(&pl2m_pairs, zero_angle, |p, k| {
             relative(&polygon_poses[p as usize], anchor(k))
         });
 
@@ -419,7 +458,7 @@ impl SceneInputs {
             hits.sort_unstable_by_key(|h| h.1);
             a2m_pairs.extend(hits.iter().map(|h| (k as u32, sources[h.1 as usize])));
         }
-        let a2m = edge_set(&a2m_pairs, |j, k| {
+        let a2m = edge_set(&a2m_pairs, zero_angle, |j, k| {
             relative(&nodes[j as usize * H + c], anchor(k))
         });
 

@@ -25,8 +25,10 @@ pub fn wrap_angle(angle: f32) -> f32 {
     }
 }
 
-/// Signed angle from vector `ctr` to vector `nbr`: atan2(cross, dot). Zero vectors give 0 (atan2(0, 0)),
-/// never NaN.
+/// Signed angle from vector `ctr` to vector `nbr`: atan2(cross, dot), never NaN. For a zero `nbr` this
+/// is IEEE atan2 of signed zeros, exactly as in the reference: 0, except π when both components of
+/// `ctr` are negative (cross = +0, dot = −0). [`ZeroAngle`](super::ZeroAngle) decides whether the
+/// graph keeps that quirk.
 pub fn angle_between(ctr: [f32; 2], nbr: [f32; 2]) -> f32 {
     let cross = ctr[0] * nbr[1] - ctr[1] * nbr[0];
     let dot = ctr[0] * nbr[0] + ctr[1] * nbr[1];
@@ -101,6 +103,11 @@ mod tests {
         assert!((angle_between([1.0, 0.0], [0.0, 2.0]) - PI / 2.0).abs() < 1e-6);
         assert!((angle_between([0.0, 1.0], [1.0, 0.0]) + PI / 2.0).abs() < 1e-6);
         assert_eq!(angle_between([0.0, 0.0], [0.0, 0.0]), 0.0);
+        // The reference's quirk at a zero offset: π for a heading in the third quadrant.
+        assert_eq!(angle_between([-0.6, -0.8], [0.0, 0.0]), PI);
+        for ctr in [[0.6, -0.8], [-0.6, 0.8], [0.6, 0.8]] {
+            assert_eq!(angle_between(ctr, [0.0, 0.0]).abs(), 0.0);
+        }
         let r = relative(
             &Pose::new([0.0, 3.0], 0.5),
             &Pose::new([0.0, 0.0], PI / 2.0),

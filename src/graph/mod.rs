@@ -15,6 +15,6 @@ mod spatial;
 
 pub use agents::scene_origin;
 pub use batch::{Batch, SceneSpan};
-pub use build::{GraphConfig, TargetError, Targets};
+pub use build::{GraphConfig, TargetError, Targets, ZeroAngle};
 pub use features::{MapStyle, SceneFeatures};
 pub use inputs::{EdgeSet, SceneInputs};

@@ -42,9 +42,11 @@ pub struct AgentEncoder {
     caip: Option<Caip>,
 }
 
-/// ang(c, n) of QCNET_SPEC §2.1: signed angle from c to n.
+/// ang(c, n) of QCNET_SPEC §2.1: signed angle from c to n. The dot product is summed from +0.0 as
+/// torch's reduction does: for a zero vector n (a standing agent) the reference gets atan2(±0, +0) = 0,
+/// while a plain `c·n` can be −0 and give ±π.
 pub fn angle_between(c: [f64; 2], n: [f64; 2]) -> f64 {
-    (c[0] * n[1] - c[1] * n[0]).atan2(c[0] * n[0] + c[1] * n[1])
+    (c[0] * n[1] - c[1] * n[0]).atan2(0.0 + c[0] * n[0] + c[1] * n[1])
 }
 
 /// [A·H, 4] node features [|m_t|, ang(h_t, m_t), |v_t|, ang(h_t, v_t)] with m_t = p_t − p_{t−1},

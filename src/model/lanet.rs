@@ -208,3 +208,36 @@ impl ModelOutput {
         Ok(out)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::weights;
+    use super::*;
+    use candle_nn::VarMap;
+
+    fn counts(cfg: &Config) -> (usize, usize, usize, usize) {
+        let vm = VarMap::new();
+        weights::init(cfg, &vm, &Device::Cpu, 0).unwrap();
+        (
+            weights::count_parameters(&vm, ""),
+            weights::count_parameters(&vm, "encoder.map_encoder."),
+            weights::count_parameters(&vm, "encoder.agent_encoder."),
+            weights::count_parameters(&vm, "decoder."),
+        )
+    }
+
+    #[test]
+    fn qcnet_preset_has_the_reference_parameter_count() {
+        assert_eq!(counts(&Config::qcnet()), (7_660_673, 868_160, 2_224_768, 4_567_745));
+        let with_head = Config { output_head: true, ..Config::qcnet() };
+        assert_eq!(counts(&with_head).0, 7_781_857);
+    }
+
+    #[test]
+    fn paper_and_small_preset_counts() {
+        let (paper, ..) = counts(&Config::paper());
+        let (small, ..) = counts(&Config::small());
+        println!("parameters: paper {paper}, small {small}");
+        assert!(paper > 7_781_857 && small < paper / 3);
+    }
+}

@@ -187,3 +187,33 @@ impl Module for MlpHead {
 
 /// The one dtype the model runs in.
 pub const DTYPE: DType = DType::F32;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    /// The fused op against candle's composed (differentiable) LayerNorm: same values, same
+    /// gradients for input, weight and bias.
+    #[test]
+    fn layer_norm_forward_and_backward_match_composed_ops() {
+        let dev = Device::Cpu;
+        let x = Var::from_tensor(&(Tensor::randn(0f32, 2.0, (5, 7), &dev).unwrap() + 3.0).unwrap()).unwrap();
+        let w = Var::from_tensor(&Tensor::randn(1f32, 0.3, 7, &dev).unwrap()).unwrap();
+        let b = Var::from_tensor(&Tensor::randn(0f32, 0.3, 7, &dev).unwrap()).unwrap();
+        let probe = Tensor::randn(0f32, 1.0, (5, 7), &dev).unwrap();
+        let ln = LayerNorm { weight: w.as_tensor().clone(), bias: b.as_tensor().clone() };
+        let ours = ln.forward(x.as_tensor()).unwrap();
+        let theirs = candle_nn::ops::layer_norm_slow(x.as_tensor(), w.as_tensor(), b.as_tensor(), LN_EPS).unwrap();
+        let diff = (&ours - &theirs).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff < 1e-5, "forward differs by {diff}");
+        let g1 = (ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (theirs * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+        for v in [&x, &w, &b] {
+            let a = g1.get(v.as_tensor()).expect("fused LayerNorm gradient missing");
+            let c = g2.get(v.as_tensor()).unwrap();
+            let d = (a - c).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(d < 1e-4, "gradient differs by {d}");
+        }
+    }
+}

@@ -173,3 +173,63 @@ pub fn qcnet_loss(out: &ModelOutput, tg: &Targets, caip_lambda: Option<f32>) -> 
     };
     Ok(LossParts { total, reg_propose, reg_refine, cls, caip_sparsity })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scalar(t: &Tensor) -> f64 {
+        t.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap()[0]
+    }
+
+    #[test]
+    fn laplace_nll_values_and_clamp() {
+        let dev = Device::Cpu;
+        let y = Tensor::new(&[1.0f32], &dev).unwrap();
+        let loc = Tensor::new(&[0.5f32], &dev).unwrap();
+        // log(2·0.25) + 0.5/0.25 = −0.693147 + 2
+        let v = scalar(&laplace_nll(&y, &loc, &Tensor::new(&[0.25f32], &dev).unwrap()).unwrap());
+        assert!((v - (0.5f64.ln() + 2.0)).abs() < 1e-6, "{v}");
+        // A zero scale is clamped to 1e-6 in the value …
+        let s = candle_core::Var::new(&[0.0f32], &dev).unwrap();
+        let v = laplace_nll(&y, &loc, s.as_tensor()).unwrap();
+        let want = (2e-6f64).ln() + 0.5 / 1e-6;
+        assert!((scalar(&v) - want).abs() / want < 1e-5);
+        // … but the gradient still reaches the scale (pass-through clamp).
+        let g = v.sum_all().unwrap().backward().unwrap();
+        assert!(scalar(g.get(s.as_tensor()).unwrap()).abs() > 0.0);
+    }
+
+    #[test]
+    fn log_i0_matches_series() {
+        let dev = Device::Cpu;
+        let xs = [0.0f64, 0.5, 2.0, 3.7, 3.8, 10.0, 50.0];
+        let t = Tensor::new(xs.iter().map(|&x| x as f32).collect::<Vec<_>>().as_slice(), &dev).unwrap();
+        let ours = log_i0(&t).unwrap().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap();
+        for (x, o) in xs.iter().zip(ours) {
+            // I0(x) = Σ (x²/4)^k / (k!)², summed in log space to stay finite for x = 50.
+            let mut terms = Vec::new();
+            let mut lt = 0.0f64;
+            for k in 0..400 {
+                if k > 0 {
+                    lt += (x * x / 4.0).ln() - 2.0 * (k as f64).ln();
+                }
+                terms.push(if *x == 0.0 && k > 0 { f64::NEG_INFINITY } else { lt });
+            }
+            let m = terms.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let want = m + terms.iter().map(|t| (t - m).exp()).sum::<f64>().ln();
+            assert!((o - want).abs() < 1e-3 * want.abs().max(1.0), "x {x}: {o} vs {want}");
+        }
+    }
+
+    #[test]
+    fn von_mises_nll_at_mode() {
+        let dev = Device::Cpu;
+        let z = Tensor::new(&[0.3f32], &dev).unwrap();
+        let k = Tensor::new(&[2.0f32], &dev).unwrap();
+        let v = scalar(&von_mises_nll(&z, &z, &k).unwrap());
+        // −κ + log 2π + log I0(2), I0(2) = 2.2795853
+        let want = -2.0 + (2.0 * std::f64::consts::PI).ln() + 2.2795853f64.ln();
+        assert!((v - want).abs() < 1e-4, "{v} vs {want}");
+    }
+}

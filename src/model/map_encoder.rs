@@ -189,7 +189,7 @@ impl MapEncoder {
                 x_pt = layer.forward_self(&x_pt, r.as_ref(), e, train)?;
             }
             x_pl = pt2pl_layer.forward_bipartite(&x_pt, &x_pl, r_pt2pl.as_ref(), &pt2pl, 1, train)?;
-            if std::env::var("DBG_SKIP").is_err() { x_pl = pl2pl_layer.forward_self(&x_pl, r_pl2pl.as_ref(), &pl2pl, train)?; }
+            x_pl = pl2pl_layer.forward_self(&x_pl, r_pl2pl.as_ref(), &pl2pl, train)?;
         }
         Ok(MapEncoding { x_pl, x_pt })
     }

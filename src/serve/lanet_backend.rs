@@ -123,13 +123,36 @@ impl LoadedModel {
         Ok(LoadedModel { model, info })
     }
 
-    /// Randomly initialised weights of `cfg` (seeded): for trying the service without trained weights.
+    /// Randomly initialised weights of `cfg`, for trying the service without trained weights. Not
+    /// reproducible (candle's CPU generator cannot be seeded; `seed` only fixes the GRU's orthogonal
+    /// blocks), so the model id carries a digest of the weights actually drawn.
     pub fn random(cfg: &Config, preset: &str, seed: u64) -> anyhow::Result<LoadedModel> {
         let varmap = candle_nn::VarMap::new();
         let model = weights::init(cfg, &varmap, &Device::Cpu, seed)?;
         let parameters = weights::count_parameters(&varmap, "") as u64;
+        let mut hasher = Sha256::new();
+        {
+            let names = varmap
+                .data()
+                .lock()
+                .map_err(|_| anyhow::anyhow!("weights lock poisoned"))?;
+            let mut sorted: Vec<(&String, &candle_core::Var)> = names.iter().collect();
+            sorted.sort_by(|a, b| a.0.cmp(b.0));
+            for (name, var) in sorted {
+                hasher.update(name.as_bytes());
+                for v in var.flatten_all()?.to_vec1::<f32>()? {
+                    hasher.update(v.to_le_bytes());
+                }
+            }
+        }
+        let digest: String = hasher
+            .finalize()
+            .iter()
+            .take(6)
+            .map(|b| format!("{b:02x}"))
+            .collect();
         let name = format!("lanet-{preset}-random");
-        let info = model_info(cfg, format!("{name}@seed{seed}"), &name, preset, parameters);
+        let info = model_info(cfg, format!("{name}@{digest}"), &name, preset, parameters);
         Ok(LoadedModel { model, info })
     }
 
@@ -154,7 +177,11 @@ fn model_info(
         parameter_count: parameters,
         num_modes: cfg.num_modes,
         horizon_steps: cfg.num_future_steps,
-        caip_theta: cfg.caip.as_ref().map(|c| f64::from(c.theta)),
+        // Through the shortest decimal form, so that θ = 0.7 (f32) reads 0.7, not 0.699999988.
+        caip_theta: cfg
+            .caip
+            .as_ref()
+            .and_then(|c| c.theta.to_string().parse().ok()),
         has_scales: true,
     }
 }

@@ -80,14 +80,16 @@ impl<P: Prepare> Shared<P> {
             }
             Some(Source::MapId(id)) => match self.stored_map(id) {
                 Some(stored) => ((*stored).clone(), id.clone(), MapSource::Reference, true),
-                None => return Err(ServeError {
-                    code: Code::NotFound,
-                    field: "map_id".into(),
-                    problem: format!(
+                None => {
+                    return Err(ServeError {
+                        code: Code::NotFound,
+                        field: "map_id".into(),
+                        problem: format!(
                         "no map with id {id:?} is stored (never sent, or forgotten to make room): \
                              send the map inline or with PutMap"
                     ),
-                }),
+                    })
+                }
             },
         };
         let decoded = convert::scene_from_request(req, map, source, &self.limits)?;
@@ -148,6 +150,15 @@ async fn forecast_scene<P: Prepare>(
         targets,
         agents,
     } = prepared;
+    if deadline.is_some_and(|d| d <= Instant::now()) {
+        shared.telemetry.dropped_deadline.increment(1);
+        return Err(ServeError::new(
+            Code::DeadlineExceeded,
+            format!(
+                "the deadline passed during preparation ({prepare_seconds:.3} s), before compute"
+            ),
+        ));
+    }
 
     let (reply, answer) = oneshot::channel();
     let entry = Entry {

@@ -21,8 +21,9 @@
 //! (`succ → lane`), left neighbour, right neighbour (`neighbour → lane`), then its left and right
 //! boundaries (`boundary → lane`). Ids outside the map are kept; [`Scene::validate`] drops them.
 //!
-//! [`LogMap::from_map`] inverts all of this. For any archive whose lanes have centerlines,
-//! `from_map(to_map(m)) == m`, and `to_map(from_map(map)) == map` for any `map` built by `to_map`.
+//! [`LogMap::from_map`] inverts all of this. For any archive whose lanes have centerlines (and whose
+//! boundaries run along their lane, as AV2's do), `from_map(to_map(m)) == m`, ring starts included —
+//! checked on every sample archive; `to_map(from_map(map)) == map` for any `map` built by `to_map`.
 //!
 //! [`Scene::validate`]: crate::scene::Scene::validate
 

@@ -208,7 +208,8 @@ pub fn segments_cross(a: V2, b: V2, c: V2, d: V2) -> bool {
     d1 * d2 <= 0.0 && d3 * d4 <= 0.0 && !(d1 == 0.0 && d2 == 0.0)
 }
 
-/// Even-odd point-in-polygon test against an open ring.
+/// Even-odd point-in-polygon test against an open ring (the reference for the rule checker's banded one).
+#[cfg(test)]
 pub fn point_in_ring(p: V2, ring: &[V2]) -> bool {
     let mut inside = false;
     let n = ring.len();
@@ -270,8 +271,18 @@ mod tests {
         assert!(!point_in_ring(V2::new(3.0, 1.0), &sq));
         assert!(ring_area(&sq) > 0.0);
         let o = V2::new(0.0, 0.0);
-        assert!(segments_cross(o, V2::new(2.0, 2.0), V2::new(0.0, 2.0), V2::new(2.0, 0.0)));
-        assert!(!segments_cross(o, V2::new(1.0, 0.0), V2::new(0.0, 1.0), V2::new(1.0, 1.0)));
+        assert!(segments_cross(
+            o,
+            V2::new(2.0, 2.0),
+            V2::new(0.0, 2.0),
+            V2::new(2.0, 0.0)
+        ));
+        assert!(!segments_cross(
+            o,
+            V2::new(1.0, 0.0),
+            V2::new(0.0, 1.0),
+            V2::new(1.0, 1.0)
+        ));
         let line = Polyline::new(vec![o, V2::new(3.0, 4.0), V2::new(3.0, 10.0)]);
         assert_eq!(line.length(), 11.0);
         let (p, t) = line.pose(8.0);

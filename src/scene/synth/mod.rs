@@ -29,7 +29,9 @@ use self::tracks::{Role, Truth};
 use self::traffic::{Chain, FocalSpawn, Mover, Traffic};
 use crate::scene::av2::LogMap;
 use crate::scene::types::Side;
-use crate::scene::{AgentType, Limits, Point, Scene, CURRENT_STEP};
+#[cfg(debug_assertions)]
+use crate::scene::Limits;
+use crate::scene::{AgentType, Point, Scene, CURRENT_STEP};
 
 /// Knobs of the synthetic world. The defaults give scenes shaped like the AV2 samples (README yardstick).
 #[derive(Clone, Debug, PartialEq)]
@@ -126,7 +128,11 @@ pub fn generate(seed: u64, config: &SynthConfig) -> Scene {
 }
 
 /// `count` scenes from seeds `seed, seed + 1, …` (so disjoint seed ranges give disjoint sets).
-pub fn generate_batch(seed: u64, count: usize, config: &SynthConfig) -> impl Iterator<Item = Scene> {
+pub fn generate_batch(
+    seed: u64,
+    count: usize,
+    config: &SynthConfig,
+) -> impl Iterator<Item = Scene> {
     let config = config.clone();
     (0..count as u64).map(move |i| generate(seed.wrapping_add(i), &config))
 }
@@ -176,7 +182,10 @@ fn plan_focal(
                 .copied()
                 .filter(|&i| {
                     let last = chains[i].lanes[chains[i].lanes.len() - 1];
-                    net.lanes[last].succ.iter().any(|&s| net.lanes[s].turn == turn)
+                    net.lanes[last]
+                        .succ
+                        .iter()
+                        .any(|&s| net.lanes[s].turn == turn)
                 })
                 .collect();
             let ci = choose(rng, &cands)?;
@@ -222,17 +231,32 @@ fn plan_focal(
                     }
                     at += len;
                 }
-                let Some((xa, xb, first)) = found else { continue };
+                let Some((xa, xb, first)) = found else {
+                    continue;
+                };
                 // Start the manoeuvre at ~4 s so that the crossing (halfway) falls in the future,
                 // with the crossable stretch and the road long enough for all of it.
                 let v = rng.random_range(7.0..11.0f64).min(limit(ci));
                 let x = (xa + 3.0 - v * 4.0).max(1.0);
                 let x4 = x + v * 4.0;
-                if x4 < xa || x4 + 40.0 > xb || x4 + 75.0 > c.length(net) {
+                let len = c.length(net);
+                // A chain that ends at the map edge must also keep the focal on the map for 11 s.
+                let ends = net.lanes[c.lanes[c.lanes.len() - 1]].succ.is_empty();
+                if x4 < xa
+                    || x4 + 40.0 > xb
+                    || x4 + 75.0 > len
+                    || (ends && x + 11.0 * 1.15 * limit(ci) > len)
+                {
                     continue;
                 }
-                let nb = if left { net.lanes[first].left } else { net.lanes[first].right };
-                let beside = chains.iter().position(|o| nb.is_some_and(|n| o.lanes.contains(&n)));
+                let nb = if left {
+                    net.lanes[first].left
+                } else {
+                    net.lanes[first].right
+                };
+                let beside = chains
+                    .iter()
+                    .position(|o| nb.is_some_and(|n| o.lanes.contains(&n)));
                 if let Some((_, group)) = c.stop(net) {
                     signals.align_green_start(group, rng.random_range(0.0..3.0));
                 }
@@ -292,7 +316,10 @@ fn classify(m: &Mover) -> Manoeuvre {
     if turn < -0.5 {
         return Manoeuvre::TurnRight;
     }
-    if m.turns.iter().any(|&(k, t)| k > CURRENT_STEP - 5 && t == Turn::Straight) {
+    if m.turns
+        .iter()
+        .any(|&(k, t)| k > CURRENT_STEP - 5 && t == Turn::Straight)
+    {
         return Manoeuvre::Straight;
     }
     let v_now = first.vel.norm();
@@ -313,7 +340,11 @@ fn present_throughout(m: &Mover) -> bool {
 }
 
 /// One attempt at a scene; None when the focal or the AV could not be found (the caller retries).
-fn attempt(rng: &mut ChaCha8Rng, config: &SynthConfig, relaxed: bool) -> Option<(Network, Vec<crate::scene::Agent>, Manoeuvre)> {
+fn attempt(
+    rng: &mut ChaCha8Rng,
+    config: &SynthConfig,
+    relaxed: bool,
+) -> Option<(Network, Vec<crate::scene::Agent>, Manoeuvre)> {
     let net = network::build(rng, config);
     let widest = net
         .arms
@@ -328,7 +359,13 @@ fn attempt(rng: &mut ChaCha8Rng, config: &SynthConfig, relaxed: bool) -> Option<
     let mut signals = Signals::random(rng, net.groups, walk);
     let chains = traffic::chains(&net);
     let plans: Vec<Plan> = if net.layout == Layout::Road {
-        vec![Plan::LaneChange(true), Plan::LaneChange(false), Plan::Stop, Plan::Go, Plan::Go]
+        vec![
+            Plan::LaneChange(true),
+            Plan::LaneChange(false),
+            Plan::Stop,
+            Plan::Go,
+            Plan::Go,
+        ]
     } else {
         vec![
             Plan::Turn(Turn::Left),
@@ -336,6 +373,8 @@ fn attempt(rng: &mut ChaCha8Rng, config: &SynthConfig, relaxed: bool) -> Option<
             Plan::Turn(Turn::Right),
             Plan::Turn(Turn::Right),
             Plan::Turn(Turn::Straight),
+            Plan::LaneChange(true),
+            Plan::LaneChange(false),
             Plan::LaneChange(true),
             Plan::LaneChange(false),
             Plan::Stop,
@@ -434,7 +473,10 @@ pub fn generate_world(seed: u64, config: &SynthConfig) -> SynthScene {
         result = attempt(&mut rng, config, true);
     };
     // Place the scene somewhere in a city-sized frame, as AV2 coordinates are.
-    let (dx, dy) = (rng.random_range(-4000.0..4000.0), rng.random_range(-4000.0..4000.0));
+    let (dx, dy) = (
+        rng.random_range(-4000.0..4000.0),
+        rng.random_range(-4000.0..4000.0),
+    );
     let mut log_map = net.log_map;
     translate_map(&mut log_map, dx, dy);
     for a in &mut agents {
@@ -446,17 +488,23 @@ pub fn generate_world(seed: u64, config: &SynthConfig) -> SynthScene {
         }
     }
     let start_timestamp_ns = (1.6e18 + rng.random_range(0.0..1.0e17f64)).round();
-    let mut scene = Scene {
+    let scene = Scene {
         scenario_id: scenario_id(seed),
         city: "synthetic".to_string(),
         start_timestamp_ns,
         agents,
         map: log_map.to_map(),
     };
-    // The generator's own invariants: a failure here is a bug in this module, not bad input.
-    if let Err(e) = scene.validate(&Limits::default()) {
-        panic!("synthetic scene {seed} is invalid: {e}");
-    }
+    // Validation costs more than generating (it formats a field name per coordinate), so release
+    // builds rely on the tests, which validate thousands of generated scenes.
+    #[cfg(debug_assertions)]
+    let scene = {
+        let mut scene = scene;
+        if let Err(e) = scene.validate(&Limits::default()) {
+            panic!("synthetic scene {seed} is invalid (a generator bug): {e}");
+        }
+        scene
+    };
     SynthScene {
         scene,
         log_map,

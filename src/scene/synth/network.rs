@@ -272,17 +272,15 @@ impl Builder<'_> {
 
     /// Builds the lanes of one arm; `flip` says which road direction is outgoing here. `solid` holds
     /// station ranges where dividers turn solid (near stop lines).
-    fn arm(
-        &mut self,
-        refl: RefLine,
-        spec: &RoadSpec,
-        flip: bool,
-        solid: &[(f64, f64)],
-    ) -> Arm {
+    fn arm(&mut self, refl: RefLine, spec: &RoadSpec, flip: bool, solid: &[(f64, f64)]) -> Arm {
         let (dout, din) = if flip { (1, 0) } else { (0, 1) };
         let (n_out, n_in) = (spec.lanes[dout], spec.lanes[din]);
         let w = spec.lane_w;
-        let centre_out = if flip { flipped(spec.centre) } else { spec.centre };
+        let centre_out = if flip {
+            flipped(spec.centre)
+        } else {
+            spec.centre
+        };
         let centre_in = flipped(centre_out);
         let bw = spec.bike_w.unwrap_or(0.0);
         let sh_out = spec.shoulder[dout];
@@ -428,8 +426,16 @@ impl Builder<'_> {
             }
         }
         let sides = [
-            (arm.out_lanes.clone(), arm.in_lanes.clone(), arm.out_bike.clone()),
-            (arm.in_lanes.clone(), arm.out_lanes.clone(), arm.in_bike.clone()),
+            (
+                arm.out_lanes.clone(),
+                arm.in_lanes.clone(),
+                arm.out_bike.clone(),
+            ),
+            (
+                arm.in_lanes.clone(),
+                arm.out_lanes.clone(),
+                arm.in_bike.clone(),
+            ),
         ];
         for p in 0..pieces {
             for (side, other, bike) in &sides {
@@ -515,10 +521,16 @@ fn curb(a: V2, ha: V2, b: V2, hb: V2, out: &mut Vec<V2>) {
 fn arm_edges(arm: &Arm, out: &mut Vec<V2>) {
     let n = (arm.refl.length / 2.0).ceil() as usize;
     for j in 0..=n {
-        out.push(arm.refl.at(arm.refl.length * j as f64 / n as f64, arm.u_right));
+        out.push(
+            arm.refl
+                .at(arm.refl.length * j as f64 / n as f64, arm.u_right),
+        );
     }
     for j in (0..=n).rev() {
-        out.push(arm.refl.at(arm.refl.length * j as f64 / n as f64, arm.u_left));
+        out.push(
+            arm.refl
+                .at(arm.refl.length * j as f64 / n as f64, arm.u_left),
+        );
     }
 }
 
@@ -586,7 +598,11 @@ pub fn build(rng: &mut ChaCha8Rng, config: &SynthConfig) -> Network {
         // A T-junction's stem has at most 2 lanes per direction: each of its lanes then has a turn.
         let road_b = road_spec(b.rng, if four { 3 } else { 2 });
         let base = b.rng.random_range(0.0..std::f64::consts::TAU);
-        let present: Vec<usize> = if four { vec![0, 1, 2, 3] } else { vec![0, 1, 2] };
+        let present: Vec<usize> = if four {
+            vec![0, 1, 2, 3]
+        } else {
+            vec![0, 1, 2]
+        };
         let half_width = |s: &RoadSpec, d: usize| {
             s.lanes[d] as f64 * s.lane_w + s.bike_w.unwrap_or(0.0) + s.shoulder[d].unwrap_or(0.0)
         };
@@ -598,7 +614,8 @@ pub fn build(rng: &mut ChaCha8Rng, config: &SynthConfig) -> Network {
         let r0 = (1.6 * w_max).max(w_max + 6.0);
         let cw_w = b.rng.random_range(3.0..4.5);
         for &k in &present {
-            let theta = base + k as f64 * std::f64::consts::FRAC_PI_2 + b.rng.random_range(-0.14..0.14);
+            let theta =
+                base + k as f64 * std::f64::consts::FRAC_PI_2 + b.rng.random_range(-0.14..0.14);
             let len = b.rng.random_range(85.0..130.0);
             let kappa = if b.rng.random_bool(0.4) {
                 b.rng.random_range(-0.35..0.35) / len
@@ -709,11 +726,22 @@ pub fn build(rng: &mut ChaCha8Rng, config: &SynthConfig) -> Network {
 
 /// Puts a stop line of signal `group` at station `s` on the piece of `chain` (pieces in station
 /// order) that contains it; `forward` chains are travelled along the reference line.
-fn set_stop(lanes: &mut [Lane], chain: &[usize], s: f64, refl: &RefLine, forward: bool, group: usize) {
+fn set_stop(
+    lanes: &mut [Lane],
+    chain: &[usize],
+    s: f64,
+    refl: &RefLine,
+    forward: bool,
+    group: usize,
+) {
     let (p0, t0) = refl.pose(0.0);
     let path = &lanes[chain[0]].path;
     // The chain's first piece touches station 0 at its first (forward) or last (backward) vertex.
-    let anchor = if forward { path.pts[0] } else { path.pts[path.pts.len() - 1] };
+    let anchor = if forward {
+        path.pts[0]
+    } else {
+        path.pts[path.pts.len() - 1]
+    };
     let scale = refl.scale((anchor - p0).dot(t0.left()));
     let mut at = 0.0;
     for &l in chain {
@@ -750,7 +778,11 @@ fn connect_arms(b: &mut Builder, arms: &[Arm], road_a: &RoadSpec, road_b: &RoadS
             } else {
                 Turn::Right
             };
-            let w = if ia % 2 == 0 { road_a.lane_w } else { road_b.lane_w };
+            let w = if ia % 2 == 0 {
+                road_a.lane_w
+            } else {
+                road_b.lane_w
+            };
             let n_out = bb.out_lanes.len();
             let pairs: Vec<(usize, usize)> = match turn {
                 Turn::Straight => (0..n_in.min(n_out)).map(|i| (i, i)).collect(),
@@ -810,16 +842,26 @@ mod tests {
                     }
                     let (a, b) = (ring[i], ring[(i + 1) % n]);
                     let (c, d) = (ring[j], ring[(j + 1) % n]);
-                    assert!(!properly_cross(a, b, c, d), "seed {seed}: ring crosses itself at {i}/{j}");
+                    assert!(
+                        !properly_cross(a, b, c, d),
+                        "seed {seed}: ring crosses itself at {i}/{j}"
+                    );
                 }
             }
             for lane in &net.lanes {
                 // Vertices ~1–2 m apart, and every lane on the road surface (ends may touch the edge).
                 for w in lane.path.pts.windows(2) {
-                    assert!((w[1] - w[0]).norm() <= 2.0, "seed {seed}: sparse centerline");
+                    assert!(
+                        (w[1] - w[0]).norm() <= 2.0,
+                        "seed {seed}: sparse centerline"
+                    );
                 }
                 for p in &lane.path.pts[1..lane.path.pts.len() - 1] {
-                    assert!(point_in_ring(*p, &ring), "seed {seed}: lane {} off the road", lane.id);
+                    assert!(
+                        point_in_ring(*p, &ring),
+                        "seed {seed}: lane {} off the road",
+                        lane.id
+                    );
                 }
             }
         }
@@ -844,14 +886,21 @@ mod tests {
                     rev.reverse();
                     let same_dir = o.right_lane_boundary == l.left_lane_boundary;
                     // Either a same-direction neighbour or the opposite lane across the centre line.
-                    assert!(same_dir || rev == l.left_lane_boundary, "seed {seed}: lane {}", l.id);
+                    assert!(
+                        same_dir || rev == l.left_lane_boundary,
+                        "seed {seed}: lane {}",
+                        l.id
+                    );
                 }
                 for s in &l.successors {
                     assert!(segs[&s.to_string()].predecessors.contains(&l.id));
                     let next = &segs[&s.to_string()];
                     let a = l.centerline.as_ref().unwrap().last().unwrap();
                     let b = &next.centerline.as_ref().unwrap()[0];
-                    assert!((a.x - b.x).hypot(a.y - b.y) < 1e-6, "seed {seed}: gap between lanes");
+                    assert!(
+                        (a.x - b.x).hypot(a.y - b.y) < 1e-6,
+                        "seed {seed}: gap between lanes"
+                    );
                 }
             }
             let lengths: Vec<f64> = net
@@ -860,7 +909,10 @@ mod tests {
                 .filter(|l| !l.is_intersection)
                 .map(|l| l.path.length())
                 .collect();
-            assert!(lengths.iter().all(|&x| (9.0..35.0).contains(&x)), "{lengths:?}");
+            assert!(
+                lengths.iter().all(|&x| (9.0..35.0).contains(&x)),
+                "{lengths:?}"
+            );
         }
     }
 }

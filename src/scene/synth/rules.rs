@@ -5,9 +5,9 @@
 
 use std::collections::HashMap;
 
-use super::geom::{point_in_ring, segments_cross, V2};
-pub use crate::scene::types::Side;
+use super::geom::{segments_cross, V2};
 use crate::scene::av2::LogMap;
+pub use crate::scene::types::Side;
 use crate::scene::{AgentType, MarkType, Scene, State};
 
 /// Grid cell size of the boundary index, m.
@@ -40,7 +40,49 @@ struct Segment {
 pub struct RuleChecker {
     segments: Vec<Segment>,
     grid: HashMap<(i64, i64), Vec<usize>>,
-    rings: Vec<Vec<V2>>,
+    rings: Vec<Ring>,
+}
+
+/// A drivable-area ring with its edges bucketed by horizontal band, so that a point-in-polygon test
+/// looks only at the edges that span the point's y.
+struct Ring {
+    pts: Vec<V2>,
+    bands: HashMap<i64, Vec<usize>>,
+}
+
+impl Ring {
+    fn new(pts: Vec<V2>) -> Self {
+        let mut bands: HashMap<i64, Vec<usize>> = HashMap::new();
+        let n = pts.len();
+        for i in 0..n {
+            let (a, b) = (pts[i], pts[(i + 1) % n]);
+            let lo = (a.y.min(b.y) / CELL).floor() as i64;
+            let hi = (a.y.max(b.y) / CELL).floor() as i64;
+            for band in lo..=hi {
+                bands.entry(band).or_default().push(i);
+            }
+        }
+        Ring { pts, bands }
+    }
+
+    /// Even-odd test over the edges of the point's band (the plain even-odd rule).
+    fn contains(&self, p: V2) -> bool {
+        let Some(edges) = self.bands.get(&((p.y / CELL).floor() as i64)) else {
+            return false;
+        };
+        let n = self.pts.len();
+        let mut inside = false;
+        for &i in edges {
+            let (a, b) = (self.pts[i], self.pts[(i + 1) % n]);
+            if (a.y > p.y) != (b.y > p.y) {
+                let x = a.x + (p.y - a.y) * (b.x - a.x) / (b.y - a.y);
+                if p.x < x {
+                    inside = !inside;
+                }
+            }
+        }
+        inside
+    }
 }
 
 fn cell(p: V2) -> (i64, i64) {
@@ -60,8 +102,16 @@ impl RuleChecker {
         let mut segments = vec![];
         for lane in map.lane_segments.values() {
             for (side, mark, line) in [
-                (Side::Left, lane.left_lane_mark_type, &lane.left_lane_boundary),
-                (Side::Right, lane.right_lane_mark_type, &lane.right_lane_boundary),
+                (
+                    Side::Left,
+                    lane.left_lane_mark_type,
+                    &lane.left_lane_boundary,
+                ),
+                (
+                    Side::Right,
+                    lane.right_lane_mark_type,
+                    &lane.right_lane_boundary,
+                ),
             ] {
                 if mark.crossable_from(side) {
                     continue;
@@ -90,7 +140,7 @@ impl RuleChecker {
         let rings = map
             .drivable_areas
             .values()
-            .map(|a| a.area_boundary.iter().map(V2::of).collect())
+            .map(|a| Ring::new(a.area_boundary.iter().map(V2::of).collect()))
             .collect();
         RuleChecker {
             segments,
@@ -100,7 +150,7 @@ impl RuleChecker {
     }
 
     pub fn on_road(&self, p: V2) -> bool {
-        self.rings.iter().any(|r| point_in_ring(p, r))
+        self.rings.iter().any(|r| r.contains(p))
     }
 
     /// The non-crossable boundary (lane id, side, mark) that the move `p → q` leaves a lane across.
@@ -166,7 +216,11 @@ impl RuleChecker {
     /// Violations of every lane-bound agent of a scene over history and future.
     pub fn check_scene(&self, scene: &Scene) -> Vec<Violation> {
         let mut out = vec![];
-        for a in scene.agents.iter().filter(|a| follows_lane_rules(a.agent_type)) {
+        for a in scene
+            .agents
+            .iter()
+            .filter(|a| follows_lane_rules(a.agent_type))
+        {
             let mut states = a.history.clone();
             states.extend(a.future.iter().flatten().copied());
             out.extend(self.check_track(&a.id, &states));
@@ -183,7 +237,13 @@ mod tests {
 
     /// Two eastbound lanes (y ∈ [−3.5, 0] and [0, 3.5]) split by `mark`, on a 100 × 14 m road.
     fn map(mark: MarkType) -> LogMap {
-        let line = |y: f64| vec![Point::new(0.0, y), Point::new(50.0, y), Point::new(100.0, y)];
+        let line = |y: f64| {
+            vec![
+                Point::new(0.0, y),
+                Point::new(50.0, y),
+                Point::new(100.0, y),
+            ]
+        };
         let lane = |id: u64, y: f64, lm: MarkType, rm: MarkType| LaneSegment {
             id,
             is_intersection: false,
@@ -199,8 +259,10 @@ mod tests {
             successors: vec![],
         };
         let mut m = LogMap::default();
-        m.lane_segments.insert("1".into(), lane(1, -1.75, mark, MarkType::SolidWhite));
-        m.lane_segments.insert("2".into(), lane(2, 1.75, MarkType::DoubleSolidYellow, mark));
+        m.lane_segments
+            .insert("1".into(), lane(1, -1.75, mark, MarkType::SolidWhite));
+        m.lane_segments
+            .insert("2".into(), lane(2, 1.75, MarkType::DoubleSolidYellow, mark));
         m.drivable_areas.insert(
             "9".into(),
             DrivableArea {
@@ -238,7 +300,12 @@ mod tests {
         assert_eq!(v.len(), 1, "{v:?}");
         assert!(matches!(
             v[0],
-            Violation::CrossedBoundary { lane_id: 1, side: Side::Left, mark: MarkType::SolidWhite, .. }
+            Violation::CrossedBoundary {
+                lane_id: 1,
+                side: Side::Left,
+                mark: MarkType::SolidWhite,
+                ..
+            }
         ));
         // DASH_SOLID: dashed line on the left (lane 2's side), solid on the right (lane 1's side).
         let mixed = RuleChecker::new(&map(MarkType::DashSolidWhite));
@@ -248,7 +315,23 @@ mod tests {
         assert!(solid.check_track("a", &track(-1.75, -1.0)).is_empty());
         let off = solid.check_track("a", &track(1.75, 9.0));
         assert!(off.iter().any(|v| matches!(v, Violation::OffRoad { .. })));
-        assert!(off.iter().any(|v| matches!(v, Violation::CrossedBoundary { lane_id: 2, side: Side::Left, .. })));
+        // The banded point-in-polygon test agrees with the plain one.
+        let ring = &solid.rings[0];
+        for k in 0..400 {
+            let p = V2::new(-10.0 + k as f64 * 0.3, -9.0 + (k % 37) as f64 * 0.5);
+            assert_eq!(
+                ring.contains(p),
+                crate::scene::synth::geom::point_in_ring(p, &ring.pts)
+            );
+        }
+        assert!(off.iter().any(|v| matches!(
+            v,
+            Violation::CrossedBoundary {
+                lane_id: 2,
+                side: Side::Left,
+                ..
+            }
+        )));
         let mut gap = track(-1.75, 1.75);
         for s in &mut gap[10..20] {
             s.observed = false;

@@ -38,7 +38,11 @@ impl Signals {
     }
 
     fn cycle(&self) -> f64 {
-        let walk = if self.walk > 0.0 { self.walk + self.clear } else { 0.0 };
+        let walk = if self.walk > 0.0 {
+            self.walk + self.clear
+        } else {
+            0.0
+        };
         self.green.iter().map(|g| g + self.clear).sum::<f64>() + walk
     }
 

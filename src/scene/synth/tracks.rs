@@ -9,7 +9,9 @@ use rand_distr::{Distribution, LogNormal, Normal};
 
 use super::geom::{wrap_angle, V2};
 use super::traffic::Pose;
-use crate::scene::{Agent, AgentCategory, AgentType, State, HISTORY_STEPS, TOTAL_STEPS, CURRENT_STEP};
+use crate::scene::{
+    Agent, AgentCategory, AgentType, State, CURRENT_STEP, HISTORY_STEPS, TOTAL_STEPS,
+};
 
 /// What the track builder knows about one simulated agent.
 pub struct Truth<'a> {
@@ -117,7 +119,10 @@ pub fn build(truths: &[Truth], rng: &mut ChaCha8Rng) -> Vec<Agent> {
             t.role == Role::Other
                 && matches!(
                     t.agent_type,
-                    AgentType::Vehicle | AgentType::Pedestrian | AgentType::Cyclist | AgentType::Bus
+                    AgentType::Vehicle
+                        | AgentType::Pedestrian
+                        | AgentType::Cyclist
+                        | AgentType::Bus
                 )
                 && t.track.iter().all(|p| p.is_some())
                 && t.track[CURRENT_STEP].is_some_and(|p| (p.p - av_now).norm() < 40.0)
@@ -137,9 +142,8 @@ pub fn build(truths: &[Truth], rng: &mut ChaCha8Rng) -> Vec<Agent> {
         let forced = t.role != Role::Other || scored.contains(&i);
         let visible: Vec<bool> = (0..TOTAL_STEPS)
             .map(|k| {
-                t.track[k].is_some_and(|p| {
-                    forced || av_pos[k].is_some_and(|a| (p.p - a).norm() < range)
-                })
+                t.track[k]
+                    .is_some_and(|p| forced || av_pos[k].is_some_and(|a| (p.p - a).norm() < range))
             })
             .collect();
         let full = forced || rng.random_bool(0.12);
@@ -153,9 +157,9 @@ pub fn build(truths: &[Truth], rng: &mut ChaCha8Rng) -> Vec<Agent> {
             let mut nvx = Ar1::new(sv * scale, rng);
             let mut nvy = Ar1::new(sv * scale, rng);
             let mut states = vec![State::default(); TOTAL_STEPS];
-            for k in a..b {
-                if let Some(p) = t.track[k] {
-                    states[k] = State {
+            for (slot, pose) in states[a..b].iter_mut().zip(&t.track[a..b]) {
+                if let Some(p) = pose {
+                    *slot = State {
                         x: p.p.x + nx.next(rng),
                         y: p.p.y + ny.next(rng),
                         heading: wrap_angle(p.heading + nh.next(rng)),

@@ -45,7 +45,11 @@ impl Idm {
             AgentType::Cyclist => (rng.random_range(3.0..7.0), 1.0, 1.8),
             AgentType::Bus => (speed_limit * 0.85 * f, 0.8, 12.0),
             AgentType::Motorcyclist => (speed_limit * 1.1 * f, 2.5, 2.2),
-            _ => (speed_limit * f, rng.random_range(1.0..2.0), rng.random_range(4.2..5.3)),
+            _ => (
+                speed_limit * f,
+                rng.random_range(1.0..2.0),
+                rng.random_range(4.2..5.3),
+            ),
         };
         Idm {
             v0,
@@ -205,7 +209,7 @@ pub struct FocalSpawn {
     pub clear_radius: f64,
     /// Keep the focal's own chain free downstream of it (turn and through manoeuvres).
     pub clear_ahead: bool,
-    /// Chains where other traffic keeps 25 m away from the focal's start (lane changes).
+    /// Chains where other traffic keeps 40 m away from the focal's start (lane changes).
     pub clear_beside: Vec<usize>,
 }
 
@@ -272,7 +276,11 @@ impl<'a> Traffic<'a> {
             if chain.bike {
                 let n = (rng.random::<f64>() * 2.4 * density) as usize;
                 for _ in 0..n {
-                    cands.push((rng.random_range(0.0..len), rng.random_range(3.0..6.5), AgentType::Cyclist));
+                    cands.push((
+                        rng.random_range(0.0..len),
+                        rng.random_range(3.0..6.5),
+                        AgentType::Cyclist,
+                    ));
                 }
                 cands.sort_by(|a, b| b.0.total_cmp(&a.0));
                 cands.dedup_by(|a, b| (a.0 - b.0).abs() < 8.0);
@@ -321,7 +329,7 @@ impl<'a> Traffic<'a> {
                     if f.chain == ci {
                         (x - f.x).abs() > f.clear_radius && !(f.clear_ahead && x > f.x)
                     } else if f.clear_beside.contains(&ci) {
-                        (x - f.x).abs() > 25.0
+                        (x - f.x).abs() > 40.0
                     } else {
                         true
                     }
@@ -365,7 +373,11 @@ impl<'a> Traffic<'a> {
             None => 0.0,
         };
         let vel = t * m.v + n * lat_rate;
-        let heading = if vel.norm() > 0.3 { vel.angle() } else { t.angle() };
+        let heading = if vel.norm() > 0.3 {
+            vel.angle()
+        } else {
+            t.angle()
+        };
         Pose {
             p: c + n * m.lat,
             heading,
@@ -377,7 +389,10 @@ impl<'a> Traffic<'a> {
         let net = self.net;
         let m = &mut self.movers[i];
         let mut ahead = net.lanes[m.lane].path.length() - m.dist
-            + m.plan.iter().map(|&l| net.lanes[l].path.length()).sum::<f64>();
+            + m.plan
+                .iter()
+                .map(|&l| net.lanes[l].path.length())
+                .sum::<f64>();
         let mut last = m.plan.back().copied().unwrap_or(m.lane);
         while ahead < HORIZON {
             let succ = &net.lanes[last].succ;
@@ -423,7 +438,10 @@ impl<'a> Traffic<'a> {
         let mut leader: Option<(f64, f64)> = None;
         let mut stop_seen = false;
         let mut offset = -m.dist;
-        for (idx, l) in std::iter::once(m.lane).chain(m.plan.iter().copied()).enumerate() {
+        for (idx, l) in std::iter::once(m.lane)
+            .chain(m.plan.iter().copied())
+            .enumerate()
+        {
             let lane = &net.lanes[l];
             if idx > 0 && lane.speed_cap < v {
                 let d = offset.max(2.0);
@@ -493,7 +511,11 @@ impl<'a> Traffic<'a> {
         let mut covered = -m.dist;
         loop {
             let lane = &net.lanes[l];
-            let mark = if left { lane.left_mark } else { lane.right_mark };
+            let mark = if left {
+                lane.left_mark
+            } else {
+                lane.right_mark
+            };
             if covered < need_cross && !mark.crossable_from(side) {
                 return false;
             }
@@ -594,13 +616,13 @@ impl<'a> Traffic<'a> {
                 break;
             }
             let mut accs = vec![0.0; self.movers.len()];
-            for i in 0..self.movers.len() {
+            for (i, slot) in accs.iter_mut().enumerate() {
                 if !self.movers[i].alive {
                     continue;
                 }
                 self.extend_plan(i, rng);
                 let (acc, leader) = self.accel(i, t);
-                accs[i] = acc;
+                *slot = acc;
                 let m = &self.movers[i];
                 if m.lc.is_none() && m.agent_type != AgentType::Cyclist {
                     if let Some((left, from)) = m.lc_wish {

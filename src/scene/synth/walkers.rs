@@ -41,7 +41,14 @@ fn sidewalk(arm: &Arm, left: bool, extra: f64) -> f64 {
 }
 
 /// Walks along an arm at offset `u` from station `s0` with signed speed `speed` (m/s along s).
-fn walk_along(refl: &RefLine, u: f64, s0: f64, speed: f64, sway: f64, rng: &mut ChaCha8Rng) -> Actor {
+fn walk_along(
+    refl: &RefLine,
+    u: f64,
+    s0: f64,
+    speed: f64,
+    sway: f64,
+    rng: &mut ChaCha8Rng,
+) -> Actor {
     let phase = rng.random_range(0.0..std::f64::consts::TAU);
     let mut track = vec![None; TOTAL_STEPS];
     let standing_heading = rng.random_range(-std::f64::consts::PI..std::f64::consts::PI);
@@ -62,7 +69,11 @@ fn walk_along(refl: &RefLine, u: f64, s0: f64, speed: f64, sway: f64, rng: &mut 
         *slot = Some(Pose {
             p: refl.at(s, u + du),
             heading,
-            vel: if speed.abs() > 0.1 { vel } else { V2::default() },
+            vel: if speed.abs() > 0.1 {
+                vel
+            } else {
+                V2::default()
+            },
         });
     }
     Actor {
@@ -130,7 +141,12 @@ fn crosser(net: &Network, cw: usize, signals: &Signals, rng: &mut ChaCha8Rng) ->
 }
 
 /// All off-lane actors of a scene; `density` scales their numbers.
-pub fn populate(net: &Network, signals: &Signals, density: f64, rng: &mut ChaCha8Rng) -> Vec<Actor> {
+pub fn populate(
+    net: &Network,
+    signals: &Signals,
+    density: f64,
+    rng: &mut ChaCha8Rng,
+) -> Vec<Actor> {
     let mut out = vec![];
     let speed = Normal::new(1.4, 0.3).expect("valid normal");
     let count = |rng: &mut ChaCha8Rng, max: f64| (rng.random::<f64>() * max * density) as usize;
@@ -149,14 +165,17 @@ pub fn populate(net: &Network, signals: &Signals, density: f64, rng: &mut ChaCha
         out.push(walk_along(&arm.refl, u, s0, v, sway, rng));
     }
     for cw in 0..net.crosswalks.len() {
-        for _ in 0..count(rng, 3.5) {
+        for _ in 0..count(rng, 2.0) {
             out.push(crosser(net, cw, signals, rng));
         }
     }
     for arm in &net.arms {
         let (_, t_end) = arm.refl.pose(0.0);
         let base = t_end.angle();
-        for (shoulder, heading) in [(arm.shoulder_out, base), (arm.shoulder_in, base + std::f64::consts::PI)] {
+        for (shoulder, heading) in [
+            (arm.shoulder_out, base),
+            (arm.shoulder_in, base + std::f64::consts::PI),
+        ] {
             let Some((u, _)) = shoulder else { continue };
             if !rng.random_bool(0.75) {
                 continue;
@@ -178,7 +197,10 @@ pub fn populate(net: &Network, signals: &Signals, density: f64, rng: &mut ChaCha
         let arm = &net.arms[rng.random_range(0..net.arms.len())];
         let u = sidewalk(arm, rng.random_bool(0.5), rng.random_range(near..far));
         let s = rng.random_range(1.0..arm.refl.length - 1.0);
-        (arm.refl.at(s, u), rng.random_range(-3.14..3.14))
+        (
+            arm.refl.at(s, u),
+            rng.random_range(-std::f64::consts::PI..std::f64::consts::PI),
+        )
     };
     for (ty, max, near, far) in [
         (AgentType::Static, 5.0, 0.5, 5.0),
