@@ -388,12 +388,14 @@ fn strict_weight_loading() {
 }
 
 /// The crate's graph builder (`graph::build`) on the fixture reproduces the reference as well.
+/// Zero-length offsets must get angle 0 (`ZeroAngle::Zero`): the reference sums the dot product
+/// from +0.0, so atan2(±0, +0) = 0 for every heading (with π instead, x_a is off by 3e-2).
 #[test]
 fn golden_parity_with_crate_graph_builder() {
     let dev = Device::Cpu;
     let cfg = Config::from_qcnet_json(&dir().join("config.json")).unwrap();
     let f = model::golden::load_features(&dir().join("inputs.safetensors")).unwrap();
-    let inputs = SceneInputs::build(f, &lanet::graph::GraphConfig::qcnet());
+    let inputs = SceneInputs::build_with(f, &lanet::graph::GraphConfig::qcnet(), lanet::graph::ZeroAngle::Zero);
     let net = model::weights::load(&cfg, &dir().join("weights.safetensors"), &dev).unwrap();
     let out = net.forward(&inputs, None).unwrap();
     let gold = outputs();

@@ -66,15 +66,9 @@ fn sources() -> Vec<(String, Scene)> {
     out
 }
 
-/// The request `lanet record` writes for a scene: validated first (dangling relations dropped),
-/// its history only, the map inline, default targets.
+/// The request `lanet record` writes for a scene.
 fn record(name: &str, scene: &Scene) -> pb::SceneRequest {
-    let mut scene = scene.clone();
-    scene.validate(&lanet::scene::Limits::default()).unwrap();
-    for a in &mut scene.agents {
-        a.future = None;
-    }
-    convert::request_from_scene(&scene, name)
+    convert::record_scene(scene, name, &lanet::scene::Limits::default()).unwrap()
 }
 
 fn recorded() -> Vec<(String, pb::SceneRequest)> {

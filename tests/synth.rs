@@ -223,6 +223,8 @@ fn the_checker_catches_violations_in_generated_scenes() {
 #[ignore]
 /// Prints the world's statistics and speed (for reports):
 /// `cargo test --release --test synth statistics -- --ignored --nocapture`.
+#[test]
+#[ignore]
 fn statistics() {
     let config = SynthConfig::default();
     let n = 1000;
@@ -230,78 +232,126 @@ fn statistics() {
     let worlds: Vec<_> = (0..n).map(|s| generate_world(s, &config)).collect();
     let secs = t0.elapsed().as_secs_f64();
     println!(
-        "{n} scenes in {secs:.2} s = {:.0} scenes/s",
+        "{n} scenes in {secs:.2} s = {:.0} scenes/s (one thread)",
         n as f64 / secs
     );
-    let mut by_type = BTreeMap::new();
-    let mut by_cat = BTreeMap::new();
-    let mut man = BTreeMap::new();
-    let mut tracks = vec![];
-    let mut lanes = vec![];
-    let mut cws = vec![];
-    let mut veh_speed = vec![];
-    let mut ped_speed = vec![];
-    let mut viol = 0;
+    let mut by_type: BTreeMap<AgentType, usize> = BTreeMap::new();
+    let mut by_cat: BTreeMap<AgentCategory, usize> = BTreeMap::new();
+    let mut man: BTreeMap<Manoeuvre, usize> = BTreeMap::new();
+    let mut layouts: BTreeMap<String, usize> = BTreeMap::new();
+    let mut marks: BTreeMap<MarkType, usize> = BTreeMap::new();
+    let mut lane_types: BTreeMap<String, usize> = BTreeMap::new();
+    let mut q: BTreeMap<&str, Vec<f64>> = BTreeMap::new();
+    let (mut viol, mut close_pairs, mut intersection_lanes, mut all_lanes) = (0, 0, 0, 0);
     for w in &worlds {
-        tracks.push(w.scene.agents.len());
-        lanes.push(w.log_map.lane_segments.len());
-        cws.push(w.log_map.pedestrian_crossings.len());
-        *man.entry(w.focal_manoeuvre).or_insert(0) += 1;
+        *layouts.entry(format!("{:?}", w.layout)).or_default() += 1;
+        *man.entry(w.focal_manoeuvre).or_default() += 1;
+        let mut push = |k: &'static str, v: f64| q.entry(k).or_default().push(v);
+        push("tracks per scene", w.scene.agents.len() as f64);
+        push(
+            "lane segments per scene",
+            w.log_map.lane_segments.len() as f64,
+        );
+        push(
+            "crosswalks per scene",
+            w.log_map.pedestrian_crossings.len() as f64,
+        );
+        push("map elements per scene", w.scene.map.elements.len() as f64);
+        push("map points per scene", w.scene.map.num_points() as f64);
+        for l in w.log_map.lane_segments.values() {
+            all_lanes += 1;
+            intersection_lanes += l.is_intersection as usize;
+            *lane_types.entry(l.lane_type.to_string()).or_default() += 1;
+            *marks.entry(l.left_lane_mark_type).or_default() += 1;
+            *marks.entry(l.right_lane_mark_type).or_default() += 1;
+            let c = l.centerline.as_ref().unwrap();
+            let len: f64 = c
+                .windows(2)
+                .map(|p| (p[1].x - p[0].x).hypot(p[1].y - p[0].y))
+                .sum();
+            push("lane segment length (m)", len);
+        }
         for a in &w.scene.agents {
-            *by_type.entry(a.agent_type).or_insert(0) += 1;
-            *by_cat.entry(a.category).or_insert(0) += 1;
+            *by_type.entry(a.agent_type).or_default() += 1;
+            *by_cat.entry(a.category).or_default() += 1;
+            let t = full_track(a);
+            push(
+                "observed steps per track",
+                t.iter().filter(|s| s.observed).count() as f64,
+            );
             if let Some(s) = a.current() {
                 let v = s.vx.hypot(s.vy);
                 match a.agent_type {
-                    AgentType::Vehicle => veh_speed.push(v),
-                    AgentType::Pedestrian => ped_speed.push(v),
+                    AgentType::Vehicle => push("vehicle speed at t=49 (m/s)", v),
+                    AgentType::Pedestrian => push("pedestrian speed at t=49", v),
+                    AgentType::Cyclist => push("cyclist speed at t=49", v),
                     _ => {}
                 }
             }
+            if a.category == AgentCategory::Focal {
+                let (c, e) = (t[49], t[109]);
+                let v = c.vx.hypot(c.vy);
+                push("focal speed at t=49", v);
+                let path: f64 = t[49..]
+                    .windows(2)
+                    .map(|p| (p[1].x - p[0].x).hypot(p[1].y - p[0].y))
+                    .sum();
+                push("focal distance travelled in 6 s (m)", path);
+                let (px, py) = (c.x + c.vx * 6.0, c.y + c.vy * 6.0);
+                push(
+                    "focal constant-velocity endpoint error (m)",
+                    (px - e.x).hypot(py - e.y),
+                );
+            }
         }
-        let v = RuleChecker::new(&w.log_map).check_scene(&w.scene);
-        viol += v.len();
-        if !v.is_empty() {
-            println!("{}: {:?}", w.scene.scenario_id, &v[..v.len().min(3)]);
+        // Lane-bound agents closer than 2 m centre to centre while both move (a collision proxy).
+        let movers: Vec<Vec<State>> = w
+            .scene
+            .agents
+            .iter()
+            .filter(|a| {
+                matches!(
+                    a.agent_type,
+                    AgentType::Vehicle | AgentType::Bus | AgentType::Motorcyclist
+                )
+            })
+            .map(full_track)
+            .collect();
+        for i in 0..movers.len() {
+            for j in i + 1..movers.len() {
+                let hit = (0..TOTAL_STEPS).any(|k| {
+                    let (a, b) = (movers[i][k], movers[j][k]);
+                    a.observed
+                        && b.observed
+                        && a.vx.hypot(a.vy) > 1.0
+                        && b.vx.hypot(b.vy) > 1.0
+                        && (a.x - b.x).hypot(a.y - b.y) < 2.0
+                });
+                close_pairs += hit as usize;
+            }
         }
+        viol += RuleChecker::new(&w.log_map).check_scene(&w.scene).len();
     }
-    let q = |v: &mut Vec<f64>, p: f64| {
-        v.sort_by(|a, b| a.total_cmp(b));
-        v[((v.len() - 1) as f64 * p) as usize]
-    };
-    let mut t: Vec<f64> = tracks.iter().map(|&x| x as f64).collect();
-    let mut l: Vec<f64> = lanes.iter().map(|&x| x as f64).collect();
-    let mut c: Vec<f64> = cws.iter().map(|&x| x as f64).collect();
-    println!(
-        "tracks/scene min {} median {} max {}",
-        q(&mut t, 0.0),
-        q(&mut t, 0.5),
-        q(&mut t, 1.0)
-    );
-    println!(
-        "lanes/scene min {} median {} max {}",
-        q(&mut l, 0.0),
-        q(&mut l, 0.5),
-        q(&mut l, 1.0)
-    );
-    println!(
-        "crosswalks/scene min {} median {} max {}",
-        q(&mut c, 0.0),
-        q(&mut c, 0.5),
-        q(&mut c, 1.0)
-    );
-    println!("by type {by_type:?}");
-    println!("by category {by_cat:?}");
+    println!("layouts {layouts:?}");
+    println!("agents by type {by_type:?}");
+    println!("agents by category {by_cat:?}");
     println!("focal manoeuvres {man:?}");
     println!(
-        "vehicle speed at t=49: median {:.2} p90 {:.2}",
-        q(&mut veh_speed, 0.5),
-        q(&mut veh_speed, 0.9)
+        "lane types {lane_types:?}, in intersections {:.0} %",
+        100.0 * intersection_lanes as f64 / all_lanes as f64
     );
-    println!(
-        "pedestrian speed at t=49: median {:.2} p90 {:.2}",
-        q(&mut ped_speed, 0.5),
-        q(&mut ped_speed, 0.9)
-    );
-    println!("violations {viol}");
+    println!("mark types (lane sides) {marks:?}");
+    for (k, v) in &mut q {
+        v.sort_by(|a, b| a.total_cmp(b));
+        let at = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+        println!(
+            "{k}: min {:.1} p10 {:.1} median {:.1} p90 {:.1} max {:.1}",
+            at(0.0),
+            at(0.1),
+            at(0.5),
+            at(0.9),
+            at(1.0)
+        );
+    }
+    println!("moving vehicle pairs closer than 2 m: {close_pairs}; rule violations: {viol}");
 }

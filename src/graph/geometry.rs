@@ -25,13 +25,12 @@ pub fn wrap_angle(angle: f32) -> f32 {
     }
 }
 
-/// Signed angle from vector `ctr` to vector `nbr`: atan2(cross, dot), never NaN. For a zero `nbr` this
-/// is IEEE atan2 of signed zeros, exactly as in the reference: 0, except π when both components of
-/// `ctr` are negative (cross = +0, dot = −0). [`ZeroAngle`](super::ZeroAngle) decides whether the
-/// graph keeps that quirk.
+/// Signed angle from vector `ctr` to vector `nbr`: atan2(cross, dot), never NaN. The dot product is
+/// summed from +0.0, as torch's reduction in the reference does: for a zero `nbr` both products can be
+/// −0, and a plain sum would give dot = −0 and an angle of ±π; from +0.0 it is +0 and the angle 0.
 pub fn angle_between(ctr: [f32; 2], nbr: [f32; 2]) -> f32 {
     let cross = ctr[0] * nbr[1] - ctr[1] * nbr[0];
-    let dot = ctr[0] * nbr[0] + ctr[1] * nbr[1];
+    let dot = 0.0 + ctr[0] * nbr[0] + ctr[1] * nbr[1];
     cross.atan2(dot)
 }
 
@@ -103,10 +102,10 @@ mod tests {
         assert!((angle_between([1.0, 0.0], [0.0, 2.0]) - PI / 2.0).abs() < 1e-6);
         assert!((angle_between([0.0, 1.0], [1.0, 0.0]) + PI / 2.0).abs() < 1e-6);
         assert_eq!(angle_between([0.0, 0.0], [0.0, 0.0]), 0.0);
-        // The reference's quirk at a zero offset: π for a heading in the third quadrant.
-        assert_eq!(angle_between([-0.6, -0.8], [0.0, 0.0]), PI);
-        for ctr in [[0.6, -0.8], [-0.6, 0.8], [0.6, 0.8]] {
-            assert_eq!(angle_between(ctr, [0.0, 0.0]).abs(), 0.0);
+        // A zero vector has angle 0 in every quadrant (a plain dot product would give π for the
+        // third one, where both products are −0).
+        for ctr in [[-0.6, -0.8], [0.6, -0.8], [-0.6, 0.8], [0.6, 0.8]] {
+            assert_eq!(angle_between(ctr, [0.0, 0.0]), 0.0);
         }
         let r = relative(
             &Pose::new([0.0, 3.0], 0.5),

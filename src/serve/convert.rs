@@ -353,6 +353,21 @@ pub fn map_to_proto(map: &Map) -> pb::Map {
     }
 }
 
+/// What `lanet record` stores for a scene: the validated scene (dangling relations dropped) without
+/// its future, as a request named `request_id`.
+pub fn record_scene(
+    scene: &Scene,
+    request_id: &str,
+    limits: &Limits,
+) -> Result<pb::SceneRequest, SceneError> {
+    let mut scene = scene.clone();
+    scene.validate(limits)?;
+    for agent in &mut scene.agents {
+        agent.future = None;
+    }
+    Ok(request_from_scene(&scene, request_id))
+}
+
 /// A request for `scene` with its map inline: every agent with its 50 history states (unobserved ones
 /// as `missing`), targets left to the server's default.
 pub fn request_from_scene(scene: &Scene, request_id: impl Into<String>) -> pb::SceneRequest {

@@ -163,6 +163,18 @@ impl LoadedModel {
     }
 }
 
+/// The name of the preset `cfg` equals (`small`, `paper`, `qcnet`), or `custom`.
+pub fn preset_of(cfg: &Config) -> &'static str {
+    [
+        ("small", Config::small()),
+        ("paper", Config::paper()),
+        ("qcnet", Config::qcnet()),
+    ]
+    .into_iter()
+    .find(|(_, preset)| preset == cfg)
+    .map_or("custom", |(name, _)| name)
+}
+
 fn model_info(
     cfg: &Config,
     model_id: String,

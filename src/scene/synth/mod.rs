@@ -287,7 +287,8 @@ fn plan_focal(
             if x < 1.0 {
                 return None;
             }
-            signals.align_green_start(group, rng.random_range(4.0..6.5));
+            // Green shortly before the current step: the focal is just pulling away at t = 4.9 s.
+            signals.align_green_start(group, rng.random_range(3.0..4.8));
             Some(FocalSpawn {
                 clear_radius: 5.0,
                 ..spawn(ci, x, 0.0)

@@ -1,0 +1,32 @@
+//! Subcommands of the `lanet` binary. Each lives in its own file; this one only parses and dispatches.
+
+mod inspect;
+mod synth;
+
+use clap::{Parser, Subcommand};
+
+/// LANet trajectory forecasting: where every road user in a driving scene goes in the next 6 seconds.
+///
+/// Scenes are Argoverse 2 scenarios (a folder holding `scenario_<id>.parquet` and
+/// `log_map_archive_<id>.json`), from the AV2 dataset or from the built-in synthetic world.
+#[derive(Debug, Parser)]
+#[command(name = "lanet", version, propagate_version = true)]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Generate synthetic driving scenes and write them as AV2 scenario folders.
+    Synth(synth::Args),
+    /// Print a summary of scenes: agents by type and category, map elements by kind, points, relations.
+    Inspect(inspect::Args),
+}
+
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Synth(args) => synth::run(args),
+        Command::Inspect(args) => inspect::run(args),
+    }
+}
