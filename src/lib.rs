@@ -3,3 +3,4 @@ pub mod graph;
 pub mod scene;
 pub mod model;
 pub mod serve;
+pub mod train;

@@ -441,7 +441,8 @@ fn forward_timings() {
     time("golden config (488k params)", &golden, &golden_inputs(&golden_cfg));
     for (name, cfg) in [("qcnet preset (7.66M)", Config::qcnet()), ("paper preset", Config::paper()), ("small preset", Config::small())] {
         let vm = candle_nn::VarMap::new();
-        let net = model::weights::init(&cfg, &vm, &dev, 1).unwrap();
+        model::weights::init(&cfg, &vm, &dev, 1).unwrap();
+        let net = model::weights::detached(&cfg, &vm, &dev).unwrap();
         time(&format!("{name}, golden scene"), &net, &golden_inputs(&cfg));
     }
     // An AV2-size synthetic scene (LANet map style), built by the crate's graph builder.
@@ -462,7 +463,59 @@ fn forward_timings() {
         gc.targets = lanet::graph::Targets::CurrentObserved;
         let inputs = SceneInputs::build_with(f.clone(), &gc, lanet::graph::ZeroAngle::Zero);
         let vm = candle_nn::VarMap::new();
-        let net = model::weights::init(&cfg, &vm, &dev, 1).unwrap();
+        model::weights::init(&cfg, &vm, &dev, 1).unwrap();
+        let net = model::weights::detached(&cfg, &vm, &dev).unwrap();
         time(name, &net, &inputs);
+    }
+}
+
+#[test]
+#[ignore]
+fn debug_stage_times() {
+    let dev = Device::Cpu;
+    let cfg = Config::qcnet();
+    let vm = candle_nn::VarMap::new();
+    model::weights::init(&cfg, &vm, &dev, 1).unwrap();
+    let net = model::weights::detached(&cfg, &vm, &dev).unwrap();
+    let inputs = golden_inputs(&cfg);
+    for _ in 0..3 {
+        let t0 = std::time::Instant::now();
+        let map = net.encode_map(&inputs).unwrap();
+        let t1 = std::time::Instant::now();
+        let out = net.forward(&inputs, Some(&map)).unwrap();
+        out.pi.to_vec2::<f32>().unwrap();
+        let t2 = std::time::Instant::now();
+        println!("map {:.1} ms, rest {:.1} ms", (t1 - t0).as_secs_f64() * 1e3, (t2 - t1).as_secs_f64() * 1e3);
+        let p: Vec<u64> = model::attention::PROF.iter().map(|a| a.swap(0, std::sync::atomic::Ordering::Relaxed) / 1000).collect();
+        println!("attn ms: outer-agg {} post {} qkv {} r {} scores {} softmax {} msg {}", p[0], p[1], p[2], p[3], p[4], p[5], p[6]);
+    }
+}
+
+#[test]
+#[ignore]
+fn debug_calibrate() {
+    use candle_core::Module;
+    let dev = Device::Cpu;
+    let x = Tensor::randn(0f32, 1.0, (1900, 128), &dev).unwrap();
+    let w = Tensor::randn(0f32, 1.0, (512, 128), &dev).unwrap();
+    let lin = candle_nn::Linear::new(w.clone(), Some(Tensor::zeros(512, candle_core::DType::F32, &dev).unwrap()));
+    for _ in 0..3 {
+        let t0 = std::time::Instant::now();
+        for _ in 0..20 {
+            lin.forward(&x).unwrap();
+        }
+        let t1 = std::time::Instant::now();
+        let wt = w.t().unwrap().contiguous().unwrap();
+        for _ in 0..20 {
+            x.matmul(&wt).unwrap();
+        }
+        let t2 = std::time::Instant::now();
+        let big = Tensor::randn(0f32, 1.0, (24531, 128), &dev).unwrap();
+        let t3 = std::time::Instant::now();
+        for _ in 0..20 {
+            (&big + &big).unwrap();
+        }
+        let t4 = std::time::Instant::now();
+        println!("linear {:.2} ms, matmul contiguous {:.2} ms, add 24531x128 {:.2} ms (GFLOP/s {:.1})", (t1 - t0).as_secs_f64() * 50.0, (t2 - t1).as_secs_f64() * 50.0, (t4 - t3).as_secs_f64() * 50.0, 2.0 * 1900.0 * 128.0 * 512.0 / ((t2 - t1).as_secs_f64() / 20.0) / 1e9);
     }
 }

@@ -293,8 +293,6 @@ fn check_well_formed(x: &SceneInputs) {
         );
     }
     assert_eq!(x.pl2pl_type.len(), x.pl2pl.len());
-    assert_eq!(x.agent_input.len(), nodes);
-    assert!(x.agent_input.iter().flatten().all(|v| v.is_finite()));
     for arr in [
         &f.point_orientation,
         &f.point_magnitude,
@@ -371,7 +369,7 @@ fn rel_deviation(a: &EdgeSet, b: &EdgeSet) -> f32 {
         if w == 4 {
             worst = worst.max((ra[3] - rb[3]).abs());
         }
-        // Under ZeroAngle::Zero a coincident source has angle 0 whatever the frame.
+        // A coincident source has angle 0 whatever the frame.
         if ra[0] == 0.0 && rb[0] == 0.0 {
             worst = worst.max(angle_diff(ra[1], rb[1]));
         }
@@ -442,9 +440,7 @@ fn rotating_and_translating_the_scene_changes_no_relative_feature() {
     let base = scene(SAMPLE);
     for style in [MapStyle::Qcnet, MapStyle::Lanet] {
         let cfg = GraphConfig::lanet();
-        let build = |s: &Scene| {
-            SceneInputs::build_with(SceneFeatures::from_scene(s, style), &cfg, ZeroAngle::Zero)
-        };
+        let build = |s: &Scene| SceneInputs::build(SceneFeatures::from_scene(s, style), &cfg);
         let x0 = build(&base);
         check_well_formed(&x0);
         for (theta, shift) in [(0.7, [1234.5, -987.25]), (-2.9, [-5.0e3, 3.0e3])] {
@@ -463,63 +459,47 @@ fn rotating_and_translating_the_scene_changes_no_relative_feature() {
                 let dev = rel_deviation(a, b);
                 assert!(dev < 1e-4, "{style:?} {name}: rel deviates by {dev}");
             }
-            let mut input_dev: f32 = 0.0;
-            for (u, v) in x0.agent_input.iter().zip(&x1.agent_input) {
-                // An angle is compared in proportion to its vector's length (ill-conditioned near 0),
-                // and exactly at length 0.
-                let scale = |len: f32| if len == 0.0 { 1.0 } else { len.min(1.0) };
-                input_dev = input_dev
-                    .max((u[0] - v[0]).abs())
-                    .max((u[2] - v[2]).abs())
-                    .max(angle_diff(u[1], v[1]) * scale(u[0]))
-                    .max(angle_diff(u[3], v[3]) * scale(u[2]));
-            }
-            assert!(
-                input_dev < 1e-4,
-                "{style:?} agent inputs deviate by {input_dev}"
-            );
         }
     }
 }
 
 #[test]
-fn zero_offset_angles_follow_the_config() {
-    // Every target's own step-49 t2m edge has a zero offset. The reference's atan2 of signed zeros
-    // gives π there for headings in (−π, −π/2); ZeroAngle::Zero gives 0.
+fn zero_offset_edges_have_angle_zero() {
+    // Every target's own step-49 t2m edge has a zero offset. The reference sums the dot product from
+    // +0.0, so its angle is 0 whatever the heading; a plain f32 dot product would be −0 for headings
+    // in the third quadrant and give ±π there.
     let f = SceneFeatures::from_scene(&scene(SAMPLE), MapStyle::Qcnet);
-    let third_quadrant: Vec<bool> = (0..f.num_agents())
-        .map(|a| {
-            let h = f.agent_heading[a * T + 49];
-            h.cos() < 0.0 && h.sin() < 0.0
-        })
-        .collect();
-    let step49 = |x: &SceneInputs| -> Vec<(u32, f32)> {
-        (0..x.t2m.len())
+    let third_quadrant = |h: f32| h.cos() < 0.0 && h.sin() < 0.0;
+    for zero in [ZeroAngle::Reference, ZeroAngle::Zero] {
+        let x = SceneInputs::build_with(f.clone(), &GraphConfig::qcnet(), zero);
+        let step49: Vec<(usize, f32)> = (0..x.t2m.len())
             .filter(|&i| x.t2m.rel[i * 4 + 3] == 0.0)
-            .map(|i| (x.targets[x.t2m.dst[i] as usize], x.t2m.rel[i * 4 + 1]))
-            .collect()
-    };
-    let reference = SceneInputs::build(f.clone(), &GraphConfig::qcnet());
-    let zero = SceneInputs::build_with(f, &GraphConfig::qcnet(), ZeroAngle::Zero);
-    let r = step49(&reference);
-    assert_eq!(r.len(), 25);
-    let quirky = r
-        .iter()
-        .filter(|(a, _)| third_quadrant[*a as usize])
-        .count();
-    assert!(
-        quirky > 0,
-        "the sample scene has a target heading into the third quadrant"
-    );
-    for (a, angle) in r {
-        let expect = if third_quadrant[a as usize] {
-            std::f32::consts::PI
-        } else {
-            0.0
-        };
-        assert_eq!(angle.abs(), expect, "agent {a}");
+            .map(|i| {
+                (
+                    x.targets[x.t2m.dst[i] as usize] as usize,
+                    x.t2m.rel[i * 4 + 1],
+                )
+            })
+            .collect();
+        assert_eq!(step49.len(), 25);
+        assert!(
+            step49
+                .iter()
+                .any(|&(a, _)| third_quadrant(f.agent_heading[a * T + 49])),
+            "the sample scene has a target heading into the third quadrant"
+        );
+        for (a, angle) in step49 {
+            assert_eq!(angle, 0.0, "agent {a}");
+            if zero == ZeroAngle::Zero {
+                assert!(angle.is_sign_positive());
+            }
+        }
     }
-    assert!(step49(&zero).iter().all(|&(_, angle)| angle == 0.0));
+    let (c, s) = (-0.6f32, -0.8f32);
+    assert_eq!(
+        (c * 0.0 - s * 0.0).atan2(c * 0.0 + s * 0.0),
+        std::f32::consts::PI
+    );
 }
 
 #[test]
@@ -580,13 +560,6 @@ fn reordering_agents_permutes_the_edges_consistently() {
                 "{name} edge {i}"
             );
         }
-    }
-    for (a, &b) in new_of.iter().enumerate() {
-        let (a, b) = (a * HISTORY_STEPS, b as usize * HISTORY_STEPS);
-        assert_eq!(
-            x0.agent_input[a..a + HISTORY_STEPS],
-            x1.agent_input[b..b + HISTORY_STEPS]
-        );
     }
 }
 
@@ -1086,4 +1059,84 @@ fn graph_building_speed() {
     println!(
         "collate of the 3 LANet scenes: {collate_min:.2} / {collate_med:.2} ms (min / median)"
     );
+}
+
+#[test]
+fn test_split_scenes_predict_the_whole_future_of_current_scored_and_focal_agents() {
+    let s = scene("0a0af725-fbc3-41de-b969-3be718f694e2");
+    assert!(!s.has_future());
+    let f = SceneFeatures::from_scene(&s, MapStyle::Qcnet);
+    let x = SceneInputs::build(f.clone(), &GraphConfig::qcnet());
+    let expect: Vec<u32> = (0..f.num_agents())
+        .filter(|&a| {
+            f.agent_observed[a * T + 49]
+                || f.agent_category[a] >= AgentCategory::Scored.index() as u8
+        })
+        .map(|a| a as u32)
+        .collect();
+    assert!(!expect.is_empty());
+    assert_eq!(x.targets, expect);
+    for a in 0..f.num_agents() {
+        let future = &f.agent_predict[a * T + HISTORY_STEPS..(a + 1) * T];
+        let on = expect.contains(&(a as u32));
+        assert!(future.iter().all(|&p| p == on), "agent {a}");
+        // No future states: the future is never valid.
+        assert!(f.agent_valid[a * T + HISTORY_STEPS..(a + 1) * T]
+            .iter()
+            .all(|&v| !v));
+    }
+}
+
+#[test]
+fn typed_relations_survive_beyond_the_radius_and_the_cap() {
+    // Two lanes 400 m apart related as predecessor / successor, plus 320 lanes packed around the
+    // first one so that its radius neighbours exceed the 300 cap.
+    let lane = |id: u64, x: f64, y: f64| MapElement {
+        id,
+        kind: ElementKind::LaneCenterline {
+            lane_type: LaneType::Bike,
+            is_intersection: true,
+        },
+        points: vec![p(x, y), p(x + 1.0, y)],
+    };
+    let mut elements = vec![lane(1, 0.0, 0.0), lane(2, 400.0, 0.0)];
+    elements
+        .extend((0..320).map(|i| lane(10 + i, (i % 20) as f64 * 2.0, (i / 20) as f64 * 2.0 + 1.0)));
+    let s = Scene {
+        scenario_id: "far".into(),
+        city: "synthetic".into(),
+        start_timestamp_ns: 0.0,
+        agents: vec![agent(
+            "a",
+            AgentCategory::Focal,
+            vec![state(0.0, 0.0); HISTORY_STEPS],
+        )],
+        map: Map {
+            elements,
+            relations: vec![
+                Relation {
+                    from: 2,
+                    to: 1,
+                    kind: RelationKind::Successor,
+                },
+                Relation {
+                    from: 1,
+                    to: 2,
+                    kind: RelationKind::Predecessor,
+                },
+            ],
+        },
+    };
+    let f = SceneFeatures::from_scene(&s, MapStyle::Qcnet);
+    assert_eq!(f.polygon_type[0], LaneType::Bike.index() as u8);
+    assert_eq!(f.polygon_is_intersection[0], 0);
+    let x = SceneInputs::build(f, &GraphConfig::qcnet());
+    check_well_formed(&x);
+    let typed: Vec<(u32, u32, u8)> = (0..x.pl2pl.len())
+        .filter(|&i| x.pl2pl_type[i] > 0)
+        .map(|i| (x.pl2pl.src[i], x.pl2pl.dst[i], x.pl2pl_type[i]))
+        .collect();
+    assert_eq!(typed, [(1, 0, 2), (0, 1, 1)]);
+    // Lane 0 receives 300 radius edges (the cap) plus the typed one from 400 m away.
+    assert_eq!(x.pl2pl.dst.iter().filter(|&&d| d == 0).count(), 301);
 }

@@ -1010,3 +1010,81 @@ async fn health_reflection_model_info_and_metrics_before_the_first_request() {
     );
     bounded(stopping).await.unwrap().unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn calls_over_the_concurrency_limit_are_shed_on_every_connection() {
+    let gate = Gate::closed();
+    let server = start_gated(
+        &ServeConfig {
+            max_concurrent_requests: 1,
+            ..config()
+        },
+        &gate,
+    )
+    .await;
+    let addr = server.addr();
+    let holder = tokio::spawn(async move {
+        let mut c = client(addr).await;
+        predict_one(&mut c, small_scene()).await
+    });
+    let g = gate.clone();
+    bounded(tokio::task::spawn_blocking(move || g.wait_arrivals(1)))
+        .await
+        .unwrap();
+    // Another connection: the limit is global, and the refusal immediate.
+    let mut other = client(addr).await;
+    let started = Instant::now();
+    let status = predict_one(&mut other, small_scene()).await.unwrap_err();
+    assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
+    assert!(started.elapsed() < Duration::from_secs(2));
+    gate.open();
+    assert!(bounded(holder).await.unwrap().is_ok());
+    assert!(
+        predict_one(&mut other, small_scene()).await.is_ok(),
+        "served again once below the limit"
+    );
+    bounded(server.shutdown()).await.unwrap();
+}
+
+/// Fails its first batch, then behaves.
+struct FailsOnce {
+    inner: LanetBackend,
+    failed: bool,
+}
+
+impl Backend for FailsOnce {
+    type Input = LanetInput;
+    type MapEncoding = lanet::model::MapEncoding;
+    fn forecast(
+        &mut self,
+        batch: Vec<Work<LanetInput, Self::MapEncoding>>,
+    ) -> anyhow::Result<BatchOutput<Self::MapEncoding>> {
+        if !self.failed {
+            self.failed = true;
+            anyhow::bail!("injected failure");
+        }
+        self.inner.forecast(batch)
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_failing_batch_answers_internal_and_the_engine_goes_on() {
+    let (prepare, backend, info) = loaded().into_parts();
+    let backend = FailsOnce {
+        inner: backend,
+        failed: false,
+    };
+    let server = Server::start(&config(), prepare, backend, info)
+        .await
+        .unwrap();
+    let mut c = client(server.addr()).await;
+    let status = predict_one(&mut c, small_scene()).await.unwrap_err();
+    assert_eq!(status.code(), Code::Internal);
+    assert!(
+        status.message().contains("injected failure"),
+        "{}",
+        status.message()
+    );
+    assert!(predict_one(&mut c, small_scene()).await.is_ok());
+    bounded(server.shutdown()).await.unwrap();
+}

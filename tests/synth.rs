@@ -355,3 +355,66 @@ fn statistics() {
     }
     println!("moving vehicle pairs closer than 2 m: {close_pairs}; rule violations: {viol}");
 }
+
+/// Written and read back, a generated scene keeps its map and tracks (to float printing precision:
+/// the JSON map may lose the last bit of a coordinate).
+#[test]
+fn generated_scenes_round_trip_through_av2_files() {
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * a.abs().max(1.0);
+    let dir = tempfile::tempdir().unwrap();
+    for seed in 0..5 {
+        let w = generate_world(seed, &SynthConfig::default());
+        let sub = dir.path().join(&w.scene.scenario_id);
+        lanet::scene::av2::write_scenario(&w.scene, &sub).unwrap();
+        let back = lanet::scene::av2::read_scenario_dir(&sub).unwrap();
+        assert_eq!(back.scenario_id, w.scene.scenario_id);
+        let (a, b) = (&back.map, &w.scene.map);
+        assert_eq!(a.relations, b.relations, "seed {seed}");
+        assert_eq!(a.elements.len(), b.elements.len(), "seed {seed}");
+        for (x, y) in a.elements.iter().zip(&b.elements) {
+            assert_eq!(
+                (x.id, x.kind.class()),
+                (y.id, y.kind.class()),
+                "seed {seed}"
+            );
+            assert_eq!(x.points.len(), y.points.len());
+            for (p, q) in x.points.iter().zip(&y.points) {
+                assert!(
+                    close(p.x, q.x) && close(p.y, q.y),
+                    "seed {seed}: {p:?} vs {q:?}"
+                );
+            }
+        }
+        let mut agents = w.scene.agents.clone();
+        agents.sort_by(|a, b| a.id.cmp(&b.id));
+        assert_eq!(back.agents.len(), agents.len());
+        for (x, y) in back.agents.iter().zip(&agents) {
+            assert_eq!(
+                (&x.id, x.agent_type, x.category),
+                (&y.id, y.agent_type, y.category)
+            );
+            let (sx, sy) = (full_track(x), full_track(y));
+            for (p, q) in sx.iter().zip(&sy) {
+                assert_eq!(p.observed, q.observed, "seed {seed}: track {}", x.id);
+                if p.observed {
+                    assert!(close(p.x, q.x) && close(p.y, q.y) && close(p.heading, q.heading));
+                    assert!(close(p.vx, q.vx) && close(p.vy, q.vy));
+                }
+            }
+        }
+    }
+}
+
+#[test]
+#[ignore]
+fn debug_tmp() {
+    let w = generate_world(10023, &SynthConfig::default());
+    let a = w.scene.agents.iter().find(|a| a.id == "52107").unwrap();
+    println!("{:?} {:?} {:?}", a.agent_type, a.category, w.layout);
+    let t = full_track(a);
+    for (k, s) in t.iter().enumerate().filter(|(_, s)| s.observed) {
+        println!("{k} {:.2} {:.2} h {:.2} v {:.2},{:.2}", s.x, s.y, s.heading, s.vx, s.vy);
+    }
+    let v = serde_json::json!({"map": w.log_map, "agents": w.scene.agents, "man": format!("{:?}", w.focal_manoeuvre), "layout": format!("{:?}", w.layout)});
+    std::fs::write("/tmp/synth_dump/10023.json", v.to_string()).unwrap();
+}

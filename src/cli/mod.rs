@@ -2,6 +2,7 @@
 
 mod inspect;
 mod synth;
+mod train;
 
 use clap::{Parser, Subcommand};
 
@@ -22,11 +23,14 @@ enum Command {
     Synth(synth::Args),
     /// Print a summary of scenes: agents by type and category, map elements by kind, points, relations.
     Inspect(inspect::Args),
+    /// Train a model (synthetic world or an AV2 split) into a run folder.
+    Train(train::Args),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Synth(args) => synth::run(args),
         Command::Inspect(args) => inspect::run(args),
+        Command::Train(args) => train::run(args),
     }
 }

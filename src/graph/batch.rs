@@ -86,7 +86,6 @@ impl Batch {
             let node = a * HISTORY_STEPS as u32;
             let m = targets as u32;
             append_features(&mut inputs.features, f, p);
-            inputs.agent_input.extend_from_slice(&s.agent_input);
             inputs.targets.extend(s.targets.iter().map(|t| t + a));
             append_edges(&mut inputs.pt2pl, &s.pt2pl, q, p);
             append_edges(&mut inputs.pl2pl, &s.pl2pl, p, p);

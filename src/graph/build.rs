@@ -7,11 +7,16 @@
 //!   `max_neighbours` hits for one query the nearest are kept (ties by index) — the spec leaves the
 //!   choice open. The query side follows the reference: polygons for pl2a and pl2m (≤ 300 agents per
 //!   polygon), destinations for pl2pl, a2a and a2m (≤ 300 sources each), destinations for pt2pt (k).
-//! - Searches run over valid nodes only. The reference searches all agents (unobserved ones sit at the
-//!   city origin) and filters afterwards, so its cap can count agents that are then dropped; the
-//!   results differ only when a query has more than 300 candidates.
+//! - Searches run over the eligible nodes only (valid agent-time nodes; targets for pl2m; agents valid
+//!   at step 49 as a2m sources). The reference searches all agents (unobserved ones sit at the city
+//!   origin) and filters afterwards, so its cap can count agents that are then dropped; the results
+//!   differ only when a query has more than 300 candidates.
+//! - pt2pt: the k nearest other points, ties by index. Sources at equal distance up to f32 rounding
+//!   can swap when the scene is rotated (the only place where the edge lists are not rotation
+//!   invariant bit for bit; the tests check that such swaps are ties).
+//! - The features must have the lengths [`SceneFeatures`] documents (as `from_scene` makes them).
 
-use super::geometry::{angle_between, relative, Pose};
+use super::geometry::{relative, Pose};
 use super::spatial::{Grid, Hit};
 use super::{EdgeSet, SceneFeatures, SceneInputs};
 use crate::scene::{CURRENT_STEP, HISTORY_STEPS, TOTAL_STEPS};
@@ -88,16 +93,16 @@ impl Targets {
     }
 }
 
-/// The angle feature of a zero vector: an edge whose source sits exactly on its destination (every
-/// target's own step-49 t2m edge, duplicate map vertices, lanes sharing an anchor) or a stationary
-/// agent's motion and a zero velocity in the agent inputs.
+/// The angle feature of an edge whose source sits exactly on its destination (every target's own
+/// step-49 t2m edge, duplicate map vertices, lanes sharing an anchor). Both rules give 0 — the
+/// reference sums the dot product from +0.0 (see [`angle_between`](super::geometry::angle_between)),
+/// so it has no ±π case — and differ only in the sign of that zero.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum ZeroAngle {
-    /// IEEE atan2 of signed zeros, as the reference computes it: 0, or π when the destination's heading
-    /// lies in (−π, −π/2). Needed for parity with the reference; not rotation invariant.
+    /// The reference's value bit for bit (±0, the sign following the destination's heading).
     #[default]
     Reference,
-    /// Always 0: rotation invariant (DESIGN invariant 1).
+    /// +0.0 always.
     Zero,
 }
 
@@ -179,7 +184,7 @@ impl Pairs {
 }
 
 /// The edge set of `pairs` with features `rel(src, dst)`; under [`ZeroAngle::Zero`] the angle (column
-/// 1) of a zero-length offset is set to 0.
+/// 1) of a zero-length offset is +0.0.
 fn edge_set<const W: usize>(
     pairs: &[(u32, u32)],
     zero: ZeroAngle,
@@ -209,15 +214,13 @@ fn with_time(r: [f32; 3], dt: f32) -> [f32; 4] {
 
 impl SceneInputs {
     /// Every edge set of one scene, with its relative features (see the field docs of
-    /// [`SceneInputs`] and the module docs for the conventions). Zero vectors get the reference's
-    /// angles ([`ZeroAngle::Reference`]), which the parity fixture needs.
+    /// [`SceneInputs`] and the module docs for the conventions), bit-compatible with the reference's
+    /// angles ([`ZeroAngle::Reference`]).
     pub fn build(features: SceneFeatures, cfg: &GraphConfig) -> SceneInputs {
         SceneInputs::build_with(features, cfg, ZeroAngle::Reference)
     }
 
-    /// [`build`](Self::build) with a choice of zero-vector angle: [`ZeroAngle::Zero`] makes every
-    /// feature exactly rotation invariant (for models trained here rather than loaded from the
-    /// reference).
+    /// [`build`](Self::build) with a choice of the sign of a zero-offset angle ([`ZeroAngle`]).
     pub fn build_with(
         features: SceneFeatures,
         cfg: &GraphConfig,
@@ -242,31 +245,6 @@ impl SceneInputs {
             .flat_map(|a| (0..H).map(move |t| (a, t)))
             .map(|(a, t)| Pose::new(pos(a, t), head(a, t)))
             .collect();
-
-        let mut agent_input = Vec::with_capacity(agents * H);
-        for a in 0..agents {
-            for t in 0..H {
-                let observed = f.agent_observed[a * T + t];
-                let motion = if t > 0 && observed && f.agent_observed[a * T + t - 1] {
-                    let (p, q) = (pos(a, t), pos(a, t - 1));
-                    [p[0] - q[0], p[1] - q[1]]
-                } else {
-                    [0.0, 0.0]
-                };
-                let v = f.agent_velocity[a * T + t];
-                let h = nodes[a * H + t].dir;
-                let m_len = (motion[0] * motion[0] + motion[1] * motion[1]).sqrt();
-                let v_len = (v[0] * v[0] + v[1] * v[1]).sqrt();
-                let angle = |len: f32, u: [f32; 2]| {
-                    if len == 0.0 && zero_angle == ZeroAngle::Zero {
-                        0.0
-                    } else {
-                        angle_between(h, u)
-                    }
-                };
-                agent_input.push([m_len, angle(m_len, motion), v_len, angle(v_len, v)]);
-            }
-        }
 
         // ---- map ----
         let mut pt2pl_pairs: Vec<(u32, u32)> = (0..points)
@@ -463,7 +441,6 @@ impl SceneInputs {
         });
 
         SceneInputs {
-            agent_input,
             targets,
             pt2pl,
             pl2pl,

@@ -32,12 +32,6 @@ impl EdgeSet {
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct SceneInputs {
     pub features: SceneFeatures,
-    /// [A·H] the agent encoder's continuous inputs per agent-time node (QCNET_SPEC §3.2):
-    /// [|m_t|, ang(h_t, m_t), |v_t|, ang(h_t, v_t)] with motion m_t = p_t − p_{t−1} when both steps are
-    /// observed, else 0. Added by the graph builder (angles need atan2, which candle lacks). At valid
-    /// nodes this equals the reference; at invalid nodes (never a message source) the reference's
-    /// zero-filled positions would give a spurious jump instead.
-    pub agent_input: Vec<[f32; 4]>,
     /// Agents that are decoded (QCNet: any predict-mask step; serving: the requested agents).
     pub targets: Vec<u32>,
     /// point → its polygon; rel = [distance, angle, orientation difference] (QCNET_SPEC §3.1).

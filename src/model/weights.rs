@@ -105,6 +105,17 @@ pub fn init(cfg: &Config, varmap: &VarMap, dev: &Device, seed: u64) -> Result<La
     Ok(model)
 }
 
+/// An inference copy of a model whose parameters live in `varmap`: plain (detached) tensors sharing
+/// the variables' storage. Built from `Var`s directly, every forward would record the autograd graph
+/// and keep all intermediates alive until the outputs are dropped (GBs of memory, page faults).
+pub fn detached(cfg: &Config, varmap: &VarMap, dev: &Device) -> Result<LaNet> {
+    let tensors: HashMap<String, Tensor> = {
+        let data = varmap.data().lock().map_err(|_| candle_core::Error::Msg("varmap lock poisoned".into()))?;
+        data.iter().map(|(n, v)| (n.clone(), v.as_tensor().detach())).collect()
+    };
+    from_tensors(cfg, tensors, "varmap", dev)
+}
+
 /// A random n × n orthogonal matrix (row-major): Gram–Schmidt on a Gaussian matrix, in f64.
 fn orthogonal(n: usize, rng: &mut rand_chacha::ChaCha8Rng) -> Vec<f32> {
     let mut rows: Vec<Vec<f64>> = Vec::with_capacity(n);

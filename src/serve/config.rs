@@ -142,8 +142,10 @@ mod tests {
     #[test]
     fn bad_values_are_refused_with_the_flag_name() {
         assert!(Cli::try_parse_from(["lanet", "--max-batch-scenes", "0"]).is_err());
-        let mut c = ServeConfig::default();
-        c.drain_timeout_s = f64::NAN;
+        let c = ServeConfig {
+            drain_timeout_s: f64::NAN,
+            ..ServeConfig::default()
+        };
         assert!(c
             .check()
             .unwrap_err()

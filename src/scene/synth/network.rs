@@ -15,6 +15,8 @@ use crate::scene::{LaneType, MarkType, Point};
 
 /// Centerline and boundary vertices are at most this far apart (AV2 centerlines: ~1–2 m).
 const VERTEX_SPACING: f64 = 1.5;
+/// Bézier control distance of straight-through connectors, as a fraction of the chord.
+const STRAIGHT_CONTROL: f64 = 0.33;
 /// Lateral acceleration a vehicle accepts in a turn; sets the speed cap of turning connectors.
 const TURN_LATERAL_ACCEL: f64 = 2.8;
 
@@ -471,7 +473,12 @@ impl Builder<'_> {
         let (p0, h0) = a.pose(a.length());
         let (p3, h3) = b.pose(0.0);
         let chord = (p3 - p0).norm();
-        let c = chord * if turn == Turn::Straight { 0.33 } else { 0.39 };
+        let c = chord
+            * if turn == Turn::Straight {
+                STRAIGHT_CONTROL
+            } else {
+                0.39
+            };
         let raw = bezier(p0, p0 + h0 * c, p3 - h3 * c, p3, 32);
         let centre = resample(&raw, 1.25);
         let left = offset(&centre, width / 2.0);
@@ -498,9 +505,10 @@ impl Builder<'_> {
     }
 }
 
-/// Corner curb of the drivable area from `a` (heading `ha` into the junction) to `b` (heading `hb` into
-/// the junction): a quadratic arc through the corner where the two road edges meet, or a straight
-/// chord where the edges are nearly parallel.
+/// Curb of the drivable area from `a` (heading `ha` into the junction) to `b` (heading `hb` into the
+/// junction). Between adjacent arms: a quadratic arc through the corner where the two road edges meet.
+/// Across the open side of a T-junction (nearly parallel edges): the same cubic as the straight
+/// connectors that run along it, so that their outermost lane stays inside however the arms bend.
 fn curb(a: V2, ha: V2, b: V2, hb: V2, out: &mut Vec<V2>) {
     let den = ha.cross(hb);
     if den.abs() > 0.5 {
@@ -514,6 +522,10 @@ fn curb(a: V2, ha: V2, b: V2, hb: V2, out: &mut Vec<V2>) {
                 out.push(a * ((1.0 - t) * (1.0 - t)) + c * (2.0 * t * (1.0 - t)) + b * (t * t));
             }
         }
+    } else {
+        let c = (b - a).norm() * STRAIGHT_CONTROL;
+        let pts = bezier(a, a + ha * c, b + hb * c, b, 16);
+        out.extend_from_slice(&pts[1..16]);
     }
 }
 
@@ -778,11 +790,8 @@ fn connect_arms(b: &mut Builder, arms: &[Arm], road_a: &RoadSpec, road_b: &RoadS
             } else {
                 Turn::Right
             };
-            let w = if ia % 2 == 0 {
-                road_a.lane_w
-            } else {
-                road_b.lane_w
-            };
+            let road = if ia % 2 == 0 { road_a } else { road_b };
+            let w = road.lane_w;
             let n_out = bb.out_lanes.len();
             let pairs: Vec<(usize, usize)> = match turn {
                 Turn::Straight => (0..n_in.min(n_out)).map(|i| (i, i)).collect(),
@@ -798,7 +807,7 @@ fn connect_arms(b: &mut Builder, arms: &[Arm], road_a: &RoadSpec, road_b: &RoadS
             let bike_turn = turn == Turn::Straight || (turn == Turn::Right && n == 3 && ia == 1);
             if bike_turn {
                 if let (Some(fa), Some(tbk)) = (&a.in_bike, &bb.out_bike) {
-                    let bw = road_a.bike_w.or(road_b.bike_w).unwrap_or(1.5);
+                    let bw = road.bike_w.unwrap_or(1.5);
                     b.connector(fa[0], tbk[0], turn, bw, LaneType::Bike);
                 }
             }
@@ -829,7 +838,7 @@ mod tests {
 
     #[test]
     fn drivable_rings_are_simple_counter_clockwise_and_hold_every_lane() {
-        for seed in 0..300 {
+        for seed in 0..1500 {
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             let net = build(&mut rng, &SynthConfig::default());
             let ring = ring_of(&net);

@@ -1,7 +1,8 @@
 //! From true trajectories to AV2-like tracks: what the AV's tracker would report. Agents are seen only
 //! within sensor range of the AV, most tracks are short fragments (occlusion, tracker id switches split
 //! one object into several tracks), positions/headings/velocities carry temporally correlated noise,
-//! and the categories follow AV2 (fragment / unscored / scored / focal).
+//! and the categories follow AV2 (fragment / unscored / scored / focal). Tracks seen only in the
+//! future are dropped, as readers of AV2 files drop them.
 
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -87,7 +88,7 @@ fn windows(visible: &[bool], full: bool, rng: &mut ChaCha8Rng) -> Vec<(usize, us
     if full {
         return vec![best];
     }
-    let len_dist = LogNormal::new(18f64.ln(), 0.9).expect("valid lognormal");
+    let len_dist = LogNormal::new(28f64.ln(), 0.9).expect("valid lognormal");
     let len = |rng: &mut ChaCha8Rng| (len_dist.sample(rng).round() as usize).clamp(2, run);
     let l1 = len(rng);
     let s1 = best.0 + rng.random_range(0..=run - l1);
@@ -168,6 +169,11 @@ pub fn build(truths: &[Truth], rng: &mut ChaCha8Rng) -> Vec<Agent> {
                         observed: true,
                     };
                 }
+            }
+            // Tracks seen only in the future are not agents (QCNet's rule, and what `scene::av2`
+            // reads back from a written file), so the in-memory scene matches its files.
+            if !states[..HISTORY_STEPS].iter().any(|s| s.observed) {
+                continue;
             }
             let observed = states.iter().filter(|s| s.observed).count();
             let category = match t.role {

@@ -1,0 +1,226 @@
+//! `lanet train`: train a model on the synthetic world (generated on the fly) or on an AV2 split.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+use lanet::model::Config;
+use lanet::train::run::{self, Event};
+use lanet::train::{DataSource, OptimConfig, TrainConfig, Trainer};
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Run folder (config.json, train.json, metrics.jsonl, checkpoints/, model.safetensors).
+    #[arg(long)]
+    out: PathBuf,
+    /// Model preset: `small`, `paper` or `qcnet` (ignored with --model-config).
+    #[arg(long, default_value = "small")]
+    preset: String,
+    /// A model configuration JSON (as written to config.json) instead of a preset.
+    #[arg(long)]
+    model_config: Option<PathBuf>,
+    /// Dropout override. Default 0: data is generated fresh every step (nothing to over-fit), and
+    /// candle's CPU dropout cannot be seeded, so any dropout makes the run non-reproducible.
+    #[arg(long, default_value_t = 0.0)]
+    dropout: f32,
+    /// `synthetic`, `synthetic:SEED` (training seeds SEED + step·batch …) or `av2:<root>/<split>`.
+    #[arg(long, default_value = "synthetic:0")]
+    data: String,
+    /// Optimisation steps.
+    #[arg(long, default_value_t = 1000)]
+    steps: usize,
+    /// Scenes per step.
+    #[arg(long, default_value_t = 8)]
+    batch_size: usize,
+    /// Peak learning rate (QCNet: 5e-4 at batch 32).
+    #[arg(long, default_value_t = 5e-4)]
+    lr: f64,
+    /// Final learning rate of the cosine schedule.
+    #[arg(long, default_value_t = 0.0)]
+    min_lr: f64,
+    /// Weight decay of Linear/GRU weights (QCNet: 1e-4).
+    #[arg(long, default_value_t = 1e-4)]
+    weight_decay: f64,
+    /// Linear warm-up steps.
+    #[arg(long, default_value_t = 50)]
+    warmup: usize,
+    /// Gradient clipping by global norm (0: off).
+    #[arg(long, default_value_t = 5.0)]
+    clip: f64,
+    /// Seed of the parameter initialisation.
+    #[arg(long, default_value_t = 2023)]
+    seed: u64,
+    /// Held-out validation scenes (synthetic seeds --val-seed ..).
+    #[arg(long, default_value_t = 32)]
+    val_count: usize,
+    #[arg(long, default_value_t = 1_000_000_000)]
+    val_seed: u64,
+    /// Validate every N steps (and at the end).
+    #[arg(long, default_value_t = 200)]
+    val_every: usize,
+    /// Checkpoint every N steps (and at the end).
+    #[arg(long, default_value_t = 100)]
+    checkpoint_every: usize,
+    /// Resume from a checkpoint folder, or from the newest checkpoint of a run folder. The run's own
+    /// settings (train.json) are used; the other flags are ignored except --out.
+    #[arg(long)]
+    resume: Option<PathBuf>,
+    /// Compute threads (default: $RAYON_NUM_THREADS, else all cores). Always set explicitly because
+    /// candle re-reads the CPU count on every matmul otherwise (FIELD_NOTES).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+/// Sets RAYON_NUM_THREADS for this process before any compute starts.
+pub fn set_threads(threads: Option<usize>) -> anyhow::Result<usize> {
+    let n = match threads {
+        Some(n) => n,
+        None => match std::env::var("RAYON_NUM_THREADS") {
+            Ok(v) => v.parse().with_context(|| format!("RAYON_NUM_THREADS={v:?} is not a number"))?,
+            Err(_) => std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+        },
+    };
+    if n == 0 {
+        anyhow::bail!("--threads must be positive");
+    }
+    // Single-threaded at this point: nothing else reads the environment concurrently.
+    std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    Ok(n)
+}
+
+fn model_config(args: &Args) -> anyhow::Result<Config> {
+    let mut cfg = match &args.model_config {
+        Some(p) => Config::load(p)?,
+        None => match args.preset.as_str() {
+            "small" => Config::small(),
+            "paper" => Config::paper(),
+            "qcnet" => Config::qcnet(),
+            other => anyhow::bail!("--preset {other:?}: expected small, paper or qcnet"),
+        },
+    };
+    cfg.dropout = args.dropout;
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+fn resume_dir(path: &Path) -> anyhow::Result<PathBuf> {
+    if path.join("state.json").is_file() {
+        return Ok(path.to_path_buf());
+    }
+    run::latest_checkpoint(path)?.with_context(|| format!("{}: neither a checkpoint nor a run folder with checkpoints", path.display()))
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let threads = set_threads(args.threads)?;
+    let mut trainer = match &args.resume {
+        Some(p) => {
+            let dir = resume_dir(p)?;
+            eprintln!("resuming from {}", dir.display());
+            Trainer::resume(&dir)?
+        }
+        None => {
+            let cfg = TrainConfig {
+                model: model_config(&args)?,
+                optim: OptimConfig {
+                    lr: args.lr,
+                    weight_decay: args.weight_decay,
+                    beta1: 0.9,
+                    beta2: 0.999,
+                    eps: 1e-8,
+                    warmup_steps: args.warmup,
+                    total_steps: args.steps,
+                    min_lr: args.min_lr,
+                    clip_norm: (args.clip > 0.0).then_some(args.clip),
+                },
+                batch_size: args.batch_size,
+                init_seed: args.seed,
+                data: DataSource::parse(&args.data)?,
+                val_seed: args.val_seed,
+                val_count: args.val_count,
+                val_every: args.val_every,
+                checkpoint_every: args.checkpoint_every,
+            };
+            Trainer::new(cfg)?
+        }
+    };
+    let cfg = trainer.config().clone();
+    let (decay, no_decay) = trainer.decay_groups();
+    eprintln!(
+        "training {} parameters ({decay} with weight decay, {no_decay} without) for {} steps of {} scenes on {threads} thread(s); run folder {}",
+        trainer.num_parameters(),
+        cfg.optim.total_steps,
+        cfg.batch_size,
+        args.out.display()
+    );
+    let start = trainer.step_count();
+    let bar = ProgressBar::new(cfg.optim.total_steps as u64);
+    bar.set_position(start as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} [{elapsed_precise}<{eta_precise}] {msg}")
+            .context("progress bar template")?,
+    );
+    // Without a terminal (nohup, CI) the bar is hidden: print a plain line every few steps instead.
+    let plain = !std::io::stderr().is_terminal();
+    let started = Instant::now();
+    let mut scenes = 0usize;
+    let report = run::run(&mut trainer, &args.out, |event| match event {
+        Event::Step(s) => {
+            scenes += s.scenes;
+            let rate = scenes as f64 / started.elapsed().as_secs_f64().max(1e-9);
+            let caip = match (s.caip_sparsity, s.caip_mean_weight) {
+                (Some(sp), Some(w)) => format!(" caip {sp:.4} w̄ {w:.3}"),
+                _ => String::new(),
+            };
+            let msg = format!(
+                "loss {:.3} (prop {:.3} ref {:.3} cls {:.3}{caip}) lr {:.2e} |g| {:.2} {rate:.2} scenes/s",
+                s.loss, s.reg_propose, s.reg_refine, s.cls, s.lr, s.grad_norm
+            );
+            bar.set_position(s.step as u64 + 1);
+            if plain {
+                if s.step % 10 == 0 || s.step + 1 == cfg.optim.total_steps {
+                    eprintln!("step {}/{} {msg} ({:.2} s/step)", s.step + 1, cfg.optim.total_steps, s.secs);
+                }
+            } else {
+                bar.set_message(msg);
+            }
+        }
+        Event::Validation { step, report } => {
+            let line = |scope| {
+                report
+                    .row(lanet::eval::evaluate::Method::Model, scope)
+                    .map(|r| {
+                        format!(
+                            "minADE6 {:.3} minFDE6 {:.3} MR6 {:.3} b-minFDE6 {:.3} minFDE1 {:.3}",
+                            r.k6.min_ade, r.k6.min_fde, r.k6.miss_rate, r.k6.brier_min_fde, r.k1.min_fde
+                        )
+                    })
+                    .unwrap_or_default()
+            };
+            let kept = report.caip_kept_fraction.map(|k| format!(" CAIP kept {:.3}", k)).unwrap_or_default();
+            bar.println(format!(
+                "validation @ {step} ({} scenes): focal {} | scored {}{kept}",
+                report.scenes,
+                line(lanet::eval::evaluate::Scope::Focal),
+                line(lanet::eval::evaluate::Scope::Scored)
+            ));
+        }
+        Event::Checkpoint(dir) => {
+            if plain {
+                eprintln!("checkpoint {}", dir.display());
+            }
+        }
+    })?;
+    bar.finish_and_clear();
+    let secs = started.elapsed().as_secs_f64();
+    let steps = cfg.optim.total_steps - start;
+    eprintln!(
+        "done: {steps} steps in {secs:.0} s ({:.3} steps/s, {:.2} scenes/s); weights {}",
+        steps as f64 / secs.max(1e-9),
+        scenes as f64 / secs.max(1e-9),
+        args.out.join("model.safetensors").display()
+    );
+    print!("{}", report.table());
+    Ok(())
+}
