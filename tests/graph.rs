@@ -1140,3 +1140,79 @@ fn typed_relations_survive_beyond_the_radius_and_the_cap() {
     // Lane 0 receives 300 radius edges (the cap) plus the typed one from 400 m away.
     assert_eq!(x.pl2pl.dst.iter().filter(|&&d| d == 0).count(), 301);
 }
+
+/// End to end: the raw AV2 files → our preprocessing → our graph → the model with the reference's
+/// weights reproduce the reference's outputs (`outputs.safetensors`). Compared where the reference's
+/// numbers do not depend on its city frame: valid agent-time nodes of x_a (an invalid node's input
+/// motion comes from zero-filled positions, i.e. from where the frame's origin is) and every decoded
+/// trajectory.
+#[test]
+fn av2_files_through_our_graph_reproduce_the_reference_forward() {
+    use candle_core::{Device, Tensor};
+    let dev = Device::Cpu;
+    let dir = data("qcnet-golden");
+    let cfg = lanet::model::Config::from_qcnet_json(&dir.join("config.json")).unwrap();
+    let net = lanet::model::weights::load(&cfg, &dir.join("weights.safetensors"), &dev).unwrap();
+    let gold = candle_core::safetensors::load(dir.join("outputs.safetensors"), &dev).unwrap();
+    let mut f = SceneFeatures::from_scene(&scene(SAMPLE), MapStyle::Qcnet);
+    if std::env::var("CITY").is_ok() {
+        let o = f.origin;
+        let city = |p: &mut [f32; 2]| {
+            *p = [(p[0] as f64 + o[0]) as f32, (p[1] as f64 + o[1]) as f32];
+        };
+        for (i, p) in f.agent_position.iter_mut().enumerate() {
+            if f.agent_observed[i] {
+                city(p);
+            }
+        }
+        f.polygon_position.iter_mut().for_each(city);
+        f.point_position.iter_mut().for_each(city);
+    }
+    let valid_nodes: Vec<u32> = (0..f.num_agents() * HISTORY_STEPS)
+        .filter(|&n| f.agent_valid[(n / HISTORY_STEPS) * T + n % HISTORY_STEPS])
+        .map(|n| n as u32)
+        .collect();
+    let inputs = SceneInputs::build(f, &GraphConfig::qcnet());
+    let out = net.forward(&inputs, None).unwrap();
+    let err = |a: &Tensor, b: &Tensor| {
+        let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(a.len(), b.len());
+        let abs = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max);
+        let scale = b.iter().map(|y| y.abs()).fold(0f32, f32::max);
+        (abs, abs / scale)
+    };
+    let nodes = Tensor::from_slice(&valid_nodes, valid_nodes.len(), &dev).unwrap();
+    let d = cfg.hidden_dim;
+    let gold_x_a = gold["scene_enc.x_a"].reshape(((), d)).unwrap();
+    let (abs, rel) = err(
+        &out.x_a.index_select(&nodes, 0).unwrap(),
+        &gold_x_a.index_select(&nodes, 0).unwrap(),
+    );
+    println!(
+        "x_a at {} valid nodes: max abs {abs:.2e}, rel {rel:.2e}",
+        valid_nodes.len()
+    );
+    assert!(rel < 1e-3, "x_a deviates: {abs} ({rel} relative)");
+    let targets = Tensor::from_slice(&inputs.targets, inputs.targets.len(), &dev).unwrap();
+    for name in ["loc_refine_pos", "loc_propose_pos", "pi"] {
+        let ours = match name {
+            "loc_refine_pos" => &out.loc_refine_pos,
+            "loc_propose_pos" => &out.loc_propose_pos,
+            _ => &out.pi,
+        };
+        let reference = gold[&format!("pred.{name}")]
+            .index_select(&targets, 0)
+            .unwrap();
+        let (abs, rel) = err(ours, &reference);
+        println!("{name}: max abs {abs:.2e}, rel {rel:.2e}");
+        assert!(
+            abs < 1e-2 && rel < 1e-3,
+            "{name} deviates: {abs} ({rel} relative)"
+        );
+    }
+}

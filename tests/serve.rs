@@ -45,9 +45,8 @@ fn data() -> PathBuf {
 
 // ---------------------------------------------------------------- recorded scenes
 
-/// Where each recorded scene comes from: the AV2 fixtures and a few synthetic seeds.
-fn sources() -> Vec<(String, Scene)> {
-    let mut out = Vec::new();
+/// The AV2 fixtures, named as `lanet record` names them.
+fn av2_sources() -> Vec<(String, Scene)> {
     let dir = data().join("av2/scenarios");
     let mut dirs: Vec<PathBuf> = std::fs::read_dir(&dir)
         .unwrap()
@@ -55,16 +54,16 @@ fn sources() -> Vec<(String, Scene)> {
         .filter(|p| p.is_dir())
         .collect();
     dirs.sort();
-    for d in dirs {
-        let scene = av2::read_scenario_dir(&d).unwrap();
-        out.push((format!("av2-{}", scene.scenario_id), scene));
-    }
-    for seed in 0..3 {
-        let scene = synth::generate(seed, &synth::SynthConfig::default());
-        out.push((format!("synth-{seed}"), scene));
-    }
-    out
+    dirs.iter()
+        .map(|d| {
+            let scene = av2::read_scenario_dir(d).unwrap();
+            (format!("av2-{}", scene.scenario_id), scene)
+        })
+        .collect()
 }
+
+/// Synthetic seeds recorded beside the AV2 fixtures.
+const SYNTH_SEEDS: std::ops::Range<u64> = 0..3;
 
 /// The request `lanet record` writes for a scene.
 fn record(name: &str, scene: &Scene) -> pb::SceneRequest {
@@ -89,14 +88,22 @@ fn recorded() -> Vec<(String, pb::SceneRequest)> {
         .collect()
 }
 
-/// The recordings are what their sources convert to today (`LANET_UPDATE_RECORDINGS=1` rewrites
-/// them, as `lanet record` would).
+/// The AV2 recordings are what the fixtures convert to today, and the synthetic ones are valid
+/// requests. `LANET_UPDATE_RECORDINGS=1` rewrites them all, as
+/// `lanet record --out tests/data/recorded --av2 tests/data/av2/scenarios --synth 3` does. (The
+/// synthetic world may change; its recordings stay fixed inputs until rewritten on purpose.)
 #[test]
 fn recorded_scenes_are_up_to_date() {
     let dir = data().join("recorded");
     if std::env::var_os("LANET_UPDATE_RECORDINGS").is_some() {
         std::fs::create_dir_all(&dir).unwrap();
-        for (name, scene) in sources() {
+        let synthetic = SYNTH_SEEDS.map(|seed| {
+            (
+                format!("synth-{seed}"),
+                synth::generate(seed, &synth::SynthConfig::default()),
+            )
+        });
+        for (name, scene) in av2_sources().into_iter().chain(synthetic) {
             std::fs::write(
                 dir.join(format!("{name}.pb")),
                 record(&name, &scene).encode_to_vec(),
@@ -105,11 +112,11 @@ fn recorded_scenes_are_up_to_date() {
         }
     }
     let recorded: HashMap<String, pb::SceneRequest> = recorded().into_iter().collect();
-    let sources = sources();
+    let sources = av2_sources();
     assert_eq!(
         recorded.len(),
-        sources.len(),
-        "one recording per source scene"
+        sources.len() + SYNTH_SEEDS.count(),
+        "one recording per scene"
     );
     for (name, scene) in sources {
         let fresh = record(&name, &scene);
@@ -117,6 +124,21 @@ fn recorded_scenes_are_up_to_date() {
             recorded.get(&name) == Some(&fresh),
             "{name}: recording is stale or missing"
         );
+    }
+    for seed in SYNTH_SEEDS {
+        let name = format!("synth-{seed}");
+        let req = &recorded[&name];
+        let Some(MapSource::Map(map)) = &req.map_source else {
+            panic!("{name}: no inline map")
+        };
+        let map = convert::map_from_proto(map, "map").unwrap();
+        convert::scene_from_request(
+            req,
+            map,
+            convert::MapSource::Inline,
+            &lanet::scene::Limits::default(),
+        )
+        .unwrap_or_else(|e| panic!("{name}: {e}"));
     }
 }
 
@@ -400,7 +422,7 @@ async fn every_recorded_scene_matches_the_offline_model() {
         &Device::Cpu,
     )
     .unwrap();
-    let sources: HashMap<String, Scene> = sources().into_iter().collect();
+    let sources: HashMap<String, Scene> = av2_sources().into_iter().collect();
     for (name, req) in recorded() {
         let started = Instant::now();
         let response = predict_one(&mut c, req.clone()).await.unwrap();
@@ -414,11 +436,25 @@ async fn every_recorded_scene_matches_the_offline_model() {
         assert_eq!(response.map_id, convert::map_id(inline_map(&req)));
 
         // Offline: the source scene straight through graph building and the model.
-        let mut scene = sources[&name].clone();
-        scene.validate(&lanet::scene::Limits::default()).unwrap();
-        for a in &mut scene.agents {
-            a.future = None;
-        }
+        // Offline scene: the AV2 fixture through the AV2 reader (independent of the request
+        // conversion), or the recorded synthetic request decoded.
+        let scene = match sources.get(&name) {
+            Some(source) => {
+                let mut scene = source.clone();
+                scene.validate(&lanet::scene::Limits::default()).unwrap();
+                for a in &mut scene.agents {
+                    a.future = None;
+                }
+                scene
+            }
+            None => {
+                let map = convert::map_from_proto(inline_map(&req), "map").unwrap();
+                let limits = lanet::scene::Limits::default();
+                convert::scene_from_request(&req, map, convert::MapSource::Inline, &limits)
+                    .unwrap()
+                    .scene
+            }
+        };
         let inputs = SceneInputs::build(
             SceneFeatures::from_scene(&scene, tiny().map_style),
             &graph_config(&tiny(), Targets::CurrentObserved),

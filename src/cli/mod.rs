@@ -1,6 +1,7 @@
 //! Subcommands of the `lanet` binary. Each lives in its own file; this one only parses and dispatches.
 
 mod inspect;
+mod eval;
 mod synth;
 mod train;
 
@@ -25,6 +26,8 @@ enum Command {
     Inspect(inspect::Args),
     /// Train a model (synthetic world or an AV2 split) into a run folder.
     Train(train::Args),
+    /// Score a model and the baselines (AV2 metrics) on synthetic or AV2 scenes.
+    Eval(eval::Args),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -32,5 +35,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Synth(args) => synth::run(args),
         Command::Inspect(args) => inspect::run(args),
         Command::Train(args) => train::run(args),
+        Command::Eval(args) => eval::run(args),
     }
 }

@@ -199,12 +199,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     .unwrap_or_default()
             };
             let kept = report.caip_kept_fraction.map(|k| format!(" CAIP kept {:.3}", k)).unwrap_or_default();
-            bar.println(format!(
+            let text = format!(
                 "validation @ {step} ({} scenes): focal {} | scored {}{kept}",
                 report.scenes,
                 line(lanet::eval::evaluate::Scope::Focal),
                 line(lanet::eval::evaluate::Scope::Scored)
-            ));
+            );
+            // A hidden bar drops `println`: print plainly then.
+            if plain {
+                eprintln!("{text}");
+            } else {
+                bar.println(text);
+            }
         }
         Event::Checkpoint(dir) => {
             if plain {

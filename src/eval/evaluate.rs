@@ -247,25 +247,52 @@ impl Evaluator {
     }
 }
 
-/// Evaluates `model` (if any) and both baselines on `scenes`.
-pub fn evaluate(model: Option<&LaNet>, scenes: &[Scene]) -> anyhow::Result<Report> {
+/// Evaluates `model` (if any, in evaluation mode) and both baselines on `scenes`; `on_scene` sees
+/// every scene with the model's forecasts (e.g. to collect a submission).
+pub fn evaluate_with<I>(model: Option<&LaNet>, scenes: I, mut on_scene: impl FnMut(&Scene, &SceneForecasts) -> anyhow::Result<()>) -> anyhow::Result<Report>
+where
+    I: IntoIterator<Item = anyhow::Result<Scene>>,
+{
     let mut methods = vec![Method::ConstantVelocity, Method::LaneFollowing];
     let k = model.map_or(6, |m| m.config().num_modes);
-    if model.is_some() {
+    if let Some(m) = model {
+        if m.is_train() {
+            anyhow::bail!("evaluate: the model is in training mode (CAIP would not prune)");
+        }
         methods.insert(0, Method::Model);
     }
     let mut ev = Evaluator::new(&methods, k);
+    let empty = SceneForecasts::new();
     for scene in scenes {
-        let forecasts = match model {
+        let scene = scene?;
+        match model {
             Some(m) => {
                 let t0 = std::time::Instant::now();
-                let (f, caip) = model_forecasts(m, scene)?;
+                let (f, caip) = model_forecasts(m, &scene)?;
                 ev.record_model_run(caip, t0.elapsed().as_secs_f64());
-                Some(f)
+                ev.add_scene(&scene, Some(&f));
+                on_scene(&scene, &f)?;
             }
-            None => None,
-        };
-        ev.add_scene(scene, forecasts.as_ref());
+            None => {
+                ev.add_scene(&scene, None);
+                on_scene(&scene, &empty)?;
+            }
+        }
     }
     Ok(ev.report())
+}
+
+/// [`evaluate_with`] over scenes in memory.
+pub fn evaluate(model: Option<&LaNet>, scenes: &[Scene]) -> anyhow::Result<Report> {
+    evaluate_with(model, scenes.iter().cloned().map(Ok), |_, _| Ok(()))
+}
+
+/// Loads a model folder (`config.json` + `model.safetensors`, as `lanet train` writes) in
+/// evaluation mode.
+pub fn load_model(dir: &std::path::Path) -> anyhow::Result<LaNet> {
+    let cfg = crate::model::Config::load(&dir.join("config.json"))?;
+    let weights = dir.join("model.safetensors");
+    let model = crate::model::weights::load(&cfg, &weights, &candle_core::Device::Cpu)
+        .with_context(|| format!("{}: cannot load the model", dir.display()))?;
+    Ok(model)
 }

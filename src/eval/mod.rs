@@ -3,5 +3,6 @@
 pub mod baselines;
 pub mod evaluate;
 pub mod metrics;
+pub mod submission;
 
 pub use metrics::{agent_metrics, Accumulator, AgentMetrics, Forecast, Summary, Truth};

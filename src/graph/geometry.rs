@@ -4,25 +4,20 @@
 
 use std::f32::consts::PI;
 
-/// Wraps an angle to [−π, π) with a floor modulo, as the reference's `wrap_angle` (torch `%`).
-/// Differences of two wrapped headings take the one-step path (no `fmod`, the hot case).
+/// The reference's `wrap_angle` op by op in f32: −π + ((a + π) mod 2π) with torch's floor modulo
+/// (`fmod`, plus 2π when negative). Nominally [−π, π); rounding can give exactly π, as in the
+/// reference — a heading difference within an ulp of ±π (a crosswalk against its reversed twin) must
+/// land on the same side as there, so nothing here is "tidied". The hot case (a + π already in
+/// [0, 2π)) skips the `fmod`, which would return it unchanged.
 pub fn wrap_angle(angle: f32) -> f32 {
-    let mut wrapped = angle;
-    if wrapped >= PI {
-        wrapped -= 2.0 * PI;
-    } else if wrapped < -PI {
-        wrapped += 2.0 * PI;
-    }
-    if !(-PI..PI).contains(&wrapped) {
-        wrapped = -PI + (angle + PI).rem_euclid(2.0 * PI);
-    }
-    // Rounding can land exactly on π (e.g. rem_euclid rounding up to 2π); fold that back so the
-    // result really stays in [−π, π).
-    if wrapped >= PI {
-        wrapped - 2.0 * PI
+    let tau = 2.0 * PI;
+    let x = angle + PI;
+    let m = if (0.0..tau).contains(&x) {
+        x
     } else {
-        wrapped
-    }
+        x.rem_euclid(tau)
+    };
+    -PI + m
 }
 
 /// Signed angle from vector `ctr` to vector `nbr`: atan2(cross, dot), never NaN. The dot product is
@@ -91,8 +86,11 @@ mod tests {
         assert!((wrap_angle(20.0) - (20.0 - 6.0 * PI)).abs() < 1e-5);
         assert!((wrap_angle(-3.0 * PI - 0.5) - (PI - 0.5)).abs() < 1e-5);
         for i in -2000..2000 {
-            let w = wrap_angle(i as f32 * 0.01 - 1e-7);
-            assert!((-PI..PI).contains(&w), "{w}");
+            let a = i as f32 * 0.01 - 1e-7;
+            let w = wrap_angle(a);
+            assert!((-PI..=PI).contains(&w), "{w}");
+            // Bit-identical to the reference's formula (no shortcut changes a result).
+            assert_eq!(w, -PI + (a + PI).rem_euclid(2.0 * PI));
         }
     }
 

@@ -21,13 +21,6 @@ use super::layers::{dropout, linear, LayerNorm};
 use candle_core::{Result, Tensor, D};
 use candle_nn::{Linear, VarBuilder};
 
-pub static PROF: [std::sync::atomic::AtomicU64; 8] = [const { std::sync::atomic::AtomicU64::new(0) }; 8];
-fn tick(i: usize, t0: &mut std::time::Instant) {
-    let now = std::time::Instant::now();
-    PROF[i].fetch_add((now - *t0).as_micros() as u64, std::sync::atomic::Ordering::Relaxed);
-    *t0 = now;
-}
-
 /// Whether the layer attends within one node set (one shared pre-norm) or across two.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Flavour {
@@ -141,22 +134,18 @@ impl AttentionLayer {
         if nk != edges.num_dst * modes {
             candle_core::bail!("attention: {nk} destination rows for {} nodes × {modes} modes", edges.num_dst);
         }
-        let mut t0 = std::time::Instant::now();
         let agg = if edges.is_empty() {
             // No incoming edge anywhere: a_i = 0 (the gated update below still runs).
             Tensor::zeros((nk, inner), dn.dtype(), dn.device())?
         } else {
             self.aggregate(sn, dn, r, edges, modes, train)?
         };
-        tick(0, &mut t0);
         let g = candle_nn::ops::sigmoid(&Tensor::cat(&[&agg, dn], 1)?.apply(&self.to_g)?)?;
         let u = (&agg + g.mul(&(dn.apply(&self.to_s)? - &agg)?)?)?;
         let y = (x_dst + u.apply(&self.to_out)?.apply(&self.postnorm)?)?;
         let h = y.apply(&self.ff_prenorm)?.apply(&self.ff1)?.relu()?;
         let h = dropout(&h, self.dropout, train)?.apply(&self.ff2)?;
-        let r = y + h.apply(&self.ff_postnorm)?;
-        tick(1, &mut t0);
-        r
+        y + h.apply(&self.ff_postnorm)?
     }
 
     /// a_i = Σ_j α_ij v_ij for every destination row, [N_d·modes, inner].
@@ -165,11 +154,9 @@ impl AttentionLayer {
         let inner = h * hd;
         let e = edges.len();
         let n = edges.num_dst;
-        let mut t0 = std::time::Instant::now();
         let q = dn.apply(&self.to_q)?.reshape((n, modes * inner))?;
         let mut k = sn.apply(&self.to_k)?.index_select(&edges.src, 0)?;
         let mut v = sn.apply(&self.to_v)?.index_select(&edges.src, 0)?;
-        tick(2, &mut t0);
         match (r, &self.to_r, &self.prenorm_r) {
             (Some(r), Some((to_k_r, to_v_r)), Some(norm)) => {
                 let rho = r.apply(norm)?;
@@ -179,7 +166,6 @@ impl AttentionLayer {
             (None, None, None) => {}
             _ => candle_core::bail!("attention: edge embedding given to a layer without one, or missing"),
         }
-        tick(3, &mut t0);
         let qe = q.index_select(&edges.dst, 0)?.reshape((e, modes, h, hd))?;
         let scores = qe.broadcast_mul(&k.reshape((e, 1, h, hd))?)?.sum(D::Minus1)?;
         let scores = (scores * (1.0 / (hd as f64).sqrt()))?;
@@ -188,17 +174,15 @@ impl AttentionLayer {
             None => scores,
         };
         let scores = scores.reshape((e, modes * h))?;
-        tick(4, &mut t0);
         let shift = segment_max(&scores, &edges.dst_host, n)?;
         let ex = (scores - shift)?.exp()?;
         let den = Tensor::zeros((n, modes * h), ex.dtype(), ex.device())?.index_add(&edges.dst, &ex, 0)?;
         let alpha = ex.div(&den.index_select(&edges.dst, 0)?)?;
         let alpha = dropout(&alpha, self.dropout, train)?;
-        tick(5, &mut t0);
         let msg = alpha.reshape((e, modes, h, 1))?.broadcast_mul(&v.reshape((e, 1, h, hd))?)?.reshape((e, modes * inner))?;
         Tensor::zeros((n, modes * inner), msg.dtype(), msg.device())?
             .index_add(&edges.dst, &msg, 0)?
-            .reshape((n * modes, inner)).inspect(|_| tick(6, &mut t0))
+            .reshape((n * modes, inner))
     }
 }
 

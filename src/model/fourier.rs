@@ -57,9 +57,7 @@ impl FourierEmbedding {
             let mut hs = Vec::with_capacity(self.first.len());
             for (d, (fc, norm)) in self.first.iter().enumerate() {
                 let ud = u.narrow(1, d, 1)?.contiguous()?;
-                // Same association as the reference: (u · Φ) · 2 · π.
-                let phase = ud.broadcast_mul(&freqs.narrow(0, d, 1)?)?.affine(2.0, 0.0)?.affine(std::f64::consts::PI, 0.0)?;
-                let z = Tensor::cat(&[&phase.cos()?, &phase.sin()?, &ud], 1)?;
+                let z = ud.apply_op2(&freqs.narrow(0, d, 1)?.contiguous()?, FourierFeatures)?;
                 hs.push(z.apply(fc)?.apply(norm)?.relu()?);
             }
             // Σ_d Linear_d(h_d) = [h_1 … h_n] · [W_1 … W_n]ᵀ + Σ b_d: one matmul instead of n plus a
@@ -95,6 +93,98 @@ impl FourierEmbedding {
     }
 }
 
+/// z = [cos φ (F), sin φ (F), u] with φ = (u · Φ) · 2 · π rounded in f32 step by step as the reference
+/// does, for a column u [N, 1] and one frequency row Φ [1, F]. One pass instead of
+/// mul/affine/cos/sin/cat, with cos and sin from one shared range reduction (libm's scalar f32
+/// cos and sin were the largest single cost of the edge embeddings).
+struct FourierFeatures;
+
+/// (cos x, sin x) for an f32 argument: reduction by π/2 in f64 (exact enough for |x| < 10⁶), then
+/// Taylor polynomials on [−π/4, π/4] (error < 1e-9, far below f32 resolution).
+#[inline]
+fn cos_sin(x: f32) -> (f32, f32) {
+    let x = x as f64;
+    let k = (x * std::f64::consts::FRAC_2_PI).round();
+    let r = x - k * std::f64::consts::FRAC_PI_2;
+    let r2 = r * r;
+    let s = r * (1.0 + r2 * (-1.0 / 6.0 + r2 * (1.0 / 120.0 + r2 * (-1.0 / 5040.0 + r2 * (1.0 / 362880.0 - r2 / 39916800.0)))));
+    let c = 1.0 + r2 * (-0.5 + r2 * (1.0 / 24.0 + r2 * (-1.0 / 720.0 + r2 * (1.0 / 40320.0 + r2 * (-1.0 / 3628800.0 + r2 / 479001600.0)))));
+    let (c, s) = match (k as i64).rem_euclid(4) {
+        0 => (c, s),
+        1 => (-s, c),
+        2 => (-c, -s),
+        _ => (s, -c),
+    };
+    (c as f32, s as f32)
+}
+
+fn phase(u: f32, f: f32) -> f32 {
+    u * f * 2.0 * std::f32::consts::PI
+}
+
+impl candle_core::CustomOp2 for FourierFeatures {
+    fn name(&self) -> &'static str {
+        "lanet-fourier-features"
+    }
+
+    fn cpu_fwd(
+        &self,
+        su: &candle_core::CpuStorage,
+        lu: &candle_core::Layout,
+        sf: &candle_core::CpuStorage,
+        lf: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let u = f32_contiguous(su, lu, "input")?;
+        let f = f32_contiguous(sf, lf, "frequencies")?;
+        let nf = f.len();
+        let w = 2 * nf + 1;
+        let mut z = vec![0f32; u.len() * w];
+        for (row, &x) in z.chunks_exact_mut(w).zip(u) {
+            for (k, &fk) in f.iter().enumerate() {
+                let (c, s) = cos_sin(phase(x, fk));
+                row[k] = c;
+                row[nf + k] = s;
+            }
+            row[2 * nf] = x;
+        }
+        Ok((candle_core::CpuStorage::F32(z), (u.len(), w).into()))
+    }
+
+    fn bwd(&self, u: &Tensor, f: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let uv = u.flatten_all()?.to_vec1::<f32>()?;
+        let fv = f.flatten_all()?.to_vec1::<f32>()?;
+        let g = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let nf = fv.len();
+        let w = 2 * nf + 1;
+        let tau = 2.0 * std::f32::consts::PI;
+        let mut gu = vec![0f32; uv.len()];
+        let mut gf = vec![0f32; nf];
+        for ((gr, &x), gx) in g.chunks_exact(w).zip(&uv).zip(gu.iter_mut()) {
+            // d/dφ: cos → −sin, sin → cos; dφ/du = 2πΦ, dφ/dΦ = 2πu.
+            let mut acc = gr[2 * nf];
+            for (k, &fk) in fv.iter().enumerate() {
+                let (c, s) = cos_sin(phase(x, fk));
+                let dphi = -s * gr[k] + c * gr[nf + k];
+                acc += dphi * tau * fk;
+                gf[k] += dphi * tau * x;
+            }
+            *gx = acc;
+        }
+        Ok((Some(Tensor::from_vec(gu, u.shape(), u.device())?), Some(Tensor::from_vec(gf, f.shape(), f.device())?)))
+    }
+}
+
+fn f32_contiguous<'a>(s: &'a candle_core::CpuStorage, l: &candle_core::Layout, what: &str) -> Result<&'a [f32]> {
+    let v = match s {
+        candle_core::CpuStorage::F32(v) => v,
+        _ => candle_core::bail!("Fourier features: {what} must be f32"),
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => candle_core::bail!("Fourier features: {what} must be contiguous"),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -119,6 +209,45 @@ mod tests {
         let m = x.iter().sum::<f64>() / n;
         let v = x.iter().map(|a| (a - m).powi(2)).sum::<f64>() / n;
         x.iter().enumerate().map(|(i, a)| ((a - m) / (v + 1e-5).sqrt() * w[0][i] + b[0][i]).max(0.0)).collect()
+    }
+
+    #[test]
+    fn fast_cos_sin_is_accurate() {
+        for i in -20000..20000 {
+            let x = i as f32 * 0.0517;
+            let (c, s) = cos_sin(x);
+            assert!((c as f64 - (x as f64).cos()).abs() < 2e-7 && (s as f64 - (x as f64).sin()).abs() < 2e-7, "{x}");
+        }
+    }
+
+    /// The custom op's gradients against finite differences of its forward.
+    #[test]
+    fn fourier_features_backward() {
+        let dev = Device::Cpu;
+        let u = candle_core::Var::new(&[[0.3f32], [-1.2]], &dev).unwrap();
+        let f = candle_core::Var::new(&[[0.7f32, -0.2, 1.1]], &dev).unwrap();
+        let probe = Tensor::randn(0f32, 1.0, (2, 7), &dev).unwrap();
+        let loss = |u: &Tensor, f: &Tensor| u.apply_op2(f, FourierFeatures).unwrap().mul(&probe).unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+        let g = u.as_tensor().apply_op2(f.as_tensor(), FourierFeatures).unwrap().mul(&probe).unwrap().sum_all().unwrap().backward().unwrap();
+        let h = 1e-3f32;
+        for (var, n) in [(&u, 2usize), (&f, 3)] {
+            let grad = g.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let base = var.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            for i in 0..n {
+                let shifted = |d: f32| {
+                    let mut v = base.clone();
+                    v[i] += d;
+                    Tensor::from_vec(v, var.shape(), &dev).unwrap()
+                };
+                let (up, dn) = if n == 2 {
+                    (loss(&shifted(h), f.as_tensor()), loss(&shifted(-h), f.as_tensor()))
+                } else {
+                    (loss(u.as_tensor(), &shifted(h)), loss(u.as_tensor(), &shifted(-h)))
+                };
+                let fd = (up - dn) / (2.0 * h);
+                assert!((fd - grad[i]).abs() < 2e-2 * fd.abs().max(1.0), "{i}: {fd} vs {}", grad[i]);
+            }
+        }
     }
 
     /// FE(3) with one categorical embedding against QCNET_SPEC §2.2 written out in f64.

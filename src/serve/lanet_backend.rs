@@ -201,7 +201,7 @@ fn model_info(
 /// The global-frame forecasts of one scene's targets, in request order, modes most probable first.
 /// `origin` is added to the positions (a batch's forecasts are relative to each scene's origin).
 pub fn scene_forecasts(
-    forecasts: &[crate::model::Forecast],
+    forecasts: &HashMap<u32, &crate::model::Forecast>,
     feature_offset: u32,
     origin: [f64; 2],
     targets: &[(usize, u32)],
@@ -209,19 +209,27 @@ pub fn scene_forecasts(
     let mut out = Vec::with_capacity(targets.len());
     for &(scene_index, feature_index) in targets {
         let f = forecasts
-            .iter()
-            .find(|f| f.agent == feature_offset + feature_index)
+            .get(&(feature_offset + feature_index))
             .with_context(|| format!("no forecast for agent {scene_index}"))?;
-        let mut modes: Vec<Mode> = (0..f.probabilities.len())
-            .map(|k| Mode {
-                probability: f64::from(f.probabilities[k]),
-                states: f.positions[k]
+        let k = f.probabilities.len();
+        if (f.positions.len(), f.headings.len(), f.scales.len()) != (k, k, k) {
+            anyhow::bail!("forecast of agent {scene_index}: modes disagree in number");
+        }
+        let mut modes: Vec<Mode> = f
+            .probabilities
+            .iter()
+            .zip(&f.positions)
+            .zip(&f.headings)
+            .zip(&f.scales)
+            .map(|(((&p, positions), headings), scales)| Mode {
+                probability: f64::from(p),
+                states: positions
                     .iter()
-                    .zip(&f.headings[k])
+                    .zip(headings)
                     .map(|(p, &h)| [p[0] + origin[0], p[1] + origin[1], h])
                     .collect(),
                 scales: Some(
-                    f.scales[k]
+                    scales
                         .iter()
                         .map(|s| [f64::from(s[0]), f64::from(s[1])])
                         .collect(),
@@ -269,6 +277,8 @@ impl Backend for LanetBackend {
         };
         let output = self.model.forward(&batch.inputs, Some(&map))?;
         let forecasts = output.forecasts(&batch.inputs)?;
+        let forecasts: HashMap<u32, &crate::model::Forecast> =
+            forecasts.iter().map(|f| (f.agent, f)).collect();
         let mut scenes = Vec::with_capacity(batch.scenes.len());
         for ((span, targets), map_encoding) in batch.scenes.iter().zip(&targets).zip(fresh) {
             let offset = u32::try_from(span.agents.start)?;

@@ -72,6 +72,13 @@ impl Server {
         let (reporter, health) = tonic_health::server::health_reporter();
         set_health(&reporter, ServingStatus::NotServing).await;
 
+        // Everything that can fail comes before the engine thread starts (it runs until the queue
+        // closes).
+        let reflection = tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+            .build_v1()
+            .context("cannot build the reflection service")?;
         let queue = Arc::new(Queue::new(config.queue_capacity as usize));
         let engine = Engine::new(
             backend,
@@ -100,11 +107,6 @@ impl Server {
             pb::predictor_server::PredictorServer::new(PredictorService::new(shared.clone()))
                 .max_decoding_message_size(max_message)
                 .max_encoding_message_size(max_message);
-        let reflection = tonic_reflection::server::Builder::configure()
-            .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
-            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-            .build_v1()
-            .context("cannot build the reflection service")?;
 
         // Layers are built once and cloned per connection, so the limit is global. Load shedding sits
         // outside the limit: a call over the limit is refused at once (RESOURCE_EXHAUSTED), not queued.

@@ -166,6 +166,14 @@ impl Trainer {
         })
     }
 
+    /// The training objective on `batch` without updating anything (training-mode forward).
+    pub fn loss(&self, batch: &Batch) -> anyhow::Result<f64> {
+        let out = self.model.forward(&batch.inputs, None)?;
+        let tg = Targets::from_inputs(&batch.inputs, self.model.device())?;
+        let parts = qcnet_loss(&out, &tg, self.cfg.model.caip.as_ref().map(|c| c.lambda))?;
+        Ok(scalar(&parts.total)?)
+    }
+
     /// Saves the weights alone (the shipped `model.safetensors`).
     pub fn save_weights(&self, path: &Path) -> anyhow::Result<()> {
         self.varmap.save(path).with_context(|| format!("{}: cannot write the weights", path.display()))

@@ -17,6 +17,8 @@ use crate::scene::{LaneType, MarkType, Point};
 const VERTEX_SPACING: f64 = 1.5;
 /// Bézier control distance of straight-through connectors, as a fraction of the chord.
 const STRAIGHT_CONTROL: f64 = 0.33;
+/// The same for turns: 0.39 of the chord makes a 90° turn a near-circular arc.
+const TURN_CONTROL: f64 = 0.39;
 /// Lateral acceleration a vehicle accepts in a turn; sets the speed cap of turning connectors.
 const TURN_LATERAL_ACCEL: f64 = 2.8;
 
@@ -506,27 +508,18 @@ impl Builder<'_> {
 }
 
 /// Curb of the drivable area from `a` (heading `ha` into the junction) to `b` (heading `hb` into the
-/// junction). Between adjacent arms: a quadratic arc through the corner where the two road edges meet.
-/// Across the open side of a T-junction (nearly parallel edges): the same cubic as the straight
-/// connectors that run along it, so that their outermost lane stays inside however the arms bend.
+/// junction): the same cubic as the connectors that run along it (right turns between adjacent arms,
+/// straight on across the open side of a T-junction). The outermost connector then stays about its
+/// distance from the edge inside the curb all the way, whatever the angle between the arms.
 fn curb(a: V2, ha: V2, b: V2, hb: V2, out: &mut Vec<V2>) {
-    let den = ha.cross(hb);
-    if den.abs() > 0.5 {
-        // Solve a + ha·λ = b + hb·μ.
-        let lambda = (b - a).cross(hb) / den;
-        let mu = (b - a).cross(ha) / den;
-        if lambda > 0.0 && mu > 0.0 {
-            let c = a + ha * lambda;
-            for k in 1..8 {
-                let t = k as f64 / 8.0;
-                out.push(a * ((1.0 - t) * (1.0 - t)) + c * (2.0 * t * (1.0 - t)) + b * (t * t));
-            }
-        }
+    let frac = if ha.cross(hb).abs() > 0.5 {
+        TURN_CONTROL
     } else {
-        let c = (b - a).norm() * STRAIGHT_CONTROL;
-        let pts = bezier(a, a + ha * c, b + hb * c, b, 16);
-        out.extend_from_slice(&pts[1..16]);
-    }
+        STRAIGHT_CONTROL
+    };
+    let c = (b - a).norm() * frac;
+    let pts = bezier(a, a + ha * c, b + hb * c, b, 16);
+    out.extend_from_slice(&pts[1..16]);
 }
 
 /// The ring along one arm: its right edge outwards, then its left edge back in.
@@ -868,8 +861,12 @@ mod tests {
                 for p in &lane.path.pts[1..lane.path.pts.len() - 1] {
                     assert!(
                         point_in_ring(*p, &ring),
-                        "seed {seed}: lane {} off the road",
-                        lane.id
+                        "seed {seed}: lane {} {:?} {:?} {:?} {} arms: off the road at {p:?}",
+                        lane.id,
+                        lane.lane_type,
+                        lane.turn,
+                        net.layout,
+                        net.arms.len()
                     );
                 }
             }

@@ -147,7 +147,7 @@ pub fn build(truths: &[Truth], rng: &mut ChaCha8Rng) -> Vec<Agent> {
                     .is_some_and(|p| forced || av_pos[k].is_some_and(|a| (p.p - a).norm() < range))
             })
             .collect();
-        let full = forced || rng.random_bool(0.12);
+        let full = forced || rng.random_bool(0.08);
         let moving = t.track.iter().flatten().any(|p| p.vel.norm() > 0.3);
         let (sp, sh, sv) = noise_levels(t.agent_type, moving);
         let scale = if t.role == Role::Av { 0.25 } else { 1.0 };
@@ -180,7 +180,8 @@ pub fn build(truths: &[Truth], rng: &mut ChaCha8Rng) -> Vec<Agent> {
                 Role::Focal => AgentCategory::Focal,
                 Role::Av => AgentCategory::Unscored,
                 Role::Other if scored.contains(&i) => AgentCategory::Scored,
-                Role::Other if states[CURRENT_STEP].observed && observed >= 40 => {
+                // Long, current tracks are context; AV2 calls most others fragments.
+                Role::Other if states[CURRENT_STEP].observed && observed >= 80 => {
                     AgentCategory::Unscored
                 }
                 Role::Other => AgentCategory::Fragment,

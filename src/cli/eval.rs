@@ -1,0 +1,111 @@
+//! `lanet eval`: AV2 metrics (K = 6 and K = 1, focal and all scored agents) of a model and the two
+//! baselines on held-out synthetic scenes or AV2 scenario folders; optionally the challenge
+//! submission file.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use lanet::eval::evaluate::{evaluate_with, load_model};
+use lanet::eval::metrics::Forecast;
+use lanet::eval::submission::{self, Prediction};
+use lanet::scene::synth::{self, SynthConfig};
+use lanet::scene::{av2, AgentCategory, Limits, Scene};
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Model folder (config.json + model.safetensors). Without it only the baselines are scored.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Evaluate on this many synthetic scenes (seeds --seed ..).
+    #[arg(long, conflicts_with = "av2")]
+    synthetic: Option<usize>,
+    /// First synthetic seed (the default range is disjoint from `lanet train`'s training and
+    /// validation seeds).
+    #[arg(long, default_value_t = 2_000_000_000)]
+    seed: u64,
+    /// AV2 data: a scenario folder, or a folder of scenario folders (e.g. `<root>/val`). Repeatable.
+    #[arg(long)]
+    av2: Vec<PathBuf>,
+    /// Write the focal agents' forecasts as an AV2 challenge submission (parquet).
+    #[arg(long)]
+    submission: Option<PathBuf>,
+    /// Write the report as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Compute threads (default: $RAYON_NUM_THREADS, else all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+/// The scenario folders under `path`: itself when it holds a scenario, else its sub-folders.
+fn scenario_dirs(path: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    if av2::scenario_files(path).is_ok() {
+        return Ok(vec![path.to_path_buf()]);
+    }
+    let root = path.parent().unwrap_or(Path::new("."));
+    let split = path
+        .file_name()
+        .and_then(|s| s.to_str())
+        .with_context(|| format!("{}: not a folder name", path.display()))?;
+    let ds = av2::Dataset::open(root, split)?;
+    if ds.is_empty() {
+        anyhow::bail!("{}: holds no scenario folder", path.display());
+    }
+    Ok(ds.dirs().to_vec())
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    super::train::set_threads(args.threads)?;
+    let model = args.model.as_deref().map(load_model).transpose()?;
+    let scenes: Box<dyn Iterator<Item = anyhow::Result<Scene>>> = match (args.synthetic, args.av2.is_empty()) {
+        (Some(n), true) => Box::new(synth::generate_batch(args.seed, n, &SynthConfig::default()).map(Ok)),
+        (None, false) => {
+            let mut dirs = Vec::new();
+            for p in &args.av2 {
+                dirs.extend(scenario_dirs(p)?);
+            }
+            Box::new(dirs.into_iter().map(|d| {
+                let mut s = av2::read_scenario_dir(&d)?;
+                s.validate(&Limits::default()).with_context(|| format!("{}: invalid scenario", d.display()))?;
+                Ok(s)
+            }))
+        }
+        _ => anyhow::bail!("give either --synthetic COUNT or --av2 PATH"),
+    };
+    let mut predictions = Vec::new();
+    let want_submission = args.submission.is_some();
+    if want_submission && model.is_none() {
+        anyhow::bail!("--submission needs --model");
+    }
+    let report = evaluate_with(model.as_ref(), scenes, |scene, forecasts| {
+        if !want_submission {
+            return Ok(());
+        }
+        let focal = scene
+            .agents
+            .iter()
+            .find(|a| a.category == AgentCategory::Focal)
+            .with_context(|| format!("scene {}: no focal agent to submit", scene.scenario_id))?;
+        let f: &Forecast = forecasts
+            .get(&focal.id)
+            .with_context(|| format!("scene {}: the model has no forecast of the focal agent", scene.scenario_id))?;
+        predictions.push(Prediction { scenario_id: scene.scenario_id.clone(), track_id: focal.id.clone(), forecast: f.clone() });
+        Ok(())
+    })?;
+    print!("{}", report.table());
+    println!("scenes {}", report.scenes);
+    if let Some(k) = report.caip_kept_fraction {
+        println!("CAIP kept fraction (pl2m) {k:.3}");
+    }
+    if let Some(ms) = report.model_ms_per_scene {
+        println!("model {ms:.0} ms/scene (graph building + forward)");
+    }
+    if let Some(path) = &args.submission {
+        submission::write(path, &predictions)?;
+        println!("wrote {} focal forecasts to {}", predictions.len(), path.display());
+    }
+    if let Some(path) = &args.json {
+        std::fs::write(path, serde_json::to_string_pretty(&report)?).with_context(|| format!("{}: cannot write", path.display()))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,142 @@
+//! Evaluation: the model and both baselines are scored by the same code on the same agents, the AV2
+//! challenge submission file round-trips (and loads with the official `av2` package when it is
+//! installed).
+
+use std::path::{Path, PathBuf};
+
+use candle_nn::VarMap;
+use lanet::eval::evaluate::{evaluate, Method, Scope};
+use lanet::eval::metrics::Forecast;
+use lanet::eval::submission::{self, Prediction};
+use lanet::model::{weights, Config};
+use lanet::scene::{av2, Scene, FUTURE_STEPS};
+
+fn fixtures() -> Vec<Scene> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/av2");
+    av2::Dataset::open(&root, "scenarios").unwrap().iter().map(|s| s.unwrap()).collect()
+}
+
+fn micro_model() -> Config {
+    Config {
+        hidden_dim: 16,
+        num_heads: 2,
+        head_dim: 8,
+        num_freq_bands: 4,
+        num_agent_layers: 1,
+        num_dec_layers: 1,
+        pl2pl_radius: 30.0,
+        pl2a_radius: 20.0,
+        a2a_radius: 20.0,
+        max_neighbors: 16,
+        pt2pt: Some(lanet::model::Pt2ptConfig { k: 3 }),
+        ..Config::small()
+    }
+}
+
+#[test]
+fn every_method_is_scored_on_the_same_agents() {
+    let scenes = fixtures();
+    let model = weights::init(&micro_model(), &VarMap::new(), &candle_core::Device::Cpu, 1).unwrap();
+    let report = evaluate(Some(&model), &scenes).unwrap();
+    assert_eq!(report.scenes, scenes.len());
+    let focal_with_future = scenes.iter().filter(|s| s.focal().is_some_and(|f| f.future.is_some())).count();
+    for scope in [Scope::Focal, Scope::Scored] {
+        let n: Vec<usize> = [Method::Model, Method::ConstantVelocity, Method::LaneFollowing]
+            .iter()
+            .map(|&m| report.row(m, scope).unwrap().k6.agents)
+            .collect();
+        assert!(n.iter().all(|&x| x == n[0] && x > 0), "{scope:?}: {n:?}");
+        if scope == Scope::Focal {
+            assert_eq!(n[0], focal_with_future);
+        }
+    }
+    // Constant velocity has one mode: its K = 6 and K = 1 numbers coincide; brier adds nothing.
+    let cv = report.row(Method::ConstantVelocity, Scope::Scored).unwrap();
+    assert_eq!(cv.k6.min_fde, cv.k1.min_fde);
+    assert_eq!(cv.k6.brier_min_fde, cv.k6.min_fde);
+    // K = 6 can only be better than K = 1 for the multi-modal forecasters.
+    for m in [Method::Model, Method::LaneFollowing] {
+        let r = report.row(m, Scope::Scored).unwrap();
+        assert!(r.k6.min_fde <= r.k1.min_fde + 1e-9, "{m:?}");
+    }
+    assert_eq!(report.model_fallbacks, 0);
+    assert!(report.caip_kept_fraction.is_some_and(|k| (0.0..=1.0).contains(&k)));
+    // A model in training mode is refused (CAIP would not prune, dropout would be on).
+    let mut training = model.clone();
+    training.set_train(true);
+    assert!(evaluate(Some(&training), &scenes).is_err());
+}
+
+fn predictions() -> Vec<Prediction> {
+    let traj = |a: f64| (0..FUTURE_STEPS).map(|t| [a + t as f64 * 0.5, -a * t as f64]).collect::<Vec<_>>();
+    vec![
+        Prediction {
+            scenario_id: "scene-a".into(),
+            track_id: "17".into(),
+            forecast: Forecast { trajectories: (0..6).map(|k| traj(k as f64)).collect(), probabilities: vec![0.3, 0.25, 0.2, 0.1, 0.1, 0.05] },
+        },
+        Prediction {
+            scenario_id: "scene-b".into(),
+            track_id: "AV".into(),
+            // Unnormalised: written renormalised.
+            forecast: Forecast { trajectories: vec![traj(9.0), traj(-3.0)], probabilities: vec![3.0, 1.0] },
+        },
+    ]
+}
+
+fn write_submission(dir: &Path) -> PathBuf {
+    let path = dir.join("submission.parquet");
+    submission::write(&path, &predictions()).unwrap();
+    path
+}
+
+#[test]
+fn submission_round_trips() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = write_submission(dir.path());
+    let back = submission::read(&path).unwrap();
+    let mut want = predictions();
+    want[1].forecast.probabilities = vec![0.75, 0.25];
+    assert_eq!(back, want);
+    // Bad forecasts are refused with the scenario named.
+    let mut bad = predictions();
+    bad[0].forecast.trajectories[2].pop();
+    let err = submission::write(&dir.path().join("bad.parquet"), &bad).err().unwrap().to_string();
+    assert!(err.contains("scene-a") && err.contains("steps"), "{err}");
+    let mut bad = predictions();
+    bad[1].forecast.probabilities = vec![0.0, 0.0];
+    assert!(submission::write(&dir.path().join("bad.parquet"), &bad).is_err());
+}
+
+/// The official loader (`av2` 0.3: `ChallengeSubmission.from_parquet`) reads our file to the same
+/// predictions. Skipped, with a note, on a machine without the `av2` Python package.
+#[test]
+fn submission_loads_with_the_official_av2_package() {
+    let probe = std::process::Command::new("python3").args(["-c", "import av2.datasets.motion_forecasting.eval.submission"]).output();
+    if !probe.is_ok_and(|o| o.status.success()) {
+        eprintln!("note: python3 with the av2 package is not installed; skipping the official-loader check");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let path = write_submission(dir.path());
+    let script = r#"
+import sys, numpy as np
+from av2.datasets.motion_forecasting.eval import submission as s
+load = getattr(s.ChallengeSubmission, "from_parquets", None) or s.ChallengeSubmission.from_parquet
+sub = load(sys.argv[1]) if load.__name__ == "from_parquet" else load([sys.argv[1]])
+a_prob, a_tracks = sub.predictions["scene-a"]
+b_prob, b_tracks = sub.predictions["scene-b"]
+assert set(a_tracks) == {"17"} and set(b_tracks) == {"AV"}
+assert a_tracks["17"].shape == (6, 60, 2) and b_tracks["AV"].shape == (2, 60, 2)
+# The loader sorts rows by descending probability.
+assert np.allclose(a_prob, [0.3, 0.25, 0.2, 0.1, 0.1, 0.05]) and np.allclose(b_prob, [0.75, 0.25])
+k = 1
+assert np.allclose(a_tracks["17"][1][:, 0], k + np.arange(60) * 0.5)
+assert np.allclose(a_tracks["17"][1][:, 1], -k * np.arange(60))
+assert np.allclose(b_tracks["AV"][0][:, 0], 9 + np.arange(60) * 0.5)
+print("ok")
+"#;
+    let out = std::process::Command::new("python3").arg("-c").arg(script).arg(&path).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(String::from_utf8_lossy(&out.stdout).trim(), "ok");
+}

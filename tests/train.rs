@@ -1,0 +1,170 @@
+//! Training: a tiny model's loss falls over a few dozen steps on fresh synthetic scenes, the run folder
+//! holds a loadable model, checkpoints reload to the same outputs, and a resumed run continues
+//! exactly as the uninterrupted one.
+
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use lanet::eval::evaluate::load_model;
+use lanet::graph::{Batch, SceneInputs};
+use lanet::model::Config;
+use lanet::train::data::{scene_inputs, BatchMaker};
+use lanet::train::run::{self, checkpoint_dir};
+use lanet::train::{DataSource, OptimConfig, TrainConfig, Trainer};
+
+/// A model small enough for CI: every module of the small preset (LANet map, pt2pt, CAIP on pl2a and
+/// pl2m, heading head), narrow and with short radii.
+fn micro_model() -> Config {
+    Config {
+        hidden_dim: 16,
+        num_heads: 2,
+        head_dim: 8,
+        num_freq_bands: 4,
+        num_agent_layers: 1,
+        num_dec_layers: 1,
+        dropout: 0.0,
+        pl2pl_radius: 30.0,
+        pl2a_radius: 20.0,
+        a2a_radius: 20.0,
+        pl2m_radius: 40.0,
+        a2m_radius: 40.0,
+        max_neighbors: 16,
+        time_span: 3,
+        num_t2m_steps: 5,
+        pt2pt: Some(lanet::model::Pt2ptConfig { k: 3 }),
+        caip: Some(lanet::model::CaipConfig { theta: 0.7, tau: 0.1, lambda: 0.01, on_pl2a: true, hidden: 8 }),
+        ..Config::small()
+    }
+}
+
+fn train_config(steps: usize, batch_size: usize, checkpoint_every: usize) -> TrainConfig {
+    TrainConfig {
+        model: micro_model(),
+        optim: OptimConfig {
+            lr: 3e-3,
+            weight_decay: 1e-4,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            warmup_steps: 3,
+            total_steps: steps,
+            min_lr: 1e-4,
+            clip_norm: Some(5.0),
+        },
+        batch_size,
+        init_seed: 7,
+        data: DataSource::Synthetic { seed: 500 },
+        val_seed: 1_000_000_000,
+        val_count: 2,
+        val_every: 0,
+        checkpoint_every,
+    }
+}
+
+fn tensors(path: &Path) -> std::collections::HashMap<String, Tensor> {
+    candle_core::safetensors::load(path, &Device::Cpu).unwrap()
+}
+
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+}
+
+#[test]
+fn loss_falls_and_the_run_folder_holds_a_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = train_config(30, 1, 0);
+    // A fixed held-out batch (seeds far from the training seeds 500..530).
+    let held_out = BatchMaker::new(&DataSource::Synthetic { seed: 40_000 }, &cfg.model, 3).unwrap().make(0).unwrap().batch;
+    let mut trainer = Trainer::new(cfg).unwrap();
+    let before = trainer.loss(&held_out).unwrap();
+    let mut steps = 0;
+    let report = run::run(&mut trainer, dir.path(), |e| {
+        if let run::Event::Step(s) = e {
+            assert!(s.loss.is_finite() && s.grad_norm.is_finite());
+            assert!(s.caip_mean_weight.is_some() && s.caip_sparsity.is_some());
+            steps += 1;
+        }
+    })
+    .unwrap();
+    assert_eq!(steps, 30);
+    let after = trainer.loss(&held_out).unwrap();
+    println!("held-out loss: before {before:.2}, after 30 steps {after:.2}");
+    assert!(after < 0.85 * before, "held-out loss did not fall: {before:.2} → {after:.2}");
+    // The final validation ran in evaluation mode, where CAIP prunes and reports what it kept.
+    assert_eq!(report.scenes, 2);
+    assert!(report.caip_kept_fraction.is_some());
+    // The folder is a model folder: config.json + model.safetensors load, with the trained config.
+    for f in ["config.json", "train.json", "metrics.jsonl", "model.safetensors"] {
+        assert!(dir.path().join(f).is_file(), "{f} missing");
+    }
+    let lines = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
+    assert_eq!(lines.lines().filter(|l| l.contains("\"kind\":\"step\"")).count(), 30);
+    assert_eq!(lines.lines().filter(|l| l.contains("\"kind\":\"validation\"")).count(), 1);
+    let model = load_model(dir.path()).unwrap();
+    assert_eq!(model.config(), &micro_model());
+}
+
+#[test]
+fn checkpoints_reload_and_resume_exactly() {
+    let full = tempfile::tempdir().unwrap();
+    let mut a = Trainer::new(train_config(4, 1, 2)).unwrap();
+    run::run(&mut a, full.path(), |_| {}).unwrap();
+
+    // A checkpoint reloads to the same outputs as the weights it was saved with.
+    let resumed_end = Trainer::resume(&checkpoint_dir(full.path(), 4)).unwrap();
+    assert_eq!(resumed_end.step_count(), 4);
+    let mut scene = lanet::scene::synth::generate(77, &Default::default());
+    let inputs: SceneInputs = scene_inputs(&mut scene, &micro_model()).unwrap().unwrap();
+    let shipped = load_model(full.path()).unwrap();
+    let x = shipped.forward(&inputs, None).unwrap();
+    let y = resumed_end.eval_model().forward(&inputs, None).unwrap();
+    assert_eq!(max_abs_diff(&x.loc_refine_pos, &y.loc_refine_pos), 0.0);
+    assert_eq!(max_abs_diff(&x.pi, &y.pi), 0.0);
+
+    // Resuming at step 2 in another folder replays steps 2 and 3 exactly: same weights bit for bit.
+    let part = tempfile::tempdir().unwrap();
+    let mut b = Trainer::resume(&checkpoint_dir(full.path(), 2)).unwrap();
+    assert_eq!(b.step_count(), 2);
+    run::run(&mut b, part.path(), |_| {}).unwrap();
+    let (wa, wb) = (tensors(&full.path().join("model.safetensors")), tensors(&part.path().join("model.safetensors")));
+    assert_eq!(wa.len(), wb.len());
+    for (name, t) in &wa {
+        assert_eq!(max_abs_diff(t, &wb[name]), 0.0, "{name} differs after resuming");
+    }
+    // Moments were restored too: a run resumed without them would differ (checked above), and the
+    // checkpoint refuses a file with a tensor missing.
+    let ck = checkpoint_dir(full.path(), 2);
+    let mut state = tensors(&ck.join("state.safetensors"));
+    let victim = state.keys().find(|k| k.starts_with("m.")).unwrap().clone();
+    state.remove(&victim);
+    candle_core::safetensors::save(&state, ck.join("state.safetensors")).unwrap();
+    let err = Trainer::resume(&ck).err().unwrap().to_string();
+    assert!(err.contains("tensors") || err.contains("missing"), "{err}");
+}
+
+#[test]
+fn batches_are_a_function_of_the_step() {
+    let cfg = micro_model();
+    let maker = BatchMaker::new(&DataSource::Synthetic { seed: 900 }, &cfg, 2).unwrap();
+    let b1 = maker.make(3).unwrap();
+    let b2 = maker.make(3).unwrap();
+    assert_eq!(b1.batch, b2.batch);
+    // Step 3 of batch size 2 holds seeds 906 and 907.
+    let scenes: Vec<SceneInputs> = [906u64, 907]
+        .iter()
+        .map(|&s| scene_inputs(&mut lanet::scene::synth::generate(s, &Default::default()), &cfg).unwrap().unwrap())
+        .collect();
+    assert_eq!(b1.batch, Batch::collate(&scenes));
+    assert_ne!(maker.make(4).unwrap().batch, b1.batch);
+}
+
+#[test]
+fn validation_seeds_must_not_overlap_training_seeds() {
+    let mut cfg = train_config(10, 2, 0);
+    cfg.data = DataSource::Synthetic { seed: 999_999_990 };
+    let err = Trainer::new(cfg).err().unwrap().to_string();
+    assert!(err.contains("overlap"), "{err}");
+    assert!(DataSource::parse("av2:").is_err());
+    assert!(DataSource::parse("synthetic:x").is_err());
+    assert_eq!(DataSource::parse("synthetic:5").unwrap(), DataSource::Synthetic { seed: 5 });
+}
