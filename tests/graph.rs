@@ -1168,6 +1168,21 @@ fn av2_files_through_our_graph_reproduce_the_reference_forward() {
         f.polygon_position.iter_mut().for_each(city);
         f.point_position.iter_mut().for_each(city);
     }
+    if std::env::var("GOLD_ORIENT").is_ok() {
+        let g = load_safetensors(&data("qcnet-golden/inputs.safetensors"));
+        f.polygon_orientation = g["map_polygon.orientation"].f32();
+        if std::env::var("GOLD_POS").is_ok() {
+            let xy = |v: Vec<f32>| -> Vec<[f32; 2]> { v.chunks(3).map(|c| [c[0], c[1]]).collect() };
+            f.agent_position = xy(g["agent.position"].f32());
+            if std::env::var("GOLD_MAPPOS").is_ok() {
+                f.polygon_position = xy(g["map_polygon.position"].f32());
+                f.point_position = xy(g["map_point.position"].f32());
+            }
+        }
+        if std::env::var("GOLD_PT").is_ok() {
+            f.point_orientation = g["map_point.orientation"].f32();
+        }
+    }
     let valid_nodes: Vec<u32> = (0..f.num_agents() * HISTORY_STEPS)
         .filter(|&n| f.agent_valid[(n / HISTORY_STEPS) * T + n % HISTORY_STEPS])
         .map(|n| n as u32)

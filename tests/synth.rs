@@ -408,13 +408,44 @@ fn generated_scenes_round_trip_through_av2_files() {
 #[test]
 #[ignore]
 fn debug_tmp() {
-    let w = generate_world(10023, &SynthConfig::default());
-    let a = w.scene.agents.iter().find(|a| a.id == "52107").unwrap();
-    println!("{:?} {:?} {:?}", a.agent_type, a.category, w.layout);
-    let t = full_track(a);
-    for (k, s) in t.iter().enumerate().filter(|(_, s)| s.observed) {
-        println!("{k} {:.2} {:.2} h {:.2} v {:.2},{:.2}", s.x, s.y, s.heading, s.vx, s.vy);
+    for seed in 0..1000 {
+        let w = generate_world(seed, &SynthConfig::default());
+        let v = RuleChecker::new(&w.log_map).check_scene(&w.scene);
+        if !v.is_empty() {
+            println!("seed {seed} {:?} {v:?}", w.layout);
+            for a in w.scene.agents.iter().filter(|a| {
+                v.iter().any(|x| match x {
+                    Violation::OffRoad { agent_id, .. }
+                    | Violation::CrossedBoundary { agent_id, .. } => agent_id == &a.id,
+                })
+            }) {
+                println!("{:?} {:?}", a.agent_type, a.category);
+                let t = full_track(a);
+                for (k, s) in t.iter().enumerate().filter(|(_, s)| s.observed) {
+                    println!(
+                        "{k} {:.2} {:.2} h {:.2} v {:.2},{:.2}",
+                        s.x, s.y, s.heading, s.vx, s.vy
+                    );
+                }
+            }
+            let lanes: Vec<_> = v
+                .iter()
+                .filter_map(|x| match x {
+                    Violation::CrossedBoundary { lane_id, .. } => Some(*lane_id),
+                    _ => None,
+                })
+                .collect();
+            for l in lanes {
+                let l = &w.log_map.lane_segments[&l.to_string()];
+                println!(
+                    "lane {} {:?} {:?} {:?} int {}",
+                    l.id,
+                    l.lane_type,
+                    l.left_lane_mark_type,
+                    l.right_lane_mark_type,
+                    l.is_intersection
+                );
+            }
+        }
     }
-    let v = serde_json::json!({"map": w.log_map, "agents": w.scene.agents, "man": format!("{:?}", w.focal_manoeuvre), "layout": format!("{:?}", w.layout)});
-    std::fs::write("/tmp/synth_dump/10023.json", v.to_string()).unwrap();
 }

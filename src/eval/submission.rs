@@ -51,7 +51,8 @@ pub fn write(path: &Path, predictions: &[Prediction]) -> anyhow::Result<()> {
             anyhow::bail!("{}: {} trajectories but {} probabilities", what(), f.trajectories.len(), f.probabilities.len());
         }
         let total: f64 = f.probabilities.iter().sum();
-        if !(total > 0.0) || f.probabilities.iter().any(|p| !(*p >= 0.0)) {
+        // Written so that NaN fails too.
+        if total.is_nan() || total <= 0.0 || f.probabilities.iter().any(|p| p.is_nan() || *p < 0.0) {
             anyhow::bail!("{}: probabilities must be non-negative with a positive sum", what());
         }
         for (traj, &pr) in f.trajectories.iter().zip(&f.probabilities) {

@@ -308,4 +308,73 @@ mod tests {
             }
         }
     }
+
+    /// Edge list vs padded neighbours on the golden pl2a shape (24,531 edges into 1,900
+    /// agent-time nodes, skewed degrees, D 128, 8 heads): the attention core, forward only.
+    /// `cargo test --release --lib bench_formulations -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn bench_formulations() {
+        let dev = Device::Cpu;
+        let (n, ns, h, hd) = (1900usize, 83usize, 8usize, 16usize);
+        let inner = h * hd;
+        // Skewed degrees like pl2a: most nodes see 5–20 polygons, some up to 60.
+        let (mut src, mut dst) = (Vec::new(), Vec::new());
+        for i in 0..n {
+            let deg = if i % 10 == 0 { 60 } else { 5 + (i * 7) % 16 };
+            for j in 0..deg {
+                src.push(((i * 31 + j * 17) % ns) as u32);
+                dst.push(i as u32);
+            }
+        }
+        let e = src.len();
+        let q = Tensor::randn(0f32, 1.0, (n, inner), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (ns, inner), &dev).unwrap();
+        let kr = Tensor::randn(0f32, 1.0, (e, inner), &dev).unwrap();
+        let edges = Edges::new("bench", &src, &dst, ns, n, &dev).unwrap();
+        let time = |f: &dyn Fn() -> Tensor| {
+            f();
+            let t0 = std::time::Instant::now();
+            for _ in 0..10 {
+                f();
+            }
+            t0.elapsed().as_secs_f64() * 100.0
+        };
+        let edge_list = || {
+            let ke = (k.index_select(&edges.src, 0).unwrap() + &kr).unwrap();
+            let qe = q.index_select(&edges.dst, 0).unwrap();
+            let sc = (qe * &ke).unwrap().reshape((e, h, hd)).unwrap().sum(D::Minus1).unwrap();
+            let sh = segment_max(&sc, &edges.dst_host, n).unwrap();
+            let ex = (sc - sh).unwrap().exp().unwrap();
+            let den = Tensor::zeros((n, h), DType::F32, &dev).unwrap().index_add(&edges.dst, &ex, 0).unwrap();
+            let a = ex.div(&den.index_select(&edges.dst, 0).unwrap()).unwrap();
+            let msg = a.reshape((e, h, 1)).unwrap().broadcast_mul(&ke.reshape((e, h, hd)).unwrap()).unwrap().reshape((e, inner)).unwrap();
+            Tensor::zeros((n, inner), DType::F32, &dev).unwrap().index_add(&edges.dst, &msg, 0).unwrap()
+        };
+        // Padded: [N, deg_max] slots, missing ones point at edge 0 and are masked with −1e9.
+        let deg_max = 60;
+        let mut slot = vec![0u32; n * deg_max];
+        let mut mask = vec![-1e9f32; n * deg_max];
+        let mut fill = vec![0usize; n];
+        for (ei, &d) in dst.iter().enumerate() {
+            let d = d as usize;
+            slot[d * deg_max + fill[d]] = ei as u32;
+            mask[d * deg_max + fill[d]] = 0.0;
+            fill[d] += 1;
+        }
+        let slot = Tensor::from_vec(slot, n * deg_max, &dev).unwrap();
+        let mask = Tensor::from_vec(mask, (n, 1, deg_max), &dev).unwrap();
+        let padded = || {
+            let ke = (k.index_select(&edges.src, 0).unwrap() + &kr).unwrap();
+            let kp = ke.index_select(&slot, 0).unwrap().reshape((n, deg_max, h, hd)).unwrap().transpose(1, 2).unwrap().contiguous().unwrap();
+            let qp = q.reshape((n, h, 1, hd)).unwrap();
+            let sc = qp.matmul(&kp.transpose(2, 3).unwrap()).unwrap().squeeze(2).unwrap(); // [n, h, deg]
+            let sc = sc.broadcast_add(&mask).unwrap();
+            let a = candle_nn::ops::softmax(&sc, D::Minus1).unwrap().unsqueeze(2).unwrap(); // [n, h, 1, deg]
+            a.matmul(&kp).unwrap().reshape((n, inner)).unwrap()
+        };
+        let (a, b) = (edge_list(), padded());
+        let diff = (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        println!("edges {e}: edge list {:.2} ms, padded {:.2} ms (max diff {diff:.1e})", time(&edge_list), time(&padded));
+    }
 }

@@ -139,14 +139,15 @@ impl candle_core::CustomOp2 for FourierFeatures {
         let nf = f.len();
         let w = 2 * nf + 1;
         let mut z = vec![0f32; u.len() * w];
-        for (row, &x) in z.chunks_exact_mut(w).zip(u) {
+        super::layers::par_rows(&mut z, w, |i, row| {
+            let x = u[i];
             for (k, &fk) in f.iter().enumerate() {
                 let (c, s) = cos_sin(phase(x, fk));
                 row[k] = c;
                 row[nf + k] = s;
             }
             row[2 * nf] = x;
-        }
+        });
         Ok((candle_core::CpuStorage::F32(z), (u.len(), w).into()))
     }
 

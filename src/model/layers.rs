@@ -30,6 +30,25 @@ pub fn embedding(vb: &VarBuilder, n: usize, dim: usize) -> Result<candle_nn::Emb
     Ok(candle_nn::Embedding::new(w, dim))
 }
 
+/// Fills `out` (rows of `width`) in parallel: row `i` is `f(i, row)`. Spread over candle's thread
+/// count (RAYON_NUM_THREADS) when the tensor is big enough to pay for the thread start-up; the custom
+/// ops below would otherwise be the only single-threaded steps of the forward.
+pub fn par_rows(out: &mut [f32], width: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
+    let rows = out.len() / width.max(1);
+    let threads = candle_core::utils::get_num_threads().clamp(1, 16);
+    if threads == 1 || out.len() < 1 << 16 {
+        out.chunks_exact_mut(width).enumerate().for_each(|(i, r)| f(i, r));
+        return;
+    }
+    let per = rows.div_ceil(threads);
+    std::thread::scope(|scope| {
+        for (c, chunk) in out.chunks_mut(per * width).enumerate() {
+            let f = &f;
+            scope.spawn(move || chunk.chunks_exact_mut(width).enumerate().for_each(|(i, r)| f(c * per + i, r)));
+        }
+    });
+}
+
 /// Dropout that only acts when `train` is set and `p > 0`.
 pub fn dropout(x: &Tensor, p: f32, train: bool) -> Result<Tensor> {
     if train && p > 0.0 {
@@ -98,12 +117,13 @@ impl CustomOp3 for LayerNormOp {
             candle_core::bail!("layer norm: input {:?} does not end in {d}", lx.dims());
         }
         let mut y = vec![0f32; x.len()];
-        for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
+        par_rows(&mut y, d, |row, yr| {
+            let xr = &x[row * d..(row + 1) * d];
             let (mean, rstd) = row_stats(xr);
             for i in 0..d {
                 yr[i] = (xr[i] - mean) * rstd * w[i] + b[i];
             }
-        }
+        });
         Ok((CpuStorage::F32(y), lx.shape().clone()))
     }
 

@@ -103,13 +103,11 @@ pub fn run(trainer: &mut Trainer, run_dir: &Path, mut on_event: impl FnMut(Event
         on_event(Event::Step(&stats));
         let done = step + 1;
         let last = done == total;
-        if (cfg.val_every > 0 && done % cfg.val_every == 0) || last {
-            if cfg.val_count > 0 {
-                let report = validate(trainer, &val_scenes)?;
-                write_log(&LogLine::Validation { step: done, report: &report })?;
-                on_event(Event::Validation { step: done, report: &report });
-                last_report = Some(report);
-            }
+        if cfg.val_count > 0 && ((cfg.val_every > 0 && done % cfg.val_every == 0) || last) {
+            let report = validate(trainer, &val_scenes)?;
+            write_log(&LogLine::Validation { step: done, report: &report })?;
+            on_event(Event::Validation { step: done, report: &report });
+            last_report = Some(report);
         }
         if (cfg.checkpoint_every > 0 && done % cfg.checkpoint_every == 0) || last {
             let dir = checkpoint_dir(run_dir, done);

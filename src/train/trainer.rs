@@ -42,7 +42,8 @@ impl TrainConfig {
         if self.batch_size == 0 || self.optim.total_steps == 0 {
             anyhow::bail!("batch size and step count must be positive");
         }
-        if !(self.optim.lr > 0.0) || !(self.optim.min_lr >= 0.0) || self.optim.min_lr > self.optim.lr {
+        let (lr, min_lr) = (self.optim.lr, self.optim.min_lr);
+        if !lr.is_finite() || lr <= 0.0 || min_lr.is_nan() || min_lr < 0.0 || min_lr > lr {
             anyhow::bail!("learning rates must satisfy 0 ≤ min_lr ≤ lr, lr > 0");
         }
         if let DataSource::Synthetic { seed } = self.data {

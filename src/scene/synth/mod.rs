@@ -237,7 +237,7 @@ fn plan_focal(
                 // Start the manoeuvre at ~4 s so that the crossing (halfway) falls in the future,
                 // with the crossable stretch and the road long enough for all of it.
                 let v = rng.random_range(7.0..11.0f64).min(limit(ci));
-                let x = (xa + 3.0 - v * 4.0).max(1.0);
+                let x = (xa + 3.0 - v * 4.0).max(2.0);
                 let x4 = x + v * 4.0;
                 let len = c.length(net);
                 // A chain that ends at the map edge must also keep the focal on the map for 11 s.
@@ -272,7 +272,7 @@ fn plan_focal(
             let ci = choose(rng, &with_stop)?;
             let (xs, group) = chains[ci].stop(net)?;
             let v = rng.random_range(8.0..13.0f64).min(limit(ci) * 1.05);
-            let x = (xs - v * rng.random_range(6.5..9.5)).max(1.0);
+            let x = (xs - v * rng.random_range(6.5..9.5)).max(2.0);
             let t_arrive = (xs - x) / v;
             if t_arrive < 5.5 {
                 return None;
@@ -284,7 +284,7 @@ fn plan_focal(
             let ci = choose(rng, &with_stop)?;
             let (xs, group) = chains[ci].stop(net)?;
             let x = xs - 3.0 - rng.random_range(0..=2) as f64 * 7.5;
-            if x < 1.0 {
+            if x < 2.0 {
                 return None;
             }
             // Green shortly before the current step: the focal is just pulling away at t = 4.9 s.

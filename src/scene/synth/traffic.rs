@@ -18,6 +18,8 @@ pub const DT: f64 = 0.1;
 /// How far ahead a driver looks for leaders, signals and turns, m.
 const HORIZON: f64 = 110.0;
 const MAX_BRAKE: f64 = 9.0;
+/// Movers appear and vanish this far inside the map edge, so noisy positions stay on the road.
+const EDGE_MARGIN: f64 = 1.5;
 
 /// A true (noise-free) state at one step.
 #[derive(Clone, Copy, Debug)]
@@ -277,7 +279,7 @@ impl<'a> Traffic<'a> {
                 let n = (rng.random::<f64>() * 2.4 * density) as usize;
                 for _ in 0..n {
                     cands.push((
-                        rng.random_range(0.0..len),
+                        rng.random_range(EDGE_MARGIN..len - EDGE_MARGIN),
                         rng.random_range(3.0..6.5),
                         AgentType::Cyclist,
                     ));
@@ -289,7 +291,7 @@ impl<'a> Traffic<'a> {
                 let red_stop = stop.filter(|&(_, g)| !self.signals.is_green(g, 0.0));
                 let mut x = len - 3.0;
                 let mut lead_v = limit;
-                let gap_mean = 28.0 / density.max(0.1);
+                let gap_mean = 22.0 / density.max(0.1);
                 let exp = Exp::new(1.0 / gap_mean).expect("positive rate");
                 let mut queued = false;
                 loop {
@@ -310,7 +312,8 @@ impl<'a> Traffic<'a> {
                     }
                     let gap = 8.0 + lead_v * 1.4 + exp.sample(rng);
                     x -= gap;
-                    if x < 0.0 {
+                    // Stay clear of the map edge (the drivable area ends there).
+                    if x < EDGE_MARGIN {
                         break;
                     }
                     let mut v = v_des.min(lead_v + (gap - 6.0) / 1.5).max(0.0);
@@ -670,7 +673,7 @@ impl<'a> Traffic<'a> {
             let m = &self.movers[i];
             let lane = &net.lanes[m.lane];
             let len = lane.path.length();
-            if lane.succ.is_empty() && m.dist > len - 1.0 {
+            if lane.succ.is_empty() && m.dist > len - EDGE_MARGIN {
                 // Left the map (or the end of a lane that goes nowhere).
                 self.movers[i].alive = false;
                 return;
@@ -711,7 +714,7 @@ impl<'a> Traffic<'a> {
             };
             let idm = Idm::sample(rng, ty, limit);
             let v = idm.v0 * rng.random_range(0.7..0.95);
-            self.movers.push(Mover::new(ty, lane, 0.5, v, idm));
+            self.movers.push(Mover::new(ty, lane, EDGE_MARGIN, v, idm));
         }
     }
 }

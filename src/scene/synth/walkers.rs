@@ -151,7 +151,7 @@ pub fn populate(
     let speed = Normal::new(1.4, 0.3).expect("valid normal");
     let count = |rng: &mut ChaCha8Rng, max: f64| (rng.random::<f64>() * max * density) as usize;
     // Sidewalk pedestrians: a fifth stand still (waiting, talking); crossers wait for the walk phase.
-    for _ in 0..count(rng, 14.0) {
+    for _ in 0..count(rng, 20.0) {
         let arm = &net.arms[rng.random_range(0..net.arms.len())];
         let u = sidewalk(arm, rng.random_bool(0.5), rng.random_range(1.5..4.5));
         let s0 = rng.random_range(2.0..arm.refl.length - 2.0);
@@ -203,9 +203,9 @@ pub fn populate(
         )
     };
     for (ty, max, near, far) in [
-        (AgentType::Static, 5.0, 0.5, 5.0),
-        (AgentType::RiderlessBicycle, 2.5, 1.0, 4.0),
-        (AgentType::Background, 4.0, 4.0, 15.0),
+        (AgentType::Static, 10.0, 0.5, 5.0),
+        (AgentType::RiderlessBicycle, 4.0, 1.0, 4.0),
+        (AgentType::Background, 7.0, 4.0, 15.0),
         (AgentType::Unknown, 1.0, 1.0, 10.0),
     ] {
         for _ in 0..count(rng, max) {
