@@ -3,7 +3,10 @@
 use std::path::PathBuf;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let protos = ["proto/lanet/v1/scene.proto", "proto/lanet/v1/predictor.proto"];
+    let protos = [
+        "proto/lanet/v1/scene.proto",
+        "proto/lanet/v1/predictor.proto",
+    ];
     for p in &protos {
         println!("cargo:rerun-if-changed={p}");
     }

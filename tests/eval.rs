@@ -13,7 +13,11 @@ use lanet::scene::{av2, Scene, FUTURE_STEPS};
 
 fn fixtures() -> Vec<Scene> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/av2");
-    av2::Dataset::open(&root, "scenarios").unwrap().iter().map(|s| s.unwrap()).collect()
+    av2::Dataset::open(&root, "scenarios")
+        .unwrap()
+        .iter()
+        .map(|s| s.unwrap())
+        .collect()
 }
 
 fn micro_model() -> Config {
@@ -36,15 +40,23 @@ fn micro_model() -> Config {
 #[test]
 fn every_method_is_scored_on_the_same_agents() {
     let scenes = fixtures();
-    let model = weights::init(&micro_model(), &VarMap::new(), &candle_core::Device::Cpu, 1).unwrap();
+    let model =
+        weights::init(&micro_model(), &VarMap::new(), &candle_core::Device::Cpu, 1).unwrap();
     let report = evaluate(Some(&model), &scenes).unwrap();
     assert_eq!(report.scenes, scenes.len());
-    let focal_with_future = scenes.iter().filter(|s| s.focal().is_some_and(|f| f.future.is_some())).count();
+    let focal_with_future = scenes
+        .iter()
+        .filter(|s| s.focal().is_some_and(|f| f.future.is_some()))
+        .count();
     for scope in [Scope::Focal, Scope::Scored] {
-        let n: Vec<usize> = [Method::Model, Method::ConstantVelocity, Method::LaneFollowing]
-            .iter()
-            .map(|&m| report.row(m, scope).unwrap().k6.agents)
-            .collect();
+        let n: Vec<usize> = [
+            Method::Model,
+            Method::ConstantVelocity,
+            Method::LaneFollowing,
+        ]
+        .iter()
+        .map(|&m| report.row(m, scope).unwrap().k6.agents)
+        .collect();
         assert!(n.iter().all(|&x| x == n[0] && x > 0), "{scope:?}: {n:?}");
         if scope == Scope::Focal {
             assert_eq!(n[0], focal_with_future);
@@ -60,7 +72,9 @@ fn every_method_is_scored_on_the_same_agents() {
         assert!(r.k6.min_fde <= r.k1.min_fde + 1e-9, "{m:?}");
     }
     assert_eq!(report.model_fallbacks, 0);
-    assert!(report.caip_kept_fraction.is_some_and(|k| (0.0..=1.0).contains(&k)));
+    assert!(report
+        .caip_kept_fraction
+        .is_some_and(|k| (0.0..=1.0).contains(&k)));
     // A model in training mode is refused (CAIP would not prune, dropout would be on).
     let mut training = model.clone();
     training.set_train(true);
@@ -68,18 +82,28 @@ fn every_method_is_scored_on_the_same_agents() {
 }
 
 fn predictions() -> Vec<Prediction> {
-    let traj = |a: f64| (0..FUTURE_STEPS).map(|t| [a + t as f64 * 0.5, -a * t as f64]).collect::<Vec<_>>();
+    let traj = |a: f64| {
+        (0..FUTURE_STEPS)
+            .map(|t| [a + t as f64 * 0.5, -a * t as f64])
+            .collect::<Vec<_>>()
+    };
     vec![
         Prediction {
             scenario_id: "scene-a".into(),
             track_id: "17".into(),
-            forecast: Forecast { trajectories: (0..6).map(|k| traj(k as f64)).collect(), probabilities: vec![0.3, 0.25, 0.2, 0.1, 0.1, 0.05] },
+            forecast: Forecast {
+                trajectories: (0..6).map(|k| traj(k as f64)).collect(),
+                probabilities: vec![0.3, 0.25, 0.2, 0.1, 0.1, 0.05],
+            },
         },
         Prediction {
             scenario_id: "scene-b".into(),
             track_id: "AV".into(),
             // Unnormalised: written renormalised.
-            forecast: Forecast { trajectories: vec![traj(9.0), traj(-3.0)], probabilities: vec![3.0, 1.0] },
+            forecast: Forecast {
+                trajectories: vec![traj(9.0), traj(-3.0)],
+                probabilities: vec![3.0, 1.0],
+            },
         },
     ]
 }
@@ -101,7 +125,10 @@ fn submission_round_trips() {
     // Bad forecasts are refused with the scenario named.
     let mut bad = predictions();
     bad[0].forecast.trajectories[2].pop();
-    let err = submission::write(&dir.path().join("bad.parquet"), &bad).err().unwrap().to_string();
+    let err = submission::write(&dir.path().join("bad.parquet"), &bad)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("scene-a") && err.contains("steps"), "{err}");
     let mut bad = predictions();
     bad[1].forecast.probabilities = vec![0.0, 0.0];
@@ -112,7 +139,12 @@ fn submission_round_trips() {
 /// predictions. Skipped, with a note, on a machine without the `av2` Python package.
 #[test]
 fn submission_loads_with_the_official_av2_package() {
-    let probe = std::process::Command::new("python3").args(["-c", "import av2.datasets.motion_forecasting.eval.submission"]).output();
+    let probe = std::process::Command::new("python3")
+        .args([
+            "-c",
+            "import av2.datasets.motion_forecasting.eval.submission",
+        ])
+        .output();
     if !probe.is_ok_and(|o| o.status.success()) {
         eprintln!("note: python3 with the av2 package is not installed; skipping the official-loader check");
         return;
@@ -136,7 +168,16 @@ assert np.allclose(a_tracks["17"][1][:, 1], -k * np.arange(60))
 assert np.allclose(b_tracks["AV"][0][:, 0], 9 + np.arange(60) * 0.5)
 print("ok")
 "#;
-    let out = std::process::Command::new("python3").arg("-c").arg(script).arg(&path).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = std::process::Command::new("python3")
+        .arg("-c")
+        .arg(script)
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert_eq!(String::from_utf8_lossy(&out.stdout).trim(), "ok");
 }

@@ -407,33 +407,47 @@ fn golden_parity_with_crate_graph_builder() {
     assert!(abs < 1e-3 && rel < 1e-4);
 }
 
-/// Forward latency (eval, release). Run with
-/// `RAYON_NUM_THREADS=2 cargo test --release --test golden forward_timings -- --ignored --nocapture`.
+/// On-CPU time of the calling thread in ns (Linux schedstat): with RAYON_NUM_THREADS=1 every op
+/// runs on this thread, so this is the forward's cost without the time spent waiting for a core
+/// that other processes hold.
+fn thread_cpu_ns() -> Option<u64> {
+    std::fs::read_to_string("/proc/thread-self/schedstat").ok()?.split_whitespace().next()?.parse().ok()
+}
+
+/// Forward latency (eval, release; graph building excluded). Run with
+/// `RAYON_NUM_THREADS=2 cargo test --release --test golden forward_timings -- --ignored --nocapture`
+/// (wall time) or `RAYON_NUM_THREADS=1 …` (then the on-CPU column is the single-thread cost
+/// independent of other load).
 #[test]
 #[ignore]
 fn forward_timings() {
     let dev = Device::Cpu;
-    let runs = 9;
+    let runs = 7;
     let time = |name: &str, net: &model::LaNet, inputs: &SceneInputs| {
         net.forward(inputs, None).unwrap();
-        let mut ms: Vec<f64> = (0..runs)
-            .map(|_| {
-                let t0 = std::time::Instant::now();
-                let out = net.forward(inputs, None).unwrap();
-                out.pi.to_vec2::<f32>().unwrap();
-                t0.elapsed().as_secs_f64() * 1e3
-            })
-            .collect();
+        let mut ms = Vec::new();
+        let mut cpu = Vec::new();
+        for _ in 0..runs {
+            let (t0, c0) = (std::time::Instant::now(), thread_cpu_ns());
+            let out = net.forward(inputs, None).unwrap();
+            out.pi.to_vec2::<f32>().unwrap();
+            ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            if let (Some(a), Some(b)) = (c0, thread_cpu_ns()) {
+                cpu.push((b - a) as f64 / 1e6);
+            }
+        }
         ms.sort_by(f64::total_cmp);
+        cpu.sort_by(f64::total_cmp);
         let f = &inputs.features;
         println!(
-            "{name:<34} A {:>3} P {:>4} Q {:>5} targets {:>3}: median {:7.1} ms, min {:7.1} ms",
+            "{name:<34} A {:>3} P {:>4} Q {:>5} targets {:>3}: wall median {:7.1} ms, min {:7.1} ms; on-CPU min {:7.1} ms",
             f.num_agents(),
             f.num_polygons(),
             f.num_points(),
             inputs.targets.len(),
             ms[runs / 2],
-            ms[0]
+            ms[0],
+            cpu.first().copied().unwrap_or(f64::NAN)
         );
     };
     let golden_cfg = Config::from_qcnet_json(&dir().join("config.json")).unwrap();

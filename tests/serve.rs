@@ -1124,3 +1124,69 @@ async fn a_failing_batch_answers_internal_and_the_engine_goes_on() {
     assert!(predict_one(&mut c, small_scene()).await.is_ok());
     bounded(server.shutdown()).await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cached_map_encoding_serves_later_ticks_like_a_fresh_one() {
+    // Tick 2 of a simulation: the same map, every agent 3 m further along x (so the scene's
+    // origin moves too).
+    let tick1 = small_scene();
+    let mut tick2 = tick1.clone();
+    for a in &mut tick2.agents {
+        for s in &mut a.history {
+            if !s.missing {
+                s.x += 3.0;
+            }
+        }
+    }
+    let warm = start(&config()).await;
+    let mut c = client(warm.addr()).await;
+    predict_one(&mut c, tick1).await.unwrap();
+    let cached = predict_one(&mut c, tick2.clone()).await.unwrap();
+    assert!(cached.timings.unwrap().map_cache_hit);
+    bounded(warm.shutdown()).await.unwrap();
+
+    let cold = start(&config()).await;
+    let mut c = client(cold.addr()).await;
+    let fresh = predict_one(&mut c, tick2).await.unwrap();
+    assert!(!fresh.timings.unwrap().map_cache_hit);
+    let worst = max_difference(&cached, &fresh);
+    eprintln!("max |cached − fresh| = {worst:.2e}");
+    assert!(
+        worst < 1e-3,
+        "a cached map encoding changed a forecast by {worst}"
+    );
+    bounded(cold.shutdown()).await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn maps_forgotten_to_make_room_are_not_found() {
+    let server = start(&ServeConfig {
+        map_store_capacity: 1,
+        ..config()
+    })
+    .await;
+    let mut c = client(server.addr()).await;
+    let scene = small_scene();
+    let a = inline_map(&scene).clone();
+    let mut b = a.clone();
+    b.elements.pop();
+    let put = |m: pb::Map| pb::PutMapRequest { map: Some(m) };
+    let id_a = bounded(c.put_map(put(a)))
+        .await
+        .unwrap()
+        .into_inner()
+        .map_id;
+    let id_b = bounded(c.put_map(put(b)))
+        .await
+        .unwrap()
+        .into_inner()
+        .map_id;
+    assert_ne!(id_a, id_b);
+    let mut by_id = scene.clone();
+    by_id.map_source = Some(MapSource::MapId(id_a));
+    let status = predict_one(&mut c, by_id.clone()).await.unwrap_err();
+    assert_eq!(status.code(), Code::NotFound, "{status:?}");
+    by_id.map_source = Some(MapSource::MapId(id_b));
+    assert!(predict_one(&mut c, by_id).await.is_ok());
+    bounded(server.shutdown()).await.unwrap();
+}

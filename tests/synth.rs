@@ -406,46 +406,34 @@ fn generated_scenes_round_trip_through_av2_files() {
 }
 
 #[test]
-#[ignore]
-fn debug_tmp() {
-    for seed in 0..1000 {
-        let w = generate_world(seed, &SynthConfig::default());
-        let v = RuleChecker::new(&w.log_map).check_scene(&w.scene);
-        if !v.is_empty() {
-            println!("seed {seed} {:?} {v:?}", w.layout);
-            for a in w.scene.agents.iter().filter(|a| {
-                v.iter().any(|x| match x {
-                    Violation::OffRoad { agent_id, .. }
-                    | Violation::CrossedBoundary { agent_id, .. } => agent_id == &a.id,
-                })
-            }) {
-                println!("{:?} {:?}", a.agent_type, a.category);
-                let t = full_track(a);
-                for (k, s) in t.iter().enumerate().filter(|(_, s)| s.observed) {
-                    println!(
-                        "{k} {:.2} {:.2} h {:.2} v {:.2},{:.2}",
-                        s.x, s.y, s.heading, s.vx, s.vy
-                    );
-                }
+fn extreme_configs_still_give_valid_scenes() {
+    let empty = SynthConfig {
+        traffic_density: 0.0,
+        pedestrian_density: 0.0,
+        ..SynthConfig::default()
+    };
+    let roads = SynthConfig {
+        weight_four_way: 0.0,
+        weight_three_way: 0.0,
+        weight_road: 1.0,
+        ..SynthConfig::default()
+    };
+    for seed in 0..30 {
+        for (c, road_only) in [(&empty, false), (&roads, true)] {
+            let w = generate_world(seed, c);
+            let mut scene = w.scene.clone();
+            scene.validate(&Limits::default()).unwrap();
+            assert_eq!(
+                scene.focal().map(|a| a.agent_type),
+                Some(AgentType::Vehicle)
+            );
+            assert!(scene.agents.iter().any(|a| a.id == "AV"));
+            if road_only {
+                assert_eq!(w.layout, lanet::scene::synth::Layout::Road);
             }
-            let lanes: Vec<_> = v
-                .iter()
-                .filter_map(|x| match x {
-                    Violation::CrossedBoundary { lane_id, .. } => Some(*lane_id),
-                    _ => None,
-                })
-                .collect();
-            for l in lanes {
-                let l = &w.log_map.lane_segments[&l.to_string()];
-                println!(
-                    "lane {} {:?} {:?} {:?} int {}",
-                    l.id,
-                    l.lane_type,
-                    l.left_lane_mark_type,
-                    l.right_lane_mark_type,
-                    l.is_intersection
-                );
-            }
+            assert!(RuleChecker::new(&w.log_map)
+                .check_scene(&w.scene)
+                .is_empty());
         }
     }
 }

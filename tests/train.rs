@@ -32,7 +32,13 @@ fn micro_model() -> Config {
         time_span: 3,
         num_t2m_steps: 5,
         pt2pt: Some(lanet::model::Pt2ptConfig { k: 3 }),
-        caip: Some(lanet::model::CaipConfig { theta: 0.7, tau: 0.1, lambda: 0.01, on_pl2a: true, hidden: 8 }),
+        caip: Some(lanet::model::CaipConfig {
+            theta: 0.7,
+            tau: 0.1,
+            lambda: 0.01,
+            on_pl2a: true,
+            hidden: 8,
+        }),
         ..Config::small()
     }
 }
@@ -66,7 +72,16 @@ fn tensors(path: &Path) -> std::collections::HashMap<String, Tensor> {
 }
 
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
 }
 
 #[test]
@@ -74,7 +89,11 @@ fn loss_falls_and_the_run_folder_holds_a_model() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = train_config(30, 1, 0);
     // A fixed held-out batch (seeds far from the training seeds 500..530).
-    let held_out = BatchMaker::new(&DataSource::Synthetic { seed: 40_000 }, &cfg.model, 3).unwrap().make(0).unwrap().batch;
+    let held_out = BatchMaker::new(&DataSource::Synthetic { seed: 40_000 }, &cfg.model, 3)
+        .unwrap()
+        .make(0)
+        .unwrap()
+        .batch;
     let mut trainer = Trainer::new(cfg).unwrap();
     let before = trainer.loss(&held_out).unwrap();
     let mut steps = 0;
@@ -89,17 +108,37 @@ fn loss_falls_and_the_run_folder_holds_a_model() {
     assert_eq!(steps, 30);
     let after = trainer.loss(&held_out).unwrap();
     println!("held-out loss: before {before:.2}, after 30 steps {after:.2}");
-    assert!(after < 0.85 * before, "held-out loss did not fall: {before:.2} → {after:.2}");
+    assert!(
+        after < 0.85 * before,
+        "held-out loss did not fall: {before:.2} → {after:.2}"
+    );
     // The final validation ran in evaluation mode, where CAIP prunes and reports what it kept.
     assert_eq!(report.scenes, 2);
     assert!(report.caip_kept_fraction.is_some());
     // The folder is a model folder: config.json + model.safetensors load, with the trained config.
-    for f in ["config.json", "train.json", "metrics.jsonl", "model.safetensors"] {
+    for f in [
+        "config.json",
+        "train.json",
+        "metrics.jsonl",
+        "model.safetensors",
+    ] {
         assert!(dir.path().join(f).is_file(), "{f} missing");
     }
     let lines = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
-    assert_eq!(lines.lines().filter(|l| l.contains("\"kind\":\"step\"")).count(), 30);
-    assert_eq!(lines.lines().filter(|l| l.contains("\"kind\":\"validation\"")).count(), 1);
+    assert_eq!(
+        lines
+            .lines()
+            .filter(|l| l.contains("\"kind\":\"step\""))
+            .count(),
+        30
+    );
+    assert_eq!(
+        lines
+            .lines()
+            .filter(|l| l.contains("\"kind\":\"validation\""))
+            .count(),
+        1
+    );
     let model = load_model(dir.path()).unwrap();
     assert_eq!(model.config(), &micro_model());
 }
@@ -126,10 +165,17 @@ fn checkpoints_reload_and_resume_exactly() {
     let mut b = Trainer::resume(&checkpoint_dir(full.path(), 2)).unwrap();
     assert_eq!(b.step_count(), 2);
     run::run(&mut b, part.path(), |_| {}).unwrap();
-    let (wa, wb) = (tensors(&full.path().join("model.safetensors")), tensors(&part.path().join("model.safetensors")));
+    let (wa, wb) = (
+        tensors(&full.path().join("model.safetensors")),
+        tensors(&part.path().join("model.safetensors")),
+    );
     assert_eq!(wa.len(), wb.len());
     for (name, t) in &wa {
-        assert_eq!(max_abs_diff(t, &wb[name]), 0.0, "{name} differs after resuming");
+        assert_eq!(
+            max_abs_diff(t, &wb[name]),
+            0.0,
+            "{name} differs after resuming"
+        );
     }
     // Moments were restored too: a run resumed without them would differ (checked above), and the
     // checkpoint refuses a file with a tensor missing.
@@ -152,7 +198,14 @@ fn batches_are_a_function_of_the_step() {
     // Step 3 of batch size 2 holds seeds 906 and 907.
     let scenes: Vec<SceneInputs> = [906u64, 907]
         .iter()
-        .map(|&s| scene_inputs(&mut lanet::scene::synth::generate(s, &Default::default()), &cfg).unwrap().unwrap())
+        .map(|&s| {
+            scene_inputs(
+                &mut lanet::scene::synth::generate(s, &Default::default()),
+                &cfg,
+            )
+            .unwrap()
+            .unwrap()
+        })
         .collect();
     assert_eq!(b1.batch, Batch::collate(&scenes));
     assert_ne!(maker.make(4).unwrap().batch, b1.batch);
@@ -166,5 +219,37 @@ fn validation_seeds_must_not_overlap_training_seeds() {
     assert!(err.contains("overlap"), "{err}");
     assert!(DataSource::parse("av2:").is_err());
     assert!(DataSource::parse("synthetic:x").is_err());
-    assert_eq!(DataSource::parse("synthetic:5").unwrap(), DataSource::Synthetic { seed: 5 });
+    assert_eq!(
+        DataSource::parse("synthetic:5").unwrap(),
+        DataSource::Synthetic { seed: 5 }
+    );
+}
+
+#[test]
+fn av2_batches_cover_the_split_and_skip_test_scenes() {
+    let split = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/av2/scenarios");
+    let all = lanet::scene::av2::Dataset::open(split.parent().unwrap(), "scenarios").unwrap();
+    let with_future = all
+        .iter()
+        .filter(|s| s.as_ref().unwrap().has_future())
+        .count();
+    assert!(
+        with_future < all.len(),
+        "the fixtures should include test-split scenes"
+    );
+    let source = DataSource::parse(&format!("av2:{}", split.display())).unwrap();
+    // One batch of the split's size is one epoch: every scene once, in a seeded order.
+    let maker = BatchMaker::new(&source, &micro_model(), all.len()).unwrap();
+    let b = maker.make(0).unwrap();
+    assert_eq!(b.batch.scenes.len(), with_future);
+    assert_eq!(b.skipped, all.len() - with_future);
+    assert_eq!(maker.make(0).unwrap().batch, b.batch);
+    assert!(BatchMaker::new(
+        &DataSource::Av2 {
+            split_dir: split.join("no-such-split")
+        },
+        &micro_model(),
+        2
+    )
+    .is_err());
 }

@@ -57,21 +57,25 @@ fn scenario_dirs(path: &Path) -> anyhow::Result<Vec<PathBuf>> {
 pub fn run(args: Args) -> anyhow::Result<()> {
     super::train::set_threads(args.threads)?;
     let model = args.model.as_deref().map(load_model).transpose()?;
-    let scenes: Box<dyn Iterator<Item = anyhow::Result<Scene>>> = match (args.synthetic, args.av2.is_empty()) {
-        (Some(n), true) => Box::new(synth::generate_batch(args.seed, n, &SynthConfig::default()).map(Ok)),
-        (None, false) => {
-            let mut dirs = Vec::new();
-            for p in &args.av2 {
-                dirs.extend(scenario_dirs(p)?);
+    let scenes: Box<dyn Iterator<Item = anyhow::Result<Scene>>> =
+        match (args.synthetic, args.av2.is_empty()) {
+            (Some(n), true) => {
+                Box::new(synth::generate_batch(args.seed, n, &SynthConfig::default()).map(Ok))
             }
-            Box::new(dirs.into_iter().map(|d| {
-                let mut s = av2::read_scenario_dir(&d)?;
-                s.validate(&Limits::default()).with_context(|| format!("{}: invalid scenario", d.display()))?;
-                Ok(s)
-            }))
-        }
-        _ => anyhow::bail!("give either --synthetic COUNT or --av2 PATH"),
-    };
+            (None, false) => {
+                let mut dirs = Vec::new();
+                for p in &args.av2 {
+                    dirs.extend(scenario_dirs(p)?);
+                }
+                Box::new(dirs.into_iter().map(|d| {
+                    let mut s = av2::read_scenario_dir(&d)?;
+                    s.validate(&Limits::default())
+                        .with_context(|| format!("{}: invalid scenario", d.display()))?;
+                    Ok(s)
+                }))
+            }
+            _ => anyhow::bail!("give either --synthetic COUNT or --av2 PATH"),
+        };
     let mut predictions = Vec::new();
     let want_submission = args.submission.is_some();
     if want_submission && model.is_none() {
@@ -86,10 +90,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .iter()
             .find(|a| a.category == AgentCategory::Focal)
             .with_context(|| format!("scene {}: no focal agent to submit", scene.scenario_id))?;
-        let f: &Forecast = forecasts
-            .get(&focal.id)
-            .with_context(|| format!("scene {}: the model has no forecast of the focal agent", scene.scenario_id))?;
-        predictions.push(Prediction { scenario_id: scene.scenario_id.clone(), track_id: focal.id.clone(), forecast: f.clone() });
+        let f: &Forecast = forecasts.get(&focal.id).with_context(|| {
+            format!(
+                "scene {}: the model has no forecast of the focal agent",
+                scene.scenario_id
+            )
+        })?;
+        predictions.push(Prediction {
+            scenario_id: scene.scenario_id.clone(),
+            track_id: focal.id.clone(),
+            forecast: f.clone(),
+        });
         Ok(())
     })?;
     print!("{}", report.table());
@@ -102,10 +113,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     if let Some(path) = &args.submission {
         submission::write(path, &predictions)?;
-        println!("wrote {} focal forecasts to {}", predictions.len(), path.display());
+        println!(
+            "wrote {} focal forecasts to {}",
+            predictions.len(),
+            path.display()
+        );
     }
     if let Some(path) = &args.json {
-        std::fs::write(path, serde_json::to_string_pretty(&report)?).with_context(|| format!("{}: cannot write", path.display()))?;
+        std::fs::write(path, serde_json::to_string_pretty(&report)?)
+            .with_context(|| format!("{}: cannot write", path.display()))?;
     }
     Ok(())
 }

@@ -78,8 +78,12 @@ pub fn set_threads(threads: Option<usize>) -> anyhow::Result<usize> {
     let n = match threads {
         Some(n) => n,
         None => match std::env::var("RAYON_NUM_THREADS") {
-            Ok(v) => v.parse().with_context(|| format!("RAYON_NUM_THREADS={v:?} is not a number"))?,
-            Err(_) => std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+            Ok(v) => v
+                .parse()
+                .with_context(|| format!("RAYON_NUM_THREADS={v:?} is not a number"))?,
+            Err(_) => std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1),
         },
     };
     if n == 0 {
@@ -109,7 +113,12 @@ fn resume_dir(path: &Path) -> anyhow::Result<PathBuf> {
     if path.join("state.json").is_file() {
         return Ok(path.to_path_buf());
     }
-    run::latest_checkpoint(path)?.with_context(|| format!("{}: neither a checkpoint nor a run folder with checkpoints", path.display()))
+    run::latest_checkpoint(path)?.with_context(|| {
+        format!(
+            "{}: neither a checkpoint nor a run folder with checkpoints",
+            path.display()
+        )
+    })
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -158,8 +167,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let bar = ProgressBar::new(cfg.optim.total_steps as u64);
     bar.set_position(start as u64);
     bar.set_style(
-        ProgressStyle::with_template("{bar:30} {pos}/{len} [{elapsed_precise}<{eta_precise}] {msg}")
-            .context("progress bar template")?,
+        ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} [{elapsed_precise}<{eta_precise}] {msg}",
+        )
+        .context("progress bar template")?,
     );
     // Without a terminal (nohup, CI) the bar is hidden: print a plain line every few steps instead.
     let plain = !std::io::stderr().is_terminal();
@@ -180,7 +191,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             bar.set_position(s.step as u64 + 1);
             if plain {
                 if s.step % 10 == 0 || s.step + 1 == cfg.optim.total_steps {
-                    eprintln!("step {}/{} {msg} ({:.2} s/step)", s.step + 1, cfg.optim.total_steps, s.secs);
+                    eprintln!(
+                        "step {}/{} {msg} ({:.2} s/step)",
+                        s.step + 1,
+                        cfg.optim.total_steps,
+                        s.secs
+                    );
                 }
             } else {
                 bar.set_message(msg);
@@ -193,12 +209,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     .map(|r| {
                         format!(
                             "minADE6 {:.3} minFDE6 {:.3} MR6 {:.3} b-minFDE6 {:.3} minFDE1 {:.3}",
-                            r.k6.min_ade, r.k6.min_fde, r.k6.miss_rate, r.k6.brier_min_fde, r.k1.min_fde
+                            r.k6.min_ade,
+                            r.k6.min_fde,
+                            r.k6.miss_rate,
+                            r.k6.brier_min_fde,
+                            r.k1.min_fde
                         )
                     })
                     .unwrap_or_default()
             };
-            let kept = report.caip_kept_fraction.map(|k| format!(" CAIP kept {:.3}", k)).unwrap_or_default();
+            let kept = report
+                .caip_kept_fraction
+                .map(|k| format!(" CAIP kept {:.3}", k))
+                .unwrap_or_default();
             let text = format!(
                 "validation @ {step} ({} scenes): focal {} | scored {}{kept}",
                 report.scenes,

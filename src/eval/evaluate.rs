@@ -68,14 +68,25 @@ pub struct Report {
 
 impl Report {
     pub fn row(&self, method: Method, scope: Scope) -> Option<&Row> {
-        self.rows.iter().find(|r| r.method == method && r.scope == scope)
+        self.rows
+            .iter()
+            .find(|r| r.method == method && r.scope == scope)
     }
 
     /// A fixed-width table: one line per method and scope.
     pub fn table(&self) -> String {
         let mut s = format!(
             "{:<18} {:<7} {:>6} {:>8} {:>8} {:>6} {:>9} {:>8} {:>8} {:>6}\n",
-            "method", "agents", "n", "minADE6", "minFDE6", "MR6", "b-minFDE6", "minADE1", "minFDE1", "MR1"
+            "method",
+            "agents",
+            "n",
+            "minADE6",
+            "minFDE6",
+            "MR6",
+            "b-minFDE6",
+            "minADE1",
+            "minFDE1",
+            "MR1"
         );
         for r in &self.rows {
             let scope = match r.scope {
@@ -105,7 +116,10 @@ pub type SceneForecasts = HashMap<String, Forecast>;
 
 /// The forecasts of `model` for the scored agents of `scene` (one scene per forward, so positions come
 /// back in the scene's global frame), with the CAIP counts of the forward.
-pub fn model_forecasts(model: &LaNet, scene: &Scene) -> anyhow::Result<(SceneForecasts, Option<CaipCounts>)> {
+pub fn model_forecasts(
+    model: &LaNet,
+    scene: &Scene,
+) -> anyhow::Result<(SceneForecasts, Option<CaipCounts>)> {
     let features = SceneFeatures::from_scene(scene, model.config().map_style);
     let wanted: Vec<u32> = scene
         .agents
@@ -117,7 +131,10 @@ pub fn model_forecasts(model: &LaNet, scene: &Scene) -> anyhow::Result<(SceneFor
     if wanted.is_empty() {
         return Ok((HashMap::new(), None));
     }
-    let inputs = SceneInputs::build(features, &graph_config(model.config(), Targets::Agents(wanted)));
+    let inputs = SceneInputs::build(
+        features,
+        &graph_config(model.config(), Targets::Agents(wanted)),
+    );
     let out = model
         .forward(&inputs, None)
         .with_context(|| format!("scene {}: model forward failed", scene.scenario_id))?;
@@ -195,14 +212,19 @@ impl Evaluator {
             if !is_scored(agent.category) {
                 continue;
             }
-            let Some(truth) = Truth::of(agent) else { continue };
-            let Some(cv) = constant_velocity(agent) else { continue };
+            let Some(truth) = Truth::of(agent) else {
+                continue;
+            };
+            let Some(cv) = constant_velocity(agent) else {
+                continue;
+            };
             for &m in &self.methods {
                 let owned;
                 let forecast = match m {
                     Method::ConstantVelocity => &cv,
                     Method::LaneFollowing => {
-                        owned = lane_following(agent, &scene.map, self.num_modes).unwrap_or_else(|| cv.clone());
+                        owned = lane_following(agent, &scene.map, self.num_modes)
+                            .unwrap_or_else(|| cv.clone());
                         &owned
                     }
                     Method::Model => match model.and_then(|f| f.get(&agent.id)) {
@@ -232,7 +254,12 @@ impl Evaluator {
         for &m in &self.methods {
             for s in [Scope::Focal, Scope::Scored] {
                 if let Some(a) = self.acc.get(&(m, s)) {
-                    rows.push(Row { method: m, scope: s, k6: a[0].summary(), k1: a[1].summary() });
+                    rows.push(Row {
+                        method: m,
+                        scope: s,
+                        k6: a[0].summary(),
+                        k1: a[1].summary(),
+                    });
                 }
             }
         }
@@ -241,15 +268,21 @@ impl Evaluator {
             scenes: self.scenes,
             rows,
             model_fallbacks: self.fallbacks,
-            caip_kept_fraction: (self.caip_seen && total > 0).then(|| self.caip.kept as f64 / total as f64),
-            model_ms_per_scene: (self.model_scenes > 0).then(|| 1e3 * self.model_secs / self.model_scenes as f64),
+            caip_kept_fraction: (self.caip_seen && total > 0)
+                .then(|| self.caip.kept as f64 / total as f64),
+            model_ms_per_scene: (self.model_scenes > 0)
+                .then(|| 1e3 * self.model_secs / self.model_scenes as f64),
         }
     }
 }
 
 /// Evaluates `model` (if any, in evaluation mode) and both baselines on `scenes`; `on_scene` sees
 /// every scene with the model's forecasts (e.g. to collect a submission).
-pub fn evaluate_with<I>(model: Option<&LaNet>, scenes: I, mut on_scene: impl FnMut(&Scene, &SceneForecasts) -> anyhow::Result<()>) -> anyhow::Result<Report>
+pub fn evaluate_with<I>(
+    model: Option<&LaNet>,
+    scenes: I,
+    mut on_scene: impl FnMut(&Scene, &SceneForecasts) -> anyhow::Result<()>,
+) -> anyhow::Result<Report>
 where
     I: IntoIterator<Item = anyhow::Result<Scene>>,
 {

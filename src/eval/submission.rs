@@ -48,23 +48,38 @@ pub fn write(path: &Path, predictions: &[Prediction]) -> anyhow::Result<()> {
         let f = &p.forecast;
         let what = || format!("scenario {} track {}", p.scenario_id, p.track_id);
         if f.trajectories.len() != f.probabilities.len() || f.trajectories.is_empty() {
-            anyhow::bail!("{}: {} trajectories but {} probabilities", what(), f.trajectories.len(), f.probabilities.len());
+            anyhow::bail!(
+                "{}: {} trajectories but {} probabilities",
+                what(),
+                f.trajectories.len(),
+                f.probabilities.len()
+            );
         }
         let total: f64 = f.probabilities.iter().sum();
         // Written so that NaN fails too.
-        if total.is_nan() || total <= 0.0 || f.probabilities.iter().any(|p| p.is_nan() || *p < 0.0) {
-            anyhow::bail!("{}: probabilities must be non-negative with a positive sum", what());
+        if total.is_nan() || total <= 0.0 || f.probabilities.iter().any(|p| p.is_nan() || *p < 0.0)
+        {
+            anyhow::bail!(
+                "{}: probabilities must be non-negative with a positive sum",
+                what()
+            );
         }
         for (traj, &pr) in f.trajectories.iter().zip(&f.probabilities) {
             if traj.len() != FUTURE_STEPS {
-                anyhow::bail!("{}: a trajectory has {} steps, expected {FUTURE_STEPS}", what(), traj.len());
+                anyhow::bail!(
+                    "{}: a trajectory has {} steps, expected {FUTURE_STEPS}",
+                    what(),
+                    traj.len()
+                );
             }
             sid.push(p.scenario_id.clone());
             tid.push(p.track_id.clone());
             prob.push(pr / total);
-            xs.values().append_slice(&traj.iter().map(|q| q[0]).collect::<Vec<_>>());
+            xs.values()
+                .append_slice(&traj.iter().map(|q| q[0]).collect::<Vec<_>>());
             xs.append(true);
-            ys.values().append_slice(&traj.iter().map(|q| q[1]).collect::<Vec<_>>());
+            ys.values()
+                .append_slice(&traj.iter().map(|q| q[1]).collect::<Vec<_>>());
             ys.append(true);
         }
     }
@@ -75,11 +90,15 @@ pub fn write(path: &Path, predictions: &[Prediction]) -> anyhow::Result<()> {
         Arc::new(xs.finish()),
         Arc::new(ys.finish()),
     ];
-    let batch = RecordBatch::try_new(schema(), columns).context("submission: building the record batch")?;
+    let batch =
+        RecordBatch::try_new(schema(), columns).context("submission: building the record batch")?;
     let file = File::create(path).with_context(|| format!("{}: cannot create", path.display()))?;
-    let mut w = ArrowWriter::try_new(file, schema(), None).with_context(|| format!("{}: parquet writer", path.display()))?;
-    w.write(&batch).with_context(|| format!("{}: cannot write", path.display()))?;
-    w.close().with_context(|| format!("{}: cannot finish", path.display()))?;
+    let mut w = ArrowWriter::try_new(file, schema(), None)
+        .with_context(|| format!("{}: parquet writer", path.display()))?;
+    w.write(&batch)
+        .with_context(|| format!("{}: cannot write", path.display()))?;
+    w.close()
+        .with_context(|| format!("{}: cannot finish", path.display()))?;
     Ok(())
 }
 
@@ -93,24 +112,56 @@ pub fn read(path: &Path) -> anyhow::Result<Vec<Prediction>> {
     let mut out: Vec<Prediction> = Vec::new();
     for batch in reader {
         let batch = batch.with_context(|| format!("{}: cannot read", path.display()))?;
-        let col = |name: &str| batch.column_by_name(name).with_context(|| format!("{}: missing column {name}", path.display()));
-        let bad = |name: &str| anyhow::anyhow!("{}: column {name} has the wrong type", path.display());
-        let sid = col("scenario_id")?.as_any().downcast_ref::<StringArray>().ok_or_else(|| bad("scenario_id"))?;
-        let tid = col("track_id")?.as_any().downcast_ref::<StringArray>().ok_or_else(|| bad("track_id"))?;
-        let prob = col("probability")?.as_any().downcast_ref::<Float64Array>().ok_or_else(|| bad("probability"))?;
-        let list = |name: &str| -> anyhow::Result<ListArray> {
-            col(name)?.as_any().downcast_ref::<ListArray>().cloned().ok_or_else(|| bad(name))
+        let col = |name: &str| {
+            batch
+                .column_by_name(name)
+                .with_context(|| format!("{}: missing column {name}", path.display()))
         };
-        let (xs, ys) = (list("predicted_trajectory_x")?, list("predicted_trajectory_y")?);
+        let bad =
+            |name: &str| anyhow::anyhow!("{}: column {name} has the wrong type", path.display());
+        let sid = col("scenario_id")?
+            .as_any()
+            .downcast_ref::<StringArray>()
+            .ok_or_else(|| bad("scenario_id"))?;
+        let tid = col("track_id")?
+            .as_any()
+            .downcast_ref::<StringArray>()
+            .ok_or_else(|| bad("track_id"))?;
+        let prob = col("probability")?
+            .as_any()
+            .downcast_ref::<Float64Array>()
+            .ok_or_else(|| bad("probability"))?;
+        let list = |name: &str| -> anyhow::Result<ListArray> {
+            col(name)?
+                .as_any()
+                .downcast_ref::<ListArray>()
+                .cloned()
+                .ok_or_else(|| bad(name))
+        };
+        let (xs, ys) = (
+            list("predicted_trajectory_x")?,
+            list("predicted_trajectory_y")?,
+        );
         for r in 0..batch.num_rows() {
             let values = |l: &ListArray, name: &str| -> anyhow::Result<Vec<f64>> {
                 let v = l.value(r);
-                let v = v.as_any().downcast_ref::<Float64Array>().ok_or_else(|| bad(name))?;
+                let v = v
+                    .as_any()
+                    .downcast_ref::<Float64Array>()
+                    .ok_or_else(|| bad(name))?;
                 Ok(v.values().to_vec())
             };
-            let (x, y) = (values(&xs, "predicted_trajectory_x")?, values(&ys, "predicted_trajectory_y")?);
+            let (x, y) = (
+                values(&xs, "predicted_trajectory_x")?,
+                values(&ys, "predicted_trajectory_y")?,
+            );
             if x.len() != FUTURE_STEPS || y.len() != FUTURE_STEPS {
-                anyhow::bail!("{}: row {r} has {} x and {} y values, expected {FUTURE_STEPS}", path.display(), x.len(), y.len());
+                anyhow::bail!(
+                    "{}: row {r} has {} x and {} y values, expected {FUTURE_STEPS}",
+                    path.display(),
+                    x.len(),
+                    y.len()
+                );
             }
             let traj: Vec<[f64; 2]> = x.into_iter().zip(y).map(|(a, b)| [a, b]).collect();
             let (s, t) = (sid.value(r), tid.value(r));
@@ -122,7 +173,10 @@ pub fn read(path: &Path) -> anyhow::Result<Vec<Prediction>> {
                 _ => out.push(Prediction {
                     scenario_id: s.to_string(),
                     track_id: t.to_string(),
-                    forecast: Forecast { trajectories: vec![traj], probabilities: vec![prob.value(r)] },
+                    forecast: Forecast {
+                        trajectories: vec![traj],
+                        probabilities: vec![prob.value(r)],
+                    },
                 }),
             }
         }

@@ -4,11 +4,12 @@
 //!
 //! Formulation: edge lists (gather with `index_select`, segment softmax with a per-destination
 //! maximum computed on the host and detached, sums with `index_add`). Padded neighbours
-//! ([N_dst, deg_max, …] + mask, batched matmul) were the alternative; FIELD_NOTES measured both at
-//! the same cost for 2,000 × 32 neighbours, and our own probe (`attention::tests::bench_formulations`,
-//! run with `--ignored`) agrees on the golden pl2a shape. Edge lists win on the sets that matter here:
-//! pl2a/pl2m degrees are scene-dependent (a few to hundreds), so padding wastes most of its work on
-//! the skewed degree distribution, and the decoder's mode broadcast (below) is natural in edge form.
+//! ([N_dst, deg_max, …] + mask, batched matmul, softmax) were the alternative: FIELD_NOTES measured
+//! both at the same cost for a uniform 32 neighbours, but on a pl2a-like skewed degree distribution
+//! (1,900 nodes, 5–60 neighbours, 32,874 edges; `tests::bench_formulations`, `--ignored`) the edge
+//! list took 34 ms (1 thread) / 52 ms (2 threads, loaded machine) against 96 / 113 ms padded — the
+//! padding does the work of the highest degree for every node. The decoder's mode broadcast (below)
+//! is also natural in edge form.
 //!
 //! Mode broadcast: with `modes = K > 1` the destinations are K query nodes per edge destination
 //! (node `i·K + k`), while the edge list, the sources and the r embeddings are per agent. Keys and

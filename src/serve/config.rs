@@ -16,11 +16,12 @@ pub struct ServeConfig {
     /// Prometheus `/metrics` listen address.
     #[arg(long, env = "LANET_METRICS_ADDR", default_value = "0.0.0.0:9090")]
     pub metrics_addr: SocketAddr,
-    /// Most scenes in one model batch.
-    #[arg(long, env = "LANET_MAX_BATCH_SCENES", default_value_t = 16, value_parser = clap::value_parser!(u32).range(1..))]
+    /// Most scenes in one model batch. On CPU a batch of 2–4 scenes costs less per scene than one
+    /// alone, but 8 cost twice as much per scene as one (measured with `small`), hence 4.
+    #[arg(long, env = "LANET_MAX_BATCH_SCENES", default_value_t = 4, value_parser = clap::value_parser!(u32).range(1..))]
     pub max_batch_scenes: u32,
     /// Most agents in one model batch (a single larger scene still runs, alone).
-    #[arg(long, env = "LANET_MAX_BATCH_AGENTS", default_value_t = 1024, value_parser = clap::value_parser!(u32).range(1..))]
+    #[arg(long, env = "LANET_MAX_BATCH_AGENTS", default_value_t = 512, value_parser = clap::value_parser!(u32).range(1..))]
     pub max_batch_agents: u32,
     /// Milliseconds a scene may wait for a fuller batch while the model is idle (0: none; batches
     /// still grow while the model is busy).
@@ -70,8 +71,8 @@ impl Default for ServeConfig {
         ServeConfig {
             addr: SocketAddr::from(([0, 0, 0, 0], 50051)),
             metrics_addr: SocketAddr::from(([0, 0, 0, 0], 9090)),
-            max_batch_scenes: 16,
-            max_batch_agents: 1024,
+            max_batch_scenes: 4,
+            max_batch_agents: 512,
             max_wait_ms: 1,
             queue_capacity: 256,
             map_store_capacity: 256,

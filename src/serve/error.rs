@@ -101,7 +101,10 @@ mod tests {
         let e = ServeError::invalid("agents[0].history[3].x", "is not finite (NaN)");
         let status = e.to_status();
         assert_eq!(status.code(), Code::InvalidArgument);
-        assert_eq!(status.message(), "agents[0].history[3].x: is not finite (NaN)");
+        assert_eq!(
+            status.message(),
+            "agents[0].history[3].x: is not finite (NaN)"
+        );
         let p = e.to_proto();
         assert_eq!(p.code, pb::StatusCode::InvalidArgument as i32);
         assert_eq!(p.code, Code::InvalidArgument as i32);

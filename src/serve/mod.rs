@@ -25,7 +25,9 @@ pub mod server;
 pub mod service;
 pub mod telemetry;
 
-pub use backend::{AgentForecast, Backend, BatchOutput, ModelInfo, Mode, Prepare, SceneOutput, Work};
+pub use backend::{
+    AgentForecast, Backend, BatchOutput, Mode, ModelInfo, Prepare, SceneOutput, Work,
+};
 pub use config::ServeConfig;
 pub use error::ServeError;
 pub use server::Server;

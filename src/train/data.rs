@@ -37,25 +37,35 @@ impl DataSource {
             return Ok(DataSource::Synthetic { seed: 0 });
         }
         if let Some(seed) = text.strip_prefix("synthetic:") {
-            let seed = seed.parse().with_context(|| format!("--data {text:?}: the seed must be an integer"))?;
+            let seed = seed
+                .parse()
+                .with_context(|| format!("--data {text:?}: the seed must be an integer"))?;
             return Ok(DataSource::Synthetic { seed });
         }
         if let Some(dir) = text.strip_prefix("av2:") {
             if dir.is_empty() {
                 anyhow::bail!("--data {text:?}: give the split folder, e.g. av2:/data/av2/train");
             }
-            return Ok(DataSource::Av2 { split_dir: PathBuf::from(dir) });
+            return Ok(DataSource::Av2 {
+                split_dir: PathBuf::from(dir),
+            });
         }
-        anyhow::bail!("--data {text:?}: expected `synthetic`, `synthetic:SEED` or `av2:<root>/<split>`")
+        anyhow::bail!(
+            "--data {text:?}: expected `synthetic`, `synthetic:SEED` or `av2:<root>/<split>`"
+        )
     }
 }
 
 /// Validates a scene and builds its model inputs (every agent with a predict-mask step is a target,
-/// QCNet's multi-agent training). `None` when the scene has nothing to predict.
+/// QCNet's multi-agent training). `None` when the scene has nothing to predict — including test-split
+/// scenes, which carry no future (their predict mask covers every step, with nothing to regress on).
 pub fn scene_inputs(scene: &mut Scene, cfg: &Config) -> anyhow::Result<Option<SceneInputs>> {
     scene
         .validate(&Limits::default())
         .with_context(|| format!("scene {} is invalid", scene.scenario_id))?;
+    if !scene.has_future() {
+        return Ok(None);
+    }
     let features = SceneFeatures::from_scene(scene, cfg.map_style);
     let inputs = SceneInputs::build(features, &graph_config(cfg, Targets::PredictMask));
     Ok((!inputs.targets.is_empty()).then_some(inputs))
@@ -99,14 +109,22 @@ impl BatchMaker {
                 ds.dirs().to_vec()
             }
         };
-        Ok(Self { source: source.clone(), cfg: cfg.clone(), batch_size, dirs })
+        Ok(Self {
+            source: source.clone(),
+            cfg: cfg.clone(),
+            batch_size,
+            dirs,
+        })
     }
 
     /// The `j`-th scene of step `step` (AV2: epoch-wise permutation seeded by `seed + epoch`).
     fn scene(&self, step: usize, j: usize) -> anyhow::Result<Scene> {
         let g = step as u64 * self.batch_size as u64 + j as u64;
         match &self.source {
-            DataSource::Synthetic { seed } => Ok(synth::generate(seed.wrapping_add(g), &SynthConfig::default())),
+            DataSource::Synthetic { seed } => Ok(synth::generate(
+                seed.wrapping_add(g),
+                &SynthConfig::default(),
+            )),
             DataSource::Av2 { .. } => {
                 let n = self.dirs.len() as u64;
                 let (epoch, pos) = (g / n, (g % n) as usize);
@@ -124,7 +142,9 @@ impl BatchMaker {
         let mut scenes = Vec::with_capacity(self.batch_size);
         let mut skipped = 0;
         for j in 0..self.batch_size {
-            let built = self.scene(step, j).and_then(|mut s| scene_inputs(&mut s, &self.cfg));
+            let built = self
+                .scene(step, j)
+                .and_then(|mut s| scene_inputs(&mut s, &self.cfg));
             match (built, &self.source) {
                 (Ok(Some(inputs)), _) => scenes.push(inputs),
                 (Ok(None), _) => skipped += 1,
@@ -138,7 +158,11 @@ impl BatchMaker {
         if scenes.is_empty() {
             anyhow::bail!("step {step}: no usable scene in the batch");
         }
-        Ok(TrainBatch { step, batch: Batch::collate(&scenes), skipped })
+        Ok(TrainBatch {
+            step,
+            batch: Batch::collate(&scenes),
+            skipped,
+        })
     }
 }
 

@@ -52,7 +52,8 @@ impl OptimConfig {
         }
         let span = self.total_steps.saturating_sub(self.warmup_steps).max(1);
         let progress = ((step - self.warmup_steps) as f64 / span as f64).min(1.0);
-        self.min_lr + 0.5 * (self.lr - self.min_lr) * (1.0 + (std::f64::consts::PI * progress).cos())
+        self.min_lr
+            + 0.5 * (self.lr - self.min_lr) * (1.0 + (std::f64::consts::PI * progress).cos())
     }
 }
 
@@ -91,9 +92,19 @@ impl AdamW {
             let decay = decays(&name, var.rank());
             let m = Var::zeros(var.shape(), var.dtype(), var.device())?;
             let v = Var::zeros(var.shape(), var.dtype(), var.device())?;
-            slots.push(Slot { name, var, m, v, decay });
+            slots.push(Slot {
+                name,
+                var,
+                m,
+                v,
+                decay,
+            });
         }
-        Ok(Self { slots, cfg, step: 0 })
+        Ok(Self {
+            slots,
+            cfg,
+            step: 0,
+        })
     }
 
     pub fn config(&self) -> &OptimConfig {
@@ -106,7 +117,13 @@ impl AdamW {
 
     /// Number of scalar parameters with and without weight decay.
     pub fn group_sizes(&self) -> (usize, usize) {
-        let count = |d: bool| self.slots.iter().filter(|s| s.decay == d).map(|s| s.var.elem_count()).sum();
+        let count = |d: bool| {
+            self.slots
+                .iter()
+                .filter(|s| s.decay == d)
+                .map(|s| s.var.elem_count())
+                .sum()
+        };
         (count(true), count(false))
     }
 
@@ -117,12 +134,19 @@ impl AdamW {
         let mut sq = 0f64;
         for s in &self.slots {
             if let Some(g) = grads.get(s.var.as_tensor()) {
-                sq += g.sqr()?.sum_all()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
+                sq += g
+                    .sqr()?
+                    .sum_all()?
+                    .to_dtype(candle_core::DType::F64)?
+                    .to_scalar::<f64>()?;
             }
         }
         let grad_norm = sq.sqrt();
         if !grad_norm.is_finite() {
-            candle_core::bail!("gradient norm is {grad_norm} at step {}: the loss diverged", self.step);
+            candle_core::bail!(
+                "gradient norm is {grad_norm} at step {}: the loss diverged",
+                self.step
+            );
         }
         let scale = match self.cfg.clip_norm {
             Some(c) if grad_norm > c => c / (grad_norm + 1e-6),
@@ -135,7 +159,9 @@ impl AdamW {
         let bc1 = 1.0 - b1.powi(t);
         let bc2 = 1.0 - b2.powi(t);
         for s in &self.slots {
-            let Some(g) = grads.get(s.var.as_tensor()) else { continue };
+            let Some(g) = grads.get(s.var.as_tensor()) else {
+                continue;
+            };
             let g = (g * scale)?;
             let m = ((s.m.as_tensor() * b1)? + (&g * (1.0 - b1))?)?;
             let v = ((s.v.as_tensor() * b2)? + (g.sqr()? * (1.0 - b2))?)?;
@@ -171,7 +197,11 @@ impl AdamW {
                     candle_core::bail!("optimizer state: missing tensor {key}");
                 };
                 if t.shape() != var.shape() {
-                    candle_core::bail!("optimizer state: {key} has shape {:?}, expected {:?}", t.dims(), var.dims());
+                    candle_core::bail!(
+                        "optimizer state: {key} has shape {:?}, expected {:?}",
+                        t.dims(),
+                        var.dims()
+                    );
                 }
                 var.set(t)?;
             }
@@ -229,18 +259,29 @@ mod tests {
         let dev = Device::Cpu;
         let w = Var::new(&[[1.0f32, -2.0]], &dev).unwrap();
         let b = Var::new(&[0.5f32], &dev).unwrap();
-        let vars = HashMap::from([("l.weight".to_string(), w.clone()), ("l.bias".to_string(), b.clone())]);
+        let vars = HashMap::from([
+            ("l.weight".to_string(), w.clone()),
+            ("l.bias".to_string(), b.clone()),
+        ]);
         let mut opt = AdamW::new(vars, cfg()).unwrap();
         // loss = 3 w0 + 4 w1 + 0 b → grad (3, 4), norm 5 → clipped to (0.6, 0.8); b gets grad 0.
         let loss = ((w.as_tensor().sum_all().unwrap() * 0.0).unwrap()
-            + (w.as_tensor().squeeze(0).unwrap() * Tensor::new(&[3.0f32, 4.0], &dev).unwrap()).unwrap().sum_all().unwrap()
+            + (w.as_tensor().squeeze(0).unwrap() * Tensor::new(&[3.0f32, 4.0], &dev).unwrap())
+                .unwrap()
+                .sum_all()
+                .unwrap()
             + (b.as_tensor().sum_all().unwrap() * 0.0).unwrap())
         .unwrap();
         let stats = opt.step(&loss.backward().unwrap()).unwrap();
         assert!((stats.grad_norm - 5.0).abs() < 1e-5);
         // First step: m̂ = g, v̂ = g², update = g/(|g| + eps) = sign(g) → p ← p(1 − lr·wd) − lr.
         let lr = 1e-3;
-        let got = w.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let got = w
+            .as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         for (g, p0) in got.iter().zip([1.0f64, -2.0]) {
             let want = p0 * (1.0 - lr * 0.1) - lr;
             assert!((*g as f64 - want).abs() < 1e-6, "{g} vs {want}");

@@ -64,7 +64,12 @@ fn checkpoints(run: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let mut out: Vec<PathBuf> = std::fs::read_dir(&dir)
         .with_context(|| format!("{}: cannot list", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.join("state.json").is_file() && p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("step-")))
+        .filter(|p| {
+            p.join("state.json").is_file()
+                && p.file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| n.starts_with("step-"))
+        })
         .collect();
     out.sort();
     Ok(out)
@@ -73,12 +78,18 @@ fn checkpoints(run: &Path) -> anyhow::Result<Vec<PathBuf>> {
 /// Trains until the configured step count, writing the run folder. `trainer` may come from
 /// [`Trainer::new`] (fresh: the folder is initialised) or [`Trainer::resume`] (continues in place).
 /// Returns the final validation report.
-pub fn run(trainer: &mut Trainer, run_dir: &Path, mut on_event: impl FnMut(Event)) -> anyhow::Result<Report> {
+pub fn run(
+    trainer: &mut Trainer,
+    run_dir: &Path,
+    mut on_event: impl FnMut(Event),
+) -> anyhow::Result<Report> {
     let cfg = trainer.config().clone();
-    std::fs::create_dir_all(run_dir).with_context(|| format!("{}: cannot create the run folder", run_dir.display()))?;
+    std::fs::create_dir_all(run_dir)
+        .with_context(|| format!("{}: cannot create the run folder", run_dir.display()))?;
     cfg.model.save(&run_dir.join("config.json"))?;
     let train_json = run_dir.join("train.json");
-    std::fs::write(&train_json, serde_json::to_string_pretty(&cfg)?).with_context(|| format!("{}: cannot write", train_json.display()))?;
+    std::fs::write(&train_json, serde_json::to_string_pretty(&cfg)?)
+        .with_context(|| format!("{}: cannot write", train_json.display()))?;
     let log_path = run_dir.join("metrics.jsonl");
     let mut log = std::fs::OpenOptions::new()
         .create(true)
@@ -86,7 +97,8 @@ pub fn run(trainer: &mut Trainer, run_dir: &Path, mut on_event: impl FnMut(Event
         .open(&log_path)
         .with_context(|| format!("{}: cannot open", log_path.display()))?;
     let mut write_log = |line: &LogLine| -> anyhow::Result<()> {
-        writeln!(log, "{}", serde_json::to_string(line)?).with_context(|| format!("{}: cannot write", log_path.display()))
+        writeln!(log, "{}", serde_json::to_string(line)?)
+            .with_context(|| format!("{}: cannot write", log_path.display()))
     };
 
     let val_scenes = synthetic_set(cfg.val_seed, cfg.val_count);
@@ -105,8 +117,14 @@ pub fn run(trainer: &mut Trainer, run_dir: &Path, mut on_event: impl FnMut(Event
         let last = done == total;
         if cfg.val_count > 0 && ((cfg.val_every > 0 && done % cfg.val_every == 0) || last) {
             let report = validate(trainer, &val_scenes)?;
-            write_log(&LogLine::Validation { step: done, report: &report })?;
-            on_event(Event::Validation { step: done, report: &report });
+            write_log(&LogLine::Validation {
+                step: done,
+                report: &report,
+            })?;
+            on_event(Event::Validation {
+                step: done,
+                report: &report,
+            });
             last_report = Some(report);
         }
         if (cfg.checkpoint_every > 0 && done % cfg.checkpoint_every == 0) || last {
@@ -114,7 +132,9 @@ pub fn run(trainer: &mut Trainer, run_dir: &Path, mut on_event: impl FnMut(Event
             trainer.save_checkpoint(&dir)?;
             let all = checkpoints(run_dir)?;
             for old in all.iter().take(all.len().saturating_sub(KEEP_CHECKPOINTS)) {
-                std::fs::remove_dir_all(old).with_context(|| format!("{}: cannot remove an old checkpoint", old.display()))?;
+                std::fs::remove_dir_all(old).with_context(|| {
+                    format!("{}: cannot remove an old checkpoint", old.display())
+                })?;
             }
             on_event(Event::Checkpoint(&dir));
         }

@@ -47,7 +47,8 @@ impl TrainConfig {
             anyhow::bail!("learning rates must satisfy 0 ≤ min_lr ≤ lr, lr > 0");
         }
         if let DataSource::Synthetic { seed } = self.data {
-            let train = seed as u128..seed as u128 + (self.optim.total_steps * self.batch_size) as u128;
+            let train =
+                seed as u128..seed as u128 + (self.optim.total_steps * self.batch_size) as u128;
             let val = self.val_seed as u128..self.val_seed as u128 + self.val_count as u128;
             if train.start < val.end && val.start < train.end {
                 anyhow::bail!(
@@ -73,10 +74,9 @@ pub struct StepStats {
     pub cls: f64,
     /// λ·mean(w).
     pub caip_sparsity: Option<f64>,
-    /// Mean CAIP soft weight w (training keeps every edge; the fraction with w > ½ is the share that
-    /// inference would keep).
+    /// Mean CAIP soft weight w̄. Training keeps every edge (soft re-weighting); the share inference
+    /// keeps (w > ½) is measured by each validation, in evaluation mode.
     pub caip_mean_weight: Option<f64>,
-    pub caip_kept_fraction: Option<f64>,
     pub lr: f64,
     pub grad_norm: f64,
     pub scenes: usize,
@@ -93,7 +93,12 @@ pub struct Trainer {
 }
 
 fn scalar(t: &Tensor) -> candle_core::Result<f64> {
-    t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?.first().copied().ok_or_else(|| candle_core::Error::Msg("empty loss tensor".into()))
+    t.to_dtype(DType::F64)?
+        .flatten_all()?
+        .to_vec1::<f64>()?
+        .first()
+        .copied()
+        .ok_or_else(|| candle_core::Error::Msg("empty loss tensor".into()))
 }
 
 impl Trainer {
@@ -103,9 +108,18 @@ impl Trainer {
         let varmap = VarMap::new();
         let mut model = weights::init(&cfg.model, &varmap, &Device::Cpu, cfg.init_seed)?;
         model.set_train(true);
-        let vars = varmap.data().lock().map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?.clone();
+        let vars = varmap
+            .data()
+            .lock()
+            .map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?
+            .clone();
         let opt = AdamW::new(vars, cfg.optim.clone())?;
-        Ok(Self { cfg, varmap, model, opt })
+        Ok(Self {
+            cfg,
+            varmap,
+            model,
+            opt,
+        })
     }
 
     pub fn config(&self) -> &TrainConfig {
@@ -138,7 +152,10 @@ impl Trainer {
         let t0 = std::time::Instant::now();
         let step = self.opt.step_count();
         let inputs = &batch.inputs;
-        let out = self.model.forward(inputs, None).with_context(|| format!("step {step}: forward"))?;
+        let out = self
+            .model
+            .forward(inputs, None)
+            .with_context(|| format!("step {step}: forward"))?;
         let tg = Targets::from_inputs(inputs, self.model.device())?;
         let lambda = self.cfg.model.caip.as_ref().map(|c| c.lambda);
         let parts = qcnet_loss(&out, &tg, lambda)?;
@@ -149,7 +166,6 @@ impl Trainer {
         let grads = parts.total.backward()?;
         let upd = self.opt.step(&grads)?;
         let caip_mean_weight = out.caip_mean_weight.as_ref().map(scalar).transpose()?;
-        let kept = out.caip.pl2m.map(|c| c.kept as f64 / (c.kept + c.pruned).max(1) as f64);
         Ok(StepStats {
             step,
             loss,
@@ -158,7 +174,6 @@ impl Trainer {
             cls: scalar(&parts.cls)?,
             caip_sparsity: parts.caip_sparsity.as_ref().map(scalar).transpose()?,
             caip_mean_weight,
-            caip_kept_fraction: kept.filter(|_| !self.model.is_train()),
             lr: upd.lr,
             grad_norm: upd.grad_norm,
             scenes: batch.scenes.len(),
@@ -177,52 +192,85 @@ impl Trainer {
 
     /// Saves the weights alone (the shipped `model.safetensors`).
     pub fn save_weights(&self, path: &Path) -> anyhow::Result<()> {
-        self.varmap.save(path).with_context(|| format!("{}: cannot write the weights", path.display()))
+        self.varmap
+            .save(path)
+            .with_context(|| format!("{}: cannot write the weights", path.display()))
     }
 
     /// Writes a resumable checkpoint into `dir`: `state.safetensors` (weights as `model.<name>`,
     /// AdamW moments as `m.<name>` / `v.<name>`) and `state.json` (step and the run's configuration;
     /// the data order is a function of the step, so that is all the RNG state there is).
     pub fn save_checkpoint(&self, dir: &Path) -> anyhow::Result<()> {
-        std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("{}: cannot create", dir.display()))?;
         let mut tensors: HashMap<String, Tensor> = self.opt.state();
-        let data = self.varmap.data().lock().map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?;
+        let data = self
+            .varmap
+            .data()
+            .lock()
+            .map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?;
         for (name, var) in data.iter() {
             tensors.insert(format!("model.{name}"), var.as_tensor().clone());
         }
         let path = dir.join("state.safetensors");
-        candle_core::safetensors::save(&tensors, &path).with_context(|| format!("{}: cannot write", path.display()))?;
-        let meta = CheckpointMeta { step: self.opt.step_count(), train: self.cfg.clone() };
+        candle_core::safetensors::save(&tensors, &path)
+            .with_context(|| format!("{}: cannot write", path.display()))?;
+        let meta = CheckpointMeta {
+            step: self.opt.step_count(),
+            train: self.cfg.clone(),
+        };
         let path = dir.join("state.json");
-        std::fs::write(&path, serde_json::to_string_pretty(&meta)?).with_context(|| format!("{}: cannot write", path.display()))?;
+        std::fs::write(&path, serde_json::to_string_pretty(&meta)?)
+            .with_context(|| format!("{}: cannot write", path.display()))?;
         Ok(())
     }
 
     /// Resumes from a checkpoint written by [`Trainer::save_checkpoint`].
     pub fn resume(dir: &Path) -> anyhow::Result<Self> {
         let path = dir.join("state.json");
-        let text = std::fs::read_to_string(&path).with_context(|| format!("{}: cannot read", path.display()))?;
-        let meta: CheckpointMeta = serde_json::from_str(&text).with_context(|| format!("{}: not a checkpoint", path.display()))?;
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("{}: cannot read", path.display()))?;
+        let meta: CheckpointMeta = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a checkpoint", path.display()))?;
         let trainer = Self::new(meta.train)?;
         let path = dir.join("state.safetensors");
-        let state = candle_core::safetensors::load(&path, &Device::Cpu).with_context(|| format!("{}: cannot read", path.display()))?;
+        let state = candle_core::safetensors::load(&path, &Device::Cpu)
+            .with_context(|| format!("{}: cannot read", path.display()))?;
         {
-            let data = trainer.varmap.data().lock().map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?;
+            let data = trainer
+                .varmap
+                .data()
+                .lock()
+                .map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?;
             for (name, var) in data.iter() {
                 let key = format!("model.{name}");
-                let t = state.get(&key).with_context(|| format!("{}: missing tensor {key}", path.display()))?;
+                let t = state
+                    .get(&key)
+                    .with_context(|| format!("{}: missing tensor {key}", path.display()))?;
                 if t.shape() != var.shape() {
-                    anyhow::bail!("{}: {key} has shape {:?}, the model expects {:?}", path.display(), t.dims(), var.dims());
+                    anyhow::bail!(
+                        "{}: {key} has shape {:?}, the model expects {:?}",
+                        path.display(),
+                        t.dims(),
+                        var.dims()
+                    );
                 }
                 var.set(t)?;
             }
             let expected = 3 * data.len();
             if state.len() != expected {
-                anyhow::bail!("{}: {} tensors, a checkpoint of this model has {expected}", path.display(), state.len());
+                anyhow::bail!(
+                    "{}: {} tensors, a checkpoint of this model has {expected}",
+                    path.display(),
+                    state.len()
+                );
             }
         }
         let mut trainer = trainer;
-        trainer.opt.load_state(&state, meta.step).with_context(|| format!("{}", path.display()))?;
+        trainer
+            .opt
+            .load_state(&state, meta.step)
+            .with_context(|| format!("{}", path.display()))?;
         Ok(trainer)
     }
 }

@@ -36,7 +36,7 @@ use crate::scene::{AgentType, Point, Scene, CURRENT_STEP};
 /// Knobs of the synthetic world. The defaults give scenes shaped like the AV2 samples (README yardstick).
 #[derive(Clone, Debug, PartialEq)]
 pub struct SynthConfig {
-    /// Relative frequency of 4-way intersections, T-junctions and plain road stretches.
+    /// Relative frequency (≥ 0) of 4-way intersections, T-junctions and plain road stretches.
     pub weight_four_way: f64,
     pub weight_three_way: f64,
     pub weight_road: f64,
@@ -79,6 +79,19 @@ pub enum Manoeuvre {
 }
 
 impl Manoeuvre {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Manoeuvre::TurnLeft => "turn_left",
+            Manoeuvre::TurnRight => "turn_right",
+            Manoeuvre::Straight => "straight",
+            Manoeuvre::LaneChangeLeft => "lane_change_left",
+            Manoeuvre::LaneChangeRight => "lane_change_right",
+            Manoeuvre::Brake => "brake",
+            Manoeuvre::Accelerate => "accelerate",
+            Manoeuvre::Cruise => "cruise",
+        }
+    }
+
     pub const ALL: [Manoeuvre; 8] = [
         Manoeuvre::TurnLeft,
         Manoeuvre::TurnRight,
@@ -458,20 +471,22 @@ fn attempt(
 /// One scene with its map archive, layout and focal manoeuvre.
 pub fn generate_world(seed: u64, config: &SynthConfig) -> SynthScene {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    const ATTEMPTS: usize = 12;
-    let mut result = None;
-    for k in 0..ATTEMPTS {
-        result = attempt(&mut rng, config, k + 1 == ATTEMPTS);
-        if result.is_some() {
-            break;
-        }
-    }
-    let (net, mut agents, manoeuvre) = loop {
-        if let Some(r) = result.take() {
-            break r;
-        }
-        // Practically unreachable (12 attempts, the last one relaxed); keep trying rather than fail.
-        result = attempt(&mut rng, config, true);
+    // An attempt fails when no vehicle does anything but cruise or none is there to be the AV; the
+    // next one draws a new world from the same stream (so the seed still decides everything). After
+    // a few, any focal future is accepted and sparse-traffic configs get normal traffic.
+    const STRICT: usize = 12;
+    const RELAXED: usize = 100;
+    let dense = SynthConfig {
+        traffic_density: config.traffic_density.max(1.0),
+        ..config.clone()
+    };
+    let found = (0..STRICT)
+        .find_map(|_| attempt(&mut rng, config, false))
+        .or_else(|| (0..RELAXED).find_map(|_| attempt(&mut rng, &dense, true)));
+    let Some((net, mut agents, manoeuvre)) = found else {
+        // With normal traffic an attempt fails only when no two vehicles stay on the map for 11 s;
+        // a hundred failures in a row mean the generator is broken, not unlucky.
+        panic!("synthetic world: no scene with a focal vehicle and an AV for seed {seed}");
     };
     // Place the scene somewhere in a city-sized frame, as AV2 coordinates are.
     let (dx, dy) = (

@@ -86,10 +86,14 @@ pub struct Crosswalk {
     pub s1: f64,
 }
 
+/// The kind of road network of a scene.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Layout {
+    /// A signalised 4-way intersection.
     FourWay,
+    /// A signalised T-junction.
     ThreeWay,
+    /// A straight or curved road with a signalised mid-block crosswalk.
     Road,
 }
 
