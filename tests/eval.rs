@@ -181,3 +181,22 @@ print("ok")
     );
     assert_eq!(String::from_utf8_lossy(&out.stdout).trim(), "ok");
 }
+
+#[test]
+fn caip_threshold_override_sets_what_is_pruned() {
+    let dir = tempfile::tempdir().unwrap();
+    let vm = VarMap::new();
+    weights::init(&micro_model(), &vm, &candle_core::Device::Cpu, 3).unwrap();
+    vm.save(dir.path().join("model.safetensors")).unwrap();
+    micro_model().save(&dir.path().join("config.json")).unwrap();
+    let scenes: Vec<Scene> = fixtures().into_iter().take(2).collect();
+    let kept = |theta: Option<f32>| {
+        let m = lanet::eval::evaluate::load_model(dir.path(), theta).unwrap();
+        evaluate(Some(&m), &scenes).unwrap().caip_kept_fraction.unwrap()
+    };
+    // Scores lie in (0, 1): θ above every score keeps every edge, θ below every score none.
+    assert_eq!(kept(Some(2.0)), 1.0);
+    assert_eq!(kept(Some(-1.0)), 0.0);
+    let learned = kept(None);
+    assert!((0.0..=1.0).contains(&learned));
+}

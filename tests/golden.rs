@@ -48,7 +48,11 @@ fn wrap_f32(a: f32) -> f32 {
 fn rel3(src: [f32; 2], src_h: f32, dst: [f32; 2], dst_h: f32) -> [f32; 3] {
     let d = [src[0] as f64 - dst[0] as f64, src[1] as f64 - dst[1] as f64];
     let h = [(dst_h as f64).cos(), (dst_h as f64).sin()];
-    [d[0].hypot(d[1]) as f32, ang(h, d) as f32, wrap_f32(src_h - dst_h)]
+    [
+        d[0].hypot(d[1]) as f32,
+        ang(h, d) as f32,
+        wrap_f32(src_h - dst_h),
+    ]
 }
 
 fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
@@ -77,10 +81,18 @@ fn build_inputs(f: SceneFeatures, cfg: &Config) -> SceneInputs {
     let q = f.num_points();
     let cap = cfg.max_neighbors;
     let mut x = SceneInputs::default();
-    x.targets = (0..a).filter(|&i| (H..T).any(|t| f.agent_predict[i * T + t])).map(|i| i as u32).collect();
+    x.targets = (0..a)
+        .filter(|&i| (H..T).any(|t| f.agent_predict[i * T + t]))
+        .map(|i| i as u32)
+        .collect();
     for (pt, &pl) in f.point_polygon.iter().enumerate() {
         let pl = pl as usize;
-        let r = rel3(f.point_position[pt], f.point_orientation[pt], f.polygon_position[pl], f.polygon_orientation[pl]);
+        let r = rel3(
+            f.point_position[pt],
+            f.point_orientation[pt],
+            f.polygon_position[pl],
+            f.polygon_orientation[pl],
+        );
         push(&mut x.pt2pl, pt, pl, &r);
     }
     // pl2pl: radius ∪ typed, max type on duplicates.
@@ -100,16 +112,28 @@ fn build_inputs(f: SceneFeatures, cfg: &Config) -> SceneInputs {
         *v = (*v).max(f.pl2pl_type[e]);
     }
     for (&(j, i), &ty) in &pl2pl {
-        let r = rel3(f.polygon_position[j], f.polygon_orientation[j], f.polygon_position[i], f.polygon_orientation[i]);
+        let r = rel3(
+            f.polygon_position[j],
+            f.polygon_orientation[j],
+            f.polygon_position[i],
+            f.polygon_orientation[i],
+        );
         push(&mut x.pl2pl, j, i, &r);
         x.pl2pl_type.push(ty);
     }
     if let Some(pc) = &cfg.pt2pt {
         for i in 0..q {
-            let cands: Vec<(f32, usize)> =
-                (0..q).filter(|&j| j != i).map(|j| (dist(f.point_position[j], f.point_position[i]), j)).collect();
+            let cands: Vec<(f32, usize)> = (0..q)
+                .filter(|&j| j != i)
+                .map(|j| (dist(f.point_position[j], f.point_position[i]), j))
+                .collect();
             for j in capped(cands, pc.k) {
-                let r = rel3(f.point_position[j], f.point_orientation[j], f.point_position[i], f.point_orientation[i]);
+                let r = rel3(
+                    f.point_position[j],
+                    f.point_orientation[j],
+                    f.point_position[i],
+                    f.point_orientation[i],
+                );
                 push(&mut x.pt2pt, j, i, &r);
             }
         }
@@ -122,7 +146,12 @@ fn build_inputs(f: SceneFeatures, cfg: &Config) -> SceneInputs {
             for s in t.saturating_sub(cfg.time_span)..t {
                 if valid(i, s) && valid(i, t) {
                     let r = rel3(pos(i, s), head(i, s), pos(i, t), head(i, t));
-                    push(&mut x.t2t, i * H + s, i * H + t, &[r[0], r[1], r[2], s as f32 - t as f32]);
+                    push(
+                        &mut x.t2t,
+                        i * H + s,
+                        i * H + t,
+                        &[r[0], r[1], r[2], s as f32 - t as f32],
+                    );
                 }
             }
         }
@@ -130,18 +159,28 @@ fn build_inputs(f: SceneFeatures, cfg: &Config) -> SceneInputs {
     for t in 0..H {
         for pl in 0..p {
             // Query = polygon: at most `cap` agents per polygon (all agents count, as in the reference).
-            let cands: Vec<(f32, usize)> =
-                (0..a).map(|i| (dist(f.polygon_position[pl], pos(i, t)), i)).filter(|c| c.0 <= cfg.pl2a_radius).collect();
+            let cands: Vec<(f32, usize)> = (0..a)
+                .map(|i| (dist(f.polygon_position[pl], pos(i, t)), i))
+                .filter(|c| c.0 <= cfg.pl2a_radius)
+                .collect();
             for i in capped(cands, cap) {
                 if valid(i, t) {
-                    let r = rel3(f.polygon_position[pl], f.polygon_orientation[pl], pos(i, t), head(i, t));
+                    let r = rel3(
+                        f.polygon_position[pl],
+                        f.polygon_orientation[pl],
+                        pos(i, t),
+                        head(i, t),
+                    );
                     push(&mut x.pl2a, pl, i * H + t, &r);
                 }
             }
         }
         for i in 0..a {
-            let cands: Vec<(f32, usize)> =
-                (0..a).filter(|&j| j != i).map(|j| (dist(pos(j, t), pos(i, t)), j)).filter(|c| c.0 <= cfg.a2a_radius).collect();
+            let cands: Vec<(f32, usize)> = (0..a)
+                .filter(|&j| j != i)
+                .map(|j| (dist(pos(j, t), pos(i, t)), j))
+                .filter(|c| c.0 <= cfg.a2a_radius)
+                .collect();
             for j in capped(cands, cap) {
                 if valid(i, t) && valid(j, t) {
                     let r = rel3(pos(j, t), head(j, t), pos(i, t), head(i, t));
@@ -156,11 +195,19 @@ fn build_inputs(f: SceneFeatures, cfg: &Config) -> SceneInputs {
         for t in H - cfg.num_t2m_steps..H {
             if valid(i, t) {
                 let r = rel3(pos(i, t), head(i, t), pos(i, c), head(i, c));
-                push(&mut x.t2m, i * H + t, ti, &[r[0], r[1], r[2], t as f32 - c as f32]);
+                push(
+                    &mut x.t2m,
+                    i * H + t,
+                    ti,
+                    &[r[0], r[1], r[2], t as f32 - c as f32],
+                );
             }
         }
-        let cands: Vec<(f32, usize)> =
-            (0..a).filter(|&j| j != i).map(|j| (dist(pos(j, c), pos(i, c)), j)).filter(|c| c.0 <= cfg.a2m_radius).collect();
+        let cands: Vec<(f32, usize)> = (0..a)
+            .filter(|&j| j != i)
+            .map(|j| (dist(pos(j, c), pos(i, c)), j))
+            .filter(|c| c.0 <= cfg.a2m_radius)
+            .collect();
         for j in capped(cands, cap) {
             if valid(j, c) {
                 let r = rel3(pos(j, c), head(j, c), pos(i, c), head(i, c));
@@ -169,16 +216,32 @@ fn build_inputs(f: SceneFeatures, cfg: &Config) -> SceneInputs {
         }
     }
     for pl in 0..p {
-        let cands: Vec<(f32, usize)> =
-            (0..a).map(|i| (dist(f.polygon_position[pl], pos(i, c)), i)).filter(|c| c.0 <= cfg.pl2m_radius).collect();
+        let cands: Vec<(f32, usize)> = (0..a)
+            .map(|i| (dist(f.polygon_position[pl], pos(i, c)), i))
+            .filter(|c| c.0 <= cfg.pl2m_radius)
+            .collect();
         for i in capped(cands, cap) {
             if let Some(ti) = x.targets.iter().position(|&t| t as usize == i) {
-                let r = rel3(f.polygon_position[pl], f.polygon_orientation[pl], pos(i, c), head(i, c));
+                let r = rel3(
+                    f.polygon_position[pl],
+                    f.polygon_orientation[pl],
+                    pos(i, c),
+                    head(i, c),
+                );
                 push(&mut x.pl2m, pl, ti, &r);
             }
         }
     }
-    for set in [&mut x.pt2pl, &mut x.pl2pl, &mut x.pt2pt, &mut x.t2t, &mut x.pl2a, &mut x.a2a, &mut x.pl2m, &mut x.a2m] {
+    for set in [
+        &mut x.pt2pl,
+        &mut x.pl2pl,
+        &mut x.pt2pt,
+        &mut x.t2t,
+        &mut x.pl2a,
+        &mut x.a2a,
+        &mut x.pl2m,
+        &mut x.a2m,
+    ] {
         if set.width == 0 {
             set.width = 3;
         }
@@ -191,7 +254,10 @@ fn build_inputs(f: SceneFeatures, cfg: &Config) -> SceneInputs {
 }
 
 fn golden_inputs(cfg: &Config) -> SceneInputs {
-    build_inputs(model::golden::load_features(&dir().join("inputs.safetensors")).unwrap(), cfg)
+    build_inputs(
+        model::golden::load_features(&dir().join("inputs.safetensors")).unwrap(),
+        cfg,
+    )
 }
 
 fn outputs() -> HashMap<String, Tensor> {
@@ -203,7 +269,11 @@ fn err(a: &Tensor, b: &Tensor) -> (f32, f32) {
     let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     assert_eq!(a.len(), b.len());
-    let abs = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+    let abs = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max);
     let scale = b.iter().map(|y| y.abs()).fold(0f32, f32::max);
     (abs, abs / scale.max(1e-12))
 }
@@ -233,22 +303,74 @@ fn golden_parity_stage_by_stage() {
     let report = |name: &str, ours: &Tensor, theirs: &Tensor, rel_tol: f32, abs_tol: f32| {
         let (abs, rel) = err(ours, theirs);
         println!("{name:>20}: max abs err {abs:.3e}, max rel err {rel:.3e}");
-        assert!(abs <= abs_tol && rel <= rel_tol, "{name}: max abs {abs:e}, rel {rel:e}");
+        assert!(
+            abs <= abs_tol && rel <= rel_tol,
+            "{name}: max abs {abs:e}, rel {rel:e}"
+        );
     };
-    report("scene_enc.x_pt", &out.map.x_pt, &gold["scene_enc.x_pt"], 1e-4, 1e-3);
-    let x_pl = gold["scene_enc.x_pl"].narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
+    report(
+        "scene_enc.x_pt",
+        &out.map.x_pt,
+        &gold["scene_enc.x_pt"],
+        1e-4,
+        1e-3,
+    );
+    let x_pl = gold["scene_enc.x_pl"]
+        .narrow(1, 0, 1)
+        .unwrap()
+        .squeeze(1)
+        .unwrap();
     report("scene_enc.x_pl", &out.map.x_pl, &x_pl, 1e-4, 1e-3);
-    report("scene_enc.x_a", &out.x_a, &gold["scene_enc.x_a"].reshape(((), d)).unwrap(), 1e-4, 1e-3);
+    report(
+        "scene_enc.x_a",
+        &out.x_a,
+        &gold["scene_enc.x_a"].reshape(((), d)).unwrap(),
+        1e-4,
+        1e-3,
+    );
     let pick = |n: &str| gold[n].index_select(&targets, 0).unwrap();
-    report("loc_propose_pos", &out.loc_propose_pos, &pick("pred.loc_propose_pos"), 1e-4, 1e-3);
-    report("scale_propose_pos", &out.scale_propose_pos, &pick("pred.scale_propose_pos"), 1e-4, 1e-3);
-    report("loc_refine_pos", &out.loc_refine_pos, &pick("pred.loc_refine_pos"), 1e-4, 1e-3);
-    report("scale_refine_pos", &out.scale_refine_pos, &pick("pred.scale_refine_pos"), 1e-4, 1e-3);
+    report(
+        "loc_propose_pos",
+        &out.loc_propose_pos,
+        &pick("pred.loc_propose_pos"),
+        1e-4,
+        1e-3,
+    );
+    report(
+        "scale_propose_pos",
+        &out.scale_propose_pos,
+        &pick("pred.scale_propose_pos"),
+        1e-4,
+        1e-3,
+    );
+    report(
+        "loc_refine_pos",
+        &out.loc_refine_pos,
+        &pick("pred.loc_refine_pos"),
+        1e-4,
+        1e-3,
+    );
+    report(
+        "scale_refine_pos",
+        &out.scale_refine_pos,
+        &pick("pred.scale_refine_pos"),
+        1e-4,
+        1e-3,
+    );
     report("pi", &out.pi, &pick("pred.pi"), 1e-4, 1e-3);
 }
 
 fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
 }
 
 /// Every parameter tensor of `cfg` gets a non-zero gradient from the training loss (FIELD_NOTES: a
@@ -270,7 +392,13 @@ fn check_all_gradients(cfg: &Config) {
     let mut missing = Vec::new();
     for (name, var) in data.iter() {
         let ok = grads.get(var.as_tensor()).map(|g| {
-            let s = g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+            let s = g
+                .abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
             s > 0.0 && s.is_finite()
         });
         if ok != Some(true) {
@@ -278,8 +406,15 @@ fn check_all_gradients(cfg: &Config) {
         }
     }
     missing.sort();
-    println!("{} parameter tensors, {} without gradient", data.len(), missing.len());
-    assert!(missing.is_empty(), "no (or non-finite) gradient for: {missing:?}");
+    println!(
+        "{} parameter tensors, {} without gradient",
+        data.len(),
+        missing.len()
+    );
+    assert!(
+        missing.is_empty(),
+        "no (or non-finite) gradient for: {missing:?}"
+    );
 }
 
 #[test]
@@ -300,25 +435,58 @@ fn caip_keep_everything_equals_no_caip() {
     let base = Config::from_qcnet_json(&dir().join("config.json")).unwrap();
     let inputs = golden_inputs(&base);
     let caip = |theta: f32| Config {
-        caip: Some(model::CaipConfig { theta, tau: 0.01, lambda: 0.0, on_pl2a: true, hidden: 16 }),
+        caip: Some(model::CaipConfig {
+            theta,
+            tau: 0.01,
+            lambda: 0.0,
+            on_pl2a: true,
+            hidden: 16,
+        }),
         ..base.clone()
     };
     let vm = candle_nn::VarMap::new();
     let with = model::weights::init(&caip(1.0), &vm, &dev, 3).unwrap();
     // Same VarMap: every shared weight is the same tensor, the CAIP scorers are simply unused.
-    let without = model::LaNet::new(&base, candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, &dev)).unwrap();
+    let without = model::LaNet::new(
+        &base,
+        candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, &dev),
+    )
+    .unwrap();
     let a = with.forward(&inputs, None).unwrap();
     let b = without.forward(&inputs, None).unwrap();
-    assert_eq!(a.caip.pl2m, Some(model::CaipCounts { kept: inputs.pl2m.len(), pruned: 0 }));
-    assert_eq!(a.caip.pl2a, Some(model::CaipCounts { kept: inputs.pl2a.len(), pruned: 0 }));
+    assert_eq!(
+        a.caip.pl2m,
+        Some(model::CaipCounts {
+            kept: inputs.pl2m.len(),
+            pruned: 0
+        })
+    );
+    assert_eq!(
+        a.caip.pl2a,
+        Some(model::CaipCounts {
+            kept: inputs.pl2a.len(),
+            pruned: 0
+        })
+    );
     assert_eq!(b.caip.pl2m, None);
-    for (x, y) in [(&a.loc_refine_pos, &b.loc_refine_pos), (&a.scale_refine_pos, &b.scale_refine_pos), (&a.pi, &b.pi), (&a.x_a, &b.x_a)] {
+    for (x, y) in [
+        (&a.loc_refine_pos, &b.loc_refine_pos),
+        (&a.scale_refine_pos, &b.scale_refine_pos),
+        (&a.pi, &b.pi),
+        (&a.x_a, &b.x_a),
+    ] {
         assert_eq!(max_diff(x, y), 0.0);
     }
     let vm = candle_nn::VarMap::new();
     let prune_all = model::weights::init(&caip(0.0), &vm, &dev, 3).unwrap();
     let c = prune_all.forward(&inputs, None).unwrap();
-    assert_eq!(c.caip.pl2m, Some(model::CaipCounts { kept: 0, pruned: inputs.pl2m.len() }));
+    assert_eq!(
+        c.caip.pl2m,
+        Some(model::CaipCounts {
+            kept: 0,
+            pruned: inputs.pl2m.len()
+        })
+    );
     assert!(max_diff(&c.loc_refine_pos, &a.loc_refine_pos).is_finite());
 }
 
@@ -338,21 +506,32 @@ fn forecasts_are_consistent() {
     assert_eq!(max_diff(&cached.pi, &fresh.pi), 0.0);
     let fc = fresh.forecasts(&inputs).unwrap();
     assert_eq!(fc.len(), inputs.targets.len());
-    let loc = fresh.loc_refine_pos.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let loc = fresh
+        .loc_refine_pos
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     let f = &inputs.features;
     for (row, fcst) in fc.iter().enumerate() {
         let s: f32 = fcst.probabilities.iter().sum();
         assert!((s - 1.0).abs() < 1e-5, "probabilities sum to {s}");
         assert_eq!(fcst.positions.len(), cfg.num_modes);
         let a = fcst.agent as usize;
-        let (p0, psi) = (f.agent_position[a * T + H - 1], f.agent_heading[a * T + H - 1] as f64);
+        let (p0, psi) = (
+            f.agent_position[a * T + H - 1],
+            f.agent_heading[a * T + H - 1] as f64,
+        );
         for (k, traj) in fcst.positions.iter().enumerate() {
             assert_eq!(traj.len(), 60);
             for (t, p) in traj.iter().enumerate() {
                 assert!(p[0].is_finite() && p[1].is_finite() && fcst.headings[k][t].is_finite());
                 let i = ((row * cfg.num_modes + k) * 60 + t) * 2;
                 let (x, y) = (loc[i] as f64, loc[i + 1] as f64);
-                let want = [p0[0] as f64 + psi.cos() * x - psi.sin() * y, p0[1] as f64 + psi.sin() * x + psi.cos() * y];
+                let want = [
+                    p0[0] as f64 + psi.cos() * x - psi.sin() * y,
+                    p0[1] as f64 + psi.sin() * x + psi.cos() * y,
+                ];
                 assert!((p[0] - want[0]).abs() < 1e-6 && (p[1] - want[1]).abs() < 1e-6);
             }
         }
@@ -369,20 +548,34 @@ fn strict_weight_loading() {
     let name = "decoder.to_pi.mlp.3.weight";
     let mut missing = full.clone();
     missing.remove(name);
-    let e = model::weights::from_tensors(&cfg, missing, "w", &dev).unwrap_err().to_string();
+    let e = model::weights::from_tensors(&cfg, missing, "w", &dev)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("missing tensor") && e.contains(name), "{e}");
     let mut extra = full.clone();
-    extra.insert("decoder.surplus.weight".into(), Tensor::zeros(3, candle_core::DType::F32, &dev).unwrap());
-    let e = model::weights::from_tensors(&cfg, extra, "w", &dev).unwrap_err().to_string();
+    extra.insert(
+        "decoder.surplus.weight".into(),
+        Tensor::zeros(3, candle_core::DType::F32, &dev).unwrap(),
+    );
+    let e = model::weights::from_tensors(&cfg, extra, "w", &dev)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("decoder.surplus.weight"), "{e}");
     let mut shaped = full.clone();
-    shaped.insert(name.into(), Tensor::zeros((2, 32), candle_core::DType::F32, &dev).unwrap());
-    let e = model::weights::from_tensors(&cfg, shaped, "w", &dev).unwrap_err().to_string();
+    shaped.insert(
+        name.into(),
+        Tensor::zeros((2, 32), candle_core::DType::F32, &dev).unwrap(),
+    );
+    let e = model::weights::from_tensors(&cfg, shaped, "w", &dev)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains(name) && e.contains("shape"), "{e}");
     let mut alias = full.clone();
     let k = "encoder.map_encoder.pl2pl_layers.0.attn_prenorm_x_dst.weight";
     alias.insert(k.into(), (&full[k] + 1.0).unwrap());
-    let e = model::weights::from_tensors(&cfg, alias, "w", &dev).unwrap_err().to_string();
+    let e = model::weights::from_tensors(&cfg, alias, "w", &dev)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains(k), "{e}");
     assert!(model::weights::from_tensors(&cfg, full, "w", &dev).is_ok());
 }
@@ -395,14 +588,26 @@ fn golden_parity_with_crate_graph_builder() {
     let dev = Device::Cpu;
     let cfg = Config::from_qcnet_json(&dir().join("config.json")).unwrap();
     let f = model::golden::load_features(&dir().join("inputs.safetensors")).unwrap();
-    let inputs = SceneInputs::build_with(f, &lanet::graph::GraphConfig::qcnet(), lanet::graph::ZeroAngle::Zero);
+    let inputs = SceneInputs::build_with(
+        f,
+        &lanet::graph::GraphConfig::qcnet(),
+        lanet::graph::ZeroAngle::Zero,
+    );
     let net = model::weights::load(&cfg, &dir().join("weights.safetensors"), &dev).unwrap();
     let out = net.forward(&inputs, None).unwrap();
     let gold = outputs();
     let targets = Tensor::from_slice(&inputs.targets, inputs.targets.len(), &dev).unwrap();
-    let (abs, rel) = err(&out.x_a, &gold["scene_enc.x_a"].reshape(((), cfg.hidden_dim)).unwrap());
+    let (abs, rel) = err(
+        &out.x_a,
+        &gold["scene_enc.x_a"].reshape(((), cfg.hidden_dim)).unwrap(),
+    );
     println!("x_a: {abs:e} {rel:e}");
-    let (abs, rel) = err(&out.loc_refine_pos, &gold["pred.loc_refine_pos"].index_select(&targets, 0).unwrap());
+    let (abs, rel) = err(
+        &out.loc_refine_pos,
+        &gold["pred.loc_refine_pos"]
+            .index_select(&targets, 0)
+            .unwrap(),
+    );
     println!("loc_refine_pos: {abs:e} {rel:e}");
     assert!(abs < 1e-3 && rel < 1e-4);
 }
@@ -411,7 +616,12 @@ fn golden_parity_with_crate_graph_builder() {
 /// runs on this thread, so this is the forward's cost without the time spent waiting for a core
 /// that other processes hold.
 fn thread_cpu_ns() -> Option<u64> {
-    std::fs::read_to_string("/proc/thread-self/schedstat").ok()?.split_whitespace().next()?.parse().ok()
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
 }
 
 /// Forward latency (eval, release; graph building excluded). Run with
@@ -451,9 +661,18 @@ fn forward_timings() {
         );
     };
     let golden_cfg = Config::from_qcnet_json(&dir().join("config.json")).unwrap();
-    let golden = model::weights::load(&golden_cfg, &dir().join("weights.safetensors"), &dev).unwrap();
-    time("golden config (488k params)", &golden, &golden_inputs(&golden_cfg));
-    for (name, cfg) in [("qcnet preset (7.66M)", Config::qcnet()), ("paper preset", Config::paper()), ("small preset", Config::small())] {
+    let golden =
+        model::weights::load(&golden_cfg, &dir().join("weights.safetensors"), &dev).unwrap();
+    time(
+        "golden config (488k params)",
+        &golden,
+        &golden_inputs(&golden_cfg),
+    );
+    for (name, cfg) in [
+        ("qcnet preset (7.66M)", Config::qcnet()),
+        ("paper preset", Config::paper()),
+        ("small preset", Config::small()),
+    ] {
         let vm = candle_nn::VarMap::new();
         model::weights::init(&cfg, &vm, &dev, 1).unwrap();
         let net = model::weights::detached(&cfg, &vm, &dev).unwrap();
@@ -471,7 +690,10 @@ fn forward_timings() {
         }
     }
     let f = best.unwrap().1;
-    for (name, cfg) in [("small preset, synthetic", Config::small()), ("paper preset, synthetic", Config::paper())] {
+    for (name, cfg) in [
+        ("small preset, synthetic", Config::small()),
+        ("paper preset, synthetic", Config::paper()),
+    ] {
         let mut gc = lanet::graph::GraphConfig::lanet();
         gc.pt2pt_k = cfg.pt2pt.as_ref().map(|p| p.k);
         gc.targets = lanet::graph::Targets::CurrentObserved;
@@ -480,5 +702,17 @@ fn forward_timings() {
         model::weights::init(&cfg, &vm, &dev, 1).unwrap();
         let net = model::weights::detached(&cfg, &vm, &dev).unwrap();
         time(name, &net, &inputs);
+    }
+}
+
+#[test]
+#[ignore]
+fn debug_profile_golden() {
+    let dev = Device::Cpu;
+    let cfg = Config::from_qcnet_json(&dir().join("config.json")).unwrap();
+    let net = model::weights::load(&cfg, &dir().join("weights.safetensors"), &dev).unwrap();
+    let inputs = golden_inputs(&cfg);
+    for _ in 0..20 {
+        net.forward(&inputs, None).unwrap();
     }
 }

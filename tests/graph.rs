@@ -1141,11 +1141,69 @@ fn typed_relations_survive_beyond_the_radius_and_the_cap() {
     assert_eq!(x.pl2pl.dst.iter().filter(|&&d| d == 0).count(), 301);
 }
 
+/// The reference's own f32 rounding, re-applied to our features: it works in f32 *city* coordinates, so
+/// its positions carry ~1e-4 m of rounding and its headings are atan2 of f32 differences. Two of its
+/// features are ill-conditioned enough for that to show in the outputs: the motion direction of a
+/// near-stationary agent (a 1e-4 m jitter turns it anywhere) and a crosswalk against its reversed twin
+/// (heading difference ±π, which side depends on the last ulp). Our features are recentred in f64 and
+/// do not carry that noise; to compare with the reference bit for bit we put it back.
+fn with_reference_rounding(f: &mut SceneFeatures, s: &Scene) {
+    let o = f.origin;
+    let mut agents = s
+        .agents
+        .iter()
+        .filter(|a| a.history.iter().any(|st| st.observed));
+    for a in 0..f.num_agents() {
+        let agent = agents.next().unwrap();
+        let states = agent.history.iter().chain(agent.future.iter().flatten());
+        for (t, st) in states.enumerate() {
+            if st.observed {
+                f.agent_position[a * T + t] = [st.x as f32, st.y as f32];
+            }
+        }
+    }
+    let city = |p: &mut [f32; 2]| *p = [(p[0] as f64 + o[0]) as f32, (p[1] as f64 + o[1]) as f32];
+    f.polygon_position.iter_mut().for_each(city);
+    f.point_position.iter_mut().for_each(city);
+    f.origin = [0.0, 0.0];
+    let f32p = |p: &Point| [p.x as f32, p.y as f32];
+    let heading = |a: [f32; 2], b: [f32; 2]| (b[1] - a[1]).atan2(b[0] - a[0]);
+    let mut polygon = 0;
+    for e in &s.map.elements {
+        if let ElementKind::LaneCenterline { .. } = e.kind {
+            f.polygon_orientation[polygon] = heading(f32p(&e.points[0]), f32p(&e.points[1]));
+            polygon += 1;
+        }
+    }
+    let crosswalks: Vec<(&Vec<Point>, &Vec<Point>)> = s
+        .map
+        .elements
+        .iter()
+        .filter_map(|e| match &e.kind {
+            ElementKind::Crosswalk { edge2 } => Some((&e.points, edge2)),
+            _ => None,
+        })
+        .collect();
+    for (k, (e1, e2)) in crosswalks.iter().enumerate() {
+        let mid = |a: &Point, b: &Point| {
+            [
+                (a.x as f32 + b.x as f32) / 2.0,
+                (a.y as f32 + b.y as f32) / 2.0,
+            ]
+        };
+        let start = mid(&e1[0], &e2[0]);
+        let end = mid(e1.last().unwrap(), e2.last().unwrap());
+        f.polygon_orientation[polygon + k] = heading(start, end);
+        f.polygon_orientation[polygon + crosswalks.len() + k] = heading(end, start);
+    }
+}
+
 /// End to end: the raw AV2 files → our preprocessing → our graph → the model with the reference's
-/// weights reproduce the reference's outputs (`outputs.safetensors`). Compared where the reference's
-/// numbers do not depend on its city frame: valid agent-time nodes of x_a (an invalid node's input
-/// motion comes from zero-filled positions, i.e. from where the frame's origin is) and every decoded
-/// trajectory.
+/// weights reproduce the reference's outputs (`outputs.safetensors`) to float precision once the
+/// reference's city-frame rounding is re-applied ([`with_reference_rounding`]); as computed (recentred)
+/// they agree to the precision those two ill-conditioned features allow. Compared on valid agent-time
+/// nodes of x_a (an invalid node's input motion depends on where the frame's origin is) and on every
+/// decoded trajectory.
 #[test]
 fn av2_files_through_our_graph_reproduce_the_reference_forward() {
     use candle_core::{Device, Tensor};
@@ -1154,41 +1212,6 @@ fn av2_files_through_our_graph_reproduce_the_reference_forward() {
     let cfg = lanet::model::Config::from_qcnet_json(&dir.join("config.json")).unwrap();
     let net = lanet::model::weights::load(&cfg, &dir.join("weights.safetensors"), &dev).unwrap();
     let gold = candle_core::safetensors::load(dir.join("outputs.safetensors"), &dev).unwrap();
-    let mut f = SceneFeatures::from_scene(&scene(SAMPLE), MapStyle::Qcnet);
-    if std::env::var("CITY").is_ok() {
-        let o = f.origin;
-        let city = |p: &mut [f32; 2]| {
-            *p = [(p[0] as f64 + o[0]) as f32, (p[1] as f64 + o[1]) as f32];
-        };
-        for (i, p) in f.agent_position.iter_mut().enumerate() {
-            if f.agent_observed[i] {
-                city(p);
-            }
-        }
-        f.polygon_position.iter_mut().for_each(city);
-        f.point_position.iter_mut().for_each(city);
-    }
-    if std::env::var("GOLD_ORIENT").is_ok() {
-        let g = load_safetensors(&data("qcnet-golden/inputs.safetensors"));
-        f.polygon_orientation = g["map_polygon.orientation"].f32();
-        if std::env::var("GOLD_POS").is_ok() {
-            let xy = |v: Vec<f32>| -> Vec<[f32; 2]> { v.chunks(3).map(|c| [c[0], c[1]]).collect() };
-            f.agent_position = xy(g["agent.position"].f32());
-            if std::env::var("GOLD_MAPPOS").is_ok() {
-                f.polygon_position = xy(g["map_polygon.position"].f32());
-                f.point_position = xy(g["map_point.position"].f32());
-            }
-        }
-        if std::env::var("GOLD_PT").is_ok() {
-            f.point_orientation = g["map_point.orientation"].f32();
-        }
-    }
-    let valid_nodes: Vec<u32> = (0..f.num_agents() * HISTORY_STEPS)
-        .filter(|&n| f.agent_valid[(n / HISTORY_STEPS) * T + n % HISTORY_STEPS])
-        .map(|n| n as u32)
-        .collect();
-    let inputs = SceneInputs::build(f, &GraphConfig::qcnet());
-    let out = net.forward(&inputs, None).unwrap();
     let err = |a: &Tensor, b: &Tensor| {
         let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
@@ -1201,33 +1224,49 @@ fn av2_files_through_our_graph_reproduce_the_reference_forward() {
         let scale = b.iter().map(|y| y.abs()).fold(0f32, f32::max);
         (abs, abs / scale)
     };
-    let nodes = Tensor::from_slice(&valid_nodes, valid_nodes.len(), &dev).unwrap();
-    let d = cfg.hidden_dim;
-    let gold_x_a = gold["scene_enc.x_a"].reshape(((), d)).unwrap();
-    let (abs, rel) = err(
-        &out.x_a.index_select(&nodes, 0).unwrap(),
-        &gold_x_a.index_select(&nodes, 0).unwrap(),
-    );
-    println!(
-        "x_a at {} valid nodes: max abs {abs:.2e}, rel {rel:.2e}",
-        valid_nodes.len()
-    );
-    assert!(rel < 1e-3, "x_a deviates: {abs} ({rel} relative)");
-    let targets = Tensor::from_slice(&inputs.targets, inputs.targets.len(), &dev).unwrap();
-    for name in ["loc_refine_pos", "loc_propose_pos", "pi"] {
-        let ours = match name {
-            "loc_refine_pos" => &out.loc_refine_pos,
-            "loc_propose_pos" => &out.loc_propose_pos,
-            _ => &out.pi,
-        };
-        let reference = gold[&format!("pred.{name}")]
-            .index_select(&targets, 0)
-            .unwrap();
-        let (abs, rel) = err(ours, &reference);
-        println!("{name}: max abs {abs:.2e}, rel {rel:.2e}");
-        assert!(
-            abs < 1e-2 && rel < 1e-3,
-            "{name} deviates: {abs} ({rel} relative)"
+    let s = scene(SAMPLE);
+    let recentred = SceneFeatures::from_scene(&s, MapStyle::Qcnet);
+    let mut rounded = recentred.clone();
+    with_reference_rounding(&mut rounded, &s);
+    for (label, f, tolerance) in [
+        ("reference rounding", rounded, 1e-4),
+        ("recentred", recentred, 5e-2),
+    ] {
+        let valid_nodes: Vec<u32> = (0..f.num_agents() * HISTORY_STEPS)
+            .filter(|&n| f.agent_valid[(n / HISTORY_STEPS) * T + n % HISTORY_STEPS])
+            .map(|n| n as u32)
+            .collect();
+        let inputs = SceneInputs::build(f, &GraphConfig::qcnet());
+        let out = net.forward(&inputs, None).unwrap();
+        let nodes = Tensor::from_slice(&valid_nodes, valid_nodes.len(), &dev).unwrap();
+        let gold_x_a = gold["scene_enc.x_a"].reshape(((), cfg.hidden_dim)).unwrap();
+        let (abs, rel) = err(
+            &out.x_a.index_select(&nodes, 0).unwrap(),
+            &gold_x_a.index_select(&nodes, 0).unwrap(),
         );
+        println!(
+            "{label}: x_a at {} valid nodes: max abs {abs:.2e}, rel {rel:.2e}",
+            valid_nodes.len()
+        );
+        assert!(
+            rel < tolerance,
+            "{label}: x_a deviates by {abs} ({rel} relative)"
+        );
+        let targets = Tensor::from_slice(&inputs.targets, inputs.targets.len(), &dev).unwrap();
+        for (name, ours) in [
+            ("loc_refine_pos", &out.loc_refine_pos),
+            ("loc_propose_pos", &out.loc_propose_pos),
+            ("pi", &out.pi),
+        ] {
+            let reference = gold[&format!("pred.{name}")]
+                .index_select(&targets, 0)
+                .unwrap();
+            let (abs, rel) = err(ours, &reference);
+            println!("{label}: {name}: max abs {abs:.2e}, rel {rel:.2e}");
+            assert!(
+                rel < tolerance,
+                "{label}: {name} deviates by {abs} ({rel} relative)"
+            );
+        }
     }
 }

@@ -219,8 +219,6 @@ fn the_checker_catches_violations_in_generated_scenes() {
     );
 }
 
-#[test]
-#[ignore]
 /// Prints the world's statistics and speed (for reports):
 /// `cargo test --release --test synth statistics -- --ignored --nocapture`.
 #[test]

@@ -139,7 +139,7 @@ fn loss_falls_and_the_run_folder_holds_a_model() {
             .count(),
         1
     );
-    let model = load_model(dir.path()).unwrap();
+    let model = load_model(dir.path(), None).unwrap();
     assert_eq!(model.config(), &micro_model());
 }
 
@@ -154,7 +154,7 @@ fn checkpoints_reload_and_resume_exactly() {
     assert_eq!(resumed_end.step_count(), 4);
     let mut scene = lanet::scene::synth::generate(77, &Default::default());
     let inputs: SceneInputs = scene_inputs(&mut scene, &micro_model()).unwrap().unwrap();
-    let shipped = load_model(full.path()).unwrap();
+    let shipped = load_model(full.path(), None).unwrap();
     let x = shipped.forward(&inputs, None).unwrap();
     let y = resumed_end.eval_model().forward(&inputs, None).unwrap();
     assert_eq!(max_abs_diff(&x.loc_refine_pos, &y.loc_refine_pos), 0.0);

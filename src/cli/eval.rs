@@ -32,6 +32,10 @@ pub struct Args {
     /// Write the report as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Replace the model's learned CAIP thresholds θ by this value (threshold sweeps; a large value
+    /// keeps every edge).
+    #[arg(long)]
+    caip_theta: Option<f32>,
     /// Compute threads (default: $RAYON_NUM_THREADS, else all cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -56,7 +60,7 @@ fn scenario_dirs(path: &Path) -> anyhow::Result<Vec<PathBuf>> {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     super::train::set_threads(args.threads)?;
-    let model = args.model.as_deref().map(load_model).transpose()?;
+    let model = args.model.as_deref().map(|m| load_model(m, args.caip_theta)).transpose()?;
     let scenes: Box<dyn Iterator<Item = anyhow::Result<Scene>>> =
         match (args.synthetic, args.av2.is_empty()) {
             (Some(n), true) => {

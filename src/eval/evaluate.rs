@@ -321,11 +321,22 @@ pub fn evaluate(model: Option<&LaNet>, scenes: &[Scene]) -> anyhow::Result<Repor
 }
 
 /// Loads a model folder (`config.json` + `model.safetensors`, as `lanet train` writes) in
-/// evaluation mode.
-pub fn load_model(dir: &std::path::Path) -> anyhow::Result<LaNet> {
+/// evaluation mode. `caip_theta` replaces every learned CAIP threshold θ (tensors named `*.theta`)
+/// for threshold sweeps on fixed weights.
+pub fn load_model(dir: &std::path::Path, caip_theta: Option<f32>) -> anyhow::Result<LaNet> {
     let cfg = crate::model::Config::load(&dir.join("config.json"))?;
-    let weights = dir.join("model.safetensors");
-    let model = crate::model::weights::load(&cfg, &weights, &candle_core::Device::Cpu)
+    let path = dir.join("model.safetensors");
+    let dev = candle_core::Device::Cpu;
+    let mut tensors = candle_core::safetensors::load(&path, &dev)
+        .with_context(|| format!("{}: cannot read the weights", path.display()))?;
+    if let Some(theta) = caip_theta {
+        for (name, t) in tensors.iter_mut() {
+            if name.ends_with(".theta") {
+                *t = t.ones_like()?.affine(theta as f64, 0.0)?;
+            }
+        }
+    }
+    let model = crate::model::weights::from_tensors(&cfg, tensors, &path.display().to_string(), &dev)
         .with_context(|| format!("{}: cannot load the model", dir.display()))?;
     Ok(model)
 }

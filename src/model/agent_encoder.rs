@@ -79,7 +79,12 @@ pub fn agent_node_features(inputs: &SceneInputs) -> Result<Vec<f32>> {
             let psi = f.agent_heading[k] as f64;
             let h = [psi.cos(), psi.sin()];
             let v = [f.agent_velocity[k][0] as f64, f.agent_velocity[k][1] as f64];
-            let vals = [m[0].hypot(m[1]), angle_between(h, m), v[0].hypot(v[1]), angle_between(h, v)];
+            let vals = [
+                m[0].hypot(m[1]),
+                angle_between(h, m),
+                v[0].hypot(v[1]),
+                angle_between(h, v),
+            ];
             if vals.iter().any(|x| !x.is_finite()) {
                 candle_core::bail!("features: non-finite agent state (agent {i}, step {t})");
             }
@@ -95,11 +100,27 @@ impl AgentEncoder {
         let fb = cfg.num_freq_bands;
         let layers = |prefix: &str, flavour| -> Result<Vec<AttentionLayer>> {
             (0..cfg.num_agent_layers)
-                .map(|i| AttentionLayer::new(&vb.pp(format!("{prefix}.{i}")), d, cfg.num_heads, cfg.head_dim, cfg.dropout, flavour, true))
+                .map(|i| {
+                    AttentionLayer::new(
+                        &vb.pp(format!("{prefix}.{i}")),
+                        d,
+                        cfg.num_heads,
+                        cfg.head_dim,
+                        cfg.dropout,
+                        flavour,
+                        true,
+                    )
+                })
                 .collect()
         };
         let caip = match &cfg.caip {
-            Some(c) if c.on_pl2a => Some(Caip::new(&vb.pp("caip_pl2a"), c.hidden, c.theta, c.tau, cfg.pl2a_radius)?),
+            Some(c) if c.on_pl2a => Some(Caip::new(
+                &vb.pp("caip_pl2a"),
+                c.hidden,
+                c.theta,
+                c.tau,
+                cfg.pl2a_radius,
+            )?),
             _ => None,
         };
         Ok(Self {
@@ -115,18 +136,36 @@ impl AgentEncoder {
         })
     }
 
-    pub fn forward(&self, inputs: &SceneInputs, map: &MapEncoding, dev: &Device, train: bool) -> Result<AgentEncoding> {
+    pub fn forward(
+        &self,
+        inputs: &SceneInputs,
+        map: &MapEncoding,
+        dev: &Device,
+        train: bool,
+    ) -> Result<AgentEncoding> {
         let f = &inputs.features;
         let a = f.num_agents();
         let n = a * HISTORY_STEPS;
         let p = map.num_polygons()?;
         if p != f.num_polygons() {
-            candle_core::bail!("map encoding has {p} polygons but the inputs have {}", f.num_polygons());
+            candle_core::bail!(
+                "map encoding has {p} polygons but the inputs have {}",
+                f.num_polygons()
+            );
         }
         let feats = Tensor::from_vec(agent_node_features(inputs)?, (n, 4), dev)?;
         // One type per agent, repeated over its H steps (node a·H + t).
-        let types: Vec<u8> = f.agent_type.iter().flat_map(|&t| std::iter::repeat_n(t, HISTORY_STEPS)).collect();
-        let type_emb = self.type_a_emb.forward(&categories("features.agent_type", &types, NUM_AGENT_TYPES, dev)?)?;
+        let types: Vec<u8> = f
+            .agent_type
+            .iter()
+            .flat_map(|&t| std::iter::repeat_n(t, HISTORY_STEPS))
+            .collect();
+        let type_emb = self.type_a_emb.forward(&categories(
+            "features.agent_type",
+            &types,
+            NUM_AGENT_TYPES,
+            dev,
+        )?)?;
         let mut x_a = self.x_a_emb.forward(Some(&feats), &[&type_emb])?;
 
         let (t2t, rel) = upload("t2t", &inputs.t2t, 4, n, n, dev)?;
@@ -135,7 +174,15 @@ impl AgentEncoder {
         let (pl2a, rel, caip, caip_mean_weight) = match &self.caip {
             Some(c) => {
                 let pr = c.apply("pl2a", pl2a, rel, &inputs.pl2a.src, p, train)?;
-                (pr.edges, pr.rel, Some(CaipCounts { kept: pr.kept, pruned: pr.pruned }), pr.mean_weight)
+                (
+                    pr.edges,
+                    pr.rel,
+                    Some(CaipCounts {
+                        kept: pr.kept,
+                        pruned: pr.pruned,
+                    }),
+                    pr.mean_weight,
+                )
             }
             None => (pl2a, rel, None, None),
         };
@@ -143,11 +190,21 @@ impl AgentEncoder {
         let (a2a, rel) = upload("a2a", &inputs.a2a, 3, n, n, dev)?;
         let r_a2a = embed_rel(&self.r_a2a_emb, &a2a, &rel, &[])?;
 
-        for ((t_layer, pl2a_layer), a2a_layer) in self.t_attn_layers.iter().zip(&self.pl2a_attn_layers).zip(&self.a2a_attn_layers) {
+        for ((t_layer, pl2a_layer), a2a_layer) in self
+            .t_attn_layers
+            .iter()
+            .zip(&self.pl2a_attn_layers)
+            .zip(&self.a2a_attn_layers)
+        {
             x_a = t_layer.forward_self(&x_a, r_t.as_ref(), &t2t, train)?;
-            x_a = pl2a_layer.forward_bipartite(&map.x_pl, &x_a, r_pl2a.as_ref(), &pl2a, 1, train)?;
+            x_a =
+                pl2a_layer.forward_bipartite(&map.x_pl, &x_a, r_pl2a.as_ref(), &pl2a, 1, train)?;
             x_a = a2a_layer.forward_self(&x_a, r_a2a.as_ref(), &a2a, train)?;
         }
-        Ok(AgentEncoding { x_a, caip, caip_mean_weight })
+        Ok(AgentEncoding {
+            x_a,
+            caip,
+            caip_mean_weight,
+        })
     }
 }

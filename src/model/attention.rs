@@ -65,7 +65,10 @@ impl AttentionLayer {
     ) -> Result<Self> {
         let inner = heads * head_dim;
         let to_r = if has_r {
-            Some((linear(&vb.pp("to_k_r"), hidden, inner, false)?, linear(&vb.pp("to_v_r"), hidden, inner, true)?))
+            Some((
+                linear(&vb.pp("to_k_r"), hidden, inner, false)?,
+                linear(&vb.pp("to_v_r"), hidden, inner, true)?,
+            ))
         } else {
             None
         };
@@ -87,7 +90,11 @@ impl AttentionLayer {
                 Flavour::Bipartite => Some(LayerNorm::new(&vb.pp("attn_prenorm_x_dst"), hidden)?),
                 Flavour::SelfAttn => None,
             },
-            prenorm_r: if has_r { Some(LayerNorm::new(&vb.pp("attn_prenorm_r"), hidden)?) } else { None },
+            prenorm_r: if has_r {
+                Some(LayerNorm::new(&vb.pp("attn_prenorm_r"), hidden)?)
+            } else {
+                None
+            },
             postnorm: LayerNorm::new(&vb.pp("attn_postnorm"), hidden)?,
             ff_prenorm: LayerNorm::new(&vb.pp("ff_prenorm"), hidden)?,
             ff_postnorm: LayerNorm::new(&vb.pp("ff_postnorm"), hidden)?,
@@ -95,7 +102,13 @@ impl AttentionLayer {
     }
 
     /// Self-attention over one node set `x` [N, D] (K = 1).
-    pub fn forward_self(&self, x: &Tensor, r: Option<&Tensor>, edges: &Edges, train: bool) -> Result<Tensor> {
+    pub fn forward_self(
+        &self,
+        x: &Tensor,
+        r: Option<&Tensor>,
+        edges: &Edges,
+        train: bool,
+    ) -> Result<Tensor> {
         let xn = x.apply(&self.prenorm_src)?;
         self.attend(x, &xn, &xn, r, edges, 1, train)
     }
@@ -133,7 +146,10 @@ impl AttentionLayer {
         let (nk, _) = dn.dims2()?;
         let inner = self.heads * self.head_dim;
         if nk != edges.num_dst * modes {
-            candle_core::bail!("attention: {nk} destination rows for {} nodes × {modes} modes", edges.num_dst);
+            candle_core::bail!(
+                "attention: {nk} destination rows for {} nodes × {modes} modes",
+                edges.num_dst
+            );
         }
         let agg = if edges.is_empty() {
             // No incoming edge anywhere: a_i = 0 (the gated update below still runs).
@@ -150,7 +166,15 @@ impl AttentionLayer {
     }
 
     /// a_i = Σ_j α_ij v_ij for every destination row, [N_d·modes, inner].
-    fn aggregate(&self, sn: &Tensor, dn: &Tensor, r: Option<&Tensor>, edges: &Edges, modes: usize, train: bool) -> Result<Tensor> {
+    fn aggregate(
+        &self,
+        sn: &Tensor,
+        dn: &Tensor,
+        r: Option<&Tensor>,
+        edges: &Edges,
+        modes: usize,
+        train: bool,
+    ) -> Result<Tensor> {
         let (h, hd) = (self.heads, self.head_dim);
         let inner = h * hd;
         let e = edges.len();
@@ -165,10 +189,14 @@ impl AttentionLayer {
                 v = (v + rho.apply(to_v_r)?)?;
             }
             (None, None, None) => {}
-            _ => candle_core::bail!("attention: edge embedding given to a layer without one, or missing"),
+            _ => candle_core::bail!(
+                "attention: edge embedding given to a layer without one, or missing"
+            ),
         }
         let qe = q.index_select(&edges.dst, 0)?.reshape((e, modes, h, hd))?;
-        let scores = qe.broadcast_mul(&k.reshape((e, 1, h, hd))?)?.sum(D::Minus1)?;
+        let scores = qe
+            .broadcast_mul(&k.reshape((e, 1, h, hd))?)?
+            .sum(D::Minus1)?;
         let scores = (scores * (1.0 / (hd as f64).sqrt()))?;
         let scores = match &edges.bias {
             Some(b) => scores.broadcast_add(&b.reshape((e, 1, 1))?)?,
@@ -177,10 +205,14 @@ impl AttentionLayer {
         let scores = scores.reshape((e, modes * h))?;
         let shift = segment_max(&scores, &edges.dst_host, n)?;
         let ex = (scores - shift)?.exp()?;
-        let den = Tensor::zeros((n, modes * h), ex.dtype(), ex.device())?.index_add(&edges.dst, &ex, 0)?;
+        let den = Tensor::zeros((n, modes * h), ex.dtype(), ex.device())?
+            .index_add(&edges.dst, &ex, 0)?;
         let alpha = ex.div(&den.index_select(&edges.dst, 0)?)?;
         let alpha = dropout(&alpha, self.dropout, train)?;
-        let msg = alpha.reshape((e, modes, h, 1))?.broadcast_mul(&v.reshape((e, 1, h, hd))?)?.reshape((e, modes * inner))?;
+        let msg = alpha
+            .reshape((e, modes, h, 1))?
+            .broadcast_mul(&v.reshape((e, 1, h, hd))?)?
+            .reshape((e, modes * inner))?;
         Tensor::zeros((n, modes * inner), msg.dtype(), msg.device())?
             .index_add(&edges.dst, &msg, 0)?
             .reshape((n * modes, inner))
@@ -224,14 +256,22 @@ mod tests {
     }
 
     fn lin(x: &[f64], w: &M, b: Option<&M>) -> Vec<f64> {
-        w.iter().enumerate().map(|(o, row)| row.iter().zip(x).map(|(a, b)| a * b).sum::<f64>() + b.map_or(0.0, |b| b[0][o])).collect()
+        w.iter()
+            .enumerate()
+            .map(|(o, row)| {
+                row.iter().zip(x).map(|(a, b)| a * b).sum::<f64>() + b.map_or(0.0, |b| b[0][o])
+            })
+            .collect()
     }
 
     fn ln(x: &[f64], w: &M, b: &M) -> Vec<f64> {
         let n = x.len() as f64;
         let m = x.iter().sum::<f64>() / n;
         let v = x.iter().map(|a| (a - m).powi(2)).sum::<f64>() / n;
-        x.iter().enumerate().map(|(i, a)| (a - m) / (v + 1e-5).sqrt() * w[0][i] + b[0][i]).collect()
+        x.iter()
+            .enumerate()
+            .map(|(i, a)| (a - m) / (v + 1e-5).sqrt() * w[0][i] + b[0][i])
+            .collect()
     }
 
     /// The layer against a direct transcription of QCNET_SPEC §2.3 (f64, loops over edges), on a
@@ -242,11 +282,13 @@ mod tests {
         let vm = VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
         let (d, heads, hd) = (8, 2, 4);
-        let layer = AttentionLayer::new(&vb.pp("l"), d, heads, hd, 0.0, Flavour::Bipartite, true).unwrap();
+        let layer =
+            AttentionLayer::new(&vb.pp("l"), d, heads, hd, 0.0, Flavour::Bipartite, true).unwrap();
         // Perturb every LayerNorm so none is the identity.
         for (name, var) in vm.data().lock().unwrap().iter() {
             if name.contains("norm") {
-                let t = (var.as_tensor() + Tensor::randn(0f32, 0.3, var.shape(), &dev).unwrap()).unwrap();
+                let t = (var.as_tensor() + Tensor::randn(0f32, 0.3, var.shape(), &dev).unwrap())
+                    .unwrap();
                 var.set(&t).unwrap();
             }
         }
@@ -257,17 +299,39 @@ mod tests {
         let xd = Tensor::randn(0f32, 1.0, (nd * modes, d), &dev).unwrap();
         let r = Tensor::randn(0f32, 1.0, (src.len(), d), &dev).unwrap();
         let edges = Edges::new("test", &src, &dst, ns, nd, &dev).unwrap();
-        let ours = layer.forward_bipartite(&xs, &xd, Some(&r), &edges, modes, false).unwrap().to_dtype(DType::F64).unwrap().to_vec2::<f64>().unwrap();
+        let ours = layer
+            .forward_bipartite(&xs, &xd, Some(&r), &edges, modes, false)
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap()
+            .to_vec2::<f64>()
+            .unwrap();
 
         let g = |n: &str| get(&vm, &format!("l.{n}"));
         let xs = xs.to_dtype(DType::F64).unwrap().to_vec2::<f64>().unwrap();
         let xd = xd.to_dtype(DType::F64).unwrap().to_vec2::<f64>().unwrap();
         let r = r.to_dtype(DType::F64).unwrap().to_vec2::<f64>().unwrap();
-        let sn: M = xs.iter().map(|x| ln(x, &g("attn_prenorm_x_src.weight"), &g("attn_prenorm_x_src.bias"))).collect();
-        let rn: M = r.iter().map(|x| ln(x, &g("attn_prenorm_r.weight"), &g("attn_prenorm_r.bias"))).collect();
+        let sn: M = xs
+            .iter()
+            .map(|x| {
+                ln(
+                    x,
+                    &g("attn_prenorm_x_src.weight"),
+                    &g("attn_prenorm_x_src.bias"),
+                )
+            })
+            .collect();
+        let rn: M = r
+            .iter()
+            .map(|x| ln(x, &g("attn_prenorm_r.weight"), &g("attn_prenorm_r.bias")))
+            .collect();
         for node in 0..nd * modes {
             let i = node / modes;
-            let dn = ln(&xd[node], &g("attn_prenorm_x_dst.weight"), &g("attn_prenorm_x_dst.bias"));
+            let dn = ln(
+                &xd[node],
+                &g("attn_prenorm_x_dst.weight"),
+                &g("attn_prenorm_x_dst.bias"),
+            );
             let q = lin(&dn, &g("to_q.weight"), Some(&g("to_q.bias")));
             let mut agg = vec![0.0; heads * hd];
             let incoming: Vec<usize> = (0..src.len()).filter(|&e| dst[e] as usize == i).collect();
@@ -276,13 +340,20 @@ mod tests {
                 let mut vals = Vec::new();
                 for &e in &incoming {
                     let j = src[e] as usize;
-                    let k: Vec<f64> = lin(&sn[j], &g("to_k.weight"), None).iter().zip(lin(&rn[e], &g("to_k_r.weight"), None)).map(|(a, b)| a + b).collect();
+                    let k: Vec<f64> = lin(&sn[j], &g("to_k.weight"), None)
+                        .iter()
+                        .zip(lin(&rn[e], &g("to_k_r.weight"), None))
+                        .map(|(a, b)| a + b)
+                        .collect();
                     let v: Vec<f64> = lin(&sn[j], &g("to_v.weight"), Some(&g("to_v.bias")))
                         .iter()
                         .zip(lin(&rn[e], &g("to_v_r.weight"), Some(&g("to_v_r.bias"))))
                         .map(|(a, b)| a + b)
                         .collect();
-                    logits.push((0..hd).map(|c| q[h * hd + c] * k[h * hd + c]).sum::<f64>() / (hd as f64).sqrt());
+                    logits.push(
+                        (0..hd).map(|c| q[h * hd + c] * k[h * hd + c]).sum::<f64>()
+                            / (hd as f64).sqrt(),
+                    );
                     vals.push(v);
                 }
                 let z: f64 = logits.iter().map(|l| l.exp()).sum();
@@ -293,19 +364,40 @@ mod tests {
                 }
             }
             let cat: Vec<f64> = agg.iter().chain(dn.iter()).copied().collect();
-            let gate: Vec<f64> = lin(&cat, &g("to_g.weight"), Some(&g("to_g.bias"))).iter().map(|a| 1.0 / (1.0 + (-a).exp())).collect();
-            let s = lin(&dn, &g("to_s.weight"), Some(&g("to_s.bias")));
-            let u: Vec<f64> = (0..heads * hd).map(|c| agg[c] + gate[c] * (s[c] - agg[c])).collect();
-            let o = ln(&lin(&u, &g("to_out.weight"), Some(&g("to_out.bias"))), &g("attn_postnorm.weight"), &g("attn_postnorm.bias"));
-            let y: Vec<f64> = xd[node].iter().zip(&o).map(|(a, b)| a + b).collect();
-            let hdn: Vec<f64> = lin(&ln(&y, &g("ff_prenorm.weight"), &g("ff_prenorm.bias")), &g("ff_mlp.0.weight"), Some(&g("ff_mlp.0.bias")))
-                .into_iter()
-                .map(|a| a.max(0.0))
+            let gate: Vec<f64> = lin(&cat, &g("to_g.weight"), Some(&g("to_g.bias")))
+                .iter()
+                .map(|a| 1.0 / (1.0 + (-a).exp()))
                 .collect();
-            let ff = ln(&lin(&hdn, &g("ff_mlp.3.weight"), Some(&g("ff_mlp.3.bias"))), &g("ff_postnorm.weight"), &g("ff_postnorm.bias"));
+            let s = lin(&dn, &g("to_s.weight"), Some(&g("to_s.bias")));
+            let u: Vec<f64> = (0..heads * hd)
+                .map(|c| agg[c] + gate[c] * (s[c] - agg[c]))
+                .collect();
+            let o = ln(
+                &lin(&u, &g("to_out.weight"), Some(&g("to_out.bias"))),
+                &g("attn_postnorm.weight"),
+                &g("attn_postnorm.bias"),
+            );
+            let y: Vec<f64> = xd[node].iter().zip(&o).map(|(a, b)| a + b).collect();
+            let hdn: Vec<f64> = lin(
+                &ln(&y, &g("ff_prenorm.weight"), &g("ff_prenorm.bias")),
+                &g("ff_mlp.0.weight"),
+                Some(&g("ff_mlp.0.bias")),
+            )
+            .into_iter()
+            .map(|a| a.max(0.0))
+            .collect();
+            let ff = ln(
+                &lin(&hdn, &g("ff_mlp.3.weight"), Some(&g("ff_mlp.3.bias"))),
+                &g("ff_postnorm.weight"),
+                &g("ff_postnorm.bias"),
+            );
             for c in 0..d {
                 let want = y[c] + ff[c];
-                assert!((ours[node][c] - want).abs() < 1e-4, "node {node} ch {c}: {} vs {want}", ours[node][c]);
+                assert!(
+                    (ours[node][c] - want).abs() < 1e-4,
+                    "node {node} ch {c}: {} vs {want}",
+                    ours[node][c]
+                );
             }
         }
     }
@@ -344,13 +436,30 @@ mod tests {
         let edge_list = || {
             let ke = (k.index_select(&edges.src, 0).unwrap() + &kr).unwrap();
             let qe = q.index_select(&edges.dst, 0).unwrap();
-            let sc = (qe * &ke).unwrap().reshape((e, h, hd)).unwrap().sum(D::Minus1).unwrap();
+            let sc = (qe * &ke)
+                .unwrap()
+                .reshape((e, h, hd))
+                .unwrap()
+                .sum(D::Minus1)
+                .unwrap();
             let sh = segment_max(&sc, &edges.dst_host, n).unwrap();
             let ex = (sc - sh).unwrap().exp().unwrap();
-            let den = Tensor::zeros((n, h), DType::F32, &dev).unwrap().index_add(&edges.dst, &ex, 0).unwrap();
+            let den = Tensor::zeros((n, h), DType::F32, &dev)
+                .unwrap()
+                .index_add(&edges.dst, &ex, 0)
+                .unwrap();
             let a = ex.div(&den.index_select(&edges.dst, 0).unwrap()).unwrap();
-            let msg = a.reshape((e, h, 1)).unwrap().broadcast_mul(&ke.reshape((e, h, hd)).unwrap()).unwrap().reshape((e, inner)).unwrap();
-            Tensor::zeros((n, inner), DType::F32, &dev).unwrap().index_add(&edges.dst, &msg, 0).unwrap()
+            let msg = a
+                .reshape((e, h, 1))
+                .unwrap()
+                .broadcast_mul(&ke.reshape((e, h, hd)).unwrap())
+                .unwrap()
+                .reshape((e, inner))
+                .unwrap();
+            Tensor::zeros((n, inner), DType::F32, &dev)
+                .unwrap()
+                .index_add(&edges.dst, &msg, 0)
+                .unwrap()
         };
         // Padded: [N, deg_max] slots, missing ones point at edge 0 and are masked with −1e9.
         let deg_max = 60;
@@ -367,15 +476,43 @@ mod tests {
         let mask = Tensor::from_vec(mask, (n, 1, deg_max), &dev).unwrap();
         let padded = || {
             let ke = (k.index_select(&edges.src, 0).unwrap() + &kr).unwrap();
-            let kp = ke.index_select(&slot, 0).unwrap().reshape((n, deg_max, h, hd)).unwrap().transpose(1, 2).unwrap().contiguous().unwrap();
+            let kp = ke
+                .index_select(&slot, 0)
+                .unwrap()
+                .reshape((n, deg_max, h, hd))
+                .unwrap()
+                .transpose(1, 2)
+                .unwrap()
+                .contiguous()
+                .unwrap();
             let qp = q.reshape((n, h, 1, hd)).unwrap();
-            let sc = qp.matmul(&kp.transpose(2, 3).unwrap()).unwrap().squeeze(2).unwrap(); // [n, h, deg]
+            let sc = qp
+                .matmul(&kp.transpose(2, 3).unwrap())
+                .unwrap()
+                .squeeze(2)
+                .unwrap(); // [n, h, deg]
             let sc = sc.broadcast_add(&mask).unwrap();
-            let a = candle_nn::ops::softmax(&sc, D::Minus1).unwrap().unsqueeze(2).unwrap(); // [n, h, 1, deg]
+            let a = candle_nn::ops::softmax(&sc, D::Minus1)
+                .unwrap()
+                .unsqueeze(2)
+                .unwrap(); // [n, h, 1, deg]
             a.matmul(&kp).unwrap().reshape((n, inner)).unwrap()
         };
         let (a, b) = (edge_list(), padded());
-        let diff = (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
-        println!("edges {e}: edge list {:.2} ms, padded {:.2} ms (max diff {diff:.1e})", time(&edge_list), time(&padded));
+        let diff = (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        println!(
+            "edges {e}: edge list {:.2} ms, padded {:.2} ms (max diff {diff:.1e})",
+            time(&edge_list),
+            time(&padded)
+        );
     }
 }

@@ -58,48 +58,105 @@ impl Caip {
         let bearing = rel.narrow(1, 1, 1)?;
         let dhead = rel.narrow(1, 2, 1)?;
         let align = dhead.cos()?;
-        let x = Tensor::cat(&[&dist, &bearing.cos()?, &bearing.sin()?, &align, &dhead.sin()?, &align], 1)?;
+        let x = Tensor::cat(
+            &[
+                &dist,
+                &bearing.cos()?,
+                &bearing.sin()?,
+                &align,
+                &dhead.sin()?,
+                &align,
+            ],
+            1,
+        )?;
         let logit = x.apply(&self.fc1)?.relu()?.apply(&self.fc2)?.squeeze(1)?;
         candle_nn::ops::sigmoid(&logit)
     }
 
     /// log w = log σ((θ − s)/τ), computed stably as min(x, 0) − log(1 + e^(−|x|)).
     fn log_weight(&self, s: &Tensor) -> Result<Tensor> {
-        let x = s.broadcast_sub(&self.theta)?.neg()?.broadcast_div(&self.log_tau.exp()?)?;
+        let x = s
+            .broadcast_sub(&self.theta)?
+            .neg()?
+            .broadcast_div(&self.log_tau.exp()?)?;
         x.minimum(0f64)? - (x.abs()?.neg()?.exp()? + 1.0)?.log()?
     }
 
     /// Prunes (inference) or re-weights (training) `edges` with features `rel`; `src_host` and
     /// `num_src` are the edge sources and source count (needed to rebuild the kept subset).
-    pub fn apply(&self, name: &str, edges: Edges, rel: Tensor, src_host: &[u32], num_src: usize, train: bool) -> Result<Pruned> {
+    pub fn apply(
+        &self,
+        name: &str,
+        edges: Edges,
+        rel: Tensor,
+        src_host: &[u32],
+        num_src: usize,
+        train: bool,
+    ) -> Result<Pruned> {
         let total = edges.len();
         if total == 0 {
-            return Ok(Pruned { edges, rel, mean_weight: None, kept: 0, pruned: 0 });
+            return Ok(Pruned {
+                edges,
+                rel,
+                mean_weight: None,
+                kept: 0,
+                pruned: 0,
+            });
         }
         let s = self.scores(&rel)?;
         let log_w = self.log_weight(&s)?;
         if train {
             let mean_weight = Some(log_w.exp()?.mean_all()?);
-            let edges = Edges { bias: Some(log_w), ..edges };
-            return Ok(Pruned { edges, rel, mean_weight, kept: total, pruned: 0 });
+            let edges = Edges {
+                bias: Some(log_w),
+                ..edges
+            };
+            return Ok(Pruned {
+                edges,
+                rel,
+                mean_weight,
+                kept: total,
+                pruned: 0,
+            });
         }
         let s_host = s.to_vec1::<f32>()?;
         let theta = self.theta.to_vec1::<f32>()?[0];
-        let keep: Vec<u32> = (0..total as u32).filter(|&e| s_host[e as usize] < theta).collect();
+        let keep: Vec<u32> = (0..total as u32)
+            .filter(|&e| s_host[e as usize] < theta)
+            .collect();
         let kept = keep.len();
         let dev: &Device = rel.device();
         if kept == 0 {
             let edges = edges.subset(name, src_host, &keep, num_src, dev)?;
-            return Ok(Pruned { edges, rel: rel.narrow(0, 0, 0)?, mean_weight: None, kept, pruned: total });
+            return Ok(Pruned {
+                edges,
+                rel: rel.narrow(0, 0, 0)?,
+                mean_weight: None,
+                kept,
+                pruned: total,
+            });
         }
         let (edges, rel, log_w) = if kept == total {
             (edges, rel, log_w)
         } else {
             let idx = Tensor::from_slice(&keep, kept, dev)?;
             let sub = edges.subset(name, src_host, &keep, num_src, dev)?;
-            (sub, rel.index_select(&idx, 0)?, log_w.index_select(&idx, 0)?)
+            (
+                sub,
+                rel.index_select(&idx, 0)?,
+                log_w.index_select(&idx, 0)?,
+            )
         };
-        let edges = Edges { bias: Some(log_w), ..edges };
-        Ok(Pruned { edges, rel, mean_weight: None, kept, pruned: total - kept })
+        let edges = Edges {
+            bias: Some(log_w),
+            ..edges
+        };
+        Ok(Pruned {
+            edges,
+            rel,
+            mean_weight: None,
+            kept,
+            pruned: total - kept,
+        })
     }
 }

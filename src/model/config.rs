@@ -98,15 +98,24 @@ struct QcnetArgs {
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("{path}: {source}")]
-    Io { path: String, source: std::io::Error },
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
     #[error("{path}: invalid JSON: {source}")]
-    Json { path: String, source: serde_json::Error },
+    Json {
+        path: String,
+        source: serde_json::Error,
+    },
     #[error("config field `{field}`: {msg}")]
     Invalid { field: &'static str, msg: String },
 }
 
 fn invalid(field: &'static str, msg: impl Into<String>) -> ConfigError {
-    ConfigError::Invalid { field, msg: msg.into() }
+    ConfigError::Invalid {
+        field,
+        msg: msg.into(),
+    }
 }
 
 impl Config {
@@ -148,7 +157,13 @@ impl Config {
         Self {
             map_style: MapStyle::Lanet,
             pt2pt: Some(Pt2ptConfig { k: 16 }),
-            caip: Some(CaipConfig { theta: 0.7, tau: 0.1, lambda: 0.01, on_pl2a: false, hidden: 64 }),
+            caip: Some(CaipConfig {
+                theta: 0.7,
+                tau: 0.1,
+                lambda: 0.01,
+                on_pl2a: false,
+                hidden: 64,
+            }),
             output_head: true,
             ..Self::qcnet()
         }
@@ -162,7 +177,13 @@ impl Config {
             head_dim: 16,
             num_freq_bands: 16,
             pt2pt: Some(Pt2ptConfig { k: 8 }),
-            caip: Some(CaipConfig { theta: 0.7, tau: 0.1, lambda: 0.01, on_pl2a: true, hidden: 32 }),
+            caip: Some(CaipConfig {
+                theta: 0.7,
+                tau: 0.1,
+                lambda: 0.01,
+                on_pl2a: true,
+                hidden: 32,
+            }),
             ..Self::paper()
         }
     }
@@ -170,15 +191,22 @@ impl Config {
     /// Reads a config saved by [`Config::save`].
     pub fn load(path: &std::path::Path) -> Result<Self, ConfigError> {
         let p = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: p.clone(), source })?;
-        let cfg: Self = serde_json::from_str(&text).map_err(|source| ConfigError::Json { path: p, source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: p.clone(),
+            source,
+        })?;
+        let cfg: Self =
+            serde_json::from_str(&text).map_err(|source| ConfigError::Json { path: p, source })?;
         cfg.validate()?;
         Ok(cfg)
     }
 
     pub fn save(&self, path: &std::path::Path) -> Result<(), ConfigError> {
         let p = path.display().to_string();
-        let text = serde_json::to_string_pretty(self).map_err(|source| ConfigError::Json { path: p.clone(), source })?;
+        let text = serde_json::to_string_pretty(self).map_err(|source| ConfigError::Json {
+            path: p.clone(),
+            source,
+        })?;
         std::fs::write(path, text).map_err(|source| ConfigError::Io { path: p, source })
     }
 
@@ -186,10 +214,17 @@ impl Config {
     /// model (no LANet additions).
     pub fn from_qcnet_json(path: &std::path::Path) -> Result<Self, ConfigError> {
         let p = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: p.clone(), source })?;
-        let a: QcnetArgs = serde_json::from_str(&text).map_err(|source| ConfigError::Json { path: p, source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: p.clone(),
+            source,
+        })?;
+        let a: QcnetArgs =
+            serde_json::from_str(&text).map_err(|source| ConfigError::Json { path: p, source })?;
         if a.dataset != "argoverse_v2" {
-            return Err(invalid("dataset", format!("only argoverse_v2 is supported, got {:?}", a.dataset)));
+            return Err(invalid(
+                "dataset",
+                format!("only argoverse_v2 is supported, got {:?}", a.dataset),
+            ));
         }
         let cfg = Self {
             map_style: MapStyle::Qcnet,
@@ -227,19 +262,34 @@ impl Config {
     /// Checks the combinations the model supports.
     pub fn validate(&self) -> Result<(), ConfigError> {
         if self.input_dim != 2 || self.output_dim != 2 {
-            return Err(invalid("input_dim/output_dim", "only 2-D geometry is supported"));
+            return Err(invalid(
+                "input_dim/output_dim",
+                "only 2-D geometry is supported",
+            ));
         }
         if self.num_historical_steps != crate::scene::HISTORY_STEPS {
-            return Err(invalid("num_historical_steps", format!("must be {}", crate::scene::HISTORY_STEPS)));
+            return Err(invalid(
+                "num_historical_steps",
+                format!("must be {}", crate::scene::HISTORY_STEPS),
+            ));
         }
         if self.num_future_steps != crate::scene::FUTURE_STEPS {
-            return Err(invalid("num_future_steps", format!("must be {}", crate::scene::FUTURE_STEPS)));
+            return Err(invalid(
+                "num_future_steps",
+                format!("must be {}", crate::scene::FUTURE_STEPS),
+            ));
         }
         if self.num_recurrent_steps == 0 || self.num_future_steps % self.num_recurrent_steps != 0 {
-            return Err(invalid("num_recurrent_steps", "must divide num_future_steps"));
+            return Err(invalid(
+                "num_recurrent_steps",
+                "must divide num_future_steps",
+            ));
         }
         if self.num_t2m_steps == 0 || self.num_t2m_steps > self.num_historical_steps {
-            return Err(invalid("num_t2m_steps", "must be in 1..=num_historical_steps"));
+            return Err(invalid(
+                "num_t2m_steps",
+                "must be in 1..=num_historical_steps",
+            ));
         }
         for (field, v) in [
             ("hidden_dim", self.hidden_dim),
@@ -257,8 +307,13 @@ impl Config {
             return Err(invalid("dropout", "must be in [0, 1)"));
         }
         if let Some(c) = &self.caip {
-            if !(c.tau > 0.0) || !c.theta.is_finite() || !(c.lambda >= 0.0) || c.hidden == 0 {
-                return Err(invalid("caip", "needs tau > 0, finite theta, lambda ≥ 0, hidden > 0"));
+            let tau_ok = c.tau.is_finite() && c.tau > 0.0;
+            let lambda_ok = c.lambda.is_finite() && c.lambda >= 0.0;
+            if !tau_ok || !c.theta.is_finite() || !lambda_ok || c.hidden == 0 {
+                return Err(invalid(
+                    "caip",
+                    "needs tau > 0, finite theta, lambda ≥ 0, hidden > 0",
+                ));
             }
         }
         if let Some(p) = &self.pt2pt {

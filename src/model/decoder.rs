@@ -70,10 +70,26 @@ struct Context<'a> {
 impl Stage {
     fn new(vb: &VarBuilder, cfg: &Config, stage: &str) -> Result<Self> {
         let layer = |name: String, flavour, has_r| {
-            AttentionLayer::new(&vb.pp(name), cfg.hidden_dim, cfg.num_heads, cfg.head_dim, cfg.dropout, flavour, has_r)
+            AttentionLayer::new(
+                &vb.pp(name),
+                cfg.hidden_dim,
+                cfg.num_heads,
+                cfg.head_dim,
+                cfg.dropout,
+                flavour,
+                has_r,
+            )
         };
         let stack = |kind: &str| -> Result<Vec<AttentionLayer>> {
-            (0..cfg.num_dec_layers).map(|i| layer(format!("{kind}_{stage}_attn_layers.{i}"), Flavour::Bipartite, true)).collect()
+            (0..cfg.num_dec_layers)
+                .map(|i| {
+                    layer(
+                        format!("{kind}_{stage}_attn_layers.{i}"),
+                        Flavour::Bipartite,
+                        true,
+                    )
+                })
+                .collect()
         };
         Ok(Self {
             t2m: stack("t2m")?,
@@ -154,23 +170,56 @@ impl Decoder {
             None
         };
         let caip = match &cfg.caip {
-            Some(c) => Some(Caip::new(&vb.pp("caip_pl2m"), c.hidden, c.theta, c.tau, cfg.pl2m_radius)?),
+            Some(c) => Some(Caip::new(
+                &vb.pp("caip_pl2m"),
+                c.hidden,
+                c.theta,
+                c.tau,
+                cfg.pl2m_radius,
+            )?),
             None => None,
         };
         Ok(Self {
-            mode_emb: vb.pp("mode_emb").get_with_hints((cfg.num_modes, d), "weight", Init::Randn { mean: 0.0, stdev: 0.02 })?,
+            mode_emb: vb.pp("mode_emb").get_with_hints(
+                (cfg.num_modes, d),
+                "weight",
+                Init::Randn {
+                    mean: 0.0,
+                    stdev: 0.02,
+                },
+            )?,
             r_t2m_emb: FourierEmbedding::new(&vb.pp("r_t2m_emb"), 4, d, fb)?,
             r_pl2m_emb: FourierEmbedding::new(&vb.pp("r_pl2m_emb"), 3, d, fb)?,
             r_a2m_emb: FourierEmbedding::new(&vb.pp("r_a2m_emb"), 3, d, fb)?,
-            y_emb: FourierEmbedding::new(&vb.pp("y_emb"), cfg.output_dim + usize::from(cfg.output_head), d, fb)?,
+            y_emb: FourierEmbedding::new(
+                &vb.pp("y_emb"),
+                cfg.output_dim + usize::from(cfg.output_head),
+                d,
+                fb,
+            )?,
             traj_emb: Gru::new(&vb.pp("traj_emb"), d, d)?,
             traj_emb_h0: vb.get_with_hints((1, d), "traj_emb_h0", Init::Const(0.0))?,
             propose: Stage::new(vb, cfg, "propose")?,
             refine: Stage::new(vb, cfg, "refine")?,
-            to_loc_propose_pos: MlpHead::new(&vb.pp("to_loc_propose_pos"), d, d, chunk * cfg.output_dim)?,
-            to_scale_propose_pos: MlpHead::new(&vb.pp("to_scale_propose_pos"), d, d, chunk * cfg.output_dim)?,
+            to_loc_propose_pos: MlpHead::new(
+                &vb.pp("to_loc_propose_pos"),
+                d,
+                d,
+                chunk * cfg.output_dim,
+            )?,
+            to_scale_propose_pos: MlpHead::new(
+                &vb.pp("to_scale_propose_pos"),
+                d,
+                d,
+                chunk * cfg.output_dim,
+            )?,
             to_loc_refine_pos: MlpHead::new(&vb.pp("to_loc_refine_pos"), d, d, f * cfg.output_dim)?,
-            to_scale_refine_pos: MlpHead::new(&vb.pp("to_scale_refine_pos"), d, d, f * cfg.output_dim)?,
+            to_scale_refine_pos: MlpHead::new(
+                &vb.pp("to_scale_refine_pos"),
+                d,
+                d,
+                f * cfg.output_dim,
+            )?,
             to_pi: MlpHead::new(&vb.pp("to_pi"), d, d, 1)?,
             heading,
             caip,
@@ -182,7 +231,14 @@ impl Decoder {
     }
 
     /// `x_a`: [A·H, D] agent-time embeddings.
-    pub fn forward(&self, inputs: &SceneInputs, map: &MapEncoding, x_a: &Tensor, dev: &Device, train: bool) -> Result<DecoderOutput> {
+    pub fn forward(
+        &self,
+        inputs: &SceneInputs,
+        map: &MapEncoding,
+        x_a: &Tensor,
+        dev: &Device,
+        train: bool,
+    ) -> Result<DecoderOutput> {
         let a = inputs.features.num_agents();
         let t = inputs.targets.len();
         let (k, d, f) = (self.modes, self.hidden, self.future_steps);
@@ -190,7 +246,11 @@ impl Decoder {
             candle_core::bail!("targets: agent {bad} out of range (< {a})");
         }
         let p = map.num_polygons()?;
-        let x_a_now = x_a.reshape((a, HISTORY_STEPS, d))?.narrow(1, HISTORY_STEPS - 1, 1)?.squeeze(1)?.contiguous()?;
+        let x_a_now = x_a
+            .reshape((a, HISTORY_STEPS, d))?
+            .narrow(1, HISTORY_STEPS - 1, 1)?
+            .squeeze(1)?
+            .contiguous()?;
 
         let (t2m, rel) = upload("t2m", &inputs.t2m, 4, a * HISTORY_STEPS, t, dev)?;
         let r_t2m = embed_rel(&self.r_t2m_emb, &t2m, &rel, &[])?;
@@ -198,7 +258,15 @@ impl Decoder {
         let (pl2m, rel, caip, caip_mean_weight) = match &self.caip {
             Some(c) => {
                 let pr = c.apply("pl2m", pl2m, rel, &inputs.pl2m.src, p, train)?;
-                (pr.edges, pr.rel, Some(CaipCounts { kept: pr.kept, pruned: pr.pruned }), pr.mean_weight)
+                (
+                    pr.edges,
+                    pr.rel,
+                    Some(CaipCounts {
+                        kept: pr.kept,
+                        pruned: pr.pruned,
+                    }),
+                    pr.mean_weight,
+                )
             }
             None => (pl2m, rel, None, None),
         };
@@ -229,8 +297,14 @@ impl Decoder {
         };
 
         // ---- propose ----
-        let mut m = self.mode_emb.unsqueeze(0)?.broadcast_as((t, k, d))?.contiguous()?.reshape((t * k, d))?;
-        let (mut locs, mut scales, mut heads, mut concs) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let mut m = self
+            .mode_emb
+            .unsqueeze(0)?
+            .broadcast_as((t, k, d))?
+            .contiguous()?
+            .reshape((t * k, d))?;
+        let (mut locs, mut scales, mut heads, mut concs) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for _ in 0..self.recurrent_steps {
             m = self.propose.context(m, &ctx, train)?;
             m = self.propose.modes(&m, &ctx, train)?;
@@ -243,10 +317,12 @@ impl Decoder {
         }
         // Chunks along time, then per-step displacements → positions.
         let loc_propose = Tensor::cat(&locs, 1)?.reshape((t * k, f, 2))?.cumsum(1)?;
-        let scale_propose = ((Tensor::cat(&scales, 1)?.reshape((t * k, f, 2))?.elu(1.0)? + 1.0)?.cumsum(1)? + 0.1)?;
+        let scale_propose =
+            ((Tensor::cat(&scales, 1)?.reshape((t * k, f, 2))?.elu(1.0)? + 1.0)?.cumsum(1)? + 0.1)?;
         let head_propose = if self.heading.is_some() {
             let loc = (Tensor::cat(&heads, 1)?.tanh()? * PI)?.cumsum(D::Minus1)?;
-            let conc = ((Tensor::cat(&concs, 1)?.elu(1.0)? + 1.0)?.cumsum(D::Minus1)? + 0.02)?.recip()?;
+            let conc =
+                ((Tensor::cat(&concs, 1)?.elu(1.0)? + 1.0)?.cumsum(D::Minus1)? + 0.02)?.recip()?;
             Some((loc, conc))
         } else {
             None
@@ -254,17 +330,33 @@ impl Decoder {
 
         // ---- refine ----
         let traj = match &head_propose {
-            Some((loc_h, _)) => Tensor::cat(&[&loc_propose.detach(), &wrap_angle(&loc_h.detach())?.unsqueeze(2)?], 2)?,
+            Some((loc_h, _)) => Tensor::cat(
+                &[
+                    &loc_propose.detach(),
+                    &wrap_angle(&loc_h.detach())?.unsqueeze(2)?,
+                ],
+                2,
+            )?,
             None => loc_propose.detach(),
         };
         let width = traj.dim(2)?;
-        let y = self.y_emb.forward(Some(&traj.reshape((t * k * f, width))?), &[])?.reshape((t * k, f, d))?;
+        let y = self
+            .y_emb
+            .forward(Some(&traj.reshape((t * k * f, width))?), &[])?
+            .reshape((t * k, f, d))?;
         let h0 = self.traj_emb_h0.broadcast_as((t * k, d))?.contiguous()?;
         let m = self.traj_emb.forward(&y, &h0)?;
         let m = self.refine.context(m, &ctx, train)?;
         let m = self.refine.modes(&m, &ctx, train)?;
-        let loc_refine = (self.to_loc_refine_pos.forward(&m)?.reshape((t * k, f, 2))? + loc_propose.detach())?;
-        let scale_refine = ((self.to_scale_refine_pos.forward(&m)?.reshape((t * k, f, 2))?.elu(1.0)? + 1.0)? + 0.1)?;
+        let loc_refine =
+            (self.to_loc_refine_pos.forward(&m)?.reshape((t * k, f, 2))? + loc_propose.detach())?;
+        let scale_refine = ((self
+            .to_scale_refine_pos
+            .forward(&m)?
+            .reshape((t * k, f, 2))?
+            .elu(1.0)?
+            + 1.0)?
+            + 0.1)?;
         let pi = self.to_pi.forward(&m)?.reshape((t, k))?;
         let heading = match (&self.heading, head_propose) {
             (Some(hh), Some((loc_p, conc_p))) => {

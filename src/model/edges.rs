@@ -27,9 +27,20 @@ impl Edges {
     }
 
     /// From plain index lists; `name` is used in error messages.
-    pub fn new(name: &str, src: &[u32], dst: &[u32], num_src: usize, num_dst: usize, dev: &Device) -> Result<Self> {
+    pub fn new(
+        name: &str,
+        src: &[u32],
+        dst: &[u32],
+        num_src: usize,
+        num_dst: usize,
+        dev: &Device,
+    ) -> Result<Self> {
         if src.len() != dst.len() {
-            candle_core::bail!("edge set {name}: {} sources but {} destinations", src.len(), dst.len());
+            candle_core::bail!(
+                "edge set {name}: {} sources but {} destinations",
+                src.len(),
+                dst.len()
+            );
         }
         if let Some(&s) = src.iter().find(|&&s| s as usize >= num_src) {
             candle_core::bail!("edge set {name}: source index {s} out of range (< {num_src})");
@@ -47,7 +58,14 @@ impl Edges {
     }
 
     /// The edges whose positions are listed in `keep` (in that order).
-    pub fn subset(&self, name: &str, src_host: &[u32], keep: &[u32], num_src: usize, dev: &Device) -> Result<Self> {
+    pub fn subset(
+        &self,
+        name: &str,
+        src_host: &[u32],
+        keep: &[u32],
+        num_src: usize,
+        dev: &Device,
+    ) -> Result<Self> {
         let s: Vec<u32> = keep.iter().map(|&e| src_host[e as usize]).collect();
         let d: Vec<u32> = keep.iter().map(|&e| self.dst_host[e as usize]).collect();
         Self::new(name, &s, &d, num_src, self.num_dst, dev)
@@ -56,15 +74,32 @@ impl Edges {
 
 /// Checks an [`EdgeSet`] against its node counts and expected feature width and uploads it:
 /// (edges, rel [E, width]).
-pub fn upload(name: &str, set: &EdgeSet, width: usize, num_src: usize, num_dst: usize, dev: &Device) -> Result<(Edges, Tensor)> {
+pub fn upload(
+    name: &str,
+    set: &EdgeSet,
+    width: usize,
+    num_src: usize,
+    num_dst: usize,
+    dev: &Device,
+) -> Result<(Edges, Tensor)> {
     if set.width != width && !set.is_empty() {
-        candle_core::bail!("edge set {name}: feature width {} (expected {width})", set.width);
+        candle_core::bail!(
+            "edge set {name}: feature width {} (expected {width})",
+            set.width
+        );
     }
     if set.rel.len() != set.len() * width {
-        candle_core::bail!("edge set {name}: {} features for {} edges of width {width}", set.rel.len(), set.len());
+        candle_core::bail!(
+            "edge set {name}: {} features for {} edges of width {width}",
+            set.rel.len(),
+            set.len()
+        );
     }
     if let Some(i) = set.rel.iter().position(|v| !v.is_finite()) {
-        candle_core::bail!("edge set {name}: non-finite feature at edge {}", i / width.max(1));
+        candle_core::bail!(
+            "edge set {name}: non-finite feature at edge {}",
+            i / width.max(1)
+        );
     }
     let edges = Edges::new(name, &set.src, &set.dst, num_src, num_dst, dev)?;
     let rel = Tensor::from_slice(&set.rel, (set.len(), width), dev)?;

@@ -18,12 +18,20 @@ pub struct FourierEmbedding {
 }
 
 impl FourierEmbedding {
-    pub fn new(vb: &VarBuilder, input_dim: usize, hidden: usize, num_freq_bands: usize) -> Result<Self> {
+    pub fn new(
+        vb: &VarBuilder,
+        input_dim: usize,
+        hidden: usize,
+        num_freq_bands: usize,
+    ) -> Result<Self> {
         let freqs = if input_dim > 0 {
             Some(vb.pp("freqs").get_with_hints(
                 (input_dim, num_freq_bands),
                 "weight",
-                Init::Randn { mean: 0.0, stdev: 0.02 },
+                Init::Randn {
+                    mean: 0.0,
+                    stdev: 0.02,
+                },
             )?)
         } else {
             None
@@ -63,7 +71,10 @@ impl FourierEmbedding {
             // Σ_d Linear_d(h_d) = [h_1 … h_n] · [W_1 … W_n]ᵀ + Σ b_d: one matmul instead of n plus a
             // stack-and-sum. The weights are concatenated per call so that training updates are seen.
             let (w, b) = if self.second.len() == 1 {
-                (self.second[0].weight().clone(), self.second[0].bias().cloned())
+                (
+                    self.second[0].weight().clone(),
+                    self.second[0].bias().cloned(),
+                )
             } else {
                 let ws: Vec<&Tensor> = self.second.iter().map(|l| l.weight()).collect();
                 let mut b: Option<Tensor> = None;
@@ -77,7 +88,11 @@ impl FourierEmbedding {
                 }
                 (Tensor::cat(&ws, 1)?, b)
             };
-            let hcat = if hs.len() == 1 { hs.swap_remove(0) } else { Tensor::cat(&hs, 1)? };
+            let hcat = if hs.len() == 1 {
+                hs.swap_remove(0)
+            } else {
+                Tensor::cat(&hs, 1)?
+            };
             h = Some(Linear::new(w, b).forward(&hcat)?);
         }
         for c in categorical {
@@ -103,13 +118,23 @@ struct FourierFeatures;
 /// Taylor polynomials on [−π/4, π/4] (error < 1e-9, far below f32 resolution).
 #[inline]
 fn cos_sin(x: f32) -> (f32, f32) {
+    // Round to nearest by the 1.5·2⁵² trick: `f64::round` is a libm call on baseline x86-64.
+    const MAGIC: f64 = 6_755_399_441_055_744.0;
     let x = x as f64;
-    let k = (x * std::f64::consts::FRAC_2_PI).round();
+    let k = (x * std::f64::consts::FRAC_2_PI + MAGIC) - MAGIC;
     let r = x - k * std::f64::consts::FRAC_PI_2;
     let r2 = r * r;
-    let s = r * (1.0 + r2 * (-1.0 / 6.0 + r2 * (1.0 / 120.0 + r2 * (-1.0 / 5040.0 + r2 * (1.0 / 362880.0 - r2 / 39916800.0)))));
-    let c = 1.0 + r2 * (-0.5 + r2 * (1.0 / 24.0 + r2 * (-1.0 / 720.0 + r2 * (1.0 / 40320.0 + r2 * (-1.0 / 3628800.0 + r2 / 479001600.0)))));
-    let (c, s) = match (k as i64).rem_euclid(4) {
+    let s = r
+        * (1.0
+            + r2 * (-1.0 / 6.0
+                + r2 * (1.0 / 120.0
+                    + r2 * (-1.0 / 5040.0 + r2 * (1.0 / 362880.0 - r2 / 39916800.0)))));
+    let c = 1.0
+        + r2 * (-0.5
+            + r2 * (1.0 / 24.0
+                + r2 * (-1.0 / 720.0
+                    + r2 * (1.0 / 40320.0 + r2 * (-1.0 / 3628800.0 + r2 / 479001600.0)))));
+    let (c, s) = match (k as i64) & 3 {
         0 => (c, s),
         1 => (-s, c),
         2 => (-c, -s),
@@ -151,7 +176,13 @@ impl candle_core::CustomOp2 for FourierFeatures {
         Ok((candle_core::CpuStorage::F32(z), (u.len(), w).into()))
     }
 
-    fn bwd(&self, u: &Tensor, f: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        u: &Tensor,
+        f: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let uv = u.flatten_all()?.to_vec1::<f32>()?;
         let fv = f.flatten_all()?.to_vec1::<f32>()?;
         let g = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
@@ -171,11 +202,18 @@ impl candle_core::CustomOp2 for FourierFeatures {
             }
             *gx = acc;
         }
-        Ok((Some(Tensor::from_vec(gu, u.shape(), u.device())?), Some(Tensor::from_vec(gf, f.shape(), f.device())?)))
+        Ok((
+            Some(Tensor::from_vec(gu, u.shape(), u.device())?),
+            Some(Tensor::from_vec(gf, f.shape(), f.device())?),
+        ))
     }
 }
 
-fn f32_contiguous<'a>(s: &'a candle_core::CpuStorage, l: &candle_core::Layout, what: &str) -> Result<&'a [f32]> {
+fn f32_contiguous<'a>(
+    s: &'a candle_core::CpuStorage,
+    l: &candle_core::Layout,
+    what: &str,
+) -> Result<&'a [f32]> {
     let v = match s {
         candle_core::CpuStorage::F32(v) => v,
         _ => candle_core::bail!("Fourier features: {what} must be f32"),
@@ -193,7 +231,10 @@ mod tests {
     use candle_nn::VarMap;
 
     fn v2(vm: &VarMap, n: &str) -> Vec<Vec<f64>> {
-        let t = vm.data().lock().unwrap()[n].as_tensor().to_dtype(DType::F64).unwrap();
+        let t = vm.data().lock().unwrap()[n]
+            .as_tensor()
+            .to_dtype(DType::F64)
+            .unwrap();
         if t.rank() == 1 {
             vec![t.to_vec1().unwrap()]
         } else {
@@ -202,14 +243,20 @@ mod tests {
     }
 
     fn lin(x: &[f64], w: &[Vec<f64>], b: &[Vec<f64>]) -> Vec<f64> {
-        w.iter().enumerate().map(|(o, r)| r.iter().zip(x).map(|(a, b)| a * b).sum::<f64>() + b[0][o]).collect()
+        w.iter()
+            .enumerate()
+            .map(|(o, r)| r.iter().zip(x).map(|(a, b)| a * b).sum::<f64>() + b[0][o])
+            .collect()
     }
 
     fn ln_relu(x: &[f64], w: &[Vec<f64>], b: &[Vec<f64>]) -> Vec<f64> {
         let n = x.len() as f64;
         let m = x.iter().sum::<f64>() / n;
         let v = x.iter().map(|a| (a - m).powi(2)).sum::<f64>() / n;
-        x.iter().enumerate().map(|(i, a)| ((a - m) / (v + 1e-5).sqrt() * w[0][i] + b[0][i]).max(0.0)).collect()
+        x.iter()
+            .enumerate()
+            .map(|(i, a)| ((a - m) / (v + 1e-5).sqrt() * w[0][i] + b[0][i]).max(0.0))
+            .collect()
     }
 
     #[test]
@@ -217,7 +264,11 @@ mod tests {
         for i in -20000..20000 {
             let x = i as f32 * 0.0517;
             let (c, s) = cos_sin(x);
-            assert!((c as f64 - (x as f64).cos()).abs() < 2e-7 && (s as f64 - (x as f64).sin()).abs() < 2e-7, "{x}");
+            assert!(
+                (c as f64 - (x as f64).cos()).abs() < 2e-7
+                    && (s as f64 - (x as f64).sin()).abs() < 2e-7,
+                "{x}"
+            );
         }
     }
 
@@ -228,12 +279,41 @@ mod tests {
         let u = candle_core::Var::new(&[[0.3f32], [-1.2]], &dev).unwrap();
         let f = candle_core::Var::new(&[[0.7f32, -0.2, 1.1]], &dev).unwrap();
         let probe = Tensor::randn(0f32, 1.0, (2, 7), &dev).unwrap();
-        let loss = |u: &Tensor, f: &Tensor| u.apply_op2(f, FourierFeatures).unwrap().mul(&probe).unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
-        let g = u.as_tensor().apply_op2(f.as_tensor(), FourierFeatures).unwrap().mul(&probe).unwrap().sum_all().unwrap().backward().unwrap();
+        let loss = |u: &Tensor, f: &Tensor| {
+            u.apply_op2(f, FourierFeatures)
+                .unwrap()
+                .mul(&probe)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        let g = u
+            .as_tensor()
+            .apply_op2(f.as_tensor(), FourierFeatures)
+            .unwrap()
+            .mul(&probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
         let h = 1e-3f32;
         for (var, n) in [(&u, 2usize), (&f, 3)] {
-            let grad = g.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            let base = var.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let grad = g
+                .get(var.as_tensor())
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            let base = var
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
             for i in 0..n {
                 let shifted = |d: f32| {
                     let mut v = base.clone();
@@ -241,12 +321,22 @@ mod tests {
                     Tensor::from_vec(v, var.shape(), &dev).unwrap()
                 };
                 let (up, dn) = if n == 2 {
-                    (loss(&shifted(h), f.as_tensor()), loss(&shifted(-h), f.as_tensor()))
+                    (
+                        loss(&shifted(h), f.as_tensor()),
+                        loss(&shifted(-h), f.as_tensor()),
+                    )
                 } else {
-                    (loss(u.as_tensor(), &shifted(h)), loss(u.as_tensor(), &shifted(-h)))
+                    (
+                        loss(u.as_tensor(), &shifted(h)),
+                        loss(u.as_tensor(), &shifted(-h)),
+                    )
                 };
                 let fd = (up - dn) / (2.0 * h);
-                assert!((fd - grad[i]).abs() < 2e-2 * fd.abs().max(1.0), "{i}: {fd} vs {}", grad[i]);
+                assert!(
+                    (fd - grad[i]).abs() < 2e-2 * fd.abs().max(1.0),
+                    "{i}: {fd} vs {}",
+                    grad[i]
+                );
             }
         }
     }
@@ -262,12 +352,22 @@ mod tests {
         // Larger frequencies than the init so that cos/sin vary.
         for (name, var) in vm.data().lock().unwrap().iter() {
             if name.contains("freqs") || name.contains(".1.") || name.contains("to_out.0") {
-                var.set(&(var.as_tensor() + Tensor::randn(0f32, 0.5, var.shape(), &dev).unwrap()).unwrap()).unwrap();
+                var.set(
+                    &(var.as_tensor() + Tensor::randn(0f32, 0.5, var.shape(), &dev).unwrap())
+                        .unwrap(),
+                )
+                .unwrap();
             }
         }
         let u = Tensor::new(&[[1.5f32, -0.3, 2.0], [0.0, 0.7, -1.2]], &dev).unwrap();
         let cat = Tensor::randn(0f32, 1.0, (2, d), &dev).unwrap();
-        let ours = fe.forward(Some(&u), &[&cat]).unwrap().to_dtype(DType::F64).unwrap().to_vec2::<f64>().unwrap();
+        let ours = fe
+            .forward(Some(&u), &[&cat])
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap()
+            .to_vec2::<f64>()
+            .unwrap();
         let g = |n: &str| v2(&vm, &format!("fe.{n}"));
         let freqs = g("freqs.weight");
         let uu = u.to_dtype(DType::F64).unwrap().to_vec2::<f64>().unwrap();
@@ -276,16 +376,44 @@ mod tests {
             let mut h = cc[row].clone();
             for dim in 0..din {
                 let x = uu[row][dim];
-                let mut z: Vec<f64> = freqs[dim].iter().map(|f| (2.0 * std::f64::consts::PI * x * f).cos()).collect();
-                z.extend(freqs[dim].iter().map(|f| (2.0 * std::f64::consts::PI * x * f).sin()));
+                let mut z: Vec<f64> = freqs[dim]
+                    .iter()
+                    .map(|f| (2.0 * std::f64::consts::PI * x * f).cos())
+                    .collect();
+                z.extend(
+                    freqs[dim]
+                        .iter()
+                        .map(|f| (2.0 * std::f64::consts::PI * x * f).sin()),
+                );
                 z.push(x);
-                let h1 = ln_relu(&lin(&z, &g(&format!("mlps.{dim}.0.weight")), &g(&format!("mlps.{dim}.0.bias"))), &g(&format!("mlps.{dim}.1.weight")), &g(&format!("mlps.{dim}.1.bias")));
-                let h2 = lin(&h1, &g(&format!("mlps.{dim}.3.weight")), &g(&format!("mlps.{dim}.3.bias")));
+                let h1 = ln_relu(
+                    &lin(
+                        &z,
+                        &g(&format!("mlps.{dim}.0.weight")),
+                        &g(&format!("mlps.{dim}.0.bias")),
+                    ),
+                    &g(&format!("mlps.{dim}.1.weight")),
+                    &g(&format!("mlps.{dim}.1.bias")),
+                );
+                let h2 = lin(
+                    &h1,
+                    &g(&format!("mlps.{dim}.3.weight")),
+                    &g(&format!("mlps.{dim}.3.bias")),
+                );
                 h.iter_mut().zip(h2).for_each(|(a, b)| *a += b);
             }
-            let o = lin(&ln_relu(&h, &g("to_out.0.weight"), &g("to_out.0.bias")), &g("to_out.2.weight"), &g("to_out.2.bias"));
+            let o = lin(
+                &ln_relu(&h, &g("to_out.0.weight"), &g("to_out.0.bias")),
+                &g("to_out.2.weight"),
+                &g("to_out.2.bias"),
+            );
             for c in 0..d {
-                assert!((ours[row][c] - o[c]).abs() < 1e-4, "row {row} ch {c}: {} vs {}", ours[row][c], o[c]);
+                assert!(
+                    (ours[row][c] - o[c]).abs() < 1e-4,
+                    "row {row} ch {c}: {} vs {}",
+                    ours[row][c],
+                    o[c]
+                );
             }
         }
     }

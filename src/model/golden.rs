@@ -16,7 +16,9 @@ struct Raw {
 
 impl Raw {
     fn get(&self, name: &str) -> Result<&(safetensors::Dtype, Vec<usize>, Vec<u8>)> {
-        self.tensors.get(name).ok_or_else(|| candle_core::Error::Msg(format!("{}: missing tensor {name}", self.file)))
+        self.tensors
+            .get(name)
+            .ok_or_else(|| candle_core::Error::Msg(format!("{}: missing tensor {name}", self.file)))
     }
 
     fn shape(&self, name: &str) -> Result<&[usize]> {
@@ -25,7 +27,10 @@ impl Raw {
 
     fn f32s(&self, name: &str) -> Result<Vec<f32>> {
         match self.get(name)? {
-            (safetensors::Dtype::F32, _, b) => Ok(b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()),
+            (safetensors::Dtype::F32, _, b) => Ok(b
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect()),
             (d, _, _) => candle_core::bail!("{}: {name} is {d:?}, expected F32", self.file),
         }
     }
@@ -53,7 +58,11 @@ impl Raw {
         if w < 2 {
             candle_core::bail!("{}: {name} has fewer than 2 coordinates", self.file);
         }
-        Ok(self.f32s(name)?.chunks_exact(w).map(|c| [c[0], c[1]]).collect())
+        Ok(self
+            .f32s(name)?
+            .chunks_exact(w)
+            .map(|c| [c[0], c[1]])
+            .collect())
     }
 
     /// A [2, n] edge index as its two rows.
@@ -71,11 +80,17 @@ impl Raw {
 fn read_raw(path: &Path) -> Result<Raw> {
     let file = path.display().to_string();
     let bytes = std::fs::read(path).map_err(|e| candle_core::Error::Msg(format!("{file}: {e}")))?;
-    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| candle_core::Error::Msg(format!("{file}: {e}")))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| candle_core::Error::Msg(format!("{file}: {e}")))?;
     let tensors = st
         .tensors()
         .into_iter()
-        .map(|(name, view)| (name, (view.dtype(), view.shape().to_vec(), view.data().to_vec())))
+        .map(|(name, view)| {
+            (
+                name,
+                (view.dtype(), view.shape().to_vec(), view.data().to_vec()),
+            )
+        })
         .collect();
     Ok(Raw { file, tensors })
 }
@@ -87,10 +102,15 @@ pub fn load_features(path: &Path) -> Result<SceneFeatures> {
     let file = m.file.clone();
     let agent_type = m.u8s("agent.type")?;
     let a = agent_type.len();
-    let bools = |name: &str| -> Result<Vec<bool>> { Ok(m.u8s(name)?.into_iter().map(|b| b != 0).collect()) };
+    let bools = |name: &str| -> Result<Vec<bool>> {
+        Ok(m.u8s(name)?.into_iter().map(|b| b != 0).collect())
+    };
     let agent_valid = bools("agent.valid_mask")?;
     if agent_valid.len() != a * STEPS {
-        candle_core::bail!("{file}: agent.valid_mask has {} entries, expected {a} × {STEPS}", agent_valid.len());
+        candle_core::bail!(
+            "{file}: agent.valid_mask has {} entries, expected {a} × {STEPS}",
+            agent_valid.len()
+        );
     }
     let polygon_type = m.u8s("map_polygon.type")?;
     let p = polygon_type.len();
@@ -127,7 +147,9 @@ pub fn load_features(path: &Path) -> Result<SceneFeatures> {
     let agent_observed = (0..a * STEPS)
         .map(|k| {
             let t = k % STEPS;
-            agent_valid[k] || (t + 1 < hist && agent_valid[k + 1]) || (t < hist && agent_position[k] != [0.0, 0.0])
+            agent_valid[k]
+                || (t + 1 < hist && agent_valid[k + 1])
+                || (t < hist && agent_position[k] != [0.0, 0.0])
         })
         .collect();
     Ok(SceneFeatures {
@@ -144,7 +166,10 @@ pub fn load_features(path: &Path) -> Result<SceneFeatures> {
         polygon_position: m.xy("map_polygon.position")?,
         polygon_orientation: m.f32s("map_polygon.orientation")?,
         polygon_is_intersection: m.u8s("map_polygon.is_intersection")?,
-        polygon_kind: polygon_type.iter().map(|&t| if t == 3 { 3 } else { 0 }).collect(),
+        polygon_kind: polygon_type
+            .iter()
+            .map(|&t| if t == 3 { 3 } else { 0 })
+            .collect(),
         polygon_element: (0..p as u64).collect(),
         polygon_type,
         point_position: m.xy("map_point.position")?,

@@ -22,8 +22,22 @@ impl Gru {
         let b_in = (6.0 / (input + hidden) as f64).sqrt();
         let b_hh = (6.0 / (2 * hidden) as f64).sqrt();
         Ok(Self {
-            w_ih: vb.get_with_hints((3 * hidden, input), "weight_ih_l0", Init::Uniform { lo: -b_in, up: b_in })?,
-            w_hh: vb.get_with_hints((3 * hidden, hidden), "weight_hh_l0", Init::Uniform { lo: -b_hh, up: b_hh })?,
+            w_ih: vb.get_with_hints(
+                (3 * hidden, input),
+                "weight_ih_l0",
+                Init::Uniform {
+                    lo: -b_in,
+                    up: b_in,
+                },
+            )?,
+            w_hh: vb.get_with_hints(
+                (3 * hidden, hidden),
+                "weight_hh_l0",
+                Init::Uniform {
+                    lo: -b_hh,
+                    up: b_hh,
+                },
+            )?,
             b_ih: vb.get_with_hints(3 * hidden, "bias_ih_l0", Init::Const(0.0))?,
             b_hh: vb.get_with_hints(3 * hidden, "bias_hh_l0", Init::Const(0.0))?,
             hidden,
@@ -35,14 +49,24 @@ impl Gru {
         let (n, t, inp) = x.dims3()?;
         let hd = self.hidden;
         // All input projections in one matmul.
-        let gi = x.reshape((n * t, inp))?.matmul(&self.w_ih.t()?)?.broadcast_add(&self.b_ih)?.reshape((n, t, 3 * hd))?;
+        let gi = x
+            .reshape((n * t, inp))?
+            .matmul(&self.w_ih.t()?)?
+            .broadcast_add(&self.b_ih)?
+            .reshape((n, t, 3 * hd))?;
         let mut h = h0.clone();
         for step in 0..t {
             let gi_t = gi.narrow(1, step, 1)?.squeeze(1)?;
             let gh = h.matmul(&self.w_hh.t()?)?.broadcast_add(&self.b_hh)?;
-            let r = candle_nn::ops::sigmoid(&(gi_t.narrow(D::Minus1, 0, hd)? + gh.narrow(D::Minus1, 0, hd)?)?)?;
-            let z = candle_nn::ops::sigmoid(&(gi_t.narrow(D::Minus1, hd, hd)? + gh.narrow(D::Minus1, hd, hd)?)?)?;
-            let cand = (gi_t.narrow(D::Minus1, 2 * hd, hd)? + r.mul(&gh.narrow(D::Minus1, 2 * hd, hd)?)?)?.tanh()?;
+            let r = candle_nn::ops::sigmoid(
+                &(gi_t.narrow(D::Minus1, 0, hd)? + gh.narrow(D::Minus1, 0, hd)?)?,
+            )?;
+            let z = candle_nn::ops::sigmoid(
+                &(gi_t.narrow(D::Minus1, hd, hd)? + gh.narrow(D::Minus1, hd, hd)?)?,
+            )?;
+            let cand = (gi_t.narrow(D::Minus1, 2 * hd, hd)?
+                + r.mul(&gh.narrow(D::Minus1, 2 * hd, hd)?)?)?
+            .tanh()?;
             // h' = (1 − z) ⊙ n + z ⊙ h
             h = (&cand + z.mul(&(h - &cand)?)?)?;
         }

@@ -74,7 +74,8 @@ impl LaNet {
     /// Builds the model from a `VarBuilder` (safetensors for inference, a `VarMap` for training —
     /// see [`super::weights`]). Starts in eval mode.
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
-        cfg.validate().map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        cfg.validate()
+            .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         Ok(Self {
             cfg: cfg.clone(),
             map_encoder: MapEncoder::new(&vb.pp("encoder.map_encoder"), cfg)?,
@@ -114,8 +115,12 @@ impl LaNet {
             Some(m) => m.clone(),
             None => self.encode_map(inputs)?,
         };
-        let enc = self.agent_encoder.forward(inputs, &map, &self.device, self.train)?;
-        let dec = self.decoder.forward(inputs, &map, &enc.x_a, &self.device, self.train)?;
+        let enc = self
+            .agent_encoder
+            .forward(inputs, &map, &self.device, self.train)?;
+        let dec = self
+            .decoder
+            .forward(inputs, &map, &enc.x_a, &self.device, self.train)?;
         let caip_mean_weight = match (enc.caip_mean_weight, dec.caip_mean_weight) {
             (Some(a), Some(b)) => Some(((a + b)? * 0.5)?),
             (a, b) => a.or(b),
@@ -128,7 +133,10 @@ impl LaNet {
             scale_refine_pos: dec.scale_refine_pos,
             pi: dec.pi,
             heading: dec.heading,
-            caip: CaipStats { pl2a: enc.caip, pl2m: dec.caip },
+            caip: CaipStats {
+                pl2a: enc.caip,
+                pl2m: dec.caip,
+            },
             caip_mean_weight,
             map,
             x_a: enc.x_a,
@@ -146,12 +154,16 @@ impl ModelOutput {
     pub fn forecasts(&self, inputs: &SceneInputs) -> Result<Vec<Forecast>> {
         let f = &inputs.features;
         if self.targets != inputs.targets {
-            candle_core::bail!("forecasts: outputs were computed for other targets than these inputs");
+            candle_core::bail!(
+                "forecasts: outputs were computed for other targets than these inputs"
+            );
         }
         let (t, k, steps, _) = self.loc_refine_pos.dims4()?;
         let loc = self.loc_refine_pos.flatten_all()?.to_vec1::<f32>()?;
         let scale = self.scale_refine_pos.flatten_all()?.to_vec1::<f32>()?;
-        let prob = candle_nn::ops::softmax(&self.pi, 1)?.flatten_all()?.to_vec1::<f32>()?;
+        let prob = candle_nn::ops::softmax(&self.pi, 1)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
         let head = match &self.heading {
             Some(h) => Some(h.loc_refine_head.flatten_all()?.to_vec1::<f32>()?),
             None => None,
@@ -159,7 +171,8 @@ impl ModelOutput {
         let mut out = Vec::with_capacity(t);
         for (row, &agent) in self.targets.iter().enumerate() {
             let cur = agent as usize * STEPS + CURRENT_STEP;
-            let (Some(p0), Some(&psi)) = (f.agent_position.get(cur), f.agent_heading.get(cur)) else {
+            let (Some(p0), Some(&psi)) = (f.agent_position.get(cur), f.agent_heading.get(cur))
+            else {
                 candle_core::bail!("forecasts: agent {agent} has no current state in the features");
             };
             let (c, s) = ((psi as f64).cos(), (psi as f64).sin());
@@ -228,8 +241,14 @@ mod tests {
 
     #[test]
     fn qcnet_preset_has_the_reference_parameter_count() {
-        assert_eq!(counts(&Config::qcnet()), (7_660_673, 868_160, 2_224_768, 4_567_745));
-        let with_head = Config { output_head: true, ..Config::qcnet() };
+        assert_eq!(
+            counts(&Config::qcnet()),
+            (7_660_673, 868_160, 2_224_768, 4_567_745)
+        );
+        let with_head = Config {
+            output_head: true,
+            ..Config::qcnet()
+        };
         assert_eq!(counts(&with_head).0, 7_781_857);
     }
 

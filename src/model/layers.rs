@@ -15,7 +15,14 @@ pub const LN_EPS: f32 = 1e-5;
 /// `nn.Linear` with xavier-uniform weight and zero bias (the reference's `init_weights`).
 pub fn linear(vb: &VarBuilder, inp: usize, out: usize, bias: bool) -> Result<candle_nn::Linear> {
     let bound = (6.0 / (inp + out) as f64).sqrt();
-    let w = vb.get_with_hints((out, inp), "weight", Init::Uniform { lo: -bound, up: bound })?;
+    let w = vb.get_with_hints(
+        (out, inp),
+        "weight",
+        Init::Uniform {
+            lo: -bound,
+            up: bound,
+        },
+    )?;
     let b = if bias {
         Some(vb.get_with_hints(out, "bias", Init::Const(0.0))?)
     } else {
@@ -26,7 +33,14 @@ pub fn linear(vb: &VarBuilder, inp: usize, out: usize, bias: bool) -> Result<can
 
 /// `nn.Embedding` initialised N(0, 0.02²).
 pub fn embedding(vb: &VarBuilder, n: usize, dim: usize) -> Result<candle_nn::Embedding> {
-    let w = vb.get_with_hints((n, dim), "weight", Init::Randn { mean: 0.0, stdev: 0.02 })?;
+    let w = vb.get_with_hints(
+        (n, dim),
+        "weight",
+        Init::Randn {
+            mean: 0.0,
+            stdev: 0.02,
+        },
+    )?;
     Ok(candle_nn::Embedding::new(w, dim))
 }
 
@@ -37,14 +51,21 @@ pub fn par_rows(out: &mut [f32], width: usize, f: impl Fn(usize, &mut [f32]) + S
     let rows = out.len() / width.max(1);
     let threads = candle_core::utils::get_num_threads().clamp(1, 16);
     if threads == 1 || out.len() < 1 << 16 {
-        out.chunks_exact_mut(width).enumerate().for_each(|(i, r)| f(i, r));
+        out.chunks_exact_mut(width)
+            .enumerate()
+            .for_each(|(i, r)| f(i, r));
         return;
     }
     let per = rows.div_ceil(threads);
     std::thread::scope(|scope| {
         for (c, chunk) in out.chunks_mut(per * width).enumerate() {
             let f = &f;
-            scope.spawn(move || chunk.chunks_exact_mut(width).enumerate().for_each(|(i, r)| f(c * per + i, r)));
+            scope.spawn(move || {
+                chunk
+                    .chunks_exact_mut(width)
+                    .enumerate()
+                    .for_each(|(i, r)| f(c * per + i, r))
+            });
         }
     });
 }
@@ -144,7 +165,11 @@ impl CustomOp3 for LayerNormOp {
         let mut db = vec![0f32; d];
         let mut xhat = vec![0f32; d];
         let mut gh = vec![0f32; d];
-        for ((xr, gr), dxr) in xs.chunks_exact(d).zip(gs.chunks_exact(d)).zip(dx.chunks_exact_mut(d)) {
+        for ((xr, gr), dxr) in xs
+            .chunks_exact(d)
+            .zip(gs.chunks_exact(d))
+            .zip(dx.chunks_exact_mut(d))
+        {
             let (mean, rstd) = row_stats(xr);
             let (mut m1, mut m2) = (0f32, 0f32);
             for i in 0..d {
@@ -170,13 +195,28 @@ impl CustomOp3 for LayerNormOp {
     }
 }
 
-/// Mean and 1/sqrt(biased variance + eps) of one row, accumulated in f64 like PyTorch's CPU kernel
-/// does for its Welford pass (keeps parity with the reference at 1e-6).
+/// Sum of a row with 8 independent accumulators (lets the compiler vectorise a float reduction,
+/// which it may not reorder on its own).
+#[inline]
+fn sum8(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0f32; 8];
+    let chunks = x.chunks_exact(8);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for i in 0..8 {
+            acc[i] += f(c[i]);
+        }
+    }
+    acc.iter().sum::<f32>() + tail.iter().map(|&v| f(v)).sum::<f32>()
+}
+
+/// Mean and 1/sqrt(biased variance + eps) of one row, two-pass (mean, then centred squares) as
+/// PyTorch's CPU kernel, which keeps parity with the reference at 1e-6.
 fn row_stats(x: &[f32]) -> (f32, f32) {
-    let n = x.len() as f64;
-    let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n;
-    let var = x.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
-    (mean as f32, (1.0 / (var + LN_EPS as f64).sqrt()) as f32)
+    let n = x.len() as f32;
+    let mean = sum8(x, |v| v) / n;
+    let var = sum8(x, |v| (v - mean) * (v - mean)) / n;
+    (mean, 1.0 / (var + LN_EPS).sqrt())
 }
 
 /// The reference `MLPLayer`: Linear(D→D) → LayerNorm → ReLU → Linear(D→out), names `mlp.0/1/3`.
@@ -201,7 +241,10 @@ impl MlpHead {
 impl Module for MlpHead {
     /// `x` must be 2-D (rows × features): candle's 3-D Linear runs a slow batched loop.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        x.apply(&self.fc1)?.apply(&self.norm)?.relu()?.apply(&self.fc2)
+        x.apply(&self.fc1)?
+            .apply(&self.norm)?
+            .relu()?
+            .apply(&self.fc2)
     }
 }
 
@@ -218,21 +261,53 @@ mod tests {
     #[test]
     fn layer_norm_forward_and_backward_match_composed_ops() {
         let dev = Device::Cpu;
-        let x = Var::from_tensor(&(Tensor::randn(0f32, 2.0, (5, 7), &dev).unwrap() + 3.0).unwrap()).unwrap();
+        let x = Var::from_tensor(&(Tensor::randn(0f32, 2.0, (5, 7), &dev).unwrap() + 3.0).unwrap())
+            .unwrap();
         let w = Var::from_tensor(&Tensor::randn(1f32, 0.3, 7, &dev).unwrap()).unwrap();
         let b = Var::from_tensor(&Tensor::randn(0f32, 0.3, 7, &dev).unwrap()).unwrap();
         let probe = Tensor::randn(0f32, 1.0, (5, 7), &dev).unwrap();
-        let ln = LayerNorm { weight: w.as_tensor().clone(), bias: b.as_tensor().clone() };
+        let ln = LayerNorm {
+            weight: w.as_tensor().clone(),
+            bias: b.as_tensor().clone(),
+        };
         let ours = ln.forward(x.as_tensor()).unwrap();
-        let theirs = candle_nn::ops::layer_norm_slow(x.as_tensor(), w.as_tensor(), b.as_tensor(), LN_EPS).unwrap();
-        let diff = (&ours - &theirs).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let theirs =
+            candle_nn::ops::layer_norm_slow(x.as_tensor(), w.as_tensor(), b.as_tensor(), LN_EPS)
+                .unwrap();
+        let diff = (&ours - &theirs)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(diff < 1e-5, "forward differs by {diff}");
-        let g1 = (ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
-        let g2 = (theirs * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+        let g1 = (ours * &probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let g2 = (theirs * &probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
         for v in [&x, &w, &b] {
-            let a = g1.get(v.as_tensor()).expect("fused LayerNorm gradient missing");
+            let a = g1
+                .get(v.as_tensor())
+                .expect("fused LayerNorm gradient missing");
             let c = g2.get(v.as_tensor()).unwrap();
-            let d = (a - c).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            let d = (a - c)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
             assert!(d < 1e-4, "gradient differs by {d}");
         }
     }

@@ -28,11 +28,18 @@ impl Targets {
     pub fn from_inputs(inputs: &SceneInputs, dev: &Device) -> Result<Self> {
         let f = &inputs.features;
         let a = f.num_agents();
-        if f.agent_predict.len() != a * STEPS || f.agent_position.len() != a * STEPS || f.agent_heading.len() != a * STEPS {
+        if f.agent_predict.len() != a * STEPS
+            || f.agent_position.len() != a * STEPS
+            || f.agent_heading.len() != a * STEPS
+        {
             candle_core::bail!("features: agent arrays do not hold {a} agents × {STEPS} steps");
         }
         let t = inputs.targets.len();
-        let (mut pos, mut head, mut mask) = (Vec::with_capacity(t * FUTURE_STEPS * 2), Vec::new(), Vec::new());
+        let (mut pos, mut head, mut mask) = (
+            Vec::with_capacity(t * FUTURE_STEPS * 2),
+            Vec::new(),
+            Vec::new(),
+        );
         for &agent in &inputs.targets {
             let i = agent as usize;
             if i >= a {
@@ -44,11 +51,17 @@ impl Targets {
             let (c, s) = (psi.cos(), psi.sin());
             for step in 0..FUTURE_STEPS {
                 let k = i * STEPS + HISTORY_STEPS + step;
-                let (dx, dy) = ((f.agent_position[k][0] - o[0]) as f64, (f.agent_position[k][1] - o[1]) as f64);
+                let (dx, dy) = (
+                    (f.agent_position[k][0] - o[0]) as f64,
+                    (f.agent_position[k][1] - o[1]) as f64,
+                );
                 pos.push((c * dx + s * dy) as f32);
                 pos.push((-s * dx + c * dy) as f32);
                 let dh = f.agent_heading[k] as f64 - psi;
-                head.push(((dh + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI) as f32);
+                head.push(
+                    ((dh + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI)
+                        - std::f64::consts::PI) as f32,
+                );
                 mask.push(if f.agent_predict[k] { 1f32 } else { 0.0 });
             }
         }
@@ -95,7 +108,16 @@ pub fn log_i0(x: &Tensor) -> Result<Tensor> {
     let large = x.clamp(3.75, f64::INFINITY)?;
     let u = (large.recip()? * 3.75)?;
     let mut q = (u.ones_like()? * 0.00392377)?;
-    for c in [-0.01647633, 0.02635537, -0.02057706, 0.00916281, -0.00157565, 0.00225319, 0.01328592, 0.39894228] {
+    for c in [
+        -0.01647633,
+        0.02635537,
+        -0.02057706,
+        0.00916281,
+        -0.00157565,
+        0.00225319,
+        0.01328592,
+        0.39894228,
+    ] {
         q = ((q * &u)? + c)?;
     }
     let large_val = ((&large - (large.log()? * 0.5)?)? + q.log()?)?;
@@ -105,14 +127,19 @@ pub fn log_i0(x: &Tensor) -> Result<Tensor> {
 /// Elementwise von Mises NLL −κ cos(ψ − μ) + log 2π + log I0(κ).
 pub fn von_mises_nll(y: &Tensor, loc: &Tensor, conc: &Tensor) -> Result<Tensor> {
     let k = clamp_pass_through(conc, SCALE_EPS)?;
-    ((k.mul(&(y - loc)?.cos()?)?.neg()? + (2.0 * std::f64::consts::PI).ln())? + log_i0(&k)?)?.contiguous()
+    ((k.mul(&(y - loc)?.cos()?)?.neg()? + (2.0 * std::f64::consts::PI).ln())? + log_i0(&k)?)?
+        .contiguous()
 }
 
 /// Σ_t [ Σ_i mask·n / max(1, Σ_i mask) ] / F for n, mask [T, F].
 fn masked_step_mean(n: &Tensor, mask: &Tensor) -> Result<Tensor> {
     // Sum over agents with the agent axis last (fast reduction axis).
     let num = (n * mask)?.t()?.contiguous()?.sum(D::Minus1)?;
-    let den = mask.t()?.contiguous()?.sum(D::Minus1)?.clamp(1.0, f64::INFINITY)?;
+    let den = mask
+        .t()?
+        .contiguous()?
+        .sum(D::Minus1)?
+        .clamp(1.0, f64::INFINITY)?;
     num.div(&den)?.mean_all()
 }
 
@@ -121,38 +148,71 @@ pub fn qcnet_loss(out: &ModelOutput, tg: &Targets, caip_lambda: Option<f32>) -> 
     let (t, k, f, _) = out.loc_propose_pos.dims4()?;
     let dev = out.loc_propose_pos.device();
     // 1. Winner-take-all mode from the proposals: argmin_k Σ_t mask · ‖loc − y‖.
-    let diff = out.loc_propose_pos.detach().broadcast_sub(&tg.pos.unsqueeze(1)?)?;
-    let dist = diff.sqr()?.sum(D::Minus1)?.sqrt()?.broadcast_mul(&tg.mask.unsqueeze(1)?)?.sum(D::Minus1)?;
-    let best = dist.argmin(D::Minus1)?.to_dtype(DType::U32)?.to_vec1::<u32>()?;
-    let rows: Vec<u32> = best.iter().enumerate().map(|(i, &b)| i as u32 * k as u32 + b).collect();
+    let diff = out
+        .loc_propose_pos
+        .detach()
+        .broadcast_sub(&tg.pos.unsqueeze(1)?)?;
+    let dist = diff
+        .sqr()?
+        .sum(D::Minus1)?
+        .sqrt()?
+        .broadcast_mul(&tg.mask.unsqueeze(1)?)?
+        .sum(D::Minus1)?;
+    let best = dist
+        .argmin(D::Minus1)?
+        .to_dtype(DType::U32)?
+        .to_vec1::<u32>()?;
+    let rows: Vec<u32> = best
+        .iter()
+        .enumerate()
+        .map(|(i, &b)| i as u32 * k as u32 + b)
+        .collect();
     let rows = Tensor::from_vec(rows, t, dev)?;
     let pick = |x: &Tensor, last: usize| -> Result<Tensor> {
-        let shape: Vec<usize> = if last == 0 { vec![t * k, f] } else { vec![t * k, f, last] };
+        let shape: Vec<usize> = if last == 0 {
+            vec![t * k, f]
+        } else {
+            vec![t * k, f, last]
+        };
         x.reshape(shape)?.index_select(&rows, 0)
     };
     // 2. Regression per stage on the chosen mode.
-    let stage = |loc: &Tensor, scale: &Tensor, head: Option<(&Tensor, &Tensor)>| -> Result<Tensor> {
-        let mut n = laplace_nll(&tg.pos, &pick(loc, 2)?, &pick(scale, 2)?)?.sum(D::Minus1)?;
-        if let Some((hl, hc)) = head {
-            n = (n + von_mises_nll(&tg.head, &pick(hl, 0)?, &pick(hc, 0)?)?)?;
-        }
-        masked_step_mean(&n, &tg.mask)
-    };
+    let stage =
+        |loc: &Tensor, scale: &Tensor, head: Option<(&Tensor, &Tensor)>| -> Result<Tensor> {
+            let mut n = laplace_nll(&tg.pos, &pick(loc, 2)?, &pick(scale, 2)?)?.sum(D::Minus1)?;
+            if let Some((hl, hc)) = head {
+                n = (n + von_mises_nll(&tg.head, &pick(hl, 0)?, &pick(hc, 0)?)?)?;
+            }
+            masked_step_mean(&n, &tg.mask)
+        };
     let h = out.heading.as_ref();
     let reg_propose = stage(
         &out.loc_propose_pos,
         &out.scale_propose_pos,
         h.map(|h| (&h.loc_propose_head, &h.conc_propose_head)),
     )?;
-    let reg_refine = stage(&out.loc_refine_pos, &out.scale_refine_pos, h.map(|h| (&h.loc_refine_head, &h.conc_refine_head)))?;
+    let reg_refine = stage(
+        &out.loc_refine_pos,
+        &out.scale_refine_pos,
+        h.map(|h| (&h.loc_refine_head, &h.conc_refine_head)),
+    )?;
     // 3. Mixture NLL at the last step, refine trajectories detached (only pi learns from it).
-    let last = |x: &Tensor| -> Result<Tensor> { x.narrow(2, f - 1, 1)?.squeeze(2)?.detach().contiguous() };
+    let last =
+        |x: &Tensor| -> Result<Tensor> { x.narrow(2, f - 1, 1)?.squeeze(2)?.detach().contiguous() };
     let y_last = tg.pos.narrow(1, f - 1, 1)?; // [T, 1, 2]
     let mask_last = tg.mask.narrow(1, f - 1, 1)?; // [T, 1]
-    let mut nll = laplace_nll(&y_last.broadcast_as((t, k, 2))?.contiguous()?, &last(&out.loc_refine_pos)?, &last(&out.scale_refine_pos)?)?
-        .sum(D::Minus1)?;
+    let mut nll = laplace_nll(
+        &y_last.broadcast_as((t, k, 2))?.contiguous()?,
+        &last(&out.loc_refine_pos)?,
+        &last(&out.scale_refine_pos)?,
+    )?
+    .sum(D::Minus1)?;
     if let Some(h) = h {
-        let yh = tg.head.narrow(1, f - 1, 1)?.broadcast_as((t, k))?.contiguous()?;
+        let yh = tg
+            .head
+            .narrow(1, f - 1, 1)?
+            .broadcast_as((t, k))?
+            .contiguous()?;
         let lh = h.loc_refine_head.narrow(2, f - 1, 1)?.squeeze(2)?.detach();
         let ch = h.conc_refine_head.narrow(2, f - 1, 1)?.squeeze(2)?.detach();
         nll = (nll + von_mises_nll(&yh, &lh, &ch)?)?;
@@ -171,7 +231,13 @@ pub fn qcnet_loss(out: &ModelOutput, tg: &Targets, caip_lambda: Option<f32>) -> 
         }
         _ => None,
     };
-    Ok(LossParts { total, reg_propose, reg_refine, cls, caip_sparsity })
+    Ok(LossParts {
+        total,
+        reg_propose,
+        reg_refine,
+        cls,
+        caip_sparsity,
+    })
 }
 
 #[cfg(test)]
@@ -179,7 +245,12 @@ mod tests {
     use super::*;
 
     fn scalar(t: &Tensor) -> f64 {
-        t.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap()[0]
+        t.to_dtype(DType::F64)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap()[0]
     }
 
     #[test]
@@ -204,8 +275,17 @@ mod tests {
     fn log_i0_matches_series() {
         let dev = Device::Cpu;
         let xs = [0.0f64, 0.5, 2.0, 3.7, 3.8, 10.0, 50.0];
-        let t = Tensor::new(xs.iter().map(|&x| x as f32).collect::<Vec<_>>().as_slice(), &dev).unwrap();
-        let ours = log_i0(&t).unwrap().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap();
+        let t = Tensor::new(
+            xs.iter().map(|&x| x as f32).collect::<Vec<_>>().as_slice(),
+            &dev,
+        )
+        .unwrap();
+        let ours = log_i0(&t)
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap();
         for (x, o) in xs.iter().zip(ours) {
             // I0(x) = Σ (x²/4)^k / (k!)², summed in log space to stay finite for x = 50.
             let mut terms = Vec::new();
@@ -214,11 +294,18 @@ mod tests {
                 if k > 0 {
                     lt += (x * x / 4.0).ln() - 2.0 * (k as f64).ln();
                 }
-                terms.push(if *x == 0.0 && k > 0 { f64::NEG_INFINITY } else { lt });
+                terms.push(if *x == 0.0 && k > 0 {
+                    f64::NEG_INFINITY
+                } else {
+                    lt
+                });
             }
             let m = terms.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
             let want = m + terms.iter().map(|t| (t - m).exp()).sum::<f64>().ln();
-            assert!((o - want).abs() < 1e-3 * want.abs().max(1.0), "x {x}: {o} vs {want}");
+            assert!(
+                (o - want).abs() < 1e-3 * want.abs().max(1.0),
+                "x {x}: {o} vs {want}"
+            );
         }
     }
 

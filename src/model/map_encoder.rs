@@ -68,10 +68,20 @@ impl MapEncoder {
         let d = cfg.hidden_dim;
         let fb = cfg.num_freq_bands;
         let attn = |name: String, flavour| {
-            AttentionLayer::new(&vb.pp(name), d, cfg.num_heads, cfg.head_dim, cfg.dropout, flavour, true)
+            AttentionLayer::new(
+                &vb.pp(name),
+                d,
+                cfg.num_heads,
+                cfg.head_dim,
+                cfg.dropout,
+                flavour,
+                true,
+            )
         };
         let layers = |prefix: &str, flavour| -> Result<Vec<AttentionLayer>> {
-            (0..cfg.num_map_layers).map(|i| attn(format!("{prefix}.{i}"), flavour)).collect()
+            (0..cfg.num_map_layers)
+                .map(|i| attn(format!("{prefix}.{i}"), flavour))
+                .collect()
         };
         let kind = |name: &str| -> Result<Option<Embedding>> {
             if cfg.uses_kind() {
@@ -96,7 +106,11 @@ impl MapEncoder {
                 Some(_) => Some(FourierEmbedding::new(&vb.pp("r_pt2pt_emb"), 3, d, fb)?),
                 None => None,
             },
-            pt2pt_layers: if cfg.pt2pt.is_some() { layers("pt2pt_layers", Flavour::SelfAttn)? } else { Vec::new() },
+            pt2pt_layers: if cfg.pt2pt.is_some() {
+                layers("pt2pt_layers", Flavour::SelfAttn)?
+            } else {
+                Vec::new()
+            },
             pt2pl_layers: layers("pt2pl_layers", Flavour::Bipartite)?,
             pl2pl_layers: layers("pl2pl_layers", Flavour::SelfAttn)?,
             num_point_types: cfg.num_point_types(),
@@ -137,24 +151,54 @@ impl MapEncoder {
 
         // Node embeddings.
         let mag = Tensor::from_slice(&f.point_magnitude, (q, 1), dev)?;
-        let t_pt = self.type_pt_emb.forward(&categories("features.point_type", &f.point_type, self.num_point_types, dev)?)?;
-        let s_pt = self.side_pt_emb.forward(&categories("features.point_side", &f.point_side, NUM_SIDES, dev)?)?;
-        let t_pl = self.type_pl_emb.forward(&categories("features.polygon_type", &f.polygon_type, NUM_POLYGON_TYPES, dev)?)?;
-        let i_pl = self
-            .int_pl_emb
-            .forward(&categories("features.polygon_is_intersection", &f.polygon_is_intersection, NUM_INTERSECTION, dev)?)?;
+        let t_pt = self.type_pt_emb.forward(&categories(
+            "features.point_type",
+            &f.point_type,
+            self.num_point_types,
+            dev,
+        )?)?;
+        let s_pt = self.side_pt_emb.forward(&categories(
+            "features.point_side",
+            &f.point_side,
+            NUM_SIDES,
+            dev,
+        )?)?;
+        let t_pl = self.type_pl_emb.forward(&categories(
+            "features.polygon_type",
+            &f.polygon_type,
+            NUM_POLYGON_TYPES,
+            dev,
+        )?)?;
+        let i_pl = self.int_pl_emb.forward(&categories(
+            "features.polygon_is_intersection",
+            &f.polygon_is_intersection,
+            NUM_INTERSECTION,
+            dev,
+        )?)?;
         let (mut x_pt, mut x_pl) = match (&self.kind_pt_emb, &self.kind_pl_emb) {
             (Some(kpt), Some(kpl)) => {
                 let kinds = categories("features.polygon_kind", &f.polygon_kind, NUM_KINDS, dev)?;
                 let k_pl = kpl.forward(&kinds)?;
-                let pt_kind: Vec<u8> = f.point_polygon.iter().map(|&pl| f.polygon_kind[pl as usize]).collect();
-                let k_pt = kpt.forward(&categories("features.polygon_kind", &pt_kind, NUM_KINDS, dev)?)?;
+                let pt_kind: Vec<u8> = f
+                    .point_polygon
+                    .iter()
+                    .map(|&pl| f.polygon_kind[pl as usize])
+                    .collect();
+                let k_pt = kpt.forward(&categories(
+                    "features.polygon_kind",
+                    &pt_kind,
+                    NUM_KINDS,
+                    dev,
+                )?)?;
                 (
                     self.x_pt_emb.forward(Some(&mag), &[&t_pt, &s_pt, &k_pt])?,
                     self.x_pl_emb.forward(None, &[&t_pl, &i_pl, &k_pl])?,
                 )
             }
-            _ => (self.x_pt_emb.forward(Some(&mag), &[&t_pt, &s_pt])?, self.x_pl_emb.forward(None, &[&t_pl, &i_pl])?),
+            _ => (
+                self.x_pt_emb.forward(Some(&mag), &[&t_pt, &s_pt])?,
+                self.x_pl_emb.forward(None, &[&t_pl, &i_pl])?,
+            ),
         };
 
         // Edge sets and their relative embeddings (computed once, shared by all layers).
@@ -162,14 +206,21 @@ impl MapEncoder {
         let r_pt2pl = embed_rel(&self.r_pt2pl_emb, &pt2pl, &rel, &[])?;
         let (pl2pl, rel) = upload("pl2pl", &inputs.pl2pl, 3, p, p, dev)?;
         if inputs.pl2pl_type.len() != pl2pl.len() {
-            candle_core::bail!("pl2pl_type: {} types for {} edges", inputs.pl2pl_type.len(), pl2pl.len());
+            candle_core::bail!(
+                "pl2pl_type: {} types for {} edges",
+                inputs.pl2pl_type.len(),
+                pl2pl.len()
+            );
         }
         let r_pl2pl = if pl2pl.is_empty() {
             None
         } else {
-            let ty = self
-                .type_pl2pl_emb
-                .forward(&categories("pl2pl_type", &inputs.pl2pl_type, self.num_pl2pl_types, dev)?)?;
+            let ty = self.type_pl2pl_emb.forward(&categories(
+                "pl2pl_type",
+                &inputs.pl2pl_type,
+                self.num_pl2pl_types,
+                dev,
+            )?)?;
             embed_rel(&self.r_pl2pl_emb, &pl2pl, &rel, &[&ty])?
         };
         let pt2pt = match &self.r_pt2pt_emb {
@@ -184,11 +235,14 @@ impl MapEncoder {
             None => None,
         };
 
-        for (i, (pt2pl_layer, pl2pl_layer)) in self.pt2pl_layers.iter().zip(&self.pl2pl_layers).enumerate() {
+        for (i, (pt2pl_layer, pl2pl_layer)) in
+            self.pt2pl_layers.iter().zip(&self.pl2pl_layers).enumerate()
+        {
             if let (Some((e, r)), Some(layer)) = (&pt2pt, self.pt2pt_layers.get(i)) {
                 x_pt = layer.forward_self(&x_pt, r.as_ref(), e, train)?;
             }
-            x_pl = pt2pl_layer.forward_bipartite(&x_pt, &x_pl, r_pt2pl.as_ref(), &pt2pl, 1, train)?;
+            x_pl =
+                pt2pl_layer.forward_bipartite(&x_pt, &x_pl, r_pt2pl.as_ref(), &pt2pl, 1, train)?;
             x_pl = pl2pl_layer.forward_self(&x_pl, r_pl2pl.as_ref(), &pl2pl, train)?;
         }
         Ok(MapEncoding { x_pl, x_pt })
@@ -196,7 +250,12 @@ impl MapEncoder {
 }
 
 /// FE of an edge set's relative features; `None` for an empty set (no attention work either).
-pub(crate) fn embed_rel(emb: &FourierEmbedding, edges: &Edges, rel: &Tensor, cat: &[&Tensor]) -> Result<Option<Tensor>> {
+pub(crate) fn embed_rel(
+    emb: &FourierEmbedding,
+    edges: &Edges,
+    rel: &Tensor,
+    cat: &[&Tensor],
+) -> Result<Option<Tensor>> {
     if edges.is_empty() {
         Ok(None)
     } else {

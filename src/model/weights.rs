@@ -24,7 +24,12 @@ impl SimpleBackend for Tracking {
     fn get(&self, s: Shape, name: &str, _: Init, dtype: DType, dev: &Device) -> Result<Tensor> {
         let t = self.get_unchecked(name, dtype, dev)?;
         if t.shape() != &s {
-            candle_core::bail!("{}: tensor {name} has shape {:?}, the model expects {:?}", self.file, t.dims(), s.dims());
+            candle_core::bail!(
+                "{}: tensor {name} has shape {:?}, the model expects {:?}",
+                self.file,
+                t.dims(),
+                s.dims()
+            );
         }
         Ok(t)
     }
@@ -33,7 +38,10 @@ impl SimpleBackend for Tracking {
         let Some(t) = self.tensors.get(name) else {
             candle_core::bail!("{}: missing tensor {name}", self.file);
         };
-        self.used.lock().map_err(|_| candle_core::Error::Msg("weight loader lock poisoned".into()))?.insert(name.to_string());
+        self.used
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("weight loader lock poisoned".into()))?
+            .insert(name.to_string());
         t.to_dtype(dtype)?.to_device(dev)
     }
 
@@ -45,24 +53,40 @@ impl SimpleBackend for Tracking {
 /// In the reference's self-attention layers `attn_prenorm_x_dst` is the same module as
 /// `attn_prenorm_x_src`, saved under both names; our self layers read only the `_src` name.
 fn alias_of(name: &str) -> Option<String> {
-    name.contains(".attn_prenorm_x_dst.").then(|| name.replace(".attn_prenorm_x_dst.", ".attn_prenorm_x_src."))
+    name.contains(".attn_prenorm_x_dst.")
+        .then(|| name.replace(".attn_prenorm_x_dst.", ".attn_prenorm_x_src."))
 }
 
 /// Loads `path` (safetensors, reference names) into a model of configuration `cfg`.
 pub fn load(cfg: &Config, path: &Path, dev: &Device) -> Result<LaNet> {
     let file = path.display().to_string();
-    let tensors = candle_core::safetensors::load(path, dev).map_err(|e| candle_core::Error::Msg(format!("{file}: {e}")))?;
+    let tensors = candle_core::safetensors::load(path, dev)
+        .map_err(|e| candle_core::Error::Msg(format!("{file}: {e}")))?;
     from_tensors(cfg, tensors, &file, dev)
 }
 
 /// Builds a model from named tensors (`file` names the source in errors), refusing missing, extra
 /// and mis-shaped tensors.
-pub fn from_tensors(cfg: &Config, tensors: HashMap<String, Tensor>, file: &str, dev: &Device) -> Result<LaNet> {
+pub fn from_tensors(
+    cfg: &Config,
+    tensors: HashMap<String, Tensor>,
+    file: &str,
+    dev: &Device,
+) -> Result<LaNet> {
     let tensors = Arc::new(tensors);
     let used = Arc::new(Mutex::new(HashSet::new()));
-    let backend = Tracking { file: file.to_string(), tensors: tensors.clone(), used: used.clone() };
-    let model = LaNet::new(cfg, VarBuilder::from_backend(Box::new(backend), DType::F32, dev.clone()))?;
-    let used = used.lock().map_err(|_| candle_core::Error::Msg("weight loader lock poisoned".into()))?;
+    let backend = Tracking {
+        file: file.to_string(),
+        tensors: tensors.clone(),
+        used: used.clone(),
+    };
+    let model = LaNet::new(
+        cfg,
+        VarBuilder::from_backend(Box::new(backend), DType::F32, dev.clone()),
+    )?;
+    let used = used
+        .lock()
+        .map_err(|_| candle_core::Error::Msg("weight loader lock poisoned".into()))?;
     let mut extra = Vec::new();
     for (name, t) in tensors.iter() {
         if used.contains(name) {
@@ -80,7 +104,11 @@ pub fn from_tensors(cfg: &Config, tensors: HashMap<String, Tensor>, file: &str, 
     }
     if !extra.is_empty() {
         extra.sort();
-        candle_core::bail!("{file}: {} tensor(s) the model does not use: {}", extra.len(), extra.join(", "));
+        candle_core::bail!(
+            "{file}: {} tensor(s) the model does not use: {}",
+            extra.len(),
+            extra.join(", ")
+        );
     }
     Ok(model)
 }
@@ -91,7 +119,10 @@ pub fn from_tensors(cfg: &Config, tensors: HashMap<String, Tensor>, file: &str, 
 pub fn init(cfg: &Config, varmap: &VarMap, dev: &Device, seed: u64) -> Result<LaNet> {
     let model = LaNet::new(cfg, VarBuilder::from_varmap(varmap, DType::F32, dev))?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let data = varmap.data().lock().map_err(|_| candle_core::Error::Msg("varmap lock poisoned".into()))?;
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| candle_core::Error::Msg("varmap lock poisoned".into()))?;
     for (name, var) in data.iter() {
         if name.ends_with(Gru::RECURRENT_WEIGHT) {
             let (rows, cols) = var.dims2()?;
@@ -110,8 +141,13 @@ pub fn init(cfg: &Config, varmap: &VarMap, dev: &Device, seed: u64) -> Result<La
 /// and keep all intermediates alive until the outputs are dropped (GBs of memory, page faults).
 pub fn detached(cfg: &Config, varmap: &VarMap, dev: &Device) -> Result<LaNet> {
     let tensors: HashMap<String, Tensor> = {
-        let data = varmap.data().lock().map_err(|_| candle_core::Error::Msg("varmap lock poisoned".into()))?;
-        data.iter().map(|(n, v)| (n.clone(), v.as_tensor().detach())).collect()
+        let data = varmap
+            .data()
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("varmap lock poisoned".into()))?;
+        data.iter()
+            .map(|(n, v)| (n.clone(), v.as_tensor().detach()))
+            .collect()
     };
     from_tensors(cfg, tensors, "varmap", dev)
 }
@@ -139,7 +175,11 @@ fn orthogonal(n: usize, rng: &mut rand_chacha::ChaCha8Rng) -> Vec<f32> {
 /// Number of scalar parameters in `varmap`, in total and for names starting with `prefix`.
 pub fn count_parameters(varmap: &VarMap, prefix: &str) -> usize {
     match varmap.data().lock() {
-        Ok(data) => data.iter().filter(|(n, _)| n.starts_with(prefix)).map(|(_, v)| v.elem_count()).sum(),
+        Ok(data) => data
+            .iter()
+            .filter(|(n, _)| n.starts_with(prefix))
+            .map(|(_, v)| v.elem_count())
+            .sum(),
         // A poisoned lock means a panic elsewhere already; report nothing rather than panic again.
         Err(_) => 0,
     }

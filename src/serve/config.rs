@@ -16,8 +16,9 @@ pub struct ServeConfig {
     /// Prometheus `/metrics` listen address.
     #[arg(long, env = "LANET_METRICS_ADDR", default_value = "0.0.0.0:9090")]
     pub metrics_addr: SocketAddr,
-    /// Most scenes in one model batch. On CPU a batch of 2–4 scenes costs less per scene than one
-    /// alone, but 8 cost twice as much per scene as one (measured with `small`), hence 4.
+    /// Most scenes in one model batch. A batched forward is not linear in its size on CPU: with
+    /// `small` weights 2–4 scenes cost less per scene than one alone and 8 twice as much per scene,
+    /// hence 4 (re-measure when the model changes: 1 turns cross-client batching off).
     #[arg(long, env = "LANET_MAX_BATCH_SCENES", default_value_t = 4, value_parser = clap::value_parser!(u32).range(1..))]
     pub max_batch_scenes: u32,
     /// Most agents in one model batch (a single larger scene still runs, alone).
