@@ -60,7 +60,11 @@ fn scenario_dirs(path: &Path) -> anyhow::Result<Vec<PathBuf>> {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     super::train::set_threads(args.threads)?;
-    let model = args.model.as_deref().map(|m| load_model(m, args.caip_theta)).transpose()?;
+    let model = args
+        .model
+        .as_deref()
+        .map(|m| load_model(m, args.caip_theta))
+        .transpose()?;
     let scenes: Box<dyn Iterator<Item = anyhow::Result<Scene>>> =
         match (args.synthetic, args.av2.is_empty()) {
             (Some(n), true) => {

@@ -1,7 +1,11 @@
 //! Subcommands of the `lanet` binary. Each lives in its own file; this one only parses and dispatches.
 
-mod inspect;
+mod bench;
 mod eval;
+mod inspect;
+mod predict;
+mod record;
+mod serve;
 mod synth;
 mod train;
 
@@ -20,6 +24,13 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Serve forecasts over gRPC (Predict stream, PredictOne, PutMap, GetModelInfo, health,
+    /// reflection) with Prometheus metrics.
+    Serve(serve::Args),
+    /// Send scenario files to a running server and print the forecasts.
+    Predict(predict::Args),
+    /// Convert AV2 or synthetic scenes into recorded request files (protobuf).
+    Record(record::Args),
     /// Generate synthetic driving scenes and write them as AV2 scenario folders.
     Synth(synth::Args),
     /// Print a summary of scenes: agents by type and category, map elements by kind, points, relations.
@@ -28,13 +39,19 @@ enum Command {
     Train(train::Args),
     /// Score a model and the baselines (AV2 metrics) on synthetic or AV2 scenes.
     Eval(eval::Args),
+    /// Time the forward pass per preset and per stage, with edge counts and CAIP pruning.
+    Bench(bench::Args),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Serve(args) => serve::run(args),
+        Command::Predict(args) => predict::run(args),
+        Command::Record(args) => record::run(args),
         Command::Synth(args) => synth::run(args),
         Command::Inspect(args) => inspect::run(args),
         Command::Train(args) => train::run(args),
         Command::Eval(args) => eval::run(args),
+        Command::Bench(args) => bench::run(args),
     }
 }

@@ -1,0 +1,193 @@
+//! `lanet bench`: forward latency per preset and per stage, on the real AV2 fixtures and on an AV2-size
+//! synthetic scene, with edge counts and CAIP kept/pruned edges. Weights are freshly initialised
+//! (latency does not depend on their values, except through CAIP's pruning, which is reported).
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use candle_core::Device;
+use candle_nn::VarMap;
+use lanet::graph::{Batch, SceneFeatures, SceneInputs, Targets};
+use lanet::model::{weights, Config, LaNet};
+use lanet::scene::synth::{self, SynthConfig};
+use lanet::scene::{av2, Limits, Scene};
+use lanet::serve::lanet_backend::graph_config;
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Presets to time (qcnet = the spec's QCNet AV2 model, LANet additions off).
+    #[arg(long, value_delimiter = ',', default_value = "qcnet,paper,small")]
+    presets: Vec<String>,
+    /// Scenario folders to time besides the synthetic AV2-size scene.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "tests/data/av2/scenarios/0a1e6f0a-1817-4a98-b02e-db8c9327d151"
+    )]
+    scenes: Vec<PathBuf>,
+    /// Timed runs per measurement (after one warm-up run).
+    #[arg(long, default_value_t = 5)]
+    runs: usize,
+    /// Also time a batch of this many copies of each scene (0: skip).
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+}
+
+struct Case {
+    name: String,
+    scene: Scene,
+}
+
+/// The synthetic scene closest to AV2's size yardstick (≈ 50 agents) among the first seeds.
+fn av2_size_scene() -> Scene {
+    let config = SynthConfig::default();
+    (0..200u64)
+        .map(|seed| synth::generate(seed, &config))
+        .min_by_key(|s| {
+            s.agents.len().abs_diff(50) * 1000
+                + 10_000usize.saturating_sub(s.map.num_points()) / 100
+        })
+        .expect("the seed range is not empty")
+}
+
+fn median(mut v: Vec<Duration>) -> Duration {
+    v.sort();
+    v[v.len() / 2]
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let dev = Device::Cpu;
+    let mut cases = Vec::new();
+    for dir in &args.scenes {
+        let mut scene = av2::read_scenario_dir(dir)?;
+        scene
+            .validate(&Limits::default())
+            .with_context(|| format!("{}: invalid scene", dir.display()))?;
+        cases.push(Case {
+            name: format!("AV2 {}", &scene.scenario_id[..8]),
+            scene,
+        });
+    }
+    let mut synthetic = av2_size_scene();
+    synthetic.validate(&Limits::default())?;
+    cases.push(Case {
+        name: "synthetic AV2-size".into(),
+        scene: synthetic,
+    });
+
+    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "unset".into());
+    println!(
+        "lanet bench — release build, RAYON_NUM_THREADS={threads}, median of {} runs",
+        args.runs
+    );
+    println!(
+        "{:<8} {:<20} {:>5} {:>5} {:>6} {:>7} {:>8} {:>8} {:>9} {:>9} {:>17}",
+        "preset",
+        "scene",
+        "batch",
+        "A",
+        "P",
+        "Q",
+        "graph",
+        "map",
+        "agent+dec",
+        "total",
+        "CAIP kept/pruned"
+    );
+    for preset in &args.presets {
+        let cfg = match preset.as_str() {
+            "qcnet" => Config::qcnet(),
+            "paper" => Config::paper(),
+            "small" => Config::small(),
+            other => anyhow::bail!("unknown preset {other:?} (qcnet, paper, small)"),
+        };
+        let varmap = VarMap::new();
+        weights::init(&cfg, &varmap, &dev, 2023)?;
+        let model = weights::detached(&cfg, &varmap, &dev)?;
+        for case in &cases {
+            for batch in [1, args.batch].into_iter().filter(|&b| b > 0) {
+                time_case(&model, &cfg, case, batch, args.runs, preset)?;
+            }
+        }
+    }
+    Ok(())
+}
+
+fn build(scene: &Scene, cfg: &Config) -> SceneInputs {
+    let features = SceneFeatures::from_scene(scene, cfg.map_style);
+    SceneInputs::build(features, &graph_config(cfg, Targets::CurrentObserved))
+}
+
+fn time_case(
+    model: &LaNet,
+    cfg: &Config,
+    case: &Case,
+    batch: usize,
+    runs: usize,
+    preset: &str,
+) -> anyhow::Result<()> {
+    let (mut graph, mut map, mut rest) = (Vec::new(), Vec::new(), Vec::new());
+    let mut last = None;
+    for run in 0..=runs {
+        let t0 = Instant::now();
+        let scenes: Vec<SceneInputs> = (0..batch).map(|_| build(&case.scene, cfg)).collect();
+        let inputs = Batch::collate(&scenes).inputs;
+        let t1 = Instant::now();
+        let encoding = model.encode_map(&inputs)?;
+        let t2 = Instant::now();
+        let out = model.forward(&inputs, Some(&encoding))?;
+        // Reading the outputs back forces every lazy op to finish inside the timed region.
+        let _ = out.forecasts(&inputs)?;
+        let t3 = Instant::now();
+        if run > 0 {
+            graph.push(t1 - t0);
+            map.push(t2 - t1);
+            rest.push(t3 - t2);
+        }
+        last = Some((inputs, out.caip));
+    }
+    let Some((inputs, caip)) = last else {
+        return Ok(());
+    };
+    let f = &inputs.features;
+    let (g, m, r) = (median(graph), median(map), median(rest));
+    let pruned = caip
+        .pl2m
+        .map(|c| format!("{}/{}", c.kept, c.pruned))
+        .unwrap_or_else(|| "off".into());
+    println!(
+        "{:<8} {:<20} {:>5} {:>5} {:>6} {:>7} {:>8.1} {:>8.1} {:>9.1} {:>9.1} {:>17}",
+        preset,
+        case.name,
+        batch,
+        f.num_agents(),
+        f.num_polygons(),
+        f.num_points(),
+        ms(g),
+        ms(m),
+        ms(r),
+        ms(g + m + r),
+        pruned
+    );
+    if batch == 1 {
+        println!(
+            "         edges: pt2pl {} pl2pl {} pt2pt {} t2t {} pl2a {} a2a {} t2m {} pl2m {} a2m {} (targets {})",
+            inputs.pt2pl.len(),
+            inputs.pl2pl.len(),
+            inputs.pt2pt.len(),
+            inputs.t2t.len(),
+            inputs.pl2a.len(),
+            inputs.a2a.len(),
+            inputs.t2m.len(),
+            inputs.pl2m.len(),
+            inputs.a2m.len(),
+            inputs.targets.len()
+        );
+    }
+    Ok(())
+}

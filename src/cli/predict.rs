@@ -1,0 +1,158 @@
+//! `lanet predict`: a client of `lanet serve`. Sends scenes (request files from `lanet record`, or
+//! AV2 scenario folders) on one `Predict` stream and prints the forecasts.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use lanet::scene::{av2, Limits};
+use lanet::serve::convert::record_scene;
+use lanet::serve::pb::predictor_client::PredictorClient;
+use lanet::serve::pb::{self, SceneResponse};
+use prost::Message;
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Server address.
+    #[arg(
+        long,
+        env = "LANET_PREDICT_ADDR",
+        default_value = "http://127.0.0.1:50051"
+    )]
+    addr: String,
+    /// Request files (`*.pb`, from `lanet record`) or AV2 scenario folders, sent in this order.
+    #[arg(required = true)]
+    scenes: Vec<PathBuf>,
+    /// Forecast only these agent ids (default: every agent observed at the current step).
+    #[arg(long, value_delimiter = ',')]
+    targets: Vec<String>,
+    /// Per-scene deadline in milliseconds (0: none).
+    #[arg(long, default_value_t = 0)]
+    timeout_ms: u32,
+    /// Print each response as one JSON object per line (every trajectory) instead of a summary.
+    #[arg(long)]
+    json: bool,
+}
+
+fn load(path: &PathBuf) -> anyhow::Result<pb::SceneRequest> {
+    if path.is_dir() {
+        let scene = av2::read_scenario_dir(path)?;
+        let id = scene.scenario_id.clone();
+        return record_scene(&scene, &id, &Limits::default())
+            .with_context(|| format!("{}: invalid scene", path.display()));
+    }
+    let bytes = std::fs::read(path).with_context(|| format!("{}: cannot read", path.display()))?;
+    pb::SceneRequest::decode(bytes.as_slice())
+        .with_context(|| format!("{}: not a lanet.v1.SceneRequest file", path.display()))
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let mut requests = Vec::with_capacity(args.scenes.len());
+    for path in &args.scenes {
+        let mut request = load(path)?;
+        request.target_agent_ids = args.targets.clone();
+        request.timeout_ms = args.timeout_ms;
+        requests.push(request);
+    }
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    runtime.block_on(async {
+        let channel = tonic::transport::Endpoint::from_shared(args.addr.clone())?
+            .connect_timeout(Duration::from_secs(10))
+            .connect()
+            .await
+            .with_context(|| format!("cannot connect to {}", args.addr))?;
+        let mut client = PredictorClient::new(channel).max_decoding_message_size(64 << 20);
+        let mut responses = client
+            .predict(tokio_stream::iter(requests))
+            .await?
+            .into_inner();
+        let mut out = std::io::stdout().lock();
+        while let Some(response) = responses.message().await? {
+            let text = if args.json {
+                to_json(&response).to_string()
+            } else {
+                summary(&response)
+            };
+            match writeln!(out, "{text}") {
+                Ok(()) => {}
+                // The reader went away (`lanet predict … | head`): stop quietly.
+                Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => return Ok(()),
+                Err(e) => return Err(e.into()),
+            }
+        }
+        Ok(())
+    })
+}
+
+fn summary(r: &SceneResponse) -> String {
+    if let Some(e) = &r.error {
+        let code = pb::StatusCode::try_from(e.code).map_or("UNKNOWN", |c| c.as_str_name());
+        return format!("{}  failed: {code}: {}", r.request_id, e.message);
+    }
+    let t = r.timings.unwrap_or_default();
+    let mut text = format!(
+        "{}  model {}  {} agents  {:.3} s (prepare {:.3}, queue {:.3}, model {:.3}; batch of {} scenes, {} agents; map cache {})",
+        r.request_id,
+        r.model_id,
+        r.agents.len(),
+        t.total_seconds,
+        t.prepare_seconds,
+        t.queue_seconds,
+        t.model_seconds,
+        t.batch_scenes,
+        t.batch_agents,
+        if t.map_cache_hit { "hit" } else { "miss" }
+    );
+    for a in &r.agents {
+        let best = a.trajectories.first();
+        let end = best.and_then(|m| Some((m.x.last()?, m.y.last()?)));
+        text.push('\n');
+        text.push_str(&match (best, end) {
+            (Some(m), Some((x, y))) => format!(
+                "  {:<12} {} modes; most probable p={:.2}, at 6 s ({x:.1}, {y:.1})",
+                a.agent_id,
+                a.trajectories.len(),
+                m.probability
+            ),
+            _ => format!("  {:<12} no trajectory", a.agent_id),
+        });
+    }
+    text
+}
+
+fn to_json(r: &SceneResponse) -> serde_json::Value {
+    let agents: Vec<serde_json::Value> = r
+        .agents
+        .iter()
+        .map(|a| {
+            let modes: Vec<serde_json::Value> = a
+                .trajectories
+                .iter()
+                .map(|m| {
+                    serde_json::json!({
+                        "probability": m.probability, "x": m.x, "y": m.y, "heading": m.heading,
+                        "scale_forward": m.scale_forward, "scale_left": m.scale_left,
+                    })
+                })
+                .collect();
+            serde_json::json!({ "agent_id": a.agent_id, "trajectories": modes })
+        })
+        .collect();
+    let t = r.timings.unwrap_or_default();
+    serde_json::json!({
+        "request_id": r.request_id,
+        "model_id": r.model_id,
+        "map_id": r.map_id,
+        "agents": agents,
+        "timings": {
+            "total_seconds": t.total_seconds, "prepare_seconds": t.prepare_seconds,
+            "queue_seconds": t.queue_seconds, "model_seconds": t.model_seconds,
+            "batch_scenes": t.batch_scenes, "batch_agents": t.batch_agents,
+            "map_cache_hit": t.map_cache_hit,
+        },
+        "error": r.error.as_ref().map(|e| serde_json::json!({"code": e.code, "message": e.message, "field": e.field})),
+    })
+}

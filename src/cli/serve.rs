@@ -1,0 +1,73 @@
+//! `lanet serve`: the gRPC prediction service (API: `proto/lanet/v1/`).
+
+use std::path::{Path, PathBuf};
+
+use lanet::model::Config;
+use lanet::serve::lanet_backend::{preset_of, LoadedModel};
+use lanet::serve::telemetry::{init_tracing, LogFormat};
+use lanet::serve::{ServeConfig, Server};
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Model folder: `config.json` and `model.safetensors` (a finished training run folder).
+    /// Default: the shipped `models/lanet-small`; when that has no `model.safetensors` yet, the
+    /// server starts with randomly initialised `small` weights and says so loudly. A folder given
+    /// here (or in LANET_MODEL) must load.
+    #[arg(long, env = "LANET_MODEL")]
+    model: Option<PathBuf>,
+    /// Log lines as text or as JSON objects (one per line); the level comes from RUST_LOG.
+    #[arg(long, env = "LANET_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    log_format: LogFormat,
+    #[command(flatten)]
+    config: ServeConfig,
+}
+
+/// The shipped model, served when no `--model` is given.
+const DEFAULT_MODEL: &str = "models/lanet-small";
+
+fn load(dir: &Path) -> anyhow::Result<LoadedModel> {
+    let cfg = Config::load(&dir.join("config.json"))?;
+    let name = dir
+        .canonicalize()
+        .ok()
+        .and_then(|d| d.file_name().map(|n| n.to_string_lossy().into_owned()))
+        .unwrap_or_else(|| "lanet".to_string());
+    LoadedModel::load(dir, &name, preset_of(&cfg))
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    init_tracing(args.log_format);
+    args.config.check()?;
+    // Unset, every matmul re-reads /proc/cpuinfo (FIELD_NOTES); set it before rayon starts.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        std::env::set_var("RAYON_NUM_THREADS", cores.to_string());
+    }
+    let loaded = match &args.model {
+        Some(dir) => load(dir)?,
+        None if Path::new(DEFAULT_MODEL).join("model.safetensors").exists() => {
+            load(Path::new(DEFAULT_MODEL))?
+        }
+        None => {
+            tracing::warn!(
+                "MODEL NOT FOUND: {DEFAULT_MODEL}/model.safetensors does not exist; serving RANDOMLY \
+                 INITIALISED `small` weights, whose forecasts are meaningless. Pass --model DIR (or \
+                 LANET_MODEL) with config.json and model.safetensors."
+            );
+            LoadedModel::random(&Config::small(), "small", 0)?
+        }
+    };
+    tracing::info!(
+        model = %loaded.info.model_id,
+        parameters = loaded.info.parameter_count,
+        "model loaded"
+    );
+    let (prepare, backend, info) = loaded.into_parts();
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    runtime.block_on(async {
+        let server = Server::start(&args.config, prepare, backend, info).await?;
+        server.run_until_signal().await
+    })
+}
