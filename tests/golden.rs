@@ -27,10 +27,6 @@ fn ang(c: [f64; 2], n: [f64; 2]) -> f64 {
     (c[0] * n[1] - c[1] * n[0]).atan2(0.0 + c[0] * n[0] + c[1] * n[1])
 }
 
-fn p64(p: [f32; 2]) -> [f64; 2] {
-    [p[0] as f64, p[1] as f64]
-}
-
 /// The reference's wrap_angle op by op in f32 (x + π, floor-mod 2π, − π): a heading difference
 /// within an ulp of ±π (a crosswalk against its reversed twin) must land on the same side as in
 /// the reference, and f64 arithmetic can round it to the other one.
@@ -80,11 +76,13 @@ fn build_inputs(f: SceneFeatures, cfg: &Config) -> SceneInputs {
     let p = f.num_polygons();
     let q = f.num_points();
     let cap = cfg.max_neighbors;
-    let mut x = SceneInputs::default();
-    x.targets = (0..a)
-        .filter(|&i| (H..T).any(|t| f.agent_predict[i * T + t]))
-        .map(|i| i as u32)
-        .collect();
+    let mut x = SceneInputs {
+        targets: (0..a)
+            .filter(|&i| (H..T).any(|t| f.agent_predict[i * T + t]))
+            .map(|i| i as u32)
+            .collect(),
+        ..Default::default()
+    };
     for (pt, &pl) in f.point_polygon.iter().enumerate() {
         let pl = pl as usize;
         let r = rel3(
@@ -702,17 +700,5 @@ fn forward_timings() {
         model::weights::init(&cfg, &vm, &dev, 1).unwrap();
         let net = model::weights::detached(&cfg, &vm, &dev).unwrap();
         time(name, &net, &inputs);
-    }
-}
-
-#[test]
-#[ignore]
-fn debug_profile_golden() {
-    let dev = Device::Cpu;
-    let cfg = Config::from_qcnet_json(&dir().join("config.json")).unwrap();
-    let net = model::weights::load(&cfg, &dir().join("weights.safetensors"), &dev).unwrap();
-    let inputs = golden_inputs(&cfg);
-    for _ in 0..20 {
-        net.forward(&inputs, None).unwrap();
     }
 }
