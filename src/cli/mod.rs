@@ -2,6 +2,7 @@
 
 mod bench;
 mod eval;
+mod health;
 mod inspect;
 mod predict;
 mod record;
@@ -27,6 +28,8 @@ enum Command {
     /// Serve forecasts over gRPC (Predict stream, PredictOne, PutMap, GetModelInfo, health,
     /// reflection) with Prometheus metrics.
     Serve(serve::Args),
+    /// Ask a running server's grpc.health.v1 service whether it is SERVING (exit 0) or not (exit 1).
+    Health(health::Args),
     /// Send scenario files to a running server and print the forecasts.
     Predict(predict::Args),
     /// Convert AV2 or synthetic scenes into recorded request files (protobuf).
@@ -46,6 +49,7 @@ enum Command {
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Serve(args) => serve::run(args),
+        Command::Health(args) => health::run(args),
         Command::Predict(args) => predict::run(args),
         Command::Record(args) => record::run(args),
         Command::Synth(args) => synth::run(args),

@@ -6,7 +6,7 @@
 //! `ops::layer_norm` have *no* backward and fail silently (FIELD_NOTES), and the composed
 //! `ops::layer_norm_slow` costs about 8 tensor ops per call on the hottest path of the model.
 
-use candle_core::{CpuStorage, CustomOp3, DType, Layout, Module, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp3, Layout, Module, Result, Shape, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 /// PyTorch's default LayerNorm epsilon, which the reference uses everywhere.
@@ -248,8 +248,6 @@ impl Module for MlpHead {
     }
 }
 
-/// The one dtype the model runs in.
-pub const DTYPE: DType = DType::F32;
 
 #[cfg(test)]
 mod tests {

@@ -149,12 +149,12 @@ impl RuleChecker {
         }
     }
 
-    pub fn on_road(&self, p: V2) -> bool {
+    fn on_road(&self, p: V2) -> bool {
         self.rings.iter().any(|r| r.contains(p))
     }
 
     /// The non-crossable boundary (lane id, side, mark) that the move `p → q` leaves a lane across.
-    pub fn crossing(&self, p: V2, q: V2) -> Option<(u64, Side, MarkType)> {
+    fn crossing(&self, p: V2, q: V2) -> Option<(u64, Side, MarkType)> {
         let (x0, y0) = cell(V2::new(p.x.min(q.x), p.y.min(q.y)));
         let (x1, y1) = cell(V2::new(p.x.max(q.x), p.y.max(q.y)));
         for x in x0..=x1 {

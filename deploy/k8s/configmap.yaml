@@ -1,0 +1,22 @@
+# Settings of `lanet serve` (each flag has its LANET_* variable; `lanet serve --help` lists them).
+apiVersion: v1
+kind: ConfigMap
+metadata:
+  name: lanet-config
+  labels:
+    app.kubernetes.io/name: lanet
+data:
+  LANET_ADDR: "0.0.0.0:50051"
+  LANET_METRICS_ADDR: "0.0.0.0:9090"
+  LANET_MAX_BATCH_SCENES: "4"
+  LANET_MAX_BATCH_AGENTS: "512"
+  LANET_MAX_WAIT_MS: "1"
+  LANET_QUEUE_CAPACITY: "256"
+  LANET_MAX_CONCURRENT_REQUESTS: "512"
+  LANET_REQUEST_TIMEOUT_S: "30"
+  # deployment.yaml's terminationGracePeriodSeconds (45) = preStop 5 + this 30 + 10 margin: change together.
+  LANET_DRAIN_TIMEOUT_S: "30"
+  LANET_LOG_FORMAT: "json"
+  RUST_LOG: "info"
+  # Compute threads = the CPU the pod gets (resources in deployment.yaml).
+  RAYON_NUM_THREADS: "2"
