@@ -248,7 +248,6 @@ impl Module for MlpHead {
     }
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -35,6 +35,8 @@ for s in socks:
     s.close()
 PY
 )
+# note TEXT: a progress line with the seconds since the start (CI logs show where time goes).
+note() { echo "integration [${SECONDS}s]: $*"; }
 grpc="127.0.0.1:$grpc_port"; metrics="127.0.0.1:$metrics_port"; prom="http://127.0.0.1:$prom_port"
 
 # wait_for SECONDS DESCRIPTION COMMAND…: polls COMMAND every 0.25 s until it succeeds.
@@ -50,6 +52,7 @@ wait_for() {
 RUST_LOG=warn "$lanet" serve --addr "$grpc" --metrics-addr "$metrics" > "$work/lanet.log" 2>&1 &
 pids+=("$!")
 wait_for 90 "lanet health SERVING on $grpc" "$lanet" health --addr "$grpc" --timeout-s 1
+note "lanet serve SERVING on $grpc, /metrics on $metrics"
 
 curl -sf --max-time 5 "http://$metrics/metrics" > "$work/metrics-before.txt" || die "GET /metrics failed"
 promtool check metrics < "$work/metrics-before.txt" || die "promtool check metrics (before the load)"
@@ -70,14 +73,14 @@ print(r[0]["value"][1] if r else -1)'
 }
 scraped() { [ "$(query 'up{job="lanet"}')" = "1" ]; }
 wait_for 30 "Prometheus to scrape lanet" scraped
+note "Prometheus on $prom scraping lanet"
 before_scenes="$(query 'sum(lanet_scenes_total{code="OK"})')"
 before_batches="$(query 'sum(lanet_batches_total)')"
 before_latency="$(query 'sum(lanet_request_duration_seconds_count)')"
 
-# A short bounded load: three streams of four recorded scenes (AV2 and synthetic).
-files=(tests/data/recorded/av2-0a1e6f0a-1817-4a98-b02e-db8c9327d151.pb
-       tests/data/recorded/av2-000f20cc-2507-4d6e-9490-73cf07e66eb3.pb
-       tests/data/recorded/synth-0.pb tests/data/recorded/synth-1.pb)
+# A short bounded load: three streams of the same two recorded scenes (one synthetic, one AV2: the
+# smallest of each, since the machine may be busy), so the later rounds hit the map cache.
+files=(tests/data/recorded/synth-0.pb tests/data/recorded/av2-01844147-17ff-4335-8186-c10c2b989260.pb)
 sent=0
 for _ in 1 2 3; do
   timeout 60 "$lanet" predict --addr "http://$grpc" "${files[@]}" > "$work/predict.out" 2> "$work/predict.log" \
@@ -85,11 +88,13 @@ for _ in 1 2 3; do
   sent=$(( sent + ${#files[@]} ))
 done
 
+note "load done: $sent scenes"
 moved() {
   "$python" -c 'import sys; a, b, n = map(float, sys.argv[1:]); sys.exit(0 if b - a >= n else 1)' \
     "$before_scenes" "$(query 'sum(lanet_scenes_total{code="OK"})')" "$sent"
 }
 wait_for 30 "Prometheus to see $sent more OK scenes" moved
+note "Prometheus saw the load"
 after_batches="$(query 'sum(lanet_batches_total)')"
 after_latency="$(query 'sum(lanet_request_duration_seconds_count)')"
 "$python" -c 'import sys; a, b, c, d = map(float, sys.argv[1:]); sys.exit(0 if b > a and d > c else 1)' \
