@@ -838,13 +838,15 @@ fn degenerate_scenes_build_without_panic_or_nan() {
     );
     // A single observed step is never a valid node (no motion vector).
     assert!(f.agent_valid[..T].iter().all(|&v| !v));
+    let first = test_scene.map.elements[0].points[0];
     assert_eq!(
         f.origin,
-        [3.0, 4.0],
-        "origin = focal agent's current position"
+        [first.x, first.y],
+        "origin = the first point of the first map element"
     );
     // Lane 1: its boundary 3 is turned round to run with the lane; polygon 0's first point is (0, 1.5).
-    assert_eq!(f.point_position[0], [-3.0, -2.5]);
+    let expected = [(0.0 - first.x) as f32, (1.5 - first.y) as f32];
+    assert_eq!(f.point_position[0], expected);
     assert_eq!(f.point_type[0], MarkType::SolidWhite.index() as u8);
     // Zero-length segments are kept with heading 0 and length 0.
     let zero: Vec<usize> = (0..f.num_points())

@@ -4,13 +4,19 @@ use crate::scene::{AgentCategory, Scene, State, CURRENT_STEP, HISTORY_STEPS, TOT
 
 use super::SceneFeatures;
 
-/// The point every feature is measured from, in the global frame (f64):
-/// the focal agent's current position; without an observed focal agent, the mean of the current
-/// positions of the agents observed at the current step; failing that, the mean of every observed
-/// history state; failing that, the mean of the map vertices; else (0, 0). The focal rule comes first
-/// because it does not depend on the order of the agents (a mean's f64 rounding does), so reordering
-/// agents leaves every feature bit-identical.
+/// The point every feature is measured from, in the global frame (f64): the first point of the first
+/// map element; for a scene without a map, the focal agent's current position, else the mean of the
+/// current positions, else of every observed history state, else (0, 0).
+///
+/// The map comes first so that the map's features — and so its encoding — depend on the map alone: a
+/// map encoding cached on one tick is then bit-identical to a fresh one on the next, although the
+/// agents have moved (DESIGN invariant 5). Maps are local (a few hundred metres), so f32 positions
+/// relative to any of their points keep sub-millimetre precision. No rule here depends on agent
+/// order (a mean's rounding would), so reordering agents leaves every feature bit-identical.
 pub fn scene_origin(scene: &Scene) -> [f64; 2] {
+    if let Some(p) = scene.map.elements.first().and_then(|e| e.points.first()) {
+        return [p.x, p.y];
+    }
     if let Some(s) = scene.focal().and_then(|a| a.current()) {
         return [s.x, s.y];
     }
@@ -22,11 +28,7 @@ pub fn scene_origin(scene: &Scene) -> [f64; 2] {
         .agents
         .iter()
         .flat_map(|a| a.history.iter().filter(|s| s.observed));
-    if let Some(m) = mean(history.map(|s| [s.x, s.y])) {
-        return m;
-    }
-    let vertices = scene.map.elements.iter().flat_map(|e| e.points.iter());
-    mean(vertices.map(|p| [p.x, p.y])).unwrap_or([0.0, 0.0])
+    mean(history.map(|s| [s.x, s.y])).unwrap_or([0.0, 0.0])
 }
 
 fn mean(points: impl Iterator<Item = [f64; 2]>) -> Option<[f64; 2]> {

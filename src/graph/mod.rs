@@ -20,7 +20,7 @@
 //! - Every edge set of [`SceneInputs`]: sorted by (dst, src); agent-time nodes are agent-major
 //!   (`a * 50 + t`); decoder destinations are positions in `SceneInputs::targets` (ascending agent
 //!   index); one decoder edge per target, not per mode.
-//! - Origin: [`scene_origin`] (focal agent's current position first), in f64; features are f32
+//! - Origin: [`scene_origin`] (the map's first point, so a map's encoding is independent of the agents), in f64; features are f32
 //!   relative to it.
 
 mod agents;
