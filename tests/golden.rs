@@ -380,17 +380,6 @@ fn check_all_gradients(cfg: &Config) {
     let inputs = golden_inputs(cfg);
     let vm = candle_nn::VarMap::new();
     let mut net = model::weights::init(cfg, &vm, &dev, 7).unwrap();
-    // At the reference init (N(0, 0.02²)) the K mode queries are nearly equal, so on some random
-    // draws the K endpoint NLLs agree to f32 precision, the mixture posterior equals softmax(pi)
-    // and pi's bias gets an exactly-zero gradient — a property of the draw, not a missing backward.
-    // Spreading the mode queries makes the classification path carry a gradient on every draw.
-    {
-        let data = vm.data().lock().unwrap();
-        let modes = &data["decoder.mode_emb.weight"];
-        modes
-            .set(&Tensor::randn(0f32, 1f32, modes.shape(), &dev).unwrap())
-            .unwrap();
-    }
     net.set_train(true);
     let out = net.forward(&inputs, None).unwrap();
     let tg = model::loss::Targets::from_inputs(&inputs, &dev).unwrap();
@@ -410,8 +399,17 @@ fn check_all_gradients(cfg: &Config) {
                 .unwrap();
             s > 0.0 && s.is_finite()
         });
+        // The mode-logit head maps each mode query to one logit, so its output bias adds the same
+        // constant to all K logits; softmax ignores that shift, and the bias's gradient is zero
+        // analytically (QCNet's design: it never trains). Any value seen is rounding noise.
+        if name == "decoder.to_pi.mlp.3.bias" {
+            continue;
+        }
         if ok != Some(true) {
-            missing.push(name.clone());
+            let values = grads
+                .get(var.as_tensor())
+                .map(|g| g.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+            missing.push(format!("{name} (gradient {values:?})"));
         }
     }
     missing.sort();
