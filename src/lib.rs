@@ -1,6 +1,6 @@
 pub mod eval;
 pub mod graph;
-pub mod scene;
 pub mod model;
+pub mod scene;
 pub mod serve;
 pub mod train;

@@ -192,7 +192,10 @@ fn caip_threshold_override_sets_what_is_pruned() {
     let scenes: Vec<Scene> = fixtures().into_iter().take(2).collect();
     let kept = |theta: Option<f32>| {
         let m = lanet::eval::evaluate::load_model(dir.path(), theta).unwrap();
-        evaluate(Some(&m), &scenes).unwrap().caip_kept_fraction.unwrap()
+        evaluate(Some(&m), &scenes)
+            .unwrap()
+            .caip_kept_fraction
+            .unwrap()
     };
     // Scores lie in (0, 1): θ above every score keeps every edge, θ below every score none.
     assert_eq!(kept(Some(2.0)), 1.0);

@@ -336,7 +336,8 @@ pub fn load_model(dir: &std::path::Path, caip_theta: Option<f32>) -> anyhow::Res
             }
         }
     }
-    let model = crate::model::weights::from_tensors(&cfg, tensors, &path.display().to_string(), &dev)
-        .with_context(|| format!("{}: cannot load the model", dir.display()))?;
+    let model =
+        crate::model::weights::from_tensors(&cfg, tensors, &path.display().to_string(), &dev)
+            .with_context(|| format!("{}: cannot load the model", dir.display()))?;
     Ok(model)
 }

@@ -44,7 +44,11 @@ impl SceneSummary {
             agents: scene.agents.len(),
             agents_by_type,
             agents_by_category,
-            agents_current: scene.agents.iter().filter(|a| a.current().is_some()).count(),
+            agents_current: scene
+                .agents
+                .iter()
+                .filter(|a| a.current().is_some())
+                .count(),
             agents_with_future: scene.agents.iter().filter(|a| a.future.is_some()).count(),
             focal_id: scene.focal().map(|a| a.id.clone()),
             elements_by_class,
@@ -85,7 +89,11 @@ impl fmt::Display for SceneSummary {
         writeln!(f, "  by type      {}", join(&self.agents_by_type))?;
         writeln!(f, "  by category  {}", join(&self.agents_by_category))?;
         let elements: usize = self.elements_by_class.values().sum();
-        writeln!(f, "map        {} elements, {} points", elements, self.points)?;
+        writeln!(
+            f,
+            "map        {} elements, {} points",
+            elements, self.points
+        )?;
         writeln!(f, "  by kind      {}", join(&self.elements_by_class))?;
         let relations: usize = self.relations_by_kind.values().sum();
         write!(

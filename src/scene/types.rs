@@ -133,9 +133,8 @@ impl MarkType {
             // solid line; a lane to the left (mark is its right boundary) touches the dashed line.
             DashSolidWhite | DashSolidYellow => side == Side::Right,
             SolidDashWhite | SolidDashYellow => side == Side::Left,
-            SolidWhite | SolidYellow | DoubleSolidWhite | DoubleSolidYellow | SolidBlue | Unknown => {
-                false
-            }
+            SolidWhite | SolidYellow | DoubleSolidWhite | DoubleSolidYellow | SolidBlue
+            | Unknown => false,
         }
     }
 }
