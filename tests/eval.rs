@@ -203,3 +203,53 @@ fn caip_threshold_override_sets_what_is_pruned() {
     let learned = kept(None);
     assert!((0.0..=1.0).contains(&learned));
 }
+
+/// The shipped model loads and reproduces the check values printed in MODEL_CARD.md (the block between
+/// `<!-- check:begin -->` and `<!-- check:end -->`), so the card cannot drift from the weights.
+/// Tolerance: 0.01 m on minADE/minFDE/brier-minFDE (f32 compute, any CPU), and one agent's worth on
+/// the miss rate (an endpoint within float noise of the 2 m threshold may flip).
+#[test]
+fn shipped_model_matches_its_model_card() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let card = std::fs::read_to_string(root.join("MODEL_CARD.md")).unwrap();
+    let block = card
+        .split("<!-- check:begin -->")
+        .nth(1)
+        .expect("MODEL_CARD.md has no check block");
+    let block = block.split("<!-- check:end -->").next().unwrap();
+    let json = block
+        .trim()
+        .trim_start_matches("```json")
+        .trim_end_matches("```")
+        .trim();
+    let want: serde_json::Value = serde_json::from_str(json).unwrap();
+    let model = lanet::eval::evaluate::load_model(&root.join("models/lanet-small"), None).unwrap();
+    let seed = want["synthetic_seed"].as_u64().unwrap();
+    let n = want["scenes"].as_u64().unwrap() as usize;
+    let scenes = lanet::train::data::synthetic_set(seed, n);
+    let report = evaluate(Some(&model), &scenes).unwrap();
+    for (scope, key) in [(Scope::Focal, "focal"), (Scope::Scored, "scored")] {
+        let r = report.row(Method::Model, scope).unwrap();
+        let w = &want[key];
+        let agents = w["agents"].as_u64().unwrap() as usize;
+        assert_eq!(r.k6.agents, agents, "{key}: agent count");
+        for (got, name) in [
+            (r.k6.min_ade, "min_ade"),
+            (r.k6.min_fde, "min_fde"),
+            (r.k6.brier_min_fde, "brier_min_fde"),
+            (r.k1.min_fde, "min_fde_k1"),
+        ] {
+            let exp = w[name].as_f64().unwrap();
+            assert!(
+                (got - exp).abs() <= 0.01,
+                "{key} {name}: measured {got:.4}, card {exp:.4}"
+            );
+        }
+        let exp = w["miss_rate"].as_f64().unwrap();
+        assert!(
+            (r.k6.miss_rate - exp).abs() <= 1.0 / agents as f64 + 1e-4,
+            "{key} MR6: {} vs {exp}",
+            r.k6.miss_rate
+        );
+    }
+}
