@@ -16,8 +16,13 @@ use lanet::serve::lanet_backend::graph_config;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Presets to time (qcnet = the spec's QCNet AV2 model, LANet additions off).
-    #[arg(long, value_delimiter = ',', default_value = "qcnet,paper,small")]
+    /// Presets to time: qcnet (the spec's QCNet AV2 model, LANet additions off), paper, small, or a
+    /// model folder holding a config.json (e.g. models/lanet-small, the shipped model's size).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "qcnet,paper,small,models/lanet-small"
+    )]
     presets: Vec<String>,
     /// Scenario folders to time besides the synthetic AV2-size scene.
     #[arg(
@@ -104,7 +109,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "qcnet" => Config::qcnet(),
             "paper" => Config::paper(),
             "small" => Config::small(),
-            other => anyhow::bail!("unknown preset {other:?} (qcnet, paper, small)"),
+            dir => {
+                Config::load(&std::path::Path::new(dir).join("config.json")).with_context(|| {
+                    format!("{dir:?} is neither a preset (qcnet, paper, small) nor a model folder")
+                })?
+            }
         };
         let varmap = VarMap::new();
         weights::init(&cfg, &varmap, &dev, 2023)?;
