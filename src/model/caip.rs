@@ -160,3 +160,28 @@ impl Caip {
         })
     }
 }
+
+/// `caip` applied to an edge set, or the edges unchanged where CAIP is off: the edges, their features,
+/// the kept/pruned counts and the mean soft weight (training), as both the agent encoder (pl2a) and
+/// the decoder (pl2m) consume them.
+pub fn prune_optional(
+    caip: Option<&Caip>,
+    name: &str,
+    edges: Edges,
+    rel: Tensor,
+    src_host: &[u32],
+    num_src: usize,
+    train: bool,
+) -> Result<(Edges, Tensor, Option<super::CaipCounts>, Option<Tensor>)> {
+    match caip {
+        Some(c) => {
+            let pr = c.apply(name, edges, rel, src_host, num_src, train)?;
+            let counts = super::CaipCounts {
+                kept: pr.kept,
+                pruned: pr.pruned,
+            };
+            Ok((pr.edges, pr.rel, Some(counts), pr.mean_weight))
+        }
+        None => Ok((edges, rel, None, None)),
+    }
+}
