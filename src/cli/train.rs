@@ -180,8 +180,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Event::Step(s) => {
             scenes += s.scenes;
             let rate = scenes as f64 / started.elapsed().as_secs_f64().max(1e-9);
-            let caip = match (s.caip_sparsity, s.caip_mean_weight) {
-                (Some(sp), Some(w)) => format!(" caip {sp:.4} w̄ {w:.3}"),
+            let caip = match (s.caip_sparsity, s.caip_mean_weight, s.caip_kept_fraction) {
+                (Some(sp), Some(w), Some(k)) => format!(" caip {sp:.4} w̄ {w:.3} kept {k:.3}"),
                 _ => String::new(),
             };
             let msg = format!(

@@ -193,6 +193,9 @@ impl AttentionLayer {
                 "attention: edge embedding given to a layer without one, or missing"
             ),
         }
+        if let Some(g) = &edges.gate {
+            v = v.broadcast_mul(&g.reshape((e, 1))?)?;
+        }
         let qe = q.index_select(&edges.dst, 0)?.reshape((e, modes, h, hd))?;
         let scores = qe
             .broadcast_mul(&k.reshape((e, 1, h, hd))?)?

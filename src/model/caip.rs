@@ -1,11 +1,15 @@
 //! Context-Aware Interaction Pruning (LANET.md §4): a learned score s per agent–map edge, a learnable
 //! threshold θ and temperature τ, soft weight w = σ((θ − s)/τ).
 //!
-//! * Training: every edge stays; the attention logits get log(w) (the paper's normalised
-//!   re-weighting written as a softmax), so the scorer, θ and τ learn end to end; the mean of w feeds
-//!   the sparsity term λ·mean(w).
+//! * Training: every edge stays and is weighted by w twice: its attention logit gets log(w) (the
+//!   paper's normalised re-weighting, written as a softmax) and its value is multiplied by w. The
+//!   logit bias alone is blind to the level of w: a softmax is invariant to a log-w shift shared by
+//!   all of a destination's edges, so only the sparsity term λ·mean(w) acted on θ, θ sank below every
+//!   score and inference pruned every edge (measured: `models/runs/caip-small-cpu/`, MODEL_CARD.md).
+//!   The value gate makes w's level matter — a destination whose edges all have small w receives
+//!   little — so the loss now pushes w up on the edges it needs while λ·mean(w) pushes it down.
 //! * Inference: edges with s ≥ θ (w ≤ ½) are removed *before* their relative embedding is computed
-//!   (that is where the compute goes); kept edges keep their log(w) bias.
+//!   (that is where the compute goes); kept edges keep their log(w) bias and value gate.
 //!
 //! Keeping everything: when (θ − s)/τ ≥ 17 for every edge, w == 1.0 in f32, log(w) == 0 and nothing
 //! is pruned, so the forward is bit-identical to the model without CAIP (tested). τ is stored as
@@ -105,26 +109,30 @@ impl Caip {
         }
         let s = self.scores(&rel)?;
         let log_w = self.log_weight(&s)?;
-        if train {
-            let mean_weight = Some(log_w.exp()?.mean_all()?);
-            let edges = Edges {
-                bias: Some(log_w),
-                ..edges
-            };
-            return Ok(Pruned {
-                edges,
-                rel,
-                mean_weight,
-                kept: total,
-                pruned: 0,
-            });
-        }
         let s_host = s.to_vec1::<f32>()?;
         let theta = self.theta.to_vec1::<f32>()?[0];
         let keep: Vec<u32> = (0..total as u32)
             .filter(|&e| s_host[e as usize] < theta)
             .collect();
         let kept = keep.len();
+        if train {
+            // Every edge stays; `kept`/`pruned` say what inference would do with these weights
+            // (the kept fraction that training logs report).
+            let w = log_w.exp()?;
+            let mean_weight = Some(w.mean_all()?);
+            let edges = Edges {
+                bias: Some(log_w),
+                gate: Some(w),
+                ..edges
+            };
+            return Ok(Pruned {
+                edges,
+                rel,
+                mean_weight,
+                kept,
+                pruned: total - kept,
+            });
+        }
         let dev: &Device = rel.device();
         if kept == 0 {
             let edges = edges.subset(name, src_host, &keep, num_src, dev)?;
@@ -148,6 +156,7 @@ impl Caip {
             )
         };
         let edges = Edges {
+            gate: Some(log_w.exp()?),
             bias: Some(log_w),
             ..edges
         };

@@ -169,20 +169,39 @@ impl Config {
         }
     }
 
-    /// A LANet model sized for CPU serving (first guess, to be tuned by measurement).
+    /// A LANet model sized for CPU serving and CPU training: every LANet module (boundaries and road
+    /// edges, pt2pt, CAIP on pl2a and pl2m, heading head) at hidden 32, one layer per stage, 32
+    /// neighbours per query. Picked by measurement (BENCHMARKS.md §1): the earlier guess (hidden 64,
+    /// two agent/decoder layers, QCNet radii, 300 neighbours) cost 1.6 s per AV2-size scene and
+    /// trained at 0.15 scenes/s on one thread. Per edge, pl2a (one edge per polygon near every agent
+    /// at every history step: 2/3 of the agent encoder's edges) is the dominant cost, so its radius is
+    /// 20 m, and CAIP removes the learned-irrelevant rest; the decoder keeps 80 m, the distance an
+    /// agent covers in 6 s.
     pub fn small() -> Self {
         Self {
-            hidden_dim: 64,
-            num_heads: 4,
+            hidden_dim: 32,
+            num_heads: 2,
             head_dim: 16,
-            num_freq_bands: 16,
-            pt2pt: Some(Pt2ptConfig { k: 8 }),
+            num_freq_bands: 8,
+            dropout: 0.0,
+            num_map_layers: 1,
+            num_agent_layers: 1,
+            num_dec_layers: 1,
+            pl2pl_radius: 50.0,
+            time_span: 5,
+            pl2a_radius: 20.0,
+            a2a_radius: 30.0,
+            num_t2m_steps: 10,
+            pl2m_radius: 80.0,
+            a2m_radius: 80.0,
+            max_neighbors: 32,
+            pt2pt: Some(Pt2ptConfig { k: 4 }),
             caip: Some(CaipConfig {
                 theta: 0.7,
                 tau: 0.1,
                 lambda: 0.01,
                 on_pl2a: true,
-                hidden: 32,
+                hidden: 16,
             }),
             ..Self::paper()
         }

@@ -13,8 +13,11 @@ pub struct Edges {
     pub dst: Tensor,
     pub dst_host: Vec<u32>,
     pub num_dst: usize,
-    /// Additive attention-logit bias per edge, [E] (CAIP's log w during training).
+    /// Additive attention-logit bias per edge, [E] (CAIP's log w).
     pub bias: Option<Tensor>,
+    /// Multiplier of each edge's value, [E] (CAIP's w): gives w an absolute meaning that the
+    /// shift-invariant softmax bias alone lacks (see `caip`).
+    pub gate: Option<Tensor>,
 }
 
 impl Edges {
@@ -54,6 +57,7 @@ impl Edges {
             dst_host: dst.to_vec(),
             num_dst,
             bias: None,
+            gate: None,
         })
     }
 

@@ -29,6 +29,17 @@ pub struct CaipStats {
     pub pl2m: Option<CaipCounts>,
 }
 
+impl CaipStats {
+    /// Kept share of all CAIP-scored edges (pl2a and pl2m together); `None` without CAIP or edges.
+    pub fn kept_fraction(&self) -> Option<f64> {
+        let (kept, total) = [self.pl2a, self.pl2m]
+            .into_iter()
+            .flatten()
+            .fold((0, 0), |(k, t), c| (k + c.kept, t + c.kept + c.pruned));
+        (total > 0).then(|| kept as f64 / total as f64)
+    }
+}
+
 /// Everything one forward produces, in the agents' own frames (x forward, y left, origin at the
 /// current position): what training consumes. T = `targets.len()`, K modes, F future steps.
 #[derive(Debug)]

@@ -74,9 +74,12 @@ pub struct StepStats {
     pub cls: f64,
     /// λ·mean(w).
     pub caip_sparsity: Option<f64>,
-    /// Mean CAIP soft weight w̄. Training keeps every edge (soft re-weighting); the share inference
-    /// keeps (w > ½) is measured by each validation, in evaluation mode.
+    /// Mean CAIP soft weight w̄. Training keeps every edge (soft re-weighting).
     pub caip_mean_weight: Option<f64>,
+    /// Share of this step's CAIP-scored edges with w > ½: what inference would keep (validation
+    /// measures the same in evaluation mode on held-out scenes).
+    #[serde(default)]
+    pub caip_kept_fraction: Option<f64>,
     pub lr: f64,
     pub grad_norm: f64,
     pub scenes: usize,
@@ -174,6 +177,7 @@ impl Trainer {
             cls: scalar(&parts.cls)?,
             caip_sparsity: parts.caip_sparsity.as_ref().map(scalar).transpose()?,
             caip_mean_weight,
+            caip_kept_fraction: out.caip.kept_fraction(),
             lr: upd.lr,
             grad_norm: upd.grad_norm,
             scenes: batch.scenes.len(),
