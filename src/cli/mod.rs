@@ -4,6 +4,7 @@ mod bench;
 mod eval;
 mod health;
 mod inspect;
+mod loadtest;
 mod predict;
 mod record;
 mod serve;
@@ -32,6 +33,9 @@ enum Command {
     Health(health::Args),
     /// Send scenario files to a running server and print the forecasts.
     Predict(predict::Args),
+    /// Drive a running server with recorded or synthetic scenes; report throughput, latency
+    /// percentiles, errors and the server's own view (batching, queue, CAIP, map cache).
+    Loadtest(loadtest::Args),
     /// Convert AV2 or synthetic scenes into recorded request files (protobuf).
     Record(record::Args),
     /// Generate synthetic driving scenes and write them as AV2 scenario folders.
@@ -51,6 +55,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Serve(args) => serve::run(args),
         Command::Health(args) => health::run(args),
         Command::Predict(args) => predict::run(args),
+        Command::Loadtest(args) => loadtest::run(args),
         Command::Record(args) => record::run(args),
         Command::Synth(args) => synth::run(args),
         Command::Inspect(args) => inspect::run(args),

@@ -15,6 +15,10 @@ pub struct Args {
     /// here (or in LANET_MODEL) must load.
     #[arg(long, env = "LANET_MODEL")]
     model: Option<PathBuf>,
+    /// Replace the model's learned CAIP thresholds θ by this value (to measure what pruning buys;
+    /// a large value such as 2 keeps every edge).
+    #[arg(long, env = "LANET_CAIP_THETA")]
+    caip_theta: Option<f32>,
     /// Log lines as text or as JSON objects (one per line); the level comes from RUST_LOG.
     #[arg(long, env = "LANET_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
     log_format: LogFormat,
@@ -25,14 +29,14 @@ pub struct Args {
 /// The shipped model, served when no `--model` is given.
 const DEFAULT_MODEL: &str = "models/lanet-small";
 
-fn load(dir: &Path) -> anyhow::Result<LoadedModel> {
+fn load(dir: &Path, caip_theta: Option<f32>) -> anyhow::Result<LoadedModel> {
     let cfg = Config::load(&dir.join("config.json"))?;
     let name = dir
         .canonicalize()
         .ok()
         .and_then(|d| d.file_name().map(|n| n.to_string_lossy().into_owned()))
         .unwrap_or_else(|| "lanet".to_string());
-    LoadedModel::load(dir, &name, preset_of(&cfg))
+    LoadedModel::load_with(dir, &name, preset_of(&cfg), caip_theta)
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -44,9 +48,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         std::env::set_var("RAYON_NUM_THREADS", cores.to_string());
     }
     let loaded = match &args.model {
-        Some(dir) => load(dir)?,
+        Some(dir) => load(dir, args.caip_theta)?,
         None if Path::new(DEFAULT_MODEL).join("model.safetensors").exists() => {
-            load(Path::new(DEFAULT_MODEL))?
+            load(Path::new(DEFAULT_MODEL), args.caip_theta)?
         }
         None => {
             tracing::warn!(

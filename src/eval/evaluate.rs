@@ -330,11 +330,7 @@ pub fn load_model(dir: &std::path::Path, caip_theta: Option<f32>) -> anyhow::Res
     let mut tensors = candle_core::safetensors::load(&path, &dev)
         .with_context(|| format!("{}: cannot read the weights", path.display()))?;
     if let Some(theta) = caip_theta {
-        for (name, t) in tensors.iter_mut() {
-            if name.ends_with(".theta") {
-                *t = t.ones_like()?.affine(theta as f64, 0.0)?;
-            }
-        }
+        crate::model::weights::set_caip_theta(&mut tensors, theta)?;
     }
     let model =
         crate::model::weights::from_tensors(&cfg, tensors, &path.display().to_string(), &dev)

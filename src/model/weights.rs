@@ -113,6 +113,20 @@ pub fn from_tensors(
     Ok(model)
 }
 
+/// Replaces every CAIP threshold θ (tensors named `*.theta`) by `theta`, for threshold sweeps on
+/// fixed weights (`lanet eval --caip-theta`, `lanet serve --caip-theta`, `lanet bench`); a large
+/// value keeps every edge. Returns how many thresholds were replaced.
+pub fn set_caip_theta(tensors: &mut HashMap<String, Tensor>, theta: f32) -> Result<usize> {
+    let mut n = 0;
+    for (name, t) in tensors.iter_mut() {
+        if name.ends_with(".theta") {
+            *t = t.ones_like()?.affine(theta as f64, 0.0)?;
+            n += 1;
+        }
+    }
+    Ok(n)
+}
+
 /// A freshly initialised model whose parameters live in `varmap` (for training), with the
 /// reference initialisation: xavier-uniform Linear weights, zero biases, N(0, 0.02²) embeddings and
 /// frequencies, LayerNorm 1/0, GRU recurrent weights orthogonal per gate block (seeded by `seed`).

@@ -125,7 +125,14 @@ impl<B: Backend> Engine<B> {
                     ),
                 )
             }
-            Ok(Err(e)) => return fail(waiting, format!("the model failed: {e:#}")),
+            Ok(Err(e)) => {
+                // candle appends a backtrace to its errors when RUST_BACKTRACE is set: that goes
+                // to the log, the client gets the message line alone.
+                let full = format!("{e:#}");
+                tracing::error!(error = %full, "model failed");
+                let line = full.lines().next().unwrap_or("unknown error");
+                return fail(waiting, format!("the model failed: {line}"));
+            }
             Err(_) => return fail(waiting, "the model panicked".to_string()),
         };
         let BatchOutput {

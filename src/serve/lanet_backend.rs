@@ -103,6 +103,17 @@ pub struct LoadedModel {
 impl LoadedModel {
     /// `dir/config.json` and `dir/model.safetensors`.
     pub fn load(dir: &Path, name: &str, preset: &str) -> anyhow::Result<LoadedModel> {
+        Self::load_with(dir, name, preset, None)
+    }
+
+    /// [`LoadedModel::load`], with every learned CAIP threshold replaced by `caip_theta` when given
+    /// (measuring what pruning buys; the model id then names the threshold).
+    pub fn load_with(
+        dir: &Path,
+        name: &str,
+        preset: &str,
+        caip_theta: Option<f32>,
+    ) -> anyhow::Result<LoadedModel> {
         let config_path = dir.join("config.json");
         let weights_path = dir.join("model.safetensors");
         let cfg = Config::load(&config_path)?;
@@ -113,13 +124,23 @@ impl LoadedModel {
             .take(6)
             .map(|b| format!("{b:02x}"))
             .collect();
-        let tensors: HashMap<String, Tensor> =
+        let mut tensors: HashMap<String, Tensor> =
             candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
                 .with_context(|| format!("{}: not a safetensors file", weights_path.display()))?;
         let parameters = tensors.values().map(|t| t.elem_count() as u64).sum();
+        let mut model_id = format!("{name}@{digest}");
+        if let Some(theta) = caip_theta {
+            if weights::set_caip_theta(&mut tensors, theta)? == 0 {
+                anyhow::bail!("--caip-theta {theta}: {} has no CAIP", dir.display());
+            }
+            model_id.push_str(&format!("+theta{theta}"));
+        }
         let file = weights_path.display().to_string();
         let model = weights::from_tensors(&cfg, tensors, &file, &Device::Cpu)?;
-        let info = model_info(&cfg, format!("{name}@{digest}"), name, preset, parameters);
+        let mut info = model_info(&cfg, model_id, name, preset, parameters);
+        if let Some(theta) = caip_theta {
+            info.caip_theta = theta.to_string().parse().ok();
+        }
         Ok(LoadedModel { model, info })
     }
 

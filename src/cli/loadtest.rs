@@ -1,0 +1,169 @@
+//! `lanet loadtest`: drive a running `lanet serve` with recorded or synthetic scenes and report
+//! throughput, latency percentiles, errors and the server's own view (`lanet::loadtest`).
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use lanet::loadtest::{self, workload, Mode, Options, Stop};
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Server address, `host:port` or `http://host:port`.
+    #[arg(
+        long,
+        env = "LANET_LOADTEST_ADDR",
+        default_value = "http://127.0.0.1:50051"
+    )]
+    addr: String,
+    /// Scenes to send: request files (`*.pb`, from `lanet record`), AV2 scenario folders or
+    /// `scenario_<id>.parquet` files, or folders of them. Repeatable.
+    #[arg(long, value_name = "PATH")]
+    scenes: Vec<PathBuf>,
+    /// Also (or instead) send this many synthetic scenes, seeds `--seed`, `--seed + 1`, ….
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    synthetic: u64,
+    /// First synthetic seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Concurrent clients, each with its own connection and one request in flight.
+    #[arg(long, short = 'c', default_value_t = 1)]
+    concurrency: usize,
+    /// Open loop: send this many scenes per second over all clients, on a fixed schedule (latency is
+    /// measured from each scene's due time). Default: closed loop (unary) or `--tick-hz` (stream).
+    #[arg(long, value_name = "SCENES_PER_S")]
+    rate: Option<f64>,
+    /// Stream mode: one `Predict` stream per client, the client's map sent once (`PutMap`), then
+    /// ticks that advance its agents in time, like a simulator. Default: unary `PredictOne` calls.
+    #[arg(long)]
+    stream: bool,
+    /// Stream mode: ticks per second per client (0: closed loop, each tick right after the last
+    /// answer). Default 10, unless `--rate` is given.
+    #[arg(long, value_name = "HZ", conflicts_with = "rate", requires = "stream")]
+    tick_hz: Option<f64>,
+    /// How long to measure after the warm-up (`30s`, `2m`, `500ms`).
+    #[arg(long, value_parser = parse_duration, default_value = "30s", conflicts_with = "requests")]
+    duration: Duration,
+    /// Measure this many requests (after the warm-up) instead of a duration.
+    #[arg(long, value_name = "N")]
+    requests: Option<u64>,
+    /// Send, but leave out of the report, for this long first.
+    #[arg(long, value_parser = parse_duration, default_value = "5s")]
+    warmup: Duration,
+    /// Deadline of each request.
+    #[arg(long, value_parser = parse_duration, default_value = "30s")]
+    timeout: Duration,
+    /// How long to wait for each connection.
+    #[arg(long, value_parser = parse_duration, default_value = "5s")]
+    connect_timeout: Duration,
+    /// The server's Prometheus endpoint. Default: port 9090 of the `--addr` host.
+    #[arg(long, value_name = "URL")]
+    metrics_url: Option<String>,
+    /// Do not read the server's `/metrics` (no server view in the report).
+    #[arg(long, conflicts_with = "metrics_url")]
+    no_metrics: bool,
+    /// Also write the report as JSON to this file.
+    #[arg(long, value_name = "FILE")]
+    json: Option<PathBuf>,
+}
+
+/// `1.5s`, `500ms`, `2m`, `1h`, or a bare number of seconds.
+fn parse_duration(text: &str) -> Result<Duration, String> {
+    let text = text.trim();
+    let split = text
+        .find(|c: char| !(c.is_ascii_digit() || c == '.'))
+        .unwrap_or(text.len());
+    let (number, unit) = text.split_at(split);
+    let value: f64 = number
+        .parse()
+        .map_err(|_| format!("{text:?} is not a duration (like 30s, 500ms, 2m)"))?;
+    let seconds = match unit.trim() {
+        "" | "s" => value,
+        "ms" => value / 1e3,
+        "m" | "min" => value * 60.0,
+        "h" => value * 3600.0,
+        other => return Err(format!("{text:?}: unknown unit {other:?} (ms, s, m, h)")),
+    };
+    Duration::try_from_secs_f64(seconds).map_err(|e| format!("{text:?}: {e}"))
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let mut sources = Vec::new();
+    for path in &args.scenes {
+        sources.extend(workload::load(path)?);
+    }
+    sources.extend(workload::synthetic(args.synthetic, args.seed)?);
+    if sources.is_empty() {
+        anyhow::bail!("nothing to send: give --scenes PATH and/or --synthetic N");
+    }
+    let rate = match (args.stream, args.rate, args.tick_hz) {
+        (_, Some(r), _) => Some(r),
+        (true, None, hz) => {
+            let hz = hz.unwrap_or(10.0);
+            if !(hz.is_finite() && hz >= 0.0) {
+                anyhow::bail!("--tick-hz: {hz} is not a rate (0 for closed loop)");
+            }
+            (hz > 0.0).then_some(hz * args.concurrency as f64)
+        }
+        (false, None, _) => None,
+    };
+    let options = Options {
+        metrics_url: if args.no_metrics {
+            None
+        } else {
+            Some(
+                args.metrics_url
+                    .clone()
+                    .unwrap_or_else(|| loadtest::default_metrics_url(&args.addr)),
+            )
+        },
+        addr: args.addr,
+        concurrency: args.concurrency,
+        rate,
+        mode: if args.stream {
+            Mode::Stream
+        } else {
+            Mode::Unary
+        },
+        stop: match args.requests {
+            Some(n) => Stop::Requests(n),
+            None => Stop::Duration(args.duration),
+        },
+        warmup: args.warmup,
+        timeout: args.timeout,
+        connect_timeout: args.connect_timeout,
+        progress: true,
+    };
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    let report = runtime.block_on(loadtest::run(&options, sources))?;
+    print!("{report}");
+    if let Some(path) = &args.json {
+        let text = serde_json::to_string_pretty(&report)?;
+        std::fs::write(path, text + "\n")
+            .with_context(|| format!("{}: cannot write the report", path.display()))?;
+    }
+    if report.sent > 0 && report.ok == 0 {
+        anyhow::bail!("every measured request failed");
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_duration;
+    use std::time::Duration;
+
+    #[test]
+    fn durations_parse_with_units_and_bad_ones_are_named() {
+        assert_eq!(parse_duration("30s"), Ok(Duration::from_secs(30)));
+        assert_eq!(parse_duration("500ms"), Ok(Duration::from_millis(500)));
+        assert_eq!(parse_duration("2m"), Ok(Duration::from_secs(120)));
+        assert_eq!(parse_duration("1.5"), Ok(Duration::from_millis(1500)));
+        assert!(parse_duration("fast").unwrap_err().contains("\"fast\""));
+        assert!(parse_duration("3 weeks")
+            .unwrap_err()
+            .contains("unknown unit"));
+    }
+}
