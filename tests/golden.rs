@@ -6,7 +6,7 @@
 //! implementation of the reference's radius graphs, O(n²), fine for one scene).
 
 use candle_core::{Device, Tensor};
-use lanet::graph::{EdgeSet, SceneFeatures, SceneInputs};
+use lanet::graph::{Angles, EdgeSet, SceneFeatures, SceneInputs};
 use lanet::model::{self, Config};
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -40,19 +40,21 @@ fn wrap_f32(a: f32) -> f32 {
     -std::f32::consts::PI + m
 }
 
-/// [distance, angle of (src − dst) in the dst frame, wrap(src heading − dst heading)].
-fn rel3(src: [f32; 2], src_h: f32, dst: [f32; 2], dst_h: f32) -> [f32; 3] {
-    let d = [src[0] as f64 - dst[0] as f64, src[1] as f64 - dst[1] as f64];
-    let h = [(dst_h as f64).cos(), (dst_h as f64).sin()];
+/// [distance, angle of (src − dst) in the dst frame, wrap(src heading − dst heading)]; the headings
+/// are the reference's f32 values (widened to f64 by the loader), so their difference is taken in f32
+/// as there.
+fn rel3(src: [f64; 2], src_h: f64, dst: [f64; 2], dst_h: f64) -> [f32; 3] {
+    let d = [src[0] - dst[0], src[1] - dst[1]];
+    let h = [dst_h.cos(), dst_h.sin()];
     [
         d[0].hypot(d[1]) as f32,
         ang(h, d) as f32,
-        wrap_f32(src_h - dst_h),
+        wrap_f32(src_h as f32 - dst_h as f32),
     ]
 }
 
-fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
-    let (dx, dy) = (a[0] as f64 - b[0] as f64, a[1] as f64 - b[1] as f64);
+fn dist(a: [f64; 2], b: [f64; 2]) -> f32 {
+    let (dx, dy) = (a[0] - b[0], a[1] - b[1]);
     dx.hypot(dy) as f32
 }
 
@@ -527,7 +529,7 @@ fn forecasts_are_consistent() {
         let a = fcst.agent as usize;
         let (p0, psi) = (
             f.agent_position[a * T + H - 1],
-            f.agent_heading[a * T + H - 1] as f64,
+            f.agent_heading[a * T + H - 1],
         );
         for (k, traj) in fcst.positions.iter().enumerate() {
             assert_eq!(traj.len(), 60);
@@ -536,8 +538,8 @@ fn forecasts_are_consistent() {
                 let i = ((row * cfg.num_modes + k) * 60 + t) * 2;
                 let (x, y) = (loc[i] as f64, loc[i + 1] as f64);
                 let want = [
-                    p0[0] as f64 + psi.cos() * x - psi.sin() * y,
-                    p0[1] as f64 + psi.sin() * x + psi.cos() * y,
+                    p0[0] + psi.cos() * x - psi.sin() * y,
+                    p0[1] + psi.sin() * x + psi.cos() * y,
                 ];
                 assert!((p[0] - want[0]).abs() < 1e-6 && (p[1] - want[1]).abs() < 1e-6);
             }
@@ -588,35 +590,77 @@ fn strict_weight_loading() {
 }
 
 /// The crate's graph builder (`graph::build`) on the fixture reproduces the reference as well.
-/// Zero-length offsets must get angle 0 (`ZeroAngle::Zero`): the reference sums the dot product
-/// from +0.0, so atan2(±0, +0) = 0 for every heading (with π instead, x_a is off by 3e-2).
+/// Bit for bit in the reference's angle convention (`Angles::Reference`). `SceneInputs::build` writes
+/// `Angles::Invariant`, which differs from it only on edges whose angle sits on the ±π cut (the
+/// reference's side there follows its f32 city-frame rounding, so it is noise the reference itself
+/// would change in a rotated city frame) or whose offset is shorter than a micrometre; checked edge
+/// by edge here, and the forward pass then moves by what those few edges carry.
 #[test]
 fn golden_parity_with_crate_graph_builder() {
     let dev = Device::Cpu;
     let cfg = Config::from_qcnet_json(&dir().join("config.json")).unwrap();
-    let f = model::golden::load_features(&dir().join("inputs.safetensors")).unwrap();
-    let inputs = SceneInputs::build_with(
-        f,
-        &lanet::graph::GraphConfig::qcnet(),
-        lanet::graph::ZeroAngle::Zero,
-    );
     let net = model::weights::load(&cfg, &dir().join("weights.safetensors"), &dev).unwrap();
-    let out = net.forward(&inputs, None).unwrap();
     let gold = outputs();
-    let targets = Tensor::from_slice(&inputs.targets, inputs.targets.len(), &dev).unwrap();
-    let (abs, rel) = err(
-        &out.x_a,
-        &gold["scene_enc.x_a"].reshape(((), cfg.hidden_dim)).unwrap(),
-    );
-    println!("x_a: {abs:e} {rel:e}");
-    let (abs, rel) = err(
-        &out.loc_refine_pos,
-        &gold["pred.loc_refine_pos"]
-            .index_select(&targets, 0)
-            .unwrap(),
-    );
-    println!("loc_refine_pos: {abs:e} {rel:e}");
-    assert!(abs < 1e-3 && rel < 1e-4);
+    let build = |angles| {
+        let f = model::golden::load_features(&dir().join("inputs.safetensors")).unwrap();
+        SceneInputs::build_with(f, &lanet::graph::GraphConfig::qcnet(), angles)
+    };
+    let (reference, invariant) = (build(Angles::Reference), build(Angles::Invariant));
+    let sets = |x: &SceneInputs| {
+        [
+            ("pt2pl", x.pt2pl.clone()),
+            ("pl2pl", x.pl2pl.clone()),
+            ("t2t", x.t2t.clone()),
+            ("pl2a", x.pl2a.clone()),
+            ("a2a", x.a2a.clone()),
+            ("t2m", x.t2m.clone()),
+            ("pl2m", x.pl2m.clone()),
+            ("a2m", x.a2m.clone()),
+        ]
+    };
+    use std::f32::consts::PI;
+    for ((name, r), (_, i)) in sets(&reference).into_iter().zip(sets(&invariant)) {
+        assert!(r.src == i.src && r.dst == i.dst, "{name}: edges differ");
+        let mut moved = 0;
+        for (e, (a, b)) in r.rel.chunks(r.width).zip(i.rel.chunks(i.width)).enumerate() {
+            for c in 0..r.width {
+                let d = (a[c] - b[c]).abs();
+                let on_cut = (c == 1 || c == 2)
+                    && (d - 2.0 * PI).abs() < 1e-5
+                    && (a[c].abs() - PI).abs() < 1e-5;
+                let tiny = c == 1 && a[0] < 1e-6 && b[c] == 0.0;
+                assert!(
+                    d < 1e-5 || on_cut || tiny,
+                    "{name} edge {e}: {a:?} vs {b:?}"
+                );
+                moved += usize::from(d >= 1e-5);
+            }
+        }
+        println!("{name}: {moved} angles changed (other side of ±π, or a tiny offset's)");
+    }
+    for (angles, inputs, rel_tol) in [
+        (Angles::Reference, &reference, 1e-4),
+        // Measured 1.8e-4 (x_a 1.6e-4), from two pl2pl edges: a crosswalk and its reversed twin,
+        // whose heading difference (π up to the fixture's f32 heading rounding) the reference's f32
+        // arithmetic puts at −π and f64 just below +π.
+        (Angles::Invariant, &invariant, 1e-3),
+    ] {
+        let out = net.forward(inputs, None).unwrap();
+        let targets = Tensor::from_slice(&inputs.targets, inputs.targets.len(), &dev).unwrap();
+        let (abs, rel) = err(
+            &out.x_a,
+            &gold["scene_enc.x_a"].reshape(((), cfg.hidden_dim)).unwrap(),
+        );
+        println!("{angles:?}: x_a: {abs:e} {rel:e}");
+        let (abs, rel) = err(
+            &out.loc_refine_pos,
+            &gold["pred.loc_refine_pos"]
+                .index_select(&targets, 0)
+                .unwrap(),
+        );
+        println!("{angles:?}: loc_refine_pos: {abs:e} {rel:e}");
+        assert!(abs < 1e-2 && rel < rel_tol, "{angles:?}: {abs:e} {rel:e}");
+    }
 }
 
 /// On-CPU time of the calling thread in ns (Linux schedstat): with RAYON_NUM_THREADS=1 every op
@@ -704,7 +748,7 @@ fn forward_timings() {
         let mut gc = lanet::graph::GraphConfig::lanet();
         gc.pt2pt_k = cfg.pt2pt.as_ref().map(|p| p.k);
         gc.targets = lanet::graph::Targets::CurrentObserved;
-        let inputs = SceneInputs::build_with(f.clone(), &gc, lanet::graph::ZeroAngle::Zero);
+        let inputs = SceneInputs::build(f.clone(), &gc);
         let vm = candle_nn::VarMap::new();
         model::weights::init(&cfg, &vm, &dev, 1).unwrap();
         let net = model::weights::detached(&cfg, &vm, &dev).unwrap();

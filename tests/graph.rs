@@ -7,8 +7,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use lanet::graph::{
-    Batch, EdgeSet, GraphConfig, MapStyle, SceneFeatures, SceneInputs, TargetError, Targets,
-    ZeroAngle,
+    Angles, Batch, EdgeSet, GraphConfig, MapStyle, SceneFeatures, SceneInputs, TargetError, Targets,
 };
 use lanet::scene::av2::read_scenario_dir;
 use lanet::scene::{
@@ -98,18 +97,20 @@ fn load_safetensors(path: &Path) -> HashMap<String, Tensor> {
     out
 }
 
-fn angle_diff(a: f32, b: f32) -> f32 {
-    let d = (a - b).rem_euclid(2.0 * std::f32::consts::PI);
-    d.min(2.0 * std::f32::consts::PI - d)
+/// |a − b| mod 2π, for our f64 headings against the reference's f32 ones.
+fn angle_diff(a: f64, b: f32) -> f32 {
+    let tau = 2.0 * std::f64::consts::PI;
+    let d = (a - b as f64).rem_euclid(tau);
+    d.min(tau - d) as f32
 }
 
 /// Max |ours + origin − golden| over the rows of a [N, 3] golden position tensor.
-fn max_position_error(ours: &[[f32; 2]], origin: [f64; 2], golden: &[f32], rows: &[usize]) -> f64 {
+fn max_position_error(ours: &[[f64; 2]], origin: [f64; 2], golden: &[f32], rows: &[usize]) -> f64 {
     let mut worst: f64 = 0.0;
     for &i in rows {
         for d in 0..2 {
             let g = golden[i * 3 + d] as f64;
-            worst = worst.max((ours[i][d] as f64 + origin[d] - g).abs());
+            worst = worst.max((ours[i][d] + origin[d] - g).abs());
         }
     }
     worst
@@ -147,7 +148,7 @@ fn qcnet_features_match_the_reference_preprocessing() {
     let mut vel_err: f32 = 0.0;
     for i in 0..a * T {
         if f.agent_observed[i] {
-            head_err = head_err.max((f.agent_heading[i] - ghead[i]).abs());
+            head_err = head_err.max(angle_diff(f.agent_heading[i], ghead[i]));
             for d in 0..2 {
                 vel_err = vel_err.max((f.agent_velocity[i][d] - gvel[i * 3 + d]).abs());
             }
@@ -293,13 +294,12 @@ fn check_well_formed(x: &SceneInputs) {
         );
     }
     assert_eq!(x.pl2pl_type.len(), x.pl2pl.len());
-    for arr in [
-        &f.point_orientation,
-        &f.point_magnitude,
-        &f.polygon_orientation,
-    ] {
-        assert!(arr.iter().all(|v| v.is_finite()));
-    }
+    assert!(f.point_magnitude.iter().all(|v| v.is_finite()));
+    assert!(f
+        .point_orientation
+        .iter()
+        .chain(&f.polygon_orientation)
+        .all(|v| v.is_finite()));
     assert!(f.point_position.iter().flatten().all(|v| v.is_finite()));
     assert!(f.polygon_position.iter().flatten().all(|v| v.is_finite()));
 }
@@ -353,86 +353,14 @@ fn edge_sets(x: &SceneInputs) -> [(&'static str, &EdgeSet); 9] {
     ]
 }
 
-/// Max deviation between two rel arrays of one edge set: the offset vector in the destination's
-/// frame (distance and angle together, metres), the heading difference (mod 2π) and the time offset.
+/// Max deviation between two rel arrays of one edge set, column by column and with no angle taken
+/// mod 2π: a feature that jumps from +π to −π is a different input to the Fourier embedding.
 fn rel_deviation(a: &EdgeSet, b: &EdgeSet) -> f32 {
-    let w = a.width;
-    let mut worst: f32 = 0.0;
-    for (ra, rb) in a.rel.chunks_exact(w).zip(b.rel.chunks_exact(w)) {
-        let (sa, ca) = ra[1].sin_cos();
-        let (sb, cb) = rb[1].sin_cos();
-        worst = worst
-            .max((ra[0] * ca - rb[0] * cb).abs())
-            .max((ra[0] * sa - rb[0] * sb).abs())
-            .max((ra[0] - rb[0]).abs())
-            .max(angle_diff(ra[2], rb[2]));
-        if w == 4 {
-            worst = worst.max((ra[3] - rb[3]).abs());
-        }
-        // A coincident source has angle 0 whatever the frame.
-        if ra[0] == 0.0 && rb[0] == 0.0 {
-            worst = worst.max(angle_diff(ra[1], rb[1]));
-        }
-    }
-    worst
-}
-
-/// kNN under rotation: f32 rounding can reorder sources that are equally far from a destination
-/// (evenly spaced vertices on both sides of a point), so membership may differ exactly there. Checks
-/// that every destination keeps k sources, that any source in one list but not the other is within
-/// 1 mm of the k-th distance (a tie), and that the shared edges carry the same geometry. Returns the
-/// number of such flips.
-fn knn_tie_flips(a: &EdgeSet, b: &EdgeSet) -> usize {
-    let rows = |e: &EdgeSet| {
-        let mut m: HashMap<u32, Vec<(u32, usize)>> = HashMap::new();
-        for i in 0..e.len() {
-            m.entry(e.dst[i]).or_default().push((e.src[i], i));
-        }
-        m
-    };
-    let (ra, rb) = (rows(a), rows(b));
-    assert_eq!(ra.len(), rb.len());
-    let mut flips = 0;
-    for (dst, la) in &ra {
-        let lb = &rb[dst];
-        assert_eq!(la.len(), lb.len(), "dst {dst}");
-        let kth = |e: &EdgeSet, l: &[(u32, usize)]| {
-            l.iter().map(|&(_, i)| e.rel[i * 3]).fold(0.0f32, f32::max)
-        };
-        let (ka, kb) = (kth(a, la), kth(b, lb));
-        let ib: HashMap<u32, usize> = lb.iter().copied().collect();
-        let ia: HashMap<u32, usize> = la.iter().copied().collect();
-        for &(src, i) in la {
-            match ib.get(&src) {
-                Some(&j) => {
-                    let one = |e: &EdgeSet, i: usize| EdgeSet {
-                        src: vec![0],
-                        dst: vec![0],
-                        rel: e.rel[i * 3..i * 3 + 3].to_vec(),
-                        width: 3,
-                    };
-                    let dev = rel_deviation(&one(a, i), &one(b, j));
-                    assert!(dev < 1e-4, "pt2pt {src} → {dst}: rel deviates by {dev}");
-                }
-                None => {
-                    flips += 1;
-                    assert!(
-                        (a.rel[i * 3] - ka).abs() < 1e-3,
-                        "pt2pt {src} → {dst} lost, not a tie"
-                    );
-                }
-            }
-        }
-        for &(src, j) in lb {
-            if !ia.contains_key(&src) {
-                assert!(
-                    (b.rel[j * 3] - kb).abs() < 1e-3,
-                    "pt2pt {src} → {dst} gained, not a tie"
-                );
-            }
-        }
-    }
-    flips
+    a.rel
+        .iter()
+        .zip(&b.rel)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
 }
 
 #[test]
@@ -449,16 +377,42 @@ fn rotating_and_translating_the_scene_changes_no_relative_feature() {
             assert_eq!(x1.targets, x0.targets);
             assert_eq!(x1.pl2pl_type, x0.pl2pl_type);
             for ((name, a), (_, b)) in edge_sets(&x0).into_iter().zip(edge_sets(&x1)) {
-                if name == "pt2pt" {
-                    let flips = knn_tie_flips(a, b);
-                    println!("{style:?} θ = {theta}: pt2pt membership flips at near-ties: {flips}");
-                    continue;
-                }
+                // pt2pt included: kNN ties (evenly resampled vertices) go by index in every frame.
                 assert!(a.src == b.src, "{style:?} {name}: sources differ");
                 assert!(a.dst == b.dst, "{style:?} {name}: destinations differ");
                 let dev = rel_deviation(a, b);
                 assert!(dev < 1e-4, "{style:?} {name}: rel deviates by {dev}");
             }
+            // The agent encoder's motion features, on the nodes it reads (valid ones): a parked
+            // agent's millimetre steps keep their direction.
+            let node =
+                |x: &SceneInputs| lanet::model::agent_encoder::agent_node_features(x).unwrap();
+            let (n0, n1) = (node(&x0), node(&x1));
+            let f = &x0.features;
+            for n in 0..f.num_agents() * HISTORY_STEPS {
+                if f.agent_valid[(n / HISTORY_STEPS) * T + n % HISTORY_STEPS] {
+                    for c in 0..4 {
+                        let d = (n0[n * 4 + c] - n1[n * 4 + c]).abs();
+                        assert!(d < 1e-5, "{style:?} node {n} feature {c} deviates by {d}");
+                    }
+                }
+            }
+            // The reference's convention is not frame invariant: exact half turns (crosswalk twins,
+            // collinear vertices) change sides, which is why `build` does not use it.
+            let reference = |s: &Scene| {
+                let f = SceneFeatures::from_scene(s, style);
+                SceneInputs::build_with(f, &cfg, Angles::Reference)
+            };
+            let (r0, r1) = (reference(&base), reference(&moved));
+            let jumps = edge_sets(&r0)
+                .into_iter()
+                .zip(edge_sets(&r1))
+                .filter(|((_, a), (_, b))| rel_deviation(a, b) > 6.0)
+                .count();
+            assert!(
+                jumps > 0,
+                "{style:?}: no ±π side change under Angles::Reference"
+            );
         }
     }
 }
@@ -469,9 +423,9 @@ fn zero_offset_edges_have_angle_zero() {
     // +0.0, so its angle is 0 whatever the heading; a plain f32 dot product would be −0 for headings
     // in the third quadrant and give ±π there.
     let f = SceneFeatures::from_scene(&scene(SAMPLE), MapStyle::Qcnet);
-    let third_quadrant = |h: f32| h.cos() < 0.0 && h.sin() < 0.0;
-    for zero in [ZeroAngle::Reference, ZeroAngle::Zero] {
-        let x = SceneInputs::build_with(f.clone(), &GraphConfig::qcnet(), zero);
+    let third_quadrant = |h: f64| h.cos() < 0.0 && h.sin() < 0.0;
+    for angles in [Angles::Reference, Angles::Invariant] {
+        let x = SceneInputs::build_with(f.clone(), &GraphConfig::qcnet(), angles);
         let step49: Vec<(usize, f32)> = (0..x.t2m.len())
             .filter(|&i| x.t2m.rel[i * 4 + 3] == 0.0)
             .map(|i| {
@@ -490,7 +444,7 @@ fn zero_offset_edges_have_angle_zero() {
         );
         for (a, angle) in step49 {
             assert_eq!(angle, 0.0, "agent {a}");
-            if zero == ZeroAngle::Zero {
+            if angles == Angles::Invariant {
                 assert!(angle.is_sign_positive());
             }
         }
@@ -845,7 +799,7 @@ fn degenerate_scenes_build_without_panic_or_nan() {
         "origin = the first point of the first map element"
     );
     // Lane 1: its boundary 3 is turned round to run with the lane; polygon 0's first point is (0, 1.5).
-    let expected = [(0.0 - first.x) as f32, (1.5 - first.y) as f32];
+    let expected = [0.0 - first.x, 1.5 - first.y];
     assert_eq!(f.point_position[0], expected);
     assert_eq!(f.point_type[0], MarkType::SolidWhite.index() as u8);
     // Zero-length segments are kept with heading 0 and length 0.
@@ -1160,16 +1114,17 @@ fn with_reference_rounding(f: &mut SceneFeatures, s: &Scene) {
         let states = agent.history.iter().chain(agent.future.iter().flatten());
         for (t, st) in states.enumerate() {
             if st.observed {
-                f.agent_position[a * T + t] = [st.x as f32, st.y as f32];
+                f.agent_position[a * T + t] = [st.x as f32 as f64, st.y as f32 as f64];
+                f.agent_heading[a * T + t] = st.heading as f32 as f64;
             }
         }
     }
-    let city = |p: &mut [f32; 2]| *p = [(p[0] as f64 + o[0]) as f32, (p[1] as f64 + o[1]) as f32];
+    let city = |p: &mut [f64; 2]| *p = [(p[0] + o[0]) as f32 as f64, (p[1] + o[1]) as f32 as f64];
     f.polygon_position.iter_mut().for_each(city);
     f.point_position.iter_mut().for_each(city);
     f.origin = [0.0, 0.0];
     let f32p = |p: &Point| [p.x as f32, p.y as f32];
-    let heading = |a: [f32; 2], b: [f32; 2]| (b[1] - a[1]).atan2(b[0] - a[0]);
+    let heading = |a: [f32; 2], b: [f32; 2]| (b[1] - a[1]).atan2(b[0] - a[0]) as f64;
     let mut polygon = 0;
     for e in &s.map.elements {
         if let ElementKind::LaneCenterline { .. } = e.kind {
@@ -1230,15 +1185,15 @@ fn av2_files_through_our_graph_reproduce_the_reference_forward() {
     let recentred = SceneFeatures::from_scene(&s, MapStyle::Qcnet);
     let mut rounded = recentred.clone();
     with_reference_rounding(&mut rounded, &s);
-    for (label, f, tolerance) in [
-        ("reference rounding", rounded, 1e-4),
-        ("recentred", recentred, 5e-2),
+    for (label, f, angles, tolerance) in [
+        ("reference rounding", rounded, Angles::Reference, 1e-4),
+        ("recentred", recentred, Angles::Invariant, 5e-2),
     ] {
         let valid_nodes: Vec<u32> = (0..f.num_agents() * HISTORY_STEPS)
             .filter(|&n| f.agent_valid[(n / HISTORY_STEPS) * T + n % HISTORY_STEPS])
             .map(|n| n as u32)
             .collect();
-        let inputs = SceneInputs::build(f, &GraphConfig::qcnet());
+        let inputs = SceneInputs::build_with(f, &GraphConfig::qcnet(), angles);
         let out = net.forward(&inputs, None).unwrap();
         let nodes = Tensor::from_slice(&valid_nodes, valid_nodes.len(), &dev).unwrap();
         let gold_x_a = gold["scene_enc.x_a"].reshape(((), cfg.hidden_dim)).unwrap();

@@ -57,47 +57,29 @@ fn moved(scene: &Scene, angle: f64, shift: [f64; 2]) -> Scene {
     out
 }
 
-// Known open defect, so ignored in CI: at random init the moved forecasts differ by 0.5 mm – 9 cm
-// (pt2pt and CAIP off). Positions are f32 relative to a map point and rounded differently in the two
-// frames; the direction of a parked agent's millimetre jitter (QCNet's motion-angle feature) then
-// changes by up to ~1e-2 rad and the network passes it on (the golden comparison in tests/graph.rs
-// sees the same effect, 1.9 cm). The fix is to compute agent features in f64 from the scene.
-// Run with `cargo test --release --test invariance -- --ignored --nocapture`.
-#[test]
-#[ignore = "f32 motion-angle sensitivity of near-stationary agents; see the comment"]
-fn a_rigidly_moved_scene_gives_rigidly_moved_forecasts() {
-    // pt2pt's kNN ranks neighbours by f32 distances, so a rotation can swap two neighbours that tie
-    // to f32 rounding (tests/graph.rs checks every such swap is a tie); with k = 16 such a swap is
-    // a different neighbour set. CAIP's hard threshold likewise flips an edge whose random-init score
-    // sits on θ. Both are off here; every other layer of the preset is checked.
-    let cfg = Config {
-        pt2pt: None,
-        caip: None,
-        ..Config::small()
+/// Max distance (m) between the forecasts of `scene` moved rigidly by (`angle`, `shift`) and the
+/// moved forecasts of `scene`, over every mode and step of every target, and the max change of a
+/// mode probability.
+fn rigid_motion_error(
+    net: &LaNet,
+    cfg: &Config,
+    scene: &Scene,
+    angle: f64,
+    shift: [f64; 2],
+) -> (f64, f64) {
+    let forecast = |s: &Scene| {
+        let x = inputs(s, cfg);
+        net.forward(&x, None).unwrap().forecasts(&x).unwrap()
     };
-    let net = model(&cfg);
-    let scene = fixture("0a1e6f0a-1817-4a98-b02e-db8c9327d151");
-    let (angle, shift) = (1.1, [2_345.6, -7_890.1]);
-    let base_in = inputs(&scene, &cfg);
-    let base = net
-        .forward(&base_in, None)
-        .unwrap()
-        .forecasts(&base_in)
-        .unwrap();
-    let moved_in = inputs(&moved(&scene, angle, shift), &cfg);
-    let after = net
-        .forward(&moved_in, None)
-        .unwrap()
-        .forecasts(&moved_in)
-        .unwrap();
+    let (base, after) = (forecast(scene), forecast(&moved(scene, angle, shift)));
     assert_eq!(base.len(), after.len());
-    assert!(base.len() > 10);
+    assert!(!base.is_empty());
     let (c, s) = (angle.cos(), angle.sin());
-    let mut worst = 0f64;
+    let (mut worst, mut worst_p) = (0f64, 0f64);
     for (a, b) in base.iter().zip(&after) {
         assert_eq!(a.agent_id, b.agent_id);
         for (pa, pb) in a.probabilities.iter().zip(&b.probabilities) {
-            assert!((pa - pb).abs() < 2e-2, "probabilities {pa} vs {pb}");
+            worst_p = worst_p.max((pa - pb).abs() as f64);
         }
         for (ta, tb) in a.positions.iter().zip(&b.positions) {
             for (p, q) in ta.iter().zip(tb) {
@@ -109,10 +91,49 @@ fn a_rigidly_moved_scene_gives_rigidly_moved_forecasts() {
             }
         }
     }
-    // f32 features are relative to a scene point, so their rounding (~1e-5 m at a few hundred metres)
-    // differs between the two frames; through the network that stays well below a millimetre.
-    eprintln!("worst position difference {worst:.2e} m");
-    assert!(worst < 1e-3, "forecasts moved off by {worst} m");
+    (worst, worst_p)
+}
+
+const FIXTURES: [&str; 7] = [
+    "000f20cc-2507-4d6e-9490-73cf07e66eb3",
+    "00a0ec58-1fb9-4a2b-bfd7-f4e5da7a9eff",
+    "01844147-17ff-4335-8186-c10c2b989260",
+    "0a0a2bb7-c4f4-44cd-958a-9ee15cb34aca",
+    "0a0af725-fbc3-41de-b969-3be718f694e2",
+    "0a1e6f0a-1817-4a98-b02e-db8c9327d151",
+    "fff0dc7c-2001-4393-a24e-bdbc4eab4fb0",
+];
+
+/// Every real fixture, each under one of two rigid motions, through the `small` preset whole (LANet
+/// map, pt2pt kNN, CAIP on pl2a and pl2m), and the `paper` preset (4× the cost) on one fixture.
+///
+/// Tolerance 1e-4 m on positions and 1e-4 on probabilities. What is left is f32 rounding: the edge
+/// and node features are computed in f64 and cast, so they differ between the two frames by about
+/// an ulp (2.4e-7 rad on angles, 1.5e-5 m on a 150 m distance), and the network carries that to the
+/// forecasts. Measured (random init, seed 11) over all 7 fixtures × both motions × {pt2pt off, on}
+/// × {CAIP off, on} with `small`: at most 1.9e-5 m and 2.5e-6 in probability; `paper` 2.7e-5 m. The
+/// defects this test guards against are far above that: with f32 positions and headings, f32 kNN
+/// ranking and the reference's ±π convention the same runs gave 0.5–4.9 mm with pt2pt off, up to
+/// 9 cm with pt2pt on and 17 cm with CAIP on as well. CAIP's hard threshold could still flip an edge
+/// whose score sits within ~1e-7 of θ.
+#[test]
+fn a_rigidly_moved_scene_gives_rigidly_moved_forecasts() {
+    let motions = [(1.1, [2_345.6, -7_890.1]), (-2.9, [-5.0e3, 3.0e3])];
+    for (preset, cfg, ids) in [
+        ("small", Config::small(), &FIXTURES[..]),
+        ("paper", Config::paper(), &FIXTURES[5..6]),
+    ] {
+        let net = model(&cfg);
+        for (i, id) in ids.iter().enumerate() {
+            let (angle, shift) = motions[i % 2];
+            let (worst, worst_p) = rigid_motion_error(&net, &cfg, &fixture(id), angle, shift);
+            eprintln!("{preset} {id}: positions {worst:.2e} m, probabilities {worst_p:.2e}");
+            assert!(
+                worst < 1e-4 && worst_p < 1e-4,
+                "{preset} {id}: forecasts moved off by {worst} m, probabilities by {worst_p}"
+            );
+        }
+    }
 }
 
 /// Rows `range` of every agent-frame output of `out`, as one flat vector.

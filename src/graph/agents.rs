@@ -10,8 +10,8 @@ use super::SceneFeatures;
 ///
 /// The map comes first so that the map's features — and so its encoding — depend on the map alone: a
 /// map encoding cached on one tick is then bit-identical to a fresh one on the next, although the
-/// agents have moved (DESIGN invariant 5). Maps are local (a few hundred metres), so f32 positions
-/// relative to any of their points keep sub-millimetre precision. No rule here depends on agent
+/// agents have moved (DESIGN invariant 5). Maps are local (a few hundred metres), so features relative to any
+/// of their points keep sub-millimetre precision in f32. No rule here depends on agent
 /// order (a mean's rounding would), so reordering agents leaves every feature bit-identical.
 pub fn scene_origin(scene: &Scene) -> [f64; 2] {
     if let Some(p) = scene.map.elements.first().and_then(|e| e.points.first()) {
@@ -68,9 +68,8 @@ pub fn fill_agents(scene: &Scene, out: &mut SceneFeatures) {
             let observed = state.observed;
             out.agent_observed.push(observed);
             if observed {
-                out.agent_position
-                    .push([(state.x - ox) as f32, (state.y - oy) as f32]);
-                out.agent_heading.push(state.heading as f32);
+                out.agent_position.push([state.x - ox, state.y - oy]);
+                out.agent_heading.push(state.heading);
                 out.agent_velocity.push([state.vx as f32, state.vy as f32]);
             } else {
                 out.agent_position.push([0.0, 0.0]);

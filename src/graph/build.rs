@@ -3,20 +3,25 @@
 //!
 //! Conventions:
 //! - Every edge set is sorted by (dst, src), so the model never depends on hash or search order.
-//! - Radius tests are strict (d² < r² in f32), like the reference's radius search. With more than
-//!   `max_neighbours` hits for one query the nearest are kept (ties by index) — the spec leaves the
-//!   choice open. The query side follows the reference: polygons for pl2a and pl2m (≤ 300 agents per
-//!   polygon), destinations for pl2pl, a2a and a2m (≤ 300 sources each), destinations for pt2pt (k).
+//! - Radius tests are strict (d² < r², in f64 from the f64 positions), like the reference's radius
+//!   search (which runs in f32 city coordinates: a pair within its ~1e-4 m rounding of a radius is
+//!   the only place the two can disagree). With more than `max_neighbours` hits for one query the
+//!   nearest are kept (ties within `spatial::TIE` by index) — the spec leaves the choice open. The
+//!   query side follows the reference: polygons for pl2a and pl2m (≤ 300 agents per polygon),
+//!   destinations for pl2pl, a2a and a2m (≤ 300 sources each), destinations for pt2pt (k).
 //! - Searches run over the eligible nodes only (valid agent-time nodes; targets for pl2m; agents valid
 //!   at step 49 as a2m sources). The reference searches all agents (unobserved ones sit at the city
 //!   origin) and filters afterwards, so its cap can count agents that are then dropped; the results
 //!   differ only when a query has more than 300 candidates.
-//! - pt2pt: the k nearest other points, ties by index. Sources at equal distance up to f32 rounding
-//!   can swap when the scene is rotated (the only place where the edge lists are not rotation
-//!   invariant bit for bit; the tests check that such swaps are ties).
+//! - pt2pt: the k nearest other points; distances within `spatial::TIE` (1 µm) of the k-th count as
+//!   ties and go by index, so that true ties (evenly resampled vertices on both sides of a point),
+//!   which rounding orders differently in a rotated frame, keep the same neighbours.
+//! - Every relative feature is computed in f64 from the f64 positions and headings and cast to f32
+//!   ([`geometry`](super::geometry)); with [`Angles::Invariant`] (what [`SceneInputs::build`]
+//!   writes) it is the same, to f32 rounding, wherever the scene lies.
 //! - The features must have the lengths [`SceneFeatures`] documents (as `from_scene` makes them).
 
-use super::geometry::{relative, Pose};
+use super::geometry::{relative, Angles, Pose};
 use super::spatial::{Grid, Hit};
 use super::{EdgeSet, SceneFeatures, SceneInputs};
 use crate::scene::{CURRENT_STEP, HISTORY_STEPS, TOTAL_STEPS};
@@ -91,19 +96,6 @@ impl Targets {
         out.dedup();
         out
     }
-}
-
-/// The angle feature of an edge whose source sits exactly on its destination (every target's own
-/// step-49 t2m edge, duplicate map vertices, lanes sharing an anchor). Both rules give 0 — the
-/// reference sums the dot product from +0.0 (see [`angle_between`](super::geometry::angle_between)),
-/// so it has no ±π case — and differ only in the sign of that zero.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-pub enum ZeroAngle {
-    /// The reference's value bit for bit (±0, the sign following the destination's heading).
-    #[default]
-    Reference,
-    /// +0.0 always.
-    Zero,
 }
 
 /// Neighbour-search settings (QCNET_SPEC §8 defaults).
@@ -183,13 +175,8 @@ impl Pairs {
     }
 }
 
-/// The edge set of `pairs` with features `rel(src, dst)`; under [`ZeroAngle::Zero`] the angle (column
-/// 1) of a zero-length offset is +0.0.
-fn edge_set<const W: usize>(
-    pairs: &[(u32, u32)],
-    zero: ZeroAngle,
-    rel: impl Fn(u32, u32) -> [f32; W],
-) -> EdgeSet {
+/// The edge set of `pairs` with features `rel(src, dst)`.
+fn edge_set<const W: usize>(pairs: &[(u32, u32)], rel: impl Fn(u32, u32) -> [f32; W]) -> EdgeSet {
     let mut set = EdgeSet {
         src: Vec::with_capacity(pairs.len()),
         dst: Vec::with_capacity(pairs.len()),
@@ -199,11 +186,7 @@ fn edge_set<const W: usize>(
     for &(d, s) in pairs {
         set.src.push(s);
         set.dst.push(d);
-        let mut r = rel(s, d);
-        if zero == ZeroAngle::Zero && r[0] == 0.0 {
-            r[1] = 0.0;
-        }
-        set.rel.extend_from_slice(&r);
+        set.rel.extend_from_slice(&rel(s, d));
     }
     set
 }
@@ -214,18 +197,15 @@ fn with_time(r: [f32; 3], dt: f32) -> [f32; 4] {
 
 impl SceneInputs {
     /// Every edge set of one scene, with its relative features (see the field docs of
-    /// [`SceneInputs`] and the module docs for the conventions), bit-compatible with the reference's
-    /// angles ([`ZeroAngle::Reference`]).
+    /// [`SceneInputs`] and the module docs for the conventions), the same wherever the scene lies
+    /// ([`Angles::Invariant`]).
     pub fn build(features: SceneFeatures, cfg: &GraphConfig) -> SceneInputs {
-        SceneInputs::build_with(features, cfg, ZeroAngle::Reference)
+        SceneInputs::build_with(features, cfg, Angles::Invariant)
     }
 
-    /// [`build`](Self::build) with a choice of the sign of a zero-offset angle ([`ZeroAngle`]).
-    pub fn build_with(
-        features: SceneFeatures,
-        cfg: &GraphConfig,
-        zero_angle: ZeroAngle,
-    ) -> SceneInputs {
+    /// [`build`](Self::build) with a choice of angle convention ([`Angles::Reference`]: the
+    /// reference's values bit for bit).
+    pub fn build_with(features: SceneFeatures, cfg: &GraphConfig, angles: Angles) -> SceneInputs {
         let f = &features;
         let agents = f.num_agents();
         let polygons = f.num_polygons();
@@ -235,7 +215,7 @@ impl SceneInputs {
         let head = |a: usize, t: usize| f.agent_heading[a * T + t];
         let valid = |a: usize, t: usize| f.agent_valid[a * T + t];
         let mut hits: Vec<Hit> = Vec::new();
-        let poses = |p: &[[f32; 2]], h: &[f32]| -> Vec<Pose> {
+        let poses = |p: &[[f64; 2]], h: &[f64]| -> Vec<Pose> {
             p.iter().zip(h).map(|(&p, &h)| Pose::new(p, h)).collect()
         };
         let point_poses = poses(&f.point_position, &f.point_orientation);
@@ -252,16 +232,17 @@ impl SceneInputs {
             .map(|q| (f.point_polygon[q], q as u32))
             .collect();
         pt2pl_pairs.sort_unstable();
-        let pt2pl = edge_set(&pt2pl_pairs, zero_angle, |q, p| {
-            relative(&point_poses[q as usize], &polygon_poses[p as usize])
+        let pt2pl = edge_set(&pt2pl_pairs, |q, p| {
+            relative(&point_poses[q as usize], &polygon_poses[p as usize], angles)
         });
 
-        let polygon_grid = Grid::new(&f.polygon_position, cfg.pl2pl_radius);
+        let radius = |r: f32| r as f64;
+        let polygon_grid = Grid::new(&f.polygon_position, radius(cfg.pl2pl_radius));
         let mut typed: Vec<(u32, u32, u8)> = Vec::new();
         for i in 0..polygons {
             polygon_grid.within(
                 f.polygon_position[i],
-                cfg.pl2pl_radius,
+                radius(cfg.pl2pl_radius),
                 Some(i as u32),
                 cfg.max_neighbours,
                 &mut hits,
@@ -286,8 +267,12 @@ impl SceneInputs {
                 pl2pl_type.push(k);
             }
         }
-        let pl2pl = edge_set(&pl2pl_pairs, zero_angle, |s, d| {
-            relative(&polygon_poses[s as usize], &polygon_poses[d as usize])
+        let pl2pl = edge_set(&pl2pl_pairs, |s, d| {
+            relative(
+                &polygon_poses[s as usize],
+                &polygon_poses[d as usize],
+                angles,
+            )
         });
 
         let pt2pt = match cfg.pt2pt_k {
@@ -298,8 +283,8 @@ impl SceneInputs {
                     grid.nearest(f.point_position[q], k, Some(q as u32), &mut hits);
                     pairs.extend(hits.iter().map(|h| (q as u32, h.1)));
                 }
-                edge_set(&pairs, zero_angle, |s, d| {
-                    relative(&point_poses[s as usize], &point_poses[d as usize])
+                edge_set(&pairs, |s, d| {
+                    relative(&point_poses[s as usize], &point_poses[d as usize], angles)
                 })
             }
             _ => EdgeSet {
@@ -324,15 +309,15 @@ impl SceneInputs {
             }
         }
         let step_of = |n: u32| (n as usize % H) as f32;
-        let t2t = edge_set(&t2t_pairs, zero_angle, |s, d| {
-            let r = relative(&nodes[s as usize], &nodes[d as usize]);
+        let t2t = edge_set(&t2t_pairs, |s, d| {
+            let r = relative(&nodes[s as usize], &nodes[d as usize], angles);
             with_time(r, step_of(s) - step_of(d))
         });
 
         let mut pl2a_pairs = Vec::new();
         let mut a2a_pairs = Vec::new();
         let mut step_agents: Vec<u32> = Vec::with_capacity(agents);
-        let mut step_pos: Vec<[f32; 2]> = Vec::with_capacity(agents);
+        let mut step_pos: Vec<[f64; 2]> = Vec::with_capacity(agents);
         for t in 0..H {
             step_agents.clear();
             step_pos.clear();
@@ -343,11 +328,11 @@ impl SceneInputs {
             if step_agents.is_empty() {
                 continue;
             }
-            let grid = Grid::new(&step_pos, cfg.pl2a_radius.max(cfg.a2a_radius));
+            let grid = Grid::new(&step_pos, radius(cfg.pl2a_radius.max(cfg.a2a_radius)));
             for p in 0..polygons {
                 grid.within(
                     f.polygon_position[p],
-                    cfg.pl2a_radius,
+                    radius(cfg.pl2a_radius),
                     None,
                     cfg.max_neighbours,
                     &mut hits,
@@ -359,7 +344,7 @@ impl SceneInputs {
             for (local, &a) in step_agents.iter().enumerate() {
                 grid.within(
                     step_pos[local],
-                    cfg.a2a_radius,
+                    radius(cfg.a2a_radius),
                     Some(local as u32),
                     cfg.max_neighbours,
                     &mut hits,
@@ -374,12 +359,12 @@ impl SceneInputs {
             }
         }
         let pl2a_pairs = Pairs(pl2a_pairs).sorted_by_dst(nodes.len());
-        let pl2a = edge_set(&pl2a_pairs, zero_angle, |p, n| {
-            relative(&polygon_poses[p as usize], &nodes[n as usize])
+        let pl2a = edge_set(&pl2a_pairs, |p, n| {
+            relative(&polygon_poses[p as usize], &nodes[n as usize], angles)
         });
         let a2a_pairs = Pairs(a2a_pairs).sorted_by_dst(nodes.len());
-        let a2a = edge_set(&a2a_pairs, zero_angle, |s, d| {
-            relative(&nodes[s as usize], &nodes[d as usize])
+        let a2a = edge_set(&a2a_pairs, |s, d| {
+            relative(&nodes[s as usize], &nodes[d as usize], angles)
         });
 
         // ---- decoder context, per target agent (the model broadcasts over the K modes) ----
@@ -393,18 +378,18 @@ impl SceneInputs {
                 }
             }
         }
-        let t2m = edge_set(&t2m_pairs, zero_angle, |n, k| {
-            let r = relative(&nodes[n as usize], anchor(k));
+        let t2m = edge_set(&t2m_pairs, |n, k| {
+            let r = relative(&nodes[n as usize], anchor(k), angles);
             with_time(r, step_of(n) - c as f32)
         });
 
-        let target_pos: Vec<[f32; 2]> = targets.iter().map(|&a| pos(a as usize, c)).collect();
-        let target_grid = Grid::new(&target_pos, cfg.pl2m_radius);
+        let target_pos: Vec<[f64; 2]> = targets.iter().map(|&a| pos(a as usize, c)).collect();
+        let target_grid = Grid::new(&target_pos, radius(cfg.pl2m_radius));
         let mut pl2m_pairs = Vec::new();
         for p in 0..polygons {
             target_grid.within(
                 f.polygon_position[p],
-                cfg.pl2m_radius,
+                radius(cfg.pl2m_radius),
                 None,
                 cfg.max_neighbours,
                 &mut hits,
@@ -412,8 +397,8 @@ impl SceneInputs {
             pl2m_pairs.extend(hits.iter().map(|h| (h.1, p as u32)));
         }
         let pl2m_pairs = Pairs(pl2m_pairs).sorted_by_dst(targets.len());
-        let pl2m = edge_set(&pl2m_pairs, zero_angle, |p, k| {
-            relative(&polygon_poses[p as usize], anchor(k))
+        let pl2m = edge_set(&pl2m_pairs, |p, k| {
+            relative(&polygon_poses[p as usize], anchor(k), angles)
         });
 
         // a2m sources: agents valid at the current step under the vector rule.
@@ -421,14 +406,14 @@ impl SceneInputs {
             .filter(|&a| valid(a, c))
             .map(|a| a as u32)
             .collect();
-        let source_pos: Vec<[f32; 2]> = sources.iter().map(|&a| pos(a as usize, c)).collect();
-        let source_grid = Grid::new(&source_pos, cfg.a2m_radius);
+        let source_pos: Vec<[f64; 2]> = sources.iter().map(|&a| pos(a as usize, c)).collect();
+        let source_grid = Grid::new(&source_pos, radius(cfg.a2m_radius));
         let mut a2m_pairs = Vec::new();
         for (k, &a) in targets.iter().enumerate() {
             let own = sources.binary_search(&a).ok().map(|i| i as u32);
             source_grid.within(
                 pos(a as usize, c),
-                cfg.a2m_radius,
+                radius(cfg.a2m_radius),
                 own,
                 cfg.max_neighbours,
                 &mut hits,
@@ -436,8 +421,8 @@ impl SceneInputs {
             hits.sort_unstable_by_key(|h| h.1);
             a2m_pairs.extend(hits.iter().map(|h| (k as u32, sources[h.1 as usize])));
         }
-        let a2m = edge_set(&a2m_pairs, zero_angle, |j, k| {
-            relative(&nodes[j as usize * H + c], anchor(k))
+        let a2m = edge_set(&a2m_pairs, |j, k| {
+            relative(&nodes[j as usize * H + c], anchor(k), angles)
         });
 
         SceneInputs {
@@ -458,9 +443,9 @@ impl SceneInputs {
 }
 
 /// A grid cell for kNN over points: about k/2 points per cell at the scene's mean density.
-fn knn_cell(points: &[[f32; 2]], k: usize) -> f32 {
-    let mut min = [f32::INFINITY; 2];
-    let mut max = [f32::NEG_INFINITY; 2];
+fn knn_cell(points: &[[f64; 2]], k: usize) -> f64 {
+    let mut min = [f64::INFINITY; 2];
+    let mut max = [f64::NEG_INFINITY; 2];
     for p in points
         .iter()
         .filter(|p| p[0].is_finite() && p[1].is_finite())
@@ -470,6 +455,8 @@ fn knn_cell(points: &[[f32; 2]], k: usize) -> f32 {
             max[d] = max[d].max(p[d]);
         }
     }
-    let area = ((max[0] - min[0]).max(1.0) * (max[1] - min[1]).max(1.0)) as f64;
-    ((area * k as f64 / (2.0 * points.len().max(1) as f64)).sqrt() as f32).max(0.5)
+    let area = (max[0] - min[0]).max(1.0) * (max[1] - min[1]).max(1.0);
+    (area * k as f64 / (2.0 * points.len().max(1) as f64))
+        .sqrt()
+        .max(0.5)
 }

@@ -2,9 +2,15 @@
 //! LANet's map elements (`LANET.md` §1). Field names follow the reference's `inputs.safetensors`
 //! (`../shared/data/qcnet-golden/`), so the golden fixture loads into this type one to one.
 //!
-//! Coordinates are f32 relative to `origin` (the scene is recentred in f64 first, so f32 keeps
-//! centimetres even in city frames); the model only consumes relative geometry, so the origin never
-//! changes a forecast.
+//! Positions (relative to `origin`) and headings are f64; velocities and lengths are f32, as the model
+//! consumes them. Positions and headings stay f64 because every relative feature is a difference of
+//! two of them: for a parked agent the motion vector p_t − p_{t−1} is millimetres long, and f32
+//! positions a few hundred metres from the origin (ulp ~1.5e-5 m) would turn its direction by up to
+//! 1e-2 rad depending on where the scene sits; f32 headings (ulp ~2.4e-7 rad) would move an exact
+//! half turn (a crosswalk against its reversed twin) across ±π. A rigidly moved scene would then not
+//! give rigidly moved forecasts (DESIGN invariant 1). The graph builder forms every difference in f64
+//! and casts the finished feature to f32. The model only consumes relative geometry, so the origin
+//! never changes a forecast.
 
 use crate::scene::Scene;
 
@@ -34,9 +40,9 @@ pub struct SceneFeatures {
     /// [A] AV2 category code (0 fragment … 3 focal).
     pub agent_category: Vec<u8>,
     /// [A·T] positions (zero where unobserved).
-    pub agent_position: Vec<[f32; 2]>,
+    pub agent_position: Vec<[f64; 2]>,
     /// [A·T] headings in radians (zero where unobserved).
-    pub agent_heading: Vec<f32>,
+    pub agent_heading: Vec<f64>,
     /// [A·T] velocities (zero where unobserved).
     pub agent_velocity: Vec<[f32; 2]>,
     /// [A·T] QCNet's vector-validity rule: a history step is valid iff observed at t and t−1; future
@@ -50,9 +56,9 @@ pub struct SceneFeatures {
 
     // ---- polygons (map elements) ----
     /// [P] anchor (first point).
-    pub polygon_position: Vec<[f32; 2]>,
+    pub polygon_position: Vec<[f64; 2]>,
     /// [P] heading of the first segment.
-    pub polygon_orientation: Vec<f32>,
+    pub polygon_orientation: Vec<f64>,
     /// [P] QCNet polygon type: VEHICLE 0, BIKE 1, BUS 2, PEDESTRIAN 3 (boundaries and road edges take
     /// the type of their lane, road edges VEHICLE).
     pub polygon_type: Vec<u8>,
@@ -66,9 +72,9 @@ pub struct SceneFeatures {
 
     // ---- points (one per polyline segment, at the segment's start) ----
     /// [Q] segment start.
-    pub point_position: Vec<[f32; 2]>,
+    pub point_position: Vec<[f64; 2]>,
     /// [Q] segment heading.
-    pub point_orientation: Vec<f32>,
+    pub point_orientation: Vec<f64>,
     /// [Q] segment length.
     pub point_magnitude: Vec<f32>,
     /// [Q] QCNet's 17 point types (15 mark types, CROSSWALK 15, CENTERLINE 16) plus LANet's
@@ -93,8 +99,7 @@ pub const STEPS: usize = crate::scene::TOTAL_STEPS;
 
 impl SceneFeatures {
     /// QCNet's preprocessing (QCNET_SPEC §1) of a scene, with the map in `style`, recentred on
-    /// [`scene_origin`](super::scene_origin) (computed in f64; every position below
-    /// is f32 relative to it). Never fails and never produces NaN on a validated scene; degenerate
+    /// [`scene_origin`](super::scene_origin) (every position is f64 relative to it). Never fails and never produces NaN on a validated scene; degenerate
     /// pieces (zero-length segments, single-vertex polylines) are kept with heading 0 and length 0.
     pub fn from_scene(scene: &Scene, style: MapStyle) -> SceneFeatures {
         let mut out = SceneFeatures {

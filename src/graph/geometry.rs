@@ -1,8 +1,59 @@
-//! The geometry helpers of QCNET_SPEC §2.1, in f32 as the model consumes them. Every relative feature of
-//! every edge set is built from these, so the conventions (wrap range, atan2 argument order) live here
-//! once.
+//! The geometry helpers of QCNET_SPEC §2.1. Every relative feature of every edge set is built from
+//! these, so the conventions (wrap range, atan2 argument order, [`Angles`]) live here once.
+//!
+//! Positions and headings are f64 and every feature is computed in f64 and cast to f32 at the end:
+//! an offset of a few millimetres (a parked agent's steps, near-coincident map vertices) formed in
+//! f32 from positions hundreds of metres from the origin would point in a direction that depends on
+//! where the scene lies, and f32 headings (~2.4e-7 rad of rounding) would move exact half turns
+//! (below) across ±π. On the reference's own f32 inputs (the golden fixture, widened to f64) the f64
+//! offset of two f32 positions is the exact difference, which is what torch's f32 subtraction gives
+//! for nearby points.
 
 use std::f32::consts::PI;
+
+/// How an edge's two angle features (the offset's direction in the destination's frame, the heading
+/// difference) are written where they are ill-defined or sit on their ±π discontinuity.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum Angles {
+    /// The same features wherever the scene lies (DESIGN invariant 1); what
+    /// [`SceneInputs::build`](super::SceneInputs::build) writes. Everything in f64; an offset shorter
+    /// than [`TINY_OFFSET`] has direction +0 (its direction is rounding noise: f64 vertices resampled
+    /// onto one another can land 1e-8 m apart), and an angle within [`ANGLE_CUT`] below +π is
+    /// written as its −π equivalent ([`off_the_cut`]). Real maps produce exact ±π values — a
+    /// crosswalk against its reversed twin, the collinear vertices behind a point — and rounding
+    /// puts each on the +π side in one frame and on the −π side in a rotated one, which the Fourier
+    /// embedding sees as different inputs.
+    #[default]
+    Invariant,
+    /// The reference's values bit for bit, for the parity tests against its outputs: the heading
+    /// difference op by op in f32 ([`wrap_angle`]), a zero offset's direction ±0 (the sign following
+    /// the destination's heading; the reference sums the dot product from +0.0, see
+    /// [`angle_between`], so it has no ±π case), and an angle on the cut on whichever side its
+    /// rounding gives — in the reference that depends on its f32 city coordinates.
+    Reference,
+}
+
+/// Offsets shorter than this (metres) have no meaningful direction: under [`Angles::Invariant`]
+/// their angle is +0. Far above the f64 rounding of positions at city scale (~2e-12 m), far below
+/// any real distance between map vertices or agents.
+pub const TINY_OFFSET: f64 = 1e-6;
+
+/// Under [`Angles::Invariant`], angles in (π − ANGLE_CUT, π] are written as their −π equivalent.
+/// Far above the f64 rounding of an exact half turn (~1e-15 rad), so that it lands next to −π in
+/// every frame; far below the spacing of real values, so that none sits on the cut by chance (the
+/// offsets of t2t edges cluster near π: an agent's past positions lie behind it).
+pub const ANGLE_CUT: f64 = 1e-9;
+
+/// `angle` (in [−π, π]) moved off the +π side of the cut: values within [`ANGLE_CUT`] of +π become
+/// `angle − 2π`, the same direction just below −π.
+pub fn off_the_cut(angle: f64) -> f64 {
+    use std::f64::consts::PI;
+    if angle > PI - ANGLE_CUT {
+        angle - 2.0 * PI
+    } else {
+        angle
+    }
+}
 
 /// The reference's `wrap_angle` op by op in f32: −π + ((a + π) mod 2π) with torch's floor modulo
 /// (`fmod`, plus 2π when negative). Nominally [−π, π); rounding can give exactly π, as in the
@@ -20,17 +71,30 @@ pub fn wrap_angle(angle: f32) -> f32 {
     -PI + m
 }
 
+/// [`wrap_angle`] in f64: −π + ((a + π) mod 2π), in [−π, π]; the common case (a + π already in
+/// [0, 2π)) skips the slow `rem_euclid`.
+pub fn wrap_angle_f64(angle: f64) -> f64 {
+    use std::f64::consts::{PI, TAU};
+    let x = angle + PI;
+    let m = if (0.0..TAU).contains(&x) {
+        x
+    } else {
+        x.rem_euclid(TAU)
+    };
+    -PI + m
+}
+
 /// Signed angle from vector `ctr` to vector `nbr`: atan2(cross, dot), never NaN. The dot product is
 /// summed from +0.0, as torch's reduction in the reference does: for a zero `nbr` both products can be
 /// −0, and a plain sum would give dot = −0 and an angle of ±π; from +0.0 it is +0 and the angle 0.
-pub fn angle_between(ctr: [f32; 2], nbr: [f32; 2]) -> f32 {
+pub fn angle_between(ctr: [f64; 2], nbr: [f64; 2]) -> f64 {
     let cross = ctr[0] * nbr[1] - ctr[1] * nbr[0];
     let dot = 0.0 + ctr[0] * nbr[0] + ctr[1] * nbr[1];
     cross.atan2(dot)
 }
 
 /// The unit vector of a heading.
-pub fn heading_vector(heading: f32) -> [f32; 2] {
+pub fn heading_vector(heading: f64) -> [f64; 2] {
     let (sin, cos) = heading.sin_cos();
     [cos, sin]
 }
@@ -39,13 +103,13 @@ pub fn heading_vector(heading: f32) -> [f32; 2] {
 /// node needs it).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Pose {
-    pub pos: [f32; 2],
-    pub heading: f32,
-    pub dir: [f32; 2],
+    pub pos: [f64; 2],
+    pub heading: f64,
+    pub dir: [f64; 2],
 }
 
 impl Pose {
-    pub fn new(pos: [f32; 2], heading: f32) -> Pose {
+    pub fn new(pos: [f64; 2], heading: f64) -> Pose {
         Pose {
             pos,
             heading,
@@ -56,18 +120,31 @@ impl Pose {
 
 /// The 3 relative features shared by every spatial edge set, for a message from `src` to `dst`:
 /// [|p_src − p_dst|, angle of (p_src − p_dst) in the destination's heading frame,
-/// wrap(ψ_src − ψ_dst)].
-pub fn relative(src: &Pose, dst: &Pose) -> [f32; 3] {
+/// wrap(ψ_src − ψ_dst)], in the convention `angles`.
+pub fn relative(src: &Pose, dst: &Pose, angles: Angles) -> [f32; 3] {
     let d = [src.pos[0] - dst.pos[0], src.pos[1] - dst.pos[1]];
-    [
-        (d[0] * d[0] + d[1] * d[1]).sqrt(),
-        angle_between(dst.dir, d),
-        wrap_angle(src.heading - dst.heading),
-    ]
+    // Not `hypot` (twice the cost, and map-scale offsets cannot overflow).
+    let dist = (d[0] * d[0] + d[1] * d[1]).sqrt();
+    match angles {
+        Angles::Reference => [
+            dist as f32,
+            angle_between(dst.dir, d) as f32,
+            wrap_angle(src.heading as f32 - dst.heading as f32),
+        ],
+        Angles::Invariant => {
+            let angle = if dist < TINY_OFFSET {
+                0.0
+            } else {
+                off_the_cut(angle_between(dst.dir, d))
+            };
+            let turn = off_the_cut(wrap_angle_f64(src.heading - dst.heading));
+            [dist as f32, angle as f32, turn as f32]
+        }
+    }
 }
 
-/// Squared 2-D distance in f32 (the radius tests compare it with r², like the reference).
-pub fn dist2(a: [f32; 2], b: [f32; 2]) -> f32 {
+/// Squared 2-D distance (the radius tests compare it with r², strictly, like the reference).
+pub fn dist2(a: [f64; 2], b: [f64; 2]) -> f64 {
     let dx = a[0] - b[0];
     let dy = a[1] - b[1];
     dx * dx + dy * dy
@@ -97,19 +174,92 @@ mod tests {
     #[test]
     fn angles_follow_the_reference_argument_order() {
         // Left of the heading is positive.
-        assert!((angle_between([1.0, 0.0], [0.0, 2.0]) - PI / 2.0).abs() < 1e-6);
-        assert!((angle_between([0.0, 1.0], [1.0, 0.0]) + PI / 2.0).abs() < 1e-6);
+        use std::f64::consts::FRAC_PI_2;
+        assert!((angle_between([1.0, 0.0], [0.0, 2.0]) - FRAC_PI_2).abs() < 1e-12);
+        assert!((angle_between([0.0, 1.0], [1.0, 0.0]) + FRAC_PI_2).abs() < 1e-12);
         assert_eq!(angle_between([0.0, 0.0], [0.0, 0.0]), 0.0);
         // A zero vector has angle 0 in every quadrant (a plain dot product would give π for the
         // third one, where both products are −0).
         for ctr in [[-0.6, -0.8], [0.6, -0.8], [-0.6, 0.8], [0.6, 0.8]] {
             assert_eq!(angle_between(ctr, [0.0, 0.0]), 0.0);
         }
-        let r = relative(
-            &Pose::new([0.0, 3.0], 0.5),
-            &Pose::new([0.0, 0.0], PI / 2.0),
+        for angles in [Angles::Reference, Angles::Invariant] {
+            let r = relative(
+                &Pose::new([0.0, 3.0], 0.5),
+                &Pose::new([0.0, 0.0], FRAC_PI_2),
+                angles,
+            );
+            assert!((r[0] - 3.0).abs() < 1e-6 && r[1].abs() < 1e-6);
+            assert!((r[2] - (0.5 - PI / 2.0)).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn a_millimetre_offset_far_from_the_origin_keeps_its_direction() {
+        // A parked agent's jitter, 300 m from the origin, in a frame rotated by 1.1 rad. In f32 the
+        // positions carry ~3e-5 m of rounding, so the offset's direction would be off by ~1e-2 rad.
+        let (s, c) = 1.1f64.sin_cos();
+        let rot = |p: [f64; 2]| [c * p[0] - s * p[1], s * p[0] + c * p[1]];
+        let (a, b) = (
+            [300.123_456_7, -210.765_432_1],
+            [300.124_056_7, -210.764_632_1],
         );
-        assert!((r[0] - 3.0).abs() < 1e-6 && r[1].abs() < 1e-6);
-        assert!((r[2] - (0.5 - PI / 2.0)).abs() < 1e-6);
+        let rel = |p: [f64; 2], q: [f64; 2], h: f64| {
+            relative(&Pose::new(p, h), &Pose::new(q, h), Angles::Invariant)
+        };
+        let straight = rel(b, a, 0.2);
+        let turned = rel(rot(b), rot(a), 1.3);
+        assert!((straight[0] - 1e-3).abs() < 1e-9, "{straight:?}");
+        assert!(
+            (straight[1] - turned[1]).abs() < 1e-5,
+            "{straight:?} {turned:?}"
+        );
+        let f32_offset = [
+            (rot(b)[0] as f32 - rot(a)[0] as f32) as f64,
+            (rot(b)[1] as f32 - rot(a)[1] as f32) as f64,
+        ];
+        let f32_angle = angle_between(heading_vector(1.3), f32_offset) as f32;
+        assert!(
+            (f32_angle - straight[1]).abs() > 1e-3,
+            "the test must be sensitive"
+        );
+    }
+
+    #[test]
+    fn half_turns_land_on_one_side_in_every_frame() {
+        // A crosswalk against its reversed twin (heading difference π) and a vertex behind another on
+        // a straight line (offset angle π), in 100 rotated frames: under Invariant both land next to
+        // −π every time; under Reference rounding sends some to +π.
+        let (mut plus_reference, mut near_minus) = (0, 0);
+        for i in 0..100 {
+            let theta = i as f64 * 0.0631 - 3.1;
+            let (s, c) = theta.sin_cos();
+            let v = [c * 3.7 - s * 1.3, s * 3.7 + c * 1.3];
+            let fwd = v[1].atan2(v[0]);
+            let back = (-v[1]).atan2(-v[0]);
+            let origin = [100.0 * c, -40.0 * s];
+            let ahead = [origin[0] + 0.9 * v[0], origin[1] + 0.9 * v[1]];
+            let twin = (Pose::new(origin, back), Pose::new(ahead, fwd));
+            let line = (Pose::new(origin, fwd), Pose::new(ahead, fwd));
+            for (src, dst, col) in [(twin.0, twin.1, 2), (line.0, line.1, 1)] {
+                let r = relative(&src, &dst, Angles::Invariant);
+                assert!((r[col] + PI).abs() < 1e-6, "θ = {theta}: {r:?}");
+                near_minus += 1;
+                if relative(&src, &dst, Angles::Reference)[col] > 0.0 {
+                    plus_reference += 1;
+                }
+            }
+        }
+        assert_eq!(near_minus, 200);
+        assert!(plus_reference > 0, "the test must be sensitive");
+    }
+
+    #[test]
+    fn the_cut_leaves_other_angles_alone() {
+        use std::f64::consts::PI;
+        for a in [0.0, 1.0, -3.0, -PI, PI - 2.0 * ANGLE_CUT] {
+            assert_eq!(off_the_cut(a), a);
+        }
+        assert_eq!(off_the_cut(PI), -PI);
     }
 }

@@ -20,8 +20,8 @@
 //! - Every edge set of [`SceneInputs`]: sorted by (dst, src); agent-time nodes are agent-major
 //!   (`a * 50 + t`); decoder destinations are positions in `SceneInputs::targets` (ascending agent
 //!   index); one decoder edge per target, not per mode.
-//! - Origin: [`scene_origin`] (the map's first point, so a map's encoding is independent of the agents), in f64; features are f32
-//!   relative to it.
+//! - Origin: [`scene_origin`] (the map's first point, so a map's encoding is independent of the
+//!   agents), in f64; positions are f64 relative to it, every feature computed from them f32.
 
 mod agents;
 pub mod batch;
@@ -37,6 +37,7 @@ mod spatial;
 
 pub use agents::scene_origin;
 pub use batch::{Batch, SceneSpan};
-pub use build::{GraphConfig, TargetError, Targets, ZeroAngle};
+pub use build::{GraphConfig, TargetError, Targets};
 pub use features::{MapStyle, SceneFeatures};
+pub use geometry::Angles;
 pub use inputs::{EdgeSet, SceneInputs};

@@ -38,8 +38,8 @@ pub const REL_RIGHT_BOUNDARY_OF: u8 = 6;
 
 /// The attributes of one polygon.
 pub struct PolygonInfo {
-    pub anchor: [f32; 2],
-    pub orientation: f32,
+    pub anchor: [f64; 2],
+    pub orientation: f64,
     pub polygon_type: u8,
     pub is_intersection: u8,
     pub kind: u8,
@@ -64,12 +64,12 @@ pub fn recentre(points: &[Point], origin: [f64; 2]) -> Vec<Vertex> {
 
 /// Anchor and heading of a polyline's first segment (heading 0 for a single vertex or a zero-length
 /// first segment).
-pub fn first_segment(vertices: &[Vertex]) -> ([f32; 2], f32) {
+pub fn first_segment(vertices: &[Vertex]) -> ([f64; 2], f64) {
     match segments(vertices, false).next() {
         Some(s) => (s.start, s.orientation),
         None => {
             let v = vertices.first().copied().unwrap_or([0.0; 3]);
-            ([v[0] as f32, v[1] as f32], 0.0)
+            ([v[0], v[1]], 0.0)
         }
     }
 }
@@ -145,13 +145,13 @@ impl Crosswalk {
         }
     }
 
-    fn heading(from: Vertex, to: Vertex) -> f32 {
-        (to[1] - from[1]).atan2(to[0] - from[0]) as f32
+    fn heading(from: Vertex, to: Vertex) -> f64 {
+        (to[1] - from[1]).atan2(to[0] - from[0])
     }
 
     pub fn push_forward(&self, out: &mut SceneFeatures) -> u32 {
         let info = PolygonInfo {
-            anchor: [self.start[0] as f32, self.start[1] as f32],
+            anchor: [self.start[0], self.start[1]],
             orientation: Self::heading(self.start, self.end),
             polygon_type: POLYGON_PEDESTRIAN,
             is_intersection: INTERSECTION_NONE,
@@ -184,7 +184,7 @@ impl Crosswalk {
     /// The reversed direction: the right boundary walked backwards becomes the left one, and so on.
     pub fn push_reversed(&self, out: &mut SceneFeatures) -> u32 {
         let info = PolygonInfo {
-            anchor: [self.end[0] as f32, self.end[1] as f32],
+            anchor: [self.end[0], self.end[1]],
             orientation: Self::heading(self.end, self.start),
             polygon_type: POLYGON_PEDESTRIAN,
             is_intersection: INTERSECTION_NONE,

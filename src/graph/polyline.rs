@@ -86,8 +86,10 @@ pub fn midpoint_line(left: &[Vertex], right: &[Vertex], n: usize) -> Vec<Vertex>
 /// vertex) gets heading 0 (atan2(0, 0)) and length 0; it is kept, as the reference keeps it.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Segment {
-    pub start: [f32; 2],
-    pub orientation: f32,
+    /// Start and orientation are f64: edge features are differences of them (see
+    /// [`SceneFeatures`](super::SceneFeatures)).
+    pub start: [f64; 2],
+    pub orientation: f64,
     pub magnitude: f32,
 }
 
@@ -104,8 +106,8 @@ pub fn segments(vertices: &[Vertex], reversed: bool) -> impl Iterator<Item = Seg
         let dx = b[0] - a[0];
         let dy = b[1] - a[1];
         Segment {
-            start: [a[0] as f32, a[1] as f32],
-            orientation: dy.atan2(dx) as f32,
+            start: [a[0], a[1]],
+            orientation: dy.atan2(dx),
             magnitude: dx.hypot(dy) as f32,
         }
     })
@@ -155,8 +157,8 @@ mod tests {
         let line = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 2.0, 0.0]];
         let back: Vec<_> = segments(&line, true).collect();
         assert_eq!(back[0].start, [1.0, 2.0]);
-        assert!((back[0].orientation + std::f32::consts::FRAC_PI_2).abs() < 1e-6);
+        assert!((back[0].orientation + std::f64::consts::FRAC_PI_2).abs() < 1e-12);
         assert_eq!(back[1].magnitude, 1.0);
-        assert!((back[1].orientation.abs() - std::f32::consts::PI).abs() < 1e-6);
+        assert!((back[1].orientation.abs() - std::f64::consts::PI).abs() < 1e-12);
     }
 }

@@ -2,30 +2,79 @@
 //! reference's radius search) and k-nearest queries. A grid rather than a kd-tree because it is exact,
 //! deterministic (ties broken by item index) and has no failure mode on many identical points, which
 //! real maps have (lanes sharing a start vertex) and synthetic ones can have in bulk.
+//!
+//! Distances are f64, and a choice among the nearest ([`Grid::nearest`], the cap of [`Grid::within`])
+//! treats distances within [`TIE`] of the last one kept as equal and ranks them by index. Real maps
+//! are full of true ties — points resampled evenly along a straight line are equally far from their
+//! neighbours on both sides — and rounding orders such a pair one way in one frame and the other way
+//! in a rotated one; with a tolerance the choice no longer depends on the frame, so a rigidly moved
+//! scene keeps every neighbour.
 
 /// The index. Items are numbered by their position in the slice given to [`Grid::new`].
 pub struct Grid {
-    cell: f32,
-    min: [f32; 2],
+    cell: f64,
+    min: [f64; 2],
     nx: usize,
     ny: usize,
     /// Cell `c` holds `items[start[c]..start[c + 1]]`, in ascending item order.
     start: Vec<u32>,
     items: Vec<u32>,
-    points: Vec<[f32; 2]>,
+    points: Vec<[f64; 2]>,
 }
 
-/// A neighbour: squared distance and item index; orders by distance, then index.
-pub type Hit = (f32, u32);
+/// A neighbour: squared distance and item index.
+pub type Hit = (f64, u32);
+
+/// Distances (metres) closer than this to the last neighbour kept count as ties, ranked by index. Far
+/// above f64 rounding at map scale (~1e-13 m), far below anything the model could resolve.
+pub const TIE: f64 = 1e-6;
+
+/// The k-th smallest distance of `hits` (1 ≤ k ≤ len); reorders them.
+fn kth_distance(hits: &mut [Hit], k: usize) -> f64 {
+    hits.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0));
+    hits[k - 1].0.sqrt()
+}
+
+/// Keeps the `k` nearest of `hits` (any order in, any order out): every hit more than [`TIE`] closer
+/// than the k-th distance, then the lowest indices among those within [`TIE`] of it.
+fn keep_nearest(hits: &mut Vec<Hit>, k: usize) {
+    if hits.len() <= k {
+        return;
+    }
+    if k == 0 {
+        hits.clear();
+        return;
+    }
+    let (sure, tied) = tie_band(kth_distance(hits, k));
+    hits.retain(|h| h.0 <= tied);
+    // The hits surely among the k (fewer than k of them) first, then the tied ones by index.
+    let mut n = 0;
+    for i in 0..hits.len() {
+        if hits[i].0 < sure {
+            hits.swap(i, n);
+            n += 1;
+        }
+    }
+    hits[n..].sort_unstable_by_key(|h| h.1);
+    hits.truncate(k);
+}
+
+/// Squared-distance bounds for a k-th distance `kth`: below the first a hit is surely among the k
+/// nearest, up to the second it ties with the k-th.
+fn tie_band(kth: f64) -> (f64, f64) {
+    let low = kth - TIE;
+    let sure = if low > 0.0 { low * low } else { -1.0 };
+    (sure, (kth + TIE) * (kth + TIE))
+}
 
 impl Grid {
     /// Builds the index with cells of about `cell` metres. The cell grows when the points spread so far
     /// that the grid would have more than ~4 cells per point (outliers must not blow up memory).
     /// Non-finite points are never returned by a query.
-    pub fn new(points: &[[f32; 2]], cell: f32) -> Grid {
-        let finite = |p: &[f32; 2]| p[0].is_finite() && p[1].is_finite();
-        let mut min = [f32::INFINITY; 2];
-        let mut max = [f32::NEG_INFINITY; 2];
+    pub fn new(points: &[[f64; 2]], cell: f64) -> Grid {
+        let finite = |p: &[f64; 2]| p[0].is_finite() && p[1].is_finite();
+        let mut min = [f64::INFINITY; 2];
+        let mut max = [f64::NEG_INFINITY; 2];
         for p in points.iter().filter(|p| finite(p)) {
             for d in 0..2 {
                 min[d] = min[d].min(p[d]);
@@ -36,10 +85,10 @@ impl Grid {
             min = [0.0; 2];
             max = [0.0; 2];
         }
-        let extent = [(max[0] - min[0]) as f64, (max[1] - min[1]) as f64];
+        let extent = [max[0] - min[0], max[1] - min[1]];
         let budget = (4 * points.len()).max(16) as f64;
         let mut cell = if cell.is_finite() && cell > 0.0 {
-            cell as f64
+            cell
         } else {
             1.0
         };
@@ -53,9 +102,8 @@ impl Grid {
                 cell *= 1.25;
             }
         }
-        let cell = cell as f32;
-        let nx = ((extent[0] / cell as f64).floor() as usize) + 1;
-        let ny = ((extent[1] / cell as f64).floor() as usize) + 1;
+        let nx = ((extent[0] / cell).floor() as usize) + 1;
+        let ny = ((extent[1] / cell).floor() as usize) + 1;
         let mut grid = Grid {
             cell,
             min,
@@ -86,11 +134,11 @@ impl Grid {
         grid
     }
 
-    fn coord(&self, v: f32, d: usize) -> isize {
+    fn coord(&self, v: f64, d: usize) -> isize {
         ((v - self.min[d]) / self.cell).floor() as isize
     }
 
-    fn cell_index(&self, p: [f32; 2]) -> usize {
+    fn cell_index(&self, p: [f64; 2]) -> usize {
         let cx = self.coord(p[0], 0).clamp(0, self.nx as isize - 1) as usize;
         let cy = self.coord(p[1], 1).clamp(0, self.ny as isize - 1) as usize;
         cy * self.nx + cx
@@ -101,13 +149,13 @@ impl Grid {
         &self.items[self.start[c] as usize..self.start[c + 1] as usize]
     }
 
-    /// Every item other than `exclude` strictly within `radius` of `q` (squared distance < radius², in
-    /// f32), as (d², index) in no particular order. With more than `max` hits only the `max` nearest
-    /// are kept (ties by index).
+    /// Every item other than `exclude` strictly within `radius` of `q` (squared distance < radius²),
+    /// as (d², index) in no particular order. With more than `max` hits only the `max` nearest are
+    /// kept (ties within [`TIE`] by index).
     pub fn within(
         &self,
-        q: [f32; 2],
-        radius: f32,
+        q: [f64; 2],
+        radius: f64,
         exclude: Option<u32>,
         max: usize,
         out: &mut Vec<Hit>,
@@ -131,22 +179,19 @@ impl Grid {
                 }
             }
         }
-        if out.len() > max {
-            out.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            out.truncate(max);
-        }
+        keep_nearest(out, max);
     }
 
-    /// The `k` nearest items to `q` other than `exclude` (ties by index), as (d², index) sorted by
-    /// index. Rings of cells are visited outwards until no unvisited cell can hold a closer item.
-    pub fn nearest(&self, q: [f32; 2], k: usize, exclude: Option<u32>, out: &mut Vec<Hit>) {
+    /// The `k` nearest items to `q` other than `exclude` (ties within [`TIE`] by index), as
+    /// (d², index) sorted by index. Rings of cells are visited outwards until no unvisited cell can
+    /// hold a closer or tied item.
+    pub fn nearest(&self, q: [f64; 2], k: usize, exclude: Option<u32>, out: &mut Vec<Hit>) {
         out.clear();
         if k == 0 || !(q[0].is_finite() && q[1].is_finite()) || self.items.is_empty() {
             return;
         }
         let cx = self.coord(q[0], 0);
         let cy = self.coord(q[1], 1);
-        let by_distance = |a: &Hit, b: &Hit| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
         let max_ring =
             self.nx.max(self.ny) as isize + cx.unsigned_abs().max(cy.unsigned_abs()) as isize;
         for ring in 0..=max_ring {
@@ -173,18 +218,21 @@ impl Grid {
                 }
             }
             if out.len() >= k {
-                out.select_nth_unstable_by(k - 1, by_distance);
-                out.truncate(k);
+                let kth = kth_distance(out, k);
+                // More candidates can only lower the k-th distance, so one beyond the tie band of
+                // the current one can never be kept, nor change which are.
+                let (_, tied) = tie_band(kth);
+                out.retain(|h| h.0 <= tied);
                 // An item in a cell beyond ring R is at least R cells away from the query (which
-                // lies inside the ring-0 cell). Strict: an unvisited item at exactly the current worst
-                // distance could still win the tie by a smaller index.
-                let reach = ring as f32 * self.cell;
-                let worst = out.iter().map(|h| h.0).fold(0.0f32, f32::max);
-                if worst < reach * reach {
+                // lies inside the ring-0 cell). Every item tied with the k-th must have been seen:
+                // an unvisited one could still win the tie by a smaller index.
+                let reach = ring as f64 * self.cell;
+                if kth + TIE < reach {
                     break;
                 }
             }
         }
+        keep_nearest(out, k);
         out.sort_unstable_by_key(|h| h.1);
     }
 }
@@ -194,7 +242,7 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
-    fn brute_within(points: &[[f32; 2]], q: [f32; 2], r: f32) -> Vec<u32> {
+    fn brute_within(points: &[[f64; 2]], q: [f64; 2], r: f64) -> Vec<u32> {
         (0..points.len() as u32)
             .filter(|&i| super::super::geometry::dist2(points[i as usize], q) < r * r)
             .collect()
@@ -203,7 +251,7 @@ mod tests {
     #[test]
     fn queries_agree_with_brute_force() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-        let mut points: Vec<[f32; 2]> = (0..600)
+        let mut points: Vec<[f64; 2]> = (0..600)
             .map(|_| {
                 [
                     rng.random_range(-300.0..300.0),
@@ -254,8 +302,41 @@ mod tests {
             hits.iter().map(|h| h.1).collect::<Vec<_>>(),
             vec![1, 2, 3, 4]
         );
-        let grid = Grid::new(&[[f32::NAN, 0.0], [0.0, 0.0]], 10.0);
+        let grid = Grid::new(&[[f64::NAN, 0.0], [0.0, 0.0]], 10.0);
         grid.within([0.0, 0.0], 5.0, None, 300, &mut hits);
         assert_eq!(hits, vec![(0.0, 1)]);
+    }
+
+    #[test]
+    fn ties_do_not_depend_on_the_frame() {
+        // Points 0.1 m apart on a line, queried at the middle one with k = 3: 9 and 11 are nearest,
+        // then 8 and 12 tie (equal in exact arithmetic) and the lower index must win in every frame.
+        let line: Vec<[f64; 2]> = (0..21).map(|i| [0.1 * i as f64 + 0.37, 0.0]).collect();
+        let mut exact_flips = 0;
+        let mut hits = Vec::new();
+        for step in 0..200 {
+            let theta = step as f64 * 0.0317;
+            let (s, c) = theta.sin_cos();
+            let shift = [123.4 + step as f64, -56.7];
+            let points: Vec<[f64; 2]> = line
+                .iter()
+                .map(|p| {
+                    [
+                        c * p[0] - s * p[1] + shift[0],
+                        s * p[0] + c * p[1] + shift[1],
+                    ]
+                })
+                .collect();
+            let grid = Grid::new(&points, 0.25);
+            grid.nearest(points[10], 3, Some(10), &mut hits);
+            let got: Vec<u32> = hits.iter().map(|h| h.1).collect();
+            assert_eq!(got, [8, 9, 11], "θ = {theta}");
+            let d2 = |i: usize| super::super::geometry::dist2(points[i], points[10]);
+            if d2(12) < d2(8) {
+                exact_flips += 1;
+            }
+        }
+        // Without the tolerance rounding would pick 12 in these frames.
+        assert!(exact_flips > 0);
     }
 }

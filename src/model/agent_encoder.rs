@@ -51,7 +51,9 @@ pub fn angle_between(c: [f64; 2], n: [f64; 2]) -> f64 {
 
 /// [A·H, 4] node features [|m_t|, ang(h_t, m_t), |v_t|, ang(h_t, v_t)] with m_t = p_t − p_{t−1},
 /// m_0 = 0 — from the raw arrays, as the reference (unobserved steps hold zeros; such nodes are never
-/// sources, so whatever they compute never reaches a valid node).
+/// sources, so whatever they compute never reaches a valid node). m_t is formed in f64 from the f64
+/// positions: a parked agent moves by millimetres, and the direction of that motion must not depend
+/// on where the scene lies (with f32 positions it turned by up to 1e-2 rad under a rigid motion).
 pub fn agent_node_features(inputs: &SceneInputs) -> Result<Vec<f32>> {
     let f = &inputs.features;
     let a = f.num_agents();
@@ -74,9 +76,9 @@ pub fn agent_node_features(inputs: &SceneInputs) -> Result<Vec<f32>> {
                 [0.0, 0.0]
             } else {
                 let q = f.agent_position[k - 1];
-                [(p[0] - q[0]) as f64, (p[1] - q[1]) as f64]
+                [p[0] - q[0], p[1] - q[1]]
             };
-            let psi = f.agent_heading[k] as f64;
+            let psi = f.agent_heading[k];
             let h = [psi.cos(), psi.sin()];
             let v = [f.agent_velocity[k][0] as f64, f.agent_velocity[k][1] as f64];
             let vals = [

@@ -65,6 +65,20 @@ impl Raw {
             .collect())
     }
 
+    /// [`f32s`](Self::f32s) widened to f64, the type of the feature headings.
+    fn f64s(&self, name: &str) -> Result<Vec<f64>> {
+        Ok(self.f32s(name)?.into_iter().map(f64::from).collect())
+    }
+
+    /// [`xy`](Self::xy) widened to f64, the type of the feature positions.
+    fn positions(&self, name: &str) -> Result<Vec<[f64; 2]>> {
+        Ok(self
+            .xy(name)?
+            .into_iter()
+            .map(|[x, y]| [x as f64, y as f64])
+            .collect())
+    }
+
     /// A [2, n] edge index as its two rows.
     fn edge_index(&self, name: &str) -> Result<(Vec<i64>, Vec<i64>)> {
         let shape = self.shape(name)?;
@@ -142,7 +156,7 @@ pub fn load_features(path: &Path) -> Result<SceneFeatures> {
     // The fixture stores no raw observed flags. Recover them: future steps carry the raw flag in the
     // valid mask; a history step t was observed if it is valid, if t + 1 is valid (the vector rule
     // needs t), or if it holds a non-zero position (unobserved steps are zero-filled).
-    let agent_position = m.xy("agent.position")?;
+    let agent_position = m.positions("agent.position")?;
     let hist = crate::scene::HISTORY_STEPS;
     let agent_observed = (0..a * STEPS)
         .map(|k| {
@@ -158,13 +172,13 @@ pub fn load_features(path: &Path) -> Result<SceneFeatures> {
         agent_ids: (0..a).map(|i| i.to_string()).collect(),
         agent_category: m.u8s("agent.category")?,
         agent_position,
-        agent_heading: m.f32s("agent.heading")?,
+        agent_heading: m.f64s("agent.heading")?,
         agent_velocity: m.xy("agent.velocity")?,
         agent_valid,
         agent_predict: bools("agent.predict_mask")?,
         agent_type,
-        polygon_position: m.xy("map_polygon.position")?,
-        polygon_orientation: m.f32s("map_polygon.orientation")?,
+        polygon_position: m.positions("map_polygon.position")?,
+        polygon_orientation: m.f64s("map_polygon.orientation")?,
         polygon_is_intersection: m.u8s("map_polygon.is_intersection")?,
         polygon_kind: polygon_type
             .iter()
@@ -172,8 +186,8 @@ pub fn load_features(path: &Path) -> Result<SceneFeatures> {
             .collect(),
         polygon_element: (0..p as u64).collect(),
         polygon_type,
-        point_position: m.xy("map_point.position")?,
-        point_orientation: m.f32s("map_point.orientation")?,
+        point_position: m.positions("map_point.position")?,
+        point_orientation: m.f64s("map_point.orientation")?,
         point_magnitude: m.f32s("map_point.magnitude")?,
         point_type,
         point_side: m.u8s("map_point.side")?,

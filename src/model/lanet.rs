@@ -186,8 +186,8 @@ impl ModelOutput {
             else {
                 candle_core::bail!("forecasts: agent {agent} has no current state in the features");
             };
-            let (c, s) = ((psi as f64).cos(), (psi as f64).sin());
-            let origin = [p0[0] as f64 + f.origin[0], p0[1] as f64 + f.origin[1]];
+            let (c, s) = (psi.cos(), psi.sin());
+            let origin = [p0[0] + f.origin[0], p0[1] + f.origin[1]];
             let mut positions = Vec::with_capacity(k);
             let mut headings = Vec::with_capacity(k);
             let mut scales = Vec::with_capacity(k);
@@ -214,7 +214,7 @@ impl ModelOutput {
                         }
                     };
                     prev = [x, y];
-                    hd.push(wrap(local + psi as f64));
+                    hd.push(wrap(local + psi));
                 }
                 positions.push(pos);
                 headings.push(hd);

@@ -47,17 +47,14 @@ impl Targets {
             }
             let cur = i * STEPS + CURRENT_STEP;
             let o = f.agent_position[cur];
-            let psi = f.agent_heading[cur] as f64;
+            let psi = f.agent_heading[cur];
             let (c, s) = (psi.cos(), psi.sin());
             for step in 0..FUTURE_STEPS {
                 let k = i * STEPS + HISTORY_STEPS + step;
-                let (dx, dy) = (
-                    (f.agent_position[k][0] - o[0]) as f64,
-                    (f.agent_position[k][1] - o[1]) as f64,
-                );
+                let (dx, dy) = (f.agent_position[k][0] - o[0], f.agent_position[k][1] - o[1]);
                 pos.push((c * dx + s * dy) as f32);
                 pos.push((-s * dx + c * dy) as f32);
-                let dh = f.agent_heading[k] as f64 - psi;
+                let dh = f.agent_heading[k] - psi;
                 head.push(
                     ((dh + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI)
                         - std::f64::consts::PI) as f32,
