@@ -1,0 +1,159 @@
+#!/usr/bin/env bash
+# BENCHMARKS.md §2–§7: the serving figures, every comparison measured side by side in one run.
+# Starts `lanet serve` (loopback, ports 50071/9171) once per server configuration, drives it with
+# `lanet loadtest` on the recorded real and synthetic scenes of tests/data/recorded, and prints one
+# table per section. Raw reports (JSON) go to $OUT.
+#
+#   cargo build --release && benches/serving.sh              # about 12 minutes with the defaults
+#   MODEL=models/lanet-small DURATION=10s WARMUP=3s benches/serving.sh
+#
+# Server and client share the machine: RAYON_NUM_THREADS (default 2) is the server's compute threads.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+LANET=${LANET:-./target/release/lanet}
+MODEL=${MODEL:-models/lanet-small}
+SCENES=${SCENES:-tests/data/recorded}
+DURATION=${DURATION:-10s}
+WARMUP=${WARMUP:-3s}
+OUT=${OUT:-target/bench-serving}
+CONCURRENCY=${CONCURRENCY:-"1 2 4 8 16 32 64"}
+RATES=${RATES:-"1 2 4 6 8 12"}
+THETAS=${THETAS:-"0.5 0.6 0.7 0.8"}
+export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
+ADDR=127.0.0.1:50071
+METRICS=127.0.0.1:9171
+mkdir -p "$OUT"
+
+server_pid=""
+stop_server() {
+  if [ -n "$server_pid" ]; then
+    kill "$server_pid" 2>/dev/null || true
+    wait "$server_pid" 2>/dev/null || true
+    server_pid=""
+  fi
+}
+trap stop_server EXIT
+
+# start_server NAME [serve flags…]: starts it and waits until it answers.
+start_server() {
+  local name=$1
+  shift
+  stop_server
+  "$LANET" serve --model "$MODEL" --addr "$ADDR" --metrics-addr "$METRICS" "$@" \
+    > "$OUT/server-$name.log" 2>&1 &
+  server_pid=$!
+  for _ in $(seq 1 100); do
+    if "$LANET" health --addr "http://$ADDR" > /dev/null 2>&1; then
+      return 0
+    fi
+    sleep 0.2
+  done
+  echo "serving bench: the server ($name) did not come up; see $OUT/server-$name.log" >&2
+  exit 1
+}
+
+rss_kib() { awk -v k="$2" '$1 == k":" { print $2 }' "/proc/$1/status"; }
+
+# load NAME [loadtest flags…]: one loadtest run; its JSON report is $OUT/NAME.json.
+load() {
+  local name=$1
+  shift
+  "$LANET" loadtest --addr "http://$ADDR" --metrics-url "http://$METRICS/metrics" \
+    --scenes "$SCENES" --duration "$DURATION" --warmup "$WARMUP" --json "$OUT/$name.json" "$@" \
+    > "$OUT/$name.txt" 2> /dev/null
+}
+
+# row FILE LABEL FIELDS…: prints `| LABEL | a | b | … |` from a report (python3, standard library).
+row() {
+  python3 - "$@" <<'EOF'
+import json, sys
+path, label, fields = sys.argv[1], sys.argv[2], sys.argv[3:]
+r = json.load(open(path))
+s = r.get("server") or {}
+lat = r["latency_ms"]
+def f(v, d=1):
+    return "n/a" if v is None else f"{v:.{d}f}"
+pruned = s.get("caip_pruned_fraction")
+vals = {
+    "rate": f(r["scenes_per_s"], 2), "agents": f(r["agents_per_s"], 0),
+    "p50": f(lat["p50"]), "p90": f(lat["p90"]), "p99": f(lat["p99"]), "max": f(lat["max"]),
+    "mean": f(lat["mean"]),
+    "errors": str(sum(r["errors"].values())), "behind": str(r.get("behind_schedule", 0)),
+    "batch": f(s.get("mean_batch_scenes"), 2), "queue": f(s.get("mean_queue_wait_ms")),
+    "prepare": f(s.get("mean_prepare_ms")), "model": f(s.get("mean_model_ms")),
+    "server": f(s.get("mean_server_latency_ms")),
+    "kept": f(None if pruned is None else 1 - pruned, 3),
+    "hit": f(s.get("map_cache_hit_rate"), 3),
+}
+print("| " + " | ".join([label] + [vals[k] for k in fields]) + " |")
+EOF
+}
+
+echo "# lanet serving benchmarks — $(date -u +%FT%TZ), model $MODEL, RAYON_NUM_THREADS=$RAYON_NUM_THREADS, $(nproc) cores, load $(cut -d' ' -f1-3 /proc/loadavg)"
+echo "# loadtest: $DURATION measured after $WARMUP warm-up, scenes from $SCENES"
+
+echo
+echo "## 2. Batching: closed loop, throughput and latency vs concurrency"
+echo "| batching | clients | scenes/s | agents/s | p50 ms | p99 ms | mean batch | queue ms | errors |"
+echo "|---|---|---|---|---|---|---|---|---|"
+start_server batch-on
+idle_rss=$(rss_kib "$server_pid" VmRSS)
+for c in $CONCURRENCY; do
+  load "batch-on-c$c" -c "$c"
+  row "$OUT/batch-on-c$c.json" "on (max 4) | $c" rate agents p50 p99 batch queue errors
+done
+heavy_hwm=$(rss_kib "$server_pid" VmHWM)
+start_server batch-off --max-batch-scenes 1
+for c in $CONCURRENCY; do
+  load "batch-off-c$c" -c "$c"
+  row "$OUT/batch-off-c$c.json" "off (max 1) | $c" rate agents p50 p99 batch queue errors
+done
+off_hwm=$(rss_kib "$server_pid" VmHWM)
+
+echo
+echo "## 3. Latency under load: open loop (64 clients) at fixed rates, batching on"
+echo "| target scenes/s | achieved | p50 ms | p90 ms | p99 ms | max ms | not sent in time | mean batch | errors |"
+echo "|---|---|---|---|---|---|---|---|---|"
+start_server rate
+for r in $RATES; do
+  load "rate-$r" -c 64 --rate "$r"
+  row "$OUT/rate-$r.json" "$r" rate p50 p90 p99 max behind batch errors
+done
+
+echo
+echo "## 4. Serving overhead at low load: one client, closed loop"
+echo "| server | end-to-end mean ms | p50 ms | server-side mean ms | prepare ms | queue ms | forward ms |"
+echo "|---|---|---|---|---|---|---|"
+load overhead -c 1
+row "$OUT/overhead.json" "default" mean p50 server prepare queue model
+
+echo
+echo "## 5. CAIP: one client, closed loop, thresholds replaced at load time"
+echo "| θ | kept edges | end-to-end p50 ms | p99 ms | forward ms | scenes/s |"
+echo "|---|---|---|---|---|---|"
+for t in learned $THETAS 2.0; do
+  if [ "$t" = learned ]; then start_server "caip-$t"; else start_server "caip-$t" --caip-theta "$t"; fi
+  load "caip-$t" -c 1
+  row "$OUT/caip-$t.json" "$t" kept p50 p99 model rate
+done
+
+echo
+echo "## 6. Map cache: 4 streaming clients (PutMap once, then ticks), closed loop"
+echo "| map cache | scenes/s | p50 ms | p99 ms | hit rate | forward ms |"
+echo "|---|---|---|---|---|---|"
+start_server cache-on
+load cache-on -c 4 --stream --tick-hz 0
+row "$OUT/cache-on.json" "on (64 maps)" rate p50 p99 hit model
+start_server cache-off --map-cache-capacity 0
+load cache-off -c 4 --stream --tick-hz 0
+row "$OUT/cache-off.json" "off (capacity 0)" rate p50 p99 hit model
+stop_server
+
+echo
+echo "## 7. Memory (server RSS, KiB)"
+echo "| state | KiB |"
+echo "|---|---|"
+echo "| idle, after start-up | $idle_rss |"
+echo "| peak after the batching-on sweep (up to ${CONCURRENCY##* } clients) | $heavy_hwm |"
+echo "| peak after the batching-off sweep | $off_hwm |"
