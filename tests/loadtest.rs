@@ -115,8 +115,12 @@ fn assert_sane(r: &Report, sent: u64) {
     assert!(s.scenes >= 1.0 && s.batches >= 1.0, "{s:?}");
     assert!(s.mean_batch_scenes.is_some_and(|b| b >= 1.0), "{s:?}");
     assert!(s.mean_queue_wait_ms.is_some_and(|q| q >= 0.0), "{s:?}");
-    // The shipped model runs without CAIP: no edge counted, no fraction to report.
-    assert_eq!(s.caip_pruned_fraction, None, "{s:?}");
+    // The shipped model prunes with CAIP (MODEL_CARD.md: about half of the decoder's agent–map
+    // edges and more of the encoder's): some edges kept, some pruned.
+    assert!(
+        s.caip_pruned_fraction.is_some_and(|f| 0.0 < f && f < 1.0),
+        "{s:?}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
