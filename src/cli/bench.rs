@@ -1,6 +1,10 @@
 //! `lanet bench`: forward latency per preset and per stage, on the real AV2 fixtures and on an AV2-size
 //! synthetic scene, with edge counts and CAIP kept/pruned edges. Weights are freshly initialised
 //! (latency does not depend on their values, except through CAIP's pruning, which is reported).
+//!
+//! It also counts the forward's matmul FLOPs (2·m·n·k of every matmul that goes through
+//! `model::layers::{matmul, linear_forward}`) and sets the achieved rate against this CPU's measured
+//! matmul peak (FIELD_NOTES: ≈ 93 GFLOP/s on 1 thread, ≈ 178 on 2, candle's gemm).
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -9,7 +13,7 @@ use anyhow::Context;
 use candle_core::Device;
 use candle_nn::VarMap;
 use lanet::graph::{Batch, SceneFeatures, SceneInputs, Targets};
-use lanet::model::{weights, Config, LaNet};
+use lanet::model::{layers, weights, Config, LaNet};
 use lanet::scene::synth::{self, SynthConfig};
 use lanet::scene::{av2, Limits, Scene};
 use lanet::serve::lanet_backend::graph_config;
@@ -65,6 +69,15 @@ fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
+/// This CPU's measured f32 matmul peak in GFLOP/s for a thread count (FIELD_NOTES), where measured.
+fn matmul_peak(threads: &str) -> Option<f64> {
+    match threads {
+        "1" => Some(93.0),
+        "2" => Some(178.0),
+        _ => None,
+    }
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
     let dev = Device::Cpu;
     let mut cases = Vec::new();
@@ -90,8 +103,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "lanet bench — release build, RAYON_NUM_THREADS={threads}, median of {} runs",
         args.runs
     );
+    let peak = matmul_peak(&threads);
     println!(
-        "{:<8} {:<20} {:>5} {:>5} {:>6} {:>7} {:>8} {:>8} {:>9} {:>9} {:>17}",
+        "{:<8} {:<20} {:>5} {:>5} {:>6} {:>7} {:>8} {:>8} {:>9} {:>9} {:>17} {:>7} {:>8} {:>6}",
         "preset",
         "scene",
         "batch",
@@ -102,7 +116,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "map",
         "agent+dec",
         "total",
-        "CAIP kept/pruned"
+        "CAIP kept/pruned",
+        "GFLOP",
+        "GFLOP/s",
+        "%peak"
     );
     for preset in &args.presets {
         let cfg = match preset.as_str() {
@@ -120,7 +137,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let model = weights::detached(&cfg, &varmap, &dev)?;
         for case in &cases {
             for batch in [1, args.batch].into_iter().filter(|&b| b > 0) {
-                time_case(&model, &cfg, case, batch, args.runs, preset)?;
+                time_case(&model, &cfg, case, batch, args.runs, preset, peak)?;
             }
         }
     }
@@ -139,13 +156,17 @@ fn time_case(
     batch: usize,
     runs: usize,
     preset: &str,
+    peak: Option<f64>,
 ) -> anyhow::Result<()> {
     let (mut graph, mut map, mut rest) = (Vec::new(), Vec::new(), Vec::new());
     let mut last = None;
+    // Matmul FLOPs of the map encoder + forward (the same every run).
+    let mut flops = 0u64;
     for run in 0..=runs {
         let t0 = Instant::now();
         let scenes: Vec<SceneInputs> = (0..batch).map(|_| build(&case.scene, cfg)).collect();
         let inputs = Batch::collate(&scenes).inputs;
+        layers::take_matmul_flops();
         let t1 = Instant::now();
         let encoding = model.encode_map(&inputs)?;
         let t2 = Instant::now();
@@ -153,6 +174,7 @@ fn time_case(
         // Reading the outputs back forces every lazy op to finish inside the timed region.
         let _ = out.forecasts(&inputs)?;
         let t3 = Instant::now();
+        flops = layers::take_matmul_flops();
         if run > 0 {
             graph.push(t1 - t0);
             map.push(t2 - t1);
@@ -169,8 +191,11 @@ fn time_case(
         .pl2m
         .map(|c| format!("{}/{}", c.kept, c.pruned))
         .unwrap_or_else(|| "off".into());
+    let gflop = flops as f64 * 1e-9;
+    let rate = gflop / (m + r).as_secs_f64();
+    let of_peak = peak.map_or_else(|| "-".into(), |p| format!("{:.0}", 100.0 * rate / p));
     println!(
-        "{:<8} {:<20} {:>5} {:>5} {:>6} {:>7} {:>8.1} {:>8.1} {:>9.1} {:>9.1} {:>17}",
+        "{:<8} {:<20} {:>5} {:>5} {:>6} {:>7} {:>8.1} {:>8.1} {:>9.1} {:>9.1} {:>17} {:>7.2} {:>8.1} {:>6}",
         preset,
         case.name,
         batch,
@@ -181,7 +206,10 @@ fn time_case(
         ms(m),
         ms(r),
         ms(g + m + r),
-        pruned
+        pruned,
+        gflop,
+        rate,
+        of_peak
     );
     if batch == 1 {
         println!(

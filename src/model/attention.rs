@@ -2,8 +2,8 @@
 //! attention along an edge list with relative-position embeddings r, a gated self-update, pre- and
 //! post-LayerNorms and a feed-forward block.
 //!
-//! Formulation: edge lists (gather with `index_select`, segment softmax with a per-destination
-//! maximum computed on the host and detached, sums with `index_add`). Padded neighbours
+//! Formulation: edge lists (keys and values gathered per edge with `index_select`; logits, segment
+//! softmax and the weighted sum per destination in the fused kernels of `ops`). Padded neighbours
 //! ([N_dst, deg_max, …] + mask, batched matmul, softmax) were the alternative: FIELD_NOTES measured
 //! both at the same cost for a uniform 32 neighbours, but on a pl2a-like skewed degree distribution
 //! (1,900 nodes, 5–60 neighbours, 32,874 edges; `tests::bench_formulations`, `--ignored`) the edge
@@ -18,8 +18,9 @@
 //! with identical results (QCNET_SPEC §9).
 
 use super::edges::Edges;
-use super::layers::{dropout, linear, LayerNorm};
-use candle_core::{Result, Tensor, D};
+use super::layers::{dropout, linear, linear_forward, matmul, LayerNorm};
+use super::ops::{EdgeScores, GatherAdd, HeadShape, SegmentAggregate, SegmentSoftmax, Segments};
+use candle_core::{Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 
 /// Whether the layer attends within one node set (one shared pre-norm) or across two.
@@ -151,25 +152,50 @@ impl AttentionLayer {
                 edges.num_dst
             );
         }
+        // Everything computed from dn in one matmul: [q | s | W_g,dn · dn + b_g]. The gate's input
+        // cat(a, dn) · W_gᵀ splits into a · W_g,aᵀ + dn · W_g,dnᵀ, which saves the [N, inner + D]
+        // copy of the cat as well as two matmul calls. Weights are joined per call (small) so that
+        // training updates and gradients reach the reference-named tensors.
+        let wg = self.to_g.weight();
+        let w = Tensor::cat(
+            &[
+                self.to_q.weight(),
+                self.to_s.weight(),
+                &wg.narrow(1, inner, wg.dim(1)? - inner)?,
+            ],
+            0,
+        )?;
+        let b = Tensor::cat(
+            &[bias(&self.to_q)?, bias(&self.to_s)?, bias(&self.to_g)?],
+            0,
+        )?;
+        let qsg = linear_forward(&Linear::new(w, Some(b)), dn)?;
+        let (q, s, g_dn) = (
+            qsg.narrow(1, 0, inner)?,
+            qsg.narrow(1, inner, inner)?,
+            qsg.narrow(1, 2 * inner, inner)?,
+        );
         let agg = if edges.is_empty() {
             // No incoming edge anywhere: a_i = 0 (the gated update below still runs).
             Tensor::zeros((nk, inner), dn.dtype(), dn.device())?
         } else {
-            self.aggregate(sn, dn, r, edges, modes, train)?
+            self.aggregate(sn, &q, r, edges, modes, train)?
         };
-        let g = candle_nn::ops::sigmoid(&Tensor::cat(&[&agg, dn], 1)?.apply(&self.to_g)?)?;
-        let u = (&agg + g.mul(&(dn.apply(&self.to_s)? - &agg)?)?)?;
-        let y = (x_dst + u.apply(&self.to_out)?.apply(&self.postnorm)?)?;
-        let h = y.apply(&self.ff_prenorm)?.apply(&self.ff1)?.relu()?;
-        let h = dropout(&h, self.dropout, train)?.apply(&self.ff2)?;
+        let g_agg = matmul(&agg, &wg.narrow(1, 0, inner)?.t()?)?;
+        let g = candle_nn::ops::sigmoid(&(g_agg + g_dn)?)?;
+        let u = (&agg + g.mul(&(s - &agg)?)?)?;
+        let y = (x_dst + linear_forward(&self.to_out, &u)?.apply(&self.postnorm)?)?;
+        let h = linear_forward(&self.ff1, &y.apply(&self.ff_prenorm)?)?.relu()?;
+        let h = linear_forward(&self.ff2, &dropout(&h, self.dropout, train)?)?;
         y + h.apply(&self.ff_postnorm)?
     }
 
-    /// a_i = Σ_j α_ij v_ij for every destination row, [N_d·modes, inner].
+    /// a_i = Σ_j α_ij v_ij for every destination row, [N_d·modes, inner], from the queries `q`
+    /// [N_d·modes, inner]; the attention core runs in the fused kernels of `ops`.
     fn aggregate(
         &self,
         sn: &Tensor,
-        dn: &Tensor,
+        q: &Tensor,
         r: Option<&Tensor>,
         edges: &Edges,
         modes: usize,
@@ -178,73 +204,74 @@ impl AttentionLayer {
         let (h, hd) = (self.heads, self.head_dim);
         let inner = h * hd;
         let e = edges.len();
-        let n = edges.num_dst;
-        let q = dn.apply(&self.to_q)?.reshape((n, modes * inner))?;
-        let mut k = sn.apply(&self.to_k)?.index_select(&edges.src, 0)?;
-        let mut v = sn.apply(&self.to_v)?.index_select(&edges.src, 0)?;
-        match (r, &self.to_r, &self.prenorm_r) {
+        // Keys and values side by side, [E, 2·inner]: k_j = W_k x_j + W_kr ρ, v_j = W_v x_j + b_v +
+        // W_vr ρ + b_vr, as one node matmul, one gather and one edge matmul. Both biases go on the
+        // node side (N_s rows instead of E), the edge matmul needs none.
+        let v_bias = |extra: Option<&Tensor>| -> Result<Tensor> {
+            let bv = bias(&self.to_v)?;
+            let bv = match extra {
+                Some(b) => (bv + b)?,
+                None => bv,
+            };
+            Tensor::cat(&[&Tensor::zeros(inner, bv.dtype(), bv.device())?, &bv], 0)
+        };
+        let w_kv = Tensor::cat(&[self.to_k.weight(), self.to_v.weight()], 0)?;
+        let kv = match (r, &self.to_r, &self.prenorm_r) {
             (Some(r), Some((to_k_r, to_v_r)), Some(norm)) => {
-                let rho = r.apply(norm)?;
-                k = (k + rho.apply(to_k_r)?)?;
-                v = (v + rho.apply(to_v_r)?)?;
+                let node = linear_forward(&Linear::new(w_kv, Some(v_bias(to_v_r.bias())?)), sn)?;
+                let w_r = Tensor::cat(&[to_k_r.weight(), to_v_r.weight()], 0)?;
+                let edge = linear_forward(&Linear::new(w_r, None), &r.apply(norm)?)?;
+                let src = edges.src.to_vec1::<u32>()?;
+                node.apply_op2(&edge, GatherAdd { src })?
             }
-            (None, None, None) => {}
+            (None, None, None) => linear_forward(&Linear::new(w_kv, Some(v_bias(None)?)), sn)?
+                .index_select(&edges.src, 0)?,
             _ => candle_core::bail!(
                 "attention: edge embedding given to a layer without one, or missing"
             ),
-        }
-        if let Some(g) = &edges.gate {
-            v = v.broadcast_mul(&g.reshape((e, 1))?)?;
-        }
-        let qe = q.index_select(&edges.dst, 0)?.reshape((e, modes, h, hd))?;
-        let scores = qe
-            .broadcast_mul(&k.reshape((e, 1, h, hd))?)?
-            .sum(D::Minus1)?;
-        let scores = (scores * (1.0 / (hd as f64).sqrt()))?;
+        };
+        let (k, v) = (kv.narrow(1, 0, inner)?, kv.narrow(1, inner, inner)?);
+        let seg = Segments::new(&edges.dst_host, edges.num_dst)?;
+        let shape = HeadShape {
+            modes,
+            heads: h,
+            head_dim: hd,
+        };
+        let scores = q.apply_op2(
+            &k,
+            EdgeScores {
+                seg: seg.clone(),
+                shape,
+                scale: 1.0 / (hd as f32).sqrt(),
+            },
+        )?;
         let scores = match &edges.bias {
-            Some(b) => scores.broadcast_add(&b.reshape((e, 1, 1))?)?,
+            Some(b) => scores.broadcast_add(&b.reshape((e, 1))?)?,
             None => scores,
         };
-        let scores = scores.reshape((e, modes * h))?;
-        let shift = segment_max(&scores, &edges.dst_host, n)?;
-        let ex = (scores - shift)?.exp()?;
-        let den = Tensor::zeros((n, modes * h), ex.dtype(), ex.device())?
-            .index_add(&edges.dst, &ex, 0)?;
-        let alpha = ex.div(&den.index_select(&edges.dst, 0)?)?;
-        let alpha = dropout(&alpha, self.dropout, train)?;
-        let msg = alpha
-            .reshape((e, modes, h, 1))?
-            .broadcast_mul(&v.reshape((e, 1, h, hd))?)?
-            .reshape((e, modes * inner))?;
-        Tensor::zeros((n, modes * inner), msg.dtype(), msg.device())?
-            .index_add(&edges.dst, &msg, 0)?
-            .reshape((n * modes, inner))
+        let alpha = scores.apply_op1(SegmentSoftmax { seg: seg.clone() })?;
+        let mut alpha = dropout(&alpha, self.dropout, train)?;
+        // CAIP's value gate w_e: Σ α (w v) = Σ (α w) v, applied on the [E, K·H] weights instead of
+        // the [E, inner] values.
+        if let Some(g) = &edges.gate {
+            alpha = alpha.broadcast_mul(&g.reshape((e, 1))?)?;
+        }
+        alpha.apply_op2(&v, SegmentAggregate { seg, shape })
     }
 }
 
-/// Per edge, the maximum logit over all edges into the same destination (per column), detached:
-/// subtracting it keeps exp() in range and leaves softmax and its gradient unchanged.
-fn segment_max(scores: &Tensor, dst: &[u32], num_dst: usize) -> Result<Tensor> {
-    let (e, c) = scores.dims2()?;
-    let s = scores.detach().flatten_all()?.to_vec1::<f32>()?;
-    let mut mx = vec![f32::NEG_INFINITY; num_dst * c];
-    for (row, &d) in s.chunks_exact(c).zip(dst) {
-        let m = &mut mx[d as usize * c..(d as usize + 1) * c];
-        for (a, &b) in m.iter_mut().zip(row) {
-            *a = a.max(b);
-        }
+/// A layer's bias, refusing a layer built without one (every layer that calls this has one).
+fn bias(l: &Linear) -> Result<Tensor> {
+    match l.bias() {
+        Some(b) => Ok(b.clone()),
+        None => candle_core::bail!("attention: projection without the expected bias"),
     }
-    let mut out = Vec::with_capacity(e * c);
-    for &d in dst {
-        out.extend_from_slice(&mx[d as usize * c..(d as usize + 1) * c]);
-    }
-    Tensor::from_vec(out, (e, c), scores.device())
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::{DType, Device};
+    use candle_core::{DType, Device, D};
     use candle_nn::VarMap;
 
     type M = Vec<Vec<f64>>;
@@ -436,33 +463,33 @@ mod tests {
             }
             t0.elapsed().as_secs_f64() * 100.0
         };
+        let seg = Segments::new(&edges.dst_host, n).unwrap();
+        let shape = HeadShape {
+            modes: 1,
+            heads: h,
+            head_dim: hd,
+        };
         let edge_list = || {
             let ke = (k.index_select(&edges.src, 0).unwrap() + &kr).unwrap();
-            let qe = q.index_select(&edges.dst, 0).unwrap();
-            let sc = (qe * &ke)
-                .unwrap()
-                .reshape((e, h, hd))
-                .unwrap()
-                .sum(D::Minus1)
+            let sc = q
+                .apply_op2(
+                    &ke,
+                    EdgeScores {
+                        seg: seg.clone(),
+                        shape,
+                        scale: 1.0,
+                    },
+                )
                 .unwrap();
-            let sh = segment_max(&sc, &edges.dst_host, n).unwrap();
-            let ex = (sc - sh).unwrap().exp().unwrap();
-            let den = Tensor::zeros((n, h), DType::F32, &dev)
-                .unwrap()
-                .index_add(&edges.dst, &ex, 0)
-                .unwrap();
-            let a = ex.div(&den.index_select(&edges.dst, 0).unwrap()).unwrap();
-            let msg = a
-                .reshape((e, h, 1))
-                .unwrap()
-                .broadcast_mul(&ke.reshape((e, h, hd)).unwrap())
-                .unwrap()
-                .reshape((e, inner))
-                .unwrap();
-            Tensor::zeros((n, inner), DType::F32, &dev)
-                .unwrap()
-                .index_add(&edges.dst, &msg, 0)
-                .unwrap()
+            let a = sc.apply_op1(SegmentSoftmax { seg: seg.clone() }).unwrap();
+            a.apply_op2(
+                &ke,
+                SegmentAggregate {
+                    seg: seg.clone(),
+                    shape,
+                },
+            )
+            .unwrap()
         };
         // Padded: [N, deg_max] slots, missing ones point at edge 0 and are masked with −1e9.
         let deg_max = 60;

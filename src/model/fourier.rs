@@ -1,9 +1,12 @@
 //! Fourier embedding (QCNET_SPEC §2.2): continuous features → D through learnable frequencies and one
 //! small MLP per input dimension, plus categorical embeddings, then LayerNorm → ReLU → Linear.
 
-use super::layers::{linear, LayerNorm};
-use candle_core::{Module, Result, Tensor};
+use super::layers::{
+    avx2_dispatch, layer_norm_relu_cat, linear, matmul, with_bias_column, LayerNorm,
+};
+use candle_core::{Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
+use std::mem::MaybeUninit;
 
 #[derive(Clone, Debug)]
 pub struct FourierEmbedding {
@@ -62,38 +65,35 @@ impl FourierEmbedding {
             let Some(u) = continuous else {
                 candle_core::bail!("Fourier embedding: continuous input missing");
             };
-            let mut hs = Vec::with_capacity(self.first.len());
-            for (d, (fc, norm)) in self.first.iter().enumerate() {
-                let ud = u.narrow(1, d, 1)?.contiguous()?;
-                let z = ud.apply_op2(&freqs.narrow(0, d, 1)?.contiguous()?, FourierFeatures)?;
-                hs.push(z.apply(fc)?.apply(norm)?.relu()?);
+            // All input dimensions at once: features [D_in, N, 2F + 2] (the last column is 1, so
+            // that each first Linear's bias rides inside its matmul), one batched matmul with the
+            // per-dimension weights [W_d | b_d] → [D_in, N, D], then one op for the D_in
+            // LayerNorms and ReLUs that writes the [N, D_in·D] input of the joint second Linear.
+            let z = u.contiguous()?.apply_op2(freqs, FourierFeatures)?;
+            let w1 = self
+                .first
+                .iter()
+                .map(|(fc, _)| match fc.bias() {
+                    Some(b) => Tensor::cat(&[fc.weight(), &b.unsqueeze(1)?], 1),
+                    None => candle_core::bail!("Fourier embedding: first Linear without bias"),
+                })
+                .collect::<Result<Vec<_>>>()?;
+            let h1 = matmul(&z, &Tensor::stack(&w1, 0)?.t()?)?;
+            let norms: Vec<&LayerNorm> = self.first.iter().map(|(_, n)| n).collect();
+            let hcat = layer_norm_relu_cat(&h1, &norms)?;
+            // Σ_d Linear_d(h_d) = [h_1 … h_n 1] · [W_1 … W_n Σ b_d]ᵀ: one matmul instead of n plus
+            // a stack-and-sum, the biases riding on the 1s column. The weights are concatenated per
+            // call so that training updates are seen.
+            let mut ws: Vec<Tensor> = self.second.iter().map(|l| l.weight().clone()).collect();
+            let mut b = Tensor::zeros(self.out.weight().dim(0)?, u.dtype(), u.device())?;
+            for l in &self.second {
+                let Some(bd) = l.bias() else {
+                    candle_core::bail!("Fourier embedding: second Linear without bias");
+                };
+                b = (b + bd)?;
             }
-            // Σ_d Linear_d(h_d) = [h_1 … h_n] · [W_1 … W_n]ᵀ + Σ b_d: one matmul instead of n plus a
-            // stack-and-sum. The weights are concatenated per call so that training updates are seen.
-            let (w, b) = if self.second.len() == 1 {
-                (
-                    self.second[0].weight().clone(),
-                    self.second[0].bias().cloned(),
-                )
-            } else {
-                let ws: Vec<&Tensor> = self.second.iter().map(|l| l.weight()).collect();
-                let mut b: Option<Tensor> = None;
-                for l in &self.second {
-                    if let Some(bd) = l.bias() {
-                        b = Some(match b {
-                            Some(acc) => (acc + bd)?,
-                            None => bd.clone(),
-                        });
-                    }
-                }
-                (Tensor::cat(&ws, 1)?, b)
-            };
-            let hcat = if hs.len() == 1 {
-                hs.swap_remove(0)
-            } else {
-                Tensor::cat(&hs, 1)?
-            };
-            h = Some(Linear::new(w, b).forward(&hcat)?);
+            ws.push(b.unsqueeze(1)?);
+            h = Some(matmul(&hcat, &Tensor::cat(&ws, 1)?.t()?)?);
         }
         for c in categorical {
             h = Some(match h {
@@ -104,24 +104,30 @@ impl FourierEmbedding {
         let Some(h) = h else {
             candle_core::bail!("Fourier embedding: neither continuous nor categorical input");
         };
-        h.apply(&self.out_norm)?.relu()?.apply(&self.out)
+        let hn = layer_norm_relu_cat(&h.unsqueeze(0)?, &[&self.out_norm])?;
+        matmul(&hn, &with_bias_column(&self.out)?.t()?)
     }
 }
 
-/// z = [cos φ (F), sin φ (F), u] with φ = (u · Φ) · 2 · π rounded in f32 step by step as the reference
-/// does, for a column u [N, 1] and one frequency row Φ [1, F]. One pass instead of
-/// mul/affine/cos/sin/cat, with cos and sin from one shared range reduction (libm's scalar f32
-/// cos and sin were the largest single cost of the edge embeddings).
+/// For u [N, D_in] and frequencies Φ [D_in, F]: z [D_in, N, 2F + 2] with
+/// z[d, i] = [cos φ (F), sin φ (F), u_id, 1], φ = (u_id · Φ_d) · 2 · π rounded in f32 step by step
+/// as the reference does. One pass instead of mul/affine/cos/sin/cat per dimension, with cos and
+/// sin from one shared range reduction (libm's scalar f32 cos and sin were the largest single cost
+/// of the edge embeddings), vectorised (AVX2 where available, see `layers::avx2_dispatch`).
 struct FourierFeatures;
 
 /// (cos x, sin x) for an f32 argument: reduction by π/2 in f64 (exact enough for |x| < 10⁶), then
-/// Taylor polynomials on [−π/4, π/4] (error < 1e-9, far below f32 resolution).
-#[inline]
+/// Taylor polynomials on [−π/4, π/4] (error < 1e-9, far below f32 resolution). Branch-free (the
+/// quadrant picks and signs are bit operations), so that loops over it vectorise.
+#[inline(always)]
 fn cos_sin(x: f32) -> (f32, f32) {
-    // Round to nearest by the 1.5·2⁵² trick: `f64::round` is a libm call on baseline x86-64.
+    // Round to nearest by the 1.5·2⁵² trick: `f64::round` is a libm call on baseline x86-64. The
+    // low mantissa bits of t then hold the quadrant k mod 4 (1.5·2⁵² is a multiple of 4).
     const MAGIC: f64 = 6_755_399_441_055_744.0;
     let x = x as f64;
-    let k = (x * std::f64::consts::FRAC_2_PI + MAGIC) - MAGIC;
+    let t = x * std::f64::consts::FRAC_2_PI + MAGIC;
+    let k = t - MAGIC;
+    let q = t.to_bits();
     let r = x - k * std::f64::consts::FRAC_PI_2;
     let r2 = r * r;
     let s = r
@@ -134,17 +140,43 @@ fn cos_sin(x: f32) -> (f32, f32) {
             + r2 * (1.0 / 24.0
                 + r2 * (-1.0 / 720.0
                     + r2 * (1.0 / 40320.0 + r2 * (-1.0 / 3628800.0 + r2 / 479001600.0)))));
-    let (c, s) = match (k as i64) & 3 {
-        0 => (c, s),
-        1 => (-s, c),
-        2 => (-c, -s),
-        _ => (s, -c),
-    };
-    (c as f32, s as f32)
+    // Quadrant k: (cos, sin) = (c, s), (−s, c), (−c, −s), (s, −c) for k mod 4 = 0, 1, 2, 3.
+    let (a, b) = if q & 1 == 0 { (c, s) } else { (s, c) };
+    let a = f64::from_bits(a.to_bits() ^ (((q + 1) & 2) << 62));
+    let b = f64::from_bits(b.to_bits() ^ ((q & 2) << 62));
+    (a as f32, b as f32)
 }
 
+#[inline(always)]
 fn phase(u: f32, f: f32) -> f32 {
     u * f * 2.0 * std::f32::consts::PI
+}
+
+/// One feature row: `row` (2F + 2 slots, all written) = [cos φ, sin φ, x, 1] for the frequencies
+/// `f`.
+#[inline(always)]
+fn feature_row(x: f32, f: &[f32], row: &mut [MaybeUninit<f32>]) {
+    let nf = f.len();
+    let (cos, rest) = row.split_at_mut(nf);
+    let (sin, tail) = rest.split_at_mut(nf);
+    for ((c, s), &fk) in cos.iter_mut().zip(sin.iter_mut()).zip(f) {
+        let (cv, sv) = cos_sin(phase(x, fk));
+        c.write(cv);
+        s.write(sv);
+    }
+    tail[0].write(x);
+    tail[1].write(1.0);
+}
+
+avx2_dispatch! {
+    /// Rows `first..` of the features of one input dimension (`u` strided by `du`); writes every
+    /// slot of `out`.
+    fn feature_rows(u: &[f32], du: usize, f: &[f32], first: usize, out: &mut [MaybeUninit<f32>]) {
+        let w = 2 * f.len() + 2;
+        for (i, row) in out.chunks_exact_mut(w).enumerate() {
+            feature_row(u[(first + i) * du], f, row);
+        }
+    }
 }
 
 impl candle_core::CustomOp2 for FourierFeatures {
@@ -161,19 +193,29 @@ impl candle_core::CustomOp2 for FourierFeatures {
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
         let u = f32_contiguous(su, lu, "input")?;
         let f = f32_contiguous(sf, lf, "frequencies")?;
-        let nf = f.len();
-        let w = 2 * nf + 1;
-        let mut z = vec![0f32; u.len() * w];
-        super::layers::par_rows(&mut z, w, |i, row| {
-            let x = u[i];
-            for (k, &fk) in f.iter().enumerate() {
-                let (c, s) = cos_sin(phase(x, fk));
-                row[k] = c;
-                row[nf + k] = s;
-            }
-            row[2 * nf] = x;
-        });
-        Ok((candle_core::CpuStorage::F32(z), (u.len(), w).into()))
+        let (n, din) = lu.shape().dims2()?;
+        let (fd, nf) = lf.shape().dims2()?;
+        if fd != din {
+            candle_core::bail!("Fourier features: {din} input dimensions, {fd} frequency rows");
+        }
+        let w = 2 * nf + 2;
+        // Rows of the [D_in·N, w] output in parallel blocks; a block may span two dimensions.
+        // SAFETY: the loop covers the whole block (`take` rows at a time, until it is empty), and
+        // `feature_rows` writes every slot of the rows it is given.
+        let z = unsafe {
+            super::layers::uninit_row_blocks(din * n, w, |first, chunk| {
+                let (mut row, mut rest) = (first, chunk);
+                while !rest.is_empty() {
+                    let (d, i) = (row / n, row % n);
+                    let take = (n - i).min(rest.len() / w);
+                    let (head, tail) = rest.split_at_mut(take * w);
+                    feature_rows(&u[d..], din, &f[d * nf..(d + 1) * nf], i, head);
+                    rest = tail;
+                    row += take;
+                }
+            })
+        };
+        Ok((candle_core::CpuStorage::F32(z), (din, n, w).into()))
     }
 
     fn bwd(
@@ -183,24 +225,31 @@ impl candle_core::CustomOp2 for FourierFeatures {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (n, din) = u.dims2()?;
+        let nf = f.dim(1)?;
         let uv = u.flatten_all()?.to_vec1::<f32>()?;
         let fv = f.flatten_all()?.to_vec1::<f32>()?;
         let g = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let nf = fv.len();
-        let w = 2 * nf + 1;
+        let w = 2 * nf + 2;
         let tau = 2.0 * std::f32::consts::PI;
         let mut gu = vec![0f32; uv.len()];
-        let mut gf = vec![0f32; nf];
-        for ((gr, &x), gx) in g.chunks_exact(w).zip(&uv).zip(gu.iter_mut()) {
-            // d/dφ: cos → −sin, sin → cos; dφ/du = 2πΦ, dφ/dΦ = 2πu.
-            let mut acc = gr[2 * nf];
-            for (k, &fk) in fv.iter().enumerate() {
-                let (c, s) = cos_sin(phase(x, fk));
-                let dphi = -s * gr[k] + c * gr[nf + k];
-                acc += dphi * tau * fk;
-                gf[k] += dphi * tau * x;
+        let mut gf = vec![0f32; fv.len()];
+        for d in 0..din {
+            let fd = &fv[d * nf..(d + 1) * nf];
+            let gfd = &mut gf[d * nf..(d + 1) * nf];
+            for (i, gr) in g[d * n * w..(d + 1) * n * w].chunks_exact(w).enumerate() {
+                // d/dφ: cos → −sin, sin → cos; dφ/du = 2πΦ, dφ/dΦ = 2πu; the constant column has
+                // no gradient.
+                let x = uv[i * din + d];
+                let mut acc = gr[2 * nf];
+                for (k, &fk) in fd.iter().enumerate() {
+                    let (c, s) = cos_sin(phase(x, fk));
+                    let dphi = -s * gr[k] + c * gr[nf + k];
+                    acc += dphi * tau * fk;
+                    gfd[k] += dphi * tau * x;
+                }
+                gu[i * din + d] = acc;
             }
-            *gx = acc;
         }
         Ok((
             Some(Tensor::from_vec(gu, u.shape(), u.device())?),
@@ -272,13 +321,25 @@ mod tests {
         }
     }
 
-    /// The custom op's gradients against finite differences of its forward.
+    /// The custom op's layout ([D_in, N, 2F + 2]) and its gradients against finite differences of
+    /// its forward, with two input dimensions.
     #[test]
     fn fourier_features_backward() {
         let dev = Device::Cpu;
-        let u = candle_core::Var::new(&[[0.3f32], [-1.2]], &dev).unwrap();
-        let f = candle_core::Var::new(&[[0.7f32, -0.2, 1.1]], &dev).unwrap();
-        let probe = Tensor::randn(0f32, 1.0, (2, 7), &dev).unwrap();
+        let u = candle_core::Var::new(&[[0.3f32, 2.1], [-1.2, 0.4]], &dev).unwrap();
+        let f = candle_core::Var::new(&[[0.7f32, -0.2, 1.1], [0.5, 0.9, -1.3]], &dev).unwrap();
+        let z = u
+            .as_tensor()
+            .apply_op2(f.as_tensor(), FourierFeatures)
+            .unwrap();
+        assert_eq!(z.dims(), &[2, 2, 8]);
+        let row = z.get(1).unwrap().get(0).unwrap().to_vec1::<f32>().unwrap();
+        let phi = 2.1f64 * 0.9 * 2.0 * std::f64::consts::PI;
+        assert!(
+            (row[1] as f64 - phi.cos()).abs() < 1e-6 && (row[4] as f64 - phi.sin()).abs() < 1e-6
+        );
+        assert_eq!((row[6], row[7]), (2.1, 1.0));
+        let probe = Tensor::randn(0f32, 1.0, (2, 2, 8), &dev).unwrap();
         let loss = |u: &Tensor, f: &Tensor| {
             u.apply_op2(f, FourierFeatures)
                 .unwrap()
@@ -300,7 +361,7 @@ mod tests {
             .backward()
             .unwrap();
         let h = 1e-3f32;
-        for (var, n) in [(&u, 2usize), (&f, 3)] {
+        for (var, is_u) in [(&u, true), (&f, false)] {
             let grad = g
                 .get(var.as_tensor())
                 .unwrap()
@@ -314,13 +375,13 @@ mod tests {
                 .unwrap()
                 .to_vec1::<f32>()
                 .unwrap();
-            for i in 0..n {
+            for i in 0..base.len() {
                 let shifted = |d: f32| {
                     let mut v = base.clone();
                     v[i] += d;
                     Tensor::from_vec(v, var.shape(), &dev).unwrap()
                 };
-                let (up, dn) = if n == 2 {
+                let (up, dn) = if is_u {
                     (
                         loss(&shifted(h), f.as_tensor()),
                         loss(&shifted(-h), f.as_tensor()),

@@ -15,6 +15,7 @@ pub mod lanet;
 pub mod layers;
 pub mod loss;
 pub mod map_encoder;
+pub mod ops;
 pub mod weights;
 
 pub use config::{CaipConfig, Config, Pt2ptConfig};
