@@ -436,7 +436,7 @@ fn small_preset_every_parameter_gets_a_gradient() {
     check_all_gradients(&Config::small());
 }
 
-/// CAIP that keeps every edge (θ = 1, τ small enough that w == 1.0 in f32) equals the model without
+/// CAIP that keeps every edge (θ = 2, τ small enough that w == 1.0 in f32) equals the model without
 /// CAIP bit for bit; θ = 0 prunes every pl2m edge and the counts say so.
 #[test]
 fn caip_keep_everything_equals_no_caip() {
@@ -454,7 +454,9 @@ fn caip_keep_everything_equals_no_caip() {
         ..base.clone()
     };
     let vm = candle_nn::VarMap::new();
-    let with = model::weights::init(&caip(1.0), &vm, &dev, 3).unwrap();
+    // θ = 2 > every score s ∈ (0, 1), so (θ − s)/τ ≥ 100 and w == 1.0 in f32 whatever the random
+    // scorer weights (θ = 1 left w < 1 whenever a random score exceeded 0.83: a rare flake).
+    let with = model::weights::init(&caip(2.0), &vm, &dev, 3).unwrap();
     // Same VarMap: every shared weight is the same tensor, the CAIP scorers are simply unused.
     let without = model::LaNet::new(
         &base,
