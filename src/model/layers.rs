@@ -512,9 +512,16 @@ impl Module for MlpHead {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
+    use candle_core::backprop::GradStore;
     use candle_core::{Device, Var};
+
+    /// Gradients of Σ y·probe: a random probe checks every output element's backward at once
+    /// (shared by the kernel tests here and in `ops`).
+    pub(crate) fn probe_backward(y: &Tensor, probe: &Tensor) -> GradStore {
+        (y * probe).unwrap().sum_all().unwrap().backward().unwrap()
+    }
 
     /// The fused op against candle's composed (differentiable) LayerNorm: same values, same
     /// gradients for input, weight and bias.
@@ -543,18 +550,8 @@ mod tests {
             .to_scalar::<f32>()
             .unwrap();
         assert!(diff < 1e-5, "forward differs by {diff}");
-        let g1 = (ours * &probe)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        let g2 = (theirs * &probe)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let g1 = probe_backward(&ours, &probe);
+        let g2 = probe_backward(&theirs, &probe);
         for v in [&x, &w, &b] {
             let a = g1
                 .get(v.as_tensor())
@@ -631,18 +628,8 @@ mod tests {
         assert!(max(&ours, &theirs) < 1e-5);
         assert!(max(&single, &ours.narrow(1, d, d).unwrap()) == 0.0);
         let probe = Tensor::randn(0f32, 1.0, (n, g * d), &dev).unwrap();
-        let g1 = (ours * &probe)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        let g2 = (theirs * &probe)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let g1 = probe_backward(&ours, &probe);
+        let g2 = probe_backward(&theirs, &probe);
         let mut vars = vec![&x];
         for (w, b) in &norms {
             vars.push(w);

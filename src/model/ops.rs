@@ -597,6 +597,7 @@ impl CustomOp2 for GatherAdd {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::layers::tests::probe_backward;
     use candle_core::{Device, Var, D};
 
     /// The composed candle version the kernels replace (the model's previous code path).
@@ -739,18 +740,8 @@ mod tests {
             // The empty destination gets zeros in every mode.
             let empty = ours.narrow(0, 2 * modes, modes).unwrap();
             assert_eq!(max_abs(&empty, &empty.zeros_like().unwrap()), 0.0);
-            let g1 = (ours * &probe)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
-            let g2 = (theirs * &probe)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
+            let g1 = probe_backward(&ours, &probe);
+            let g2 = probe_backward(&theirs, &probe);
             for (var, name) in [(&q, "q"), (&kv, "kv")] {
                 let a = g1.get(var.as_tensor()).expect("kernel gradient missing");
                 let b = g2.get(var.as_tensor()).unwrap();
@@ -779,18 +770,8 @@ mod tests {
             (node.contiguous().unwrap().index_select(&idx, 0).unwrap() + edge.as_tensor()).unwrap();
         assert_eq!(max_abs(&ours, &theirs), 0.0);
         let probe = Tensor::randn(0f32, 1.0, (5, 3), &dev).unwrap();
-        let g1 = (ours * &probe)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        let g2 = (theirs * &probe)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let g1 = probe_backward(&ours, &probe);
+        let g2 = probe_backward(&theirs, &probe);
         for v in [&wide, &edge] {
             let a = g1.get(v.as_tensor()).expect("gather-add gradient missing");
             assert!(max_abs(a, g2.get(v.as_tensor()).unwrap()) < 1e-6);
