@@ -1,6 +1,8 @@
 //! `lanet bench`: forward latency per preset and per stage, on the real AV2 fixtures and on an AV2-size
-//! synthetic scene, with edge counts and CAIP kept/pruned edges. Weights are freshly initialised
-//! (latency does not depend on their values, except through CAIP's pruning, which is reported).
+//! synthetic scene, with edge counts and CAIP kept/pruned edges. Presets get freshly initialised
+//! weights (latency does not depend on their values, except through CAIP's pruning, which is
+//! reported); a model folder is timed with its trained weights when it has them, so its CAIP prunes
+//! what it learned to prune.
 //!
 //! It also counts the forward's matmul FLOPs (2·m·n·k of every matmul that goes through
 //! `model::layers::{matmul, linear_forward}`) and sets the achieved rate against this CPU's measured
@@ -21,7 +23,8 @@ use lanet::serve::lanet_backend::graph_config;
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Presets to time: qcnet (the spec's QCNet AV2 model, LANet additions off), paper, small, or a
-    /// model folder holding a config.json (e.g. models/lanet-small, the shipped model's size).
+    /// model folder holding a config.json and, optionally, its model.safetensors (e.g.
+    /// models/lanet-small, the shipped model).
     #[arg(
         long,
         value_delimiter = ',',
@@ -105,7 +108,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     let peak = matmul_peak(&threads);
     println!(
-        "{:<8} {:<20} {:>5} {:>5} {:>6} {:>7} {:>8} {:>8} {:>9} {:>9} {:>17} {:>7} {:>8} {:>6}",
+        "{:<8} {:<20} {:>5} {:>5} {:>6} {:>7} {:>8} {:>8} {:>8} {:>8} {:>9} {:>17} {:>7} {:>8} {:>6}",
         "preset",
         "scene",
         "batch",
@@ -114,7 +117,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "Q",
         "graph",
         "map",
-        "agent+dec",
+        "agent",
+        "decoder",
         "total",
         "CAIP kept/pruned",
         "GFLOP",
@@ -122,19 +126,27 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "%peak"
     );
     for preset in &args.presets {
-        let cfg = match preset.as_str() {
-            "qcnet" => Config::qcnet(),
-            "paper" => Config::paper(),
-            "small" => Config::small(),
+        let (cfg, trained) = match preset.as_str() {
+            "qcnet" => (Config::qcnet(), None),
+            "paper" => (Config::paper(), None),
+            "small" => (Config::small(), None),
             dir => {
-                Config::load(&std::path::Path::new(dir).join("config.json")).with_context(|| {
+                let dir = std::path::Path::new(dir);
+                let cfg = Config::load(&dir.join("config.json")).with_context(|| {
                     format!("{dir:?} is neither a preset (qcnet, paper, small) nor a model folder")
-                })?
+                })?;
+                let weights = dir.join("model.safetensors");
+                (cfg, weights.exists().then_some(weights))
             }
         };
-        let varmap = VarMap::new();
-        weights::init(&cfg, &varmap, &dev, 2023)?;
-        let model = weights::detached(&cfg, &varmap, &dev)?;
+        let model = match trained {
+            Some(path) => weights::load(&cfg, &path, &dev)?,
+            None => {
+                let varmap = VarMap::new();
+                weights::init(&cfg, &varmap, &dev, 2023)?;
+                weights::detached(&cfg, &varmap, &dev)?
+            }
+        };
         for case in &cases {
             for batch in [1, args.batch].into_iter().filter(|&b| b > 0) {
                 time_case(&model, &cfg, case, batch, args.runs, preset, peak)?;
@@ -158,7 +170,8 @@ fn time_case(
     preset: &str,
     peak: Option<f64>,
 ) -> anyhow::Result<()> {
-    let (mut graph, mut map, mut rest) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut graph, mut map, mut agent, mut dec, mut total) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut last = None;
     // Matmul FLOPs of the map encoder + forward (the same every run).
     let mut flops = 0u64;
@@ -178,7 +191,9 @@ fn time_case(
         if run > 0 {
             graph.push(t1 - t0);
             map.push(t2 - t1);
-            rest.push(t3 - t2);
+            agent.push(out.stage_times.agent_encoder);
+            dec.push(out.stage_times.decoder);
+            total.push(t3 - t0);
         }
         last = Some((inputs, out.caip));
     }
@@ -186,16 +201,28 @@ fn time_case(
         return Ok(());
     };
     let f = &inputs.features;
-    let (g, m, r) = (median(graph), median(map), median(rest));
-    let pruned = caip
-        .pl2m
-        .map(|c| format!("{}/{}", c.kept, c.pruned))
-        .unwrap_or_else(|| "off".into());
+    // Medians per column; the total is the median of whole runs (not the sum of the medians).
+    let (g, m, a, d, t) = (
+        median(graph),
+        median(map),
+        median(agent),
+        median(dec),
+        median(total),
+    );
+    // Both CAIP-scored edge sets (pl2a in the agent encoder, pl2m in the decoder) together.
+    let scored: Vec<_> = [caip.pl2a, caip.pl2m].into_iter().flatten().collect();
+    let pruned = if scored.is_empty() {
+        "off".to_string()
+    } else {
+        let kept: usize = scored.iter().map(|c| c.kept).sum();
+        let pruned: usize = scored.iter().map(|c| c.pruned).sum();
+        format!("{kept}/{pruned}")
+    };
     let gflop = flops as f64 * 1e-9;
-    let rate = gflop / (m + r).as_secs_f64();
+    let rate = gflop / (t - g).as_secs_f64();
     let of_peak = peak.map_or_else(|| "-".into(), |p| format!("{:.0}", 100.0 * rate / p));
     println!(
-        "{:<8} {:<20} {:>5} {:>5} {:>6} {:>7} {:>8.1} {:>8.1} {:>9.1} {:>9.1} {:>17} {:>7.2} {:>8.1} {:>6}",
+        "{:<8} {:<20} {:>5} {:>5} {:>6} {:>7} {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>9.1} {:>17} {:>7.2} {:>8.1} {:>6}",
         preset,
         case.name,
         batch,
@@ -204,8 +231,9 @@ fn time_case(
         f.num_points(),
         ms(g),
         ms(m),
-        ms(r),
-        ms(g + m + r),
+        ms(a),
+        ms(d),
+        ms(t),
         pruned,
         gflop,
         rate,

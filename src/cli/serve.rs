@@ -3,7 +3,9 @@
 use std::path::{Path, PathBuf};
 
 use lanet::model::Config;
-use lanet::serve::lanet_backend::{preset_of, LoadedModel};
+use lanet::scene::synth::{self, SynthConfig};
+use lanet::serve::backend::{Backend, Prepare, Work};
+use lanet::serve::lanet_backend::{preset_of, LanetBackend, LanetPrepare, LoadedModel};
 use lanet::serve::telemetry::{init_tracing, LogFormat};
 use lanet::serve::{ServeConfig, Server};
 
@@ -39,6 +41,30 @@ fn load(dir: &Path, caip_theta: Option<f32>) -> anyhow::Result<LoadedModel> {
     LoadedModel::load_with(dir, &name, preset_of(&cfg), caip_theta)
 }
 
+/// One forward on a synthetic scene before the server accepts requests. A process's first forward
+/// pays for the first touch of every activation page (kernel page faults and zeroing: ≈ 1 s for the
+/// shipped model on this project's VMs, BENCHMARKS.md §1c); without this the first client would.
+fn warm_up(prepare: &LanetPrepare, backend: &mut LanetBackend) -> anyhow::Result<()> {
+    let started = std::time::Instant::now();
+    let scene = synth::generate(0, &SynthConfig::default());
+    let targets: Vec<usize> = (0..scene.agents.len())
+        .filter(|&i| scene.agents[i].current().is_some())
+        .collect();
+    let input = prepare.prepare(&scene, &targets)?;
+    backend
+        .forecast(vec![Work {
+            input,
+            cached_map: None,
+        }])
+        .map_err(|e| e.context("warm-up forward on a synthetic scene failed"))?;
+    tracing::info!(
+        agents = scene.agents.len(),
+        ms = started.elapsed().as_millis() as u64,
+        "warm-up forward done"
+    );
+    Ok(())
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
     init_tracing(args.log_format);
     args.config.check()?;
@@ -66,7 +92,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         parameters = loaded.info.parameter_count,
         "model loaded"
     );
-    let (prepare, backend, info) = loaded.into_parts();
+    let (prepare, mut backend, info) = loaded.into_parts();
+    warm_up(&prepare, &mut backend)?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;

@@ -62,6 +62,15 @@ pub struct ModelOutput {
     pub map: MapEncoding,
     /// [A·H, D] agent encoder output.
     pub x_a: Tensor,
+    /// Wall time of the two stages this forward ran (the map encoder is timed by its caller: it
+    /// may come from a cache). candle's CPU ops are eager, so a stage's time is its compute.
+    pub stage_times: StageTimes,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StageTimes {
+    pub agent_encoder: std::time::Duration,
+    pub decoder: std::time::Duration,
 }
 
 /// Global-frame forecast of one target agent.
@@ -126,12 +135,18 @@ impl LaNet {
             Some(m) => m.clone(),
             None => self.encode_map(inputs)?,
         };
+        let t0 = std::time::Instant::now();
         let enc = self
             .agent_encoder
             .forward(inputs, &map, &self.device, self.train)?;
+        let t1 = std::time::Instant::now();
         let dec = self
             .decoder
             .forward(inputs, &map, &enc.x_a, &self.device, self.train)?;
+        let stage_times = StageTimes {
+            agent_encoder: t1 - t0,
+            decoder: t1.elapsed(),
+        };
         let caip_mean_weight = match (enc.caip_mean_weight, dec.caip_mean_weight) {
             (Some(a), Some(b)) => Some(((a + b)? * 0.5)?),
             (a, b) => a.or(b),
@@ -151,6 +166,7 @@ impl LaNet {
             caip_mean_weight,
             map,
             x_a: enc.x_a,
+            stage_times,
         })
     }
 }

@@ -19,7 +19,7 @@ pub mod ops;
 pub mod weights;
 
 pub use config::{CaipConfig, Config, Pt2ptConfig};
-pub use lanet::{Forecast, LaNet, ModelOutput};
+pub use lanet::{Forecast, LaNet, ModelOutput, StageTimes};
 pub use map_encoder::MapEncoding;
 
 /// Edges CAIP kept and removed in one forward (one edge set, whole batch).
