@@ -26,8 +26,20 @@ fn keep_freed_pages() {
     }
 }
 
+/// How long candle's CPU worker threads spin for the next op before parking. candle's default (25 k
+/// spins) parks them between most of the forward's many small ops, and every unpark is a futex
+/// wake-up; 200 k keeps them awake across an op gap: the shipped model on the AV2-size synthetic
+/// scene, 2 threads, 3 interleaved pairs of `lanet bench` runs: 110/110/124 ms → 92/93/111 ms.
+/// The cost is up to a few milliseconds of spinning after the last op of a forward. An explicit
+/// `CANDLE_BARRIER_POOL_SPIN_LIMIT` wins.
+const CANDLE_SPIN_LIMIT: &str = "200000";
+
 fn main() -> std::process::ExitCode {
     keep_freed_pages();
+    // Before any thread exists and before candle's pool reads it on its first op.
+    if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
+        std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", CANDLE_SPIN_LIMIT);
+    }
     let args = cli::Cli::parse();
     match cli::run(args) {
         Ok(()) => std::process::ExitCode::SUCCESS,
