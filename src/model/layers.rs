@@ -50,17 +50,17 @@ pub fn take_matmul_flops() -> u64 {
     MATMUL_FLOPS.with(|c| c.replace(0))
 }
 
-/// `a.matmul(b)`, counted in [`take_matmul_flops`].
+/// `a.matmul(b)` without a zero-filled output ([`super::gemm`]), counted in [`take_matmul_flops`].
 pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
-    let out = a.matmul(b)?;
+    let out = super::gemm::matmul(a, b)?;
     count_matmul(&out, a.dim(D::Minus1)?);
     Ok(out)
 }
 
-/// `l.forward(x)`, counted in [`take_matmul_flops`]. `x` should be 2-D (rows × features): candle's
+/// `l.forward(x)` with the bias fused into the matmul ([`super::gemm`]), counted in [`take_matmul_flops`]. `x` should be 2-D (rows × features): candle's
 /// 3-D Linear runs a slow batched loop.
 pub fn linear_forward(l: &candle_nn::Linear, x: &Tensor) -> Result<Tensor> {
-    let out = l.forward(x)?;
+    let out = super::gemm::linear(l, x)?;
     count_matmul(&out, x.dim(D::Minus1)?);
     Ok(out)
 }
