@@ -1,12 +1,14 @@
 //! Fourier embedding (QCNET_SPEC §2.2): continuous features → D through learnable frequencies and one
 //! small MLP per input dimension, plus categorical embeddings, then LayerNorm → ReLU → Linear.
 
+use super::fourier_fused::{self, FusedWeights};
 use super::layers::{
     avx2_dispatch, layer_norm_relu_cat, linear, matmul, with_bias_column, LayerNorm,
 };
 use candle_core::{Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
 use std::mem::MaybeUninit;
+use std::sync::{Arc, OnceLock};
 
 #[derive(Clone, Debug)]
 pub struct FourierEmbedding {
@@ -18,6 +20,9 @@ pub struct FourierEmbedding {
     second: Vec<Linear>,
     out_norm: LayerNorm,
     out: Linear,
+    /// Host copies of the weights for the fused inference kernel, made on the first inference call
+    /// (weights that are not training variables never change).
+    fused: OnceLock<Arc<FusedWeights>>,
 }
 
 impl FourierEmbedding {
@@ -55,11 +60,88 @@ impl FourierEmbedding {
             second,
             out_norm: LayerNorm::new(&vb.pp("to_out.0"), hidden)?,
             out: linear(&vb.pp("to_out.2"), hidden, hidden, true)?,
+            fused: OnceLock::new(),
         })
+    }
+
+    /// Whether the fused inference kernel applies: continuous inputs, f32 on the CPU, and weights
+    /// that are not training variables (those need the composed ops' backward and change per step).
+    fn fusable(&self, u: &Tensor) -> bool {
+        match &self.freqs {
+            Some(f) => {
+                !f.is_variable()
+                    && !self.out.weight().is_variable()
+                    && u.device().is_cpu()
+                    && u.dtype() == candle_core::DType::F32
+            }
+            None => false,
+        }
+    }
+
+    fn fused_weights(&self) -> Result<Arc<FusedWeights>> {
+        if let Some(w) = self.fused.get() {
+            return Ok(w.clone());
+        }
+        let Some(freqs) = &self.freqs else {
+            candle_core::bail!("Fourier embedding: no continuous input to fuse");
+        };
+        let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+        let (din, nf) = freqs.dims2()?;
+        let d = self.out.weight().dim(0)?;
+        let (mut w1, mut ln1_w, mut ln1_b) = (Vec::new(), Vec::new(), Vec::new());
+        for (fc, norm) in &self.first {
+            w1.extend(flat(&with_bias_column(fc)?)?);
+            ln1_w.extend(flat(norm.weight())?);
+            ln1_b.extend(flat(norm.bias())?);
+        }
+        let mut ws: Vec<Tensor> = self.second.iter().map(|l| l.weight().clone()).collect();
+        let mut b = Tensor::zeros(d, freqs.dtype(), freqs.device())?;
+        for l in &self.second {
+            let Some(bd) = l.bias() else {
+                candle_core::bail!("Fourier embedding: second Linear without bias");
+            };
+            b = (b + bd)?;
+        }
+        ws.push(b.unsqueeze(1)?);
+        let w = Arc::new(FusedWeights {
+            din,
+            nf,
+            d,
+            freqs: flat(freqs)?,
+            w1,
+            ln1_w,
+            ln1_b,
+            w2: flat(&Tensor::cat(&ws, 1)?)?,
+            ln_out_w: flat(self.out_norm.weight())?,
+            ln_out_b: flat(self.out_norm.bias())?,
+            w_out: flat(&with_bias_column(&self.out)?)?,
+        });
+        // A concurrent first call may have won the race; either copy is the same.
+        Ok(self.fused.get_or_init(|| w).clone())
     }
 
     /// `continuous`: [N, D_in] (required iff D_in > 0); `categorical`: embeddings [N, D] to add.
     pub fn forward(&self, continuous: Option<&Tensor>, categorical: &[&Tensor]) -> Result<Tensor> {
+        if let Some(u) = continuous.filter(|u| self.fusable(u)) {
+            let mut cat: Option<Tensor> = None;
+            for c in categorical {
+                cat = Some(match cat {
+                    Some(acc) => (acc + *c)?,
+                    None => (*c).clone(),
+                });
+            }
+            return fourier_fused::forward(&self.fused_weights()?, u, cat.as_ref());
+        }
+        self.forward_composed(continuous, categorical)
+    }
+
+    /// The embedding as differentiable tensor ops (training, and the reference for the fused
+    /// kernel).
+    pub fn forward_composed(
+        &self,
+        continuous: Option<&Tensor>,
+        categorical: &[&Tensor],
+    ) -> Result<Tensor> {
         let mut h: Option<Tensor> = None;
         if let Some(freqs) = &self.freqs {
             let Some(u) = continuous else {
@@ -155,7 +237,7 @@ fn phase(u: f32, f: f32) -> f32 {
 /// One feature row: `row` (2F + 2 slots, all written) = [cos φ, sin φ, x, 1] for the frequencies
 /// `f`.
 #[inline(always)]
-fn feature_row(x: f32, f: &[f32], row: &mut [MaybeUninit<f32>]) {
+pub(super) fn feature_row(x: f32, f: &[f32], row: &mut [MaybeUninit<f32>]) {
     let nf = f.len();
     let (cos, rest) = row.split_at_mut(nf);
     let (sin, tail) = rest.split_at_mut(nf);
@@ -476,6 +558,63 @@ mod tests {
                     o[c]
                 );
             }
+        }
+    }
+
+    /// The fused inference kernel against the composed ops, with every weight (LayerNorms
+    /// included) random: several input widths, with and without categorical inputs, row counts
+    /// that are not multiples of the kernel's block and large enough to run in parallel blocks.
+    #[test]
+    fn fused_matches_composed() {
+        let dev = Device::Cpu;
+        for (din, d, nf, n, with_cat) in [
+            (1, 16, 4, 5, false),
+            (3, 32, 8, 1000, true),
+            (4, 32, 8, 2500, false),
+            (3, 64, 16, 130, true),
+        ] {
+            let vm = VarMap::new();
+            let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+            let emb = FourierEmbedding::new(&vb.pp("e"), din, d, nf).unwrap();
+            for var in vm.data().lock().unwrap().values() {
+                let t = (var.as_tensor() + Tensor::randn(0f32, 0.3, var.shape(), &dev).unwrap())
+                    .unwrap();
+                var.set(&t).unwrap();
+            }
+            let u = (Tensor::randn(0f32, 1.0, (n, din), &dev).unwrap() * 20.0).unwrap();
+            let cat = Tensor::randn(0f32, 1.0, (n, d), &dev).unwrap();
+            let cats: Vec<&Tensor> = if with_cat { vec![&cat] } else { vec![] };
+            let composed = emb.forward_composed(Some(&u), &cats).unwrap();
+            assert!(
+                !emb.fusable(&u),
+                "training variables must take the composed path"
+            );
+            let fused =
+                fourier_fused::forward(&emb.fused_weights().unwrap(), &u, with_cat.then_some(&cat))
+                    .unwrap();
+            let diff = (&composed - &fused)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            let scale = composed
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(
+                diff <= 1e-5 * scale.max(1.0),
+                "din {din} d {d} n {n}: max diff {diff} (scale {scale})"
+            );
         }
     }
 }

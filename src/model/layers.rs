@@ -209,6 +209,16 @@ impl LayerNorm {
     }
 }
 
+impl LayerNorm {
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    pub fn bias(&self) -> &Tensor {
+        &self.bias
+    }
+}
+
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         x.contiguous()?
@@ -475,7 +485,7 @@ fn sum8(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
 /// Mean and 1/sqrt(biased variance + eps) of one row, two-pass (mean, then centred squares) as
 /// PyTorch's CPU kernel, which keeps parity with the reference at 1e-6.
 #[inline(always)]
-fn row_stats(x: &[f32]) -> (f32, f32) {
+pub(crate) fn row_stats(x: &[f32]) -> (f32, f32) {
     let n = x.len() as f32;
     let mean = sum8(x, |v| v) / n;
     let var = sum8(x, |v| (v - mean) * (v - mean)) / n;

@@ -9,6 +9,7 @@ pub mod config;
 pub mod decoder;
 pub mod edges;
 pub mod fourier;
+pub mod fourier_fused;
 pub mod gemm;
 pub mod golden;
 pub mod gru;
