@@ -566,6 +566,7 @@ mod tests {
     /// that are not multiples of the kernel's block and large enough to run in parallel blocks.
     #[test]
     fn fused_matches_composed() {
+        use crate::model::layers::tests::{max_abs, max_abs_diff};
         let dev = Device::Cpu;
         for (din, d, nf, n, with_cat) in [
             (1, 16, 4, 5, false),
@@ -592,25 +593,8 @@ mod tests {
             let fused =
                 fourier_fused::forward(&emb.fused_weights().unwrap(), &u, with_cat.then_some(&cat))
                     .unwrap();
-            let diff = (&composed - &fused)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            let scale = composed
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let diff = max_abs_diff(&composed, &fused);
+            let scale = max_abs(&composed);
             assert!(
                 diff <= 1e-5 * scale.max(1.0),
                 "din {din} d {d} n {n}: max diff {diff} (scale {scale})"

@@ -12,7 +12,7 @@
 //! two paths are checked against each other (`tests::fused_matches_composed`).
 
 use super::fourier::feature_row;
-use super::layers::{avx2_dispatch, row_stats, uninit_row_blocks};
+use super::layers::{add_matmul_flops, avx2_dispatch, row_stats, uninit_row_blocks};
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use std::mem::MaybeUninit;
 use std::sync::Arc;
@@ -201,6 +201,16 @@ pub fn forward(w: &Arc<FusedWeights>, u: &Tensor, cat: Option<&Tensor>) -> Resul
         Some(c) => c.contiguous()?,
         None => Tensor::zeros(0, u.dtype(), u.device())?,
     };
-    u.contiguous()?
-        .apply_op2_no_bwd(&cat, &FusedEmbedding(w.clone()))
+    let out = u
+        .contiguous()?
+        .apply_op2_no_bwd(&cat, &FusedEmbedding(w.clone()))?;
+    // The three block matmuls per row, as `lanet bench` counts the composed path's.
+    let (n, d, din, zw) = (
+        u.dim(0)? as u64,
+        w.d as u64,
+        w.din as u64,
+        2 * w.nf as u64 + 2,
+    );
+    add_matmul_flops(2 * n * d * (din * zw + din * d + 1 + d + 1));
+    Ok(out)
 }

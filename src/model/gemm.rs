@@ -286,21 +286,8 @@ pub fn linear(l: &candle_nn::Linear, x: &Tensor) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::layers::tests::probe_backward;
+    use crate::model::layers::tests::{max_abs_diff, probe_backward};
     use candle_core::{Device, Var};
-
-    fn close(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    }
 
     /// Forward and backward against candle's matmul, on contiguous, transposed and batched (one
     /// side broadcast) operands.
@@ -335,7 +322,7 @@ mod tests {
         for (i, (x, y, vars)) in cases.iter().enumerate() {
             let ours = matmul(x, y).unwrap();
             let theirs = x.matmul(&y.contiguous().unwrap()).unwrap();
-            assert!(close(&ours, &theirs) < 1e-5, "case {i} forward");
+            assert!(max_abs_diff(&ours, &theirs) < 1e-5, "case {i} forward");
             let probe = Tensor::randn(0f32, 1.0, ours.shape(), &dev).unwrap();
             let (g1, g2) = (
                 probe_backward(&ours, &probe),
@@ -343,7 +330,7 @@ mod tests {
             );
             for v in vars {
                 let (a, b) = (g1.get(v).unwrap(), g2.get(v).unwrap());
-                assert!(close(a, b) < 1e-4, "case {i} gradient");
+                assert!(max_abs_diff(a, b) < 1e-4, "case {i} gradient");
             }
         }
     }
@@ -361,14 +348,14 @@ mod tests {
         for input in [x.as_tensor().clone(), xt] {
             let ours = linear(&l, &input).unwrap();
             let theirs = l.forward(&input).unwrap();
-            assert!(close(&ours, &theirs) < 1e-5);
+            assert!(max_abs_diff(&ours, &theirs) < 1e-5);
             let probe = Tensor::randn(0f32, 1.0, ours.shape(), &dev).unwrap();
             let (g1, g2) = (
                 probe_backward(&ours, &probe),
                 probe_backward(&theirs, &probe),
             );
             for v in [&x, &w, &b] {
-                assert!(close(g1.get(v).unwrap(), g2.get(v).unwrap()) < 1e-4);
+                assert!(max_abs_diff(g1.get(v).unwrap(), g2.get(v).unwrap()) < 1e-4);
             }
         }
     }

@@ -41,7 +41,12 @@ thread_local! {
 }
 
 fn count_matmul(out: &Tensor, k: usize) {
-    let flops = 2 * (out.elem_count() * k) as u64;
+    add_matmul_flops(2 * (out.elem_count() * k) as u64);
+}
+
+/// Adds matmul FLOPs done outside [`matmul`] / [`linear_forward`] (kernels that call gemm
+/// themselves) to this thread's count.
+pub fn add_matmul_flops(flops: u64) {
     MATMUL_FLOPS.with(|c| c.set(c.get() + flops));
 }
 
@@ -533,6 +538,23 @@ pub(crate) mod tests {
         (y * probe).unwrap().sum_all().unwrap().backward().unwrap()
     }
 
+    /// max |t| over all elements.
+    pub(crate) fn max_abs(t: &Tensor) -> f32 {
+        t.abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    /// max |a − b| over all elements (the kernel tests' comparison with composed ops).
+    pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        max_abs(&(a - b).unwrap())
+    }
+
     /// The fused op against candle's composed (differentiable) LayerNorm: same values, same
     /// gradients for input, weight and bias.
     #[test]
@@ -620,18 +642,7 @@ pub(crate) mod tests {
         let theirs = Tensor::cat(&parts, 1).unwrap();
         // Row 0 of group 1 alone through forward_relu matches its slice of the grouped output.
         let single = lns[1].forward_relu(&x.as_tensor().get(1).unwrap()).unwrap();
-        let max = |a: &Tensor, b: &Tensor| {
-            (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-        };
+        let max = max_abs_diff;
         assert_eq!(with_ones.dims(), &[n, g * d + 1]);
         let ones = with_ones.narrow(1, g * d, 1).unwrap();
         assert_eq!(max(&ones, &ones.ones_like().unwrap()), 0.0);

@@ -597,7 +597,7 @@ impl CustomOp2 for GatherAdd {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::layers::tests::probe_backward;
+    use crate::model::layers::tests::{max_abs_diff, probe_backward};
     use candle_core::{Device, Var, D};
 
     /// The composed candle version the kernels replace (the model's previous code path).
@@ -696,19 +696,6 @@ mod tests {
         a.apply_op2(&v, SegmentAggregate { seg, shape }).unwrap()
     }
 
-    fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    }
-
     /// Kernels against the composed ops, values and gradients of q and of the joint [k | v]
     /// tensor (read through column slices, as the layer does): unsorted destinations, one
     /// destination without edges, K = 3 broadcast modes, and the K = 1 case.
@@ -735,18 +722,18 @@ mod tests {
             let scale = 0.5;
             let ours = fused(q.as_tensor(), kv.as_tensor(), &dst, n, shape, scale as f32);
             let theirs = composed(q.as_tensor(), kv.as_tensor(), (&src, &dst), n, shape, scale);
-            let d = max_abs(&ours, &theirs);
+            let d = max_abs_diff(&ours, &theirs);
             assert!(d < 1e-6, "modes {modes}: forward differs by {d}");
             // The empty destination gets zeros in every mode.
             let empty = ours.narrow(0, 2 * modes, modes).unwrap();
-            assert_eq!(max_abs(&empty, &empty.zeros_like().unwrap()), 0.0);
+            assert_eq!(max_abs_diff(&empty, &empty.zeros_like().unwrap()), 0.0);
             let g1 = probe_backward(&ours, &probe);
             let g2 = probe_backward(&theirs, &probe);
             for (var, name) in [(&q, "q"), (&kv, "kv")] {
                 let a = g1.get(var.as_tensor()).expect("kernel gradient missing");
                 let b = g2.get(var.as_tensor()).unwrap();
-                let d = max_abs(a, b);
-                let size = max_abs(b, &b.zeros_like().unwrap());
+                let d = max_abs_diff(a, b);
+                let size = max_abs_diff(b, &b.zeros_like().unwrap());
                 assert!(size > 1e-3, "{name}: gradient is trivially zero");
                 assert!(d < 1e-5, "modes {modes}: gradient of {name} differs by {d}");
             }
@@ -768,13 +755,13 @@ mod tests {
             .unwrap();
         let theirs =
             (node.contiguous().unwrap().index_select(&idx, 0).unwrap() + edge.as_tensor()).unwrap();
-        assert_eq!(max_abs(&ours, &theirs), 0.0);
+        assert_eq!(max_abs_diff(&ours, &theirs), 0.0);
         let probe = Tensor::randn(0f32, 1.0, (5, 3), &dev).unwrap();
         let g1 = probe_backward(&ours, &probe);
         let g2 = probe_backward(&theirs, &probe);
         for v in [&wide, &edge] {
             let a = g1.get(v.as_tensor()).expect("gather-add gradient missing");
-            assert!(max_abs(a, g2.get(v.as_tensor()).unwrap()) < 1e-6);
+            assert!(max_abs_diff(a, g2.get(v.as_tensor()).unwrap()) < 1e-6);
         }
         assert!(Tensor::zeros((2, 3), candle_core::DType::F32, &dev)
             .unwrap()
