@@ -978,6 +978,17 @@ async fn health_reflection_model_info_and_metrics_before_the_first_request() {
         (6, 60, "tiny")
     );
     assert!((info.caip_theta.unwrap() - 0.7).abs() < 1e-6);
+    // Untrained weights hold the configured threshold in both pruned edge sets.
+    let mut sets: Vec<_> = info.caip_thresholds.iter().collect();
+    sets.sort_by(|a, b| a.0.cmp(b.0));
+    assert_eq!(
+        sets.iter().map(|(s, _)| s.as_str()).collect::<Vec<_>>(),
+        ["pl2a", "pl2m"]
+    );
+    assert!(
+        sets.iter().all(|(_, t)| (**t - 0.7).abs() < 1e-6),
+        "{sets:?}"
+    );
     assert!(info.parameter_count > 10_000 && info.has_scales);
 
     // Reflection lists the services.

@@ -19,8 +19,12 @@ pub struct ModelInfo {
     pub num_modes: usize,
     /// Future steps per trajectory.
     pub horizon_steps: usize,
-    /// CAIP pruning threshold θ, `None` without CAIP.
+    /// CAIP's configured threshold θ (its value when training started), or the `--caip-theta`
+    /// override; `None` without CAIP.
     pub caip_theta: Option<f64>,
+    /// The thresholds the weights hold, per pruned edge set (`pl2a`, `pl2m`), sorted by name: θ is
+    /// learned, so these differ from `caip_theta` after training. Empty without CAIP.
+    pub caip_thresholds: Vec<(String, f64)>,
     /// Whether trajectories carry Laplace scales.
     pub has_scales: bool,
 }

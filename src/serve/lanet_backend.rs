@@ -136,8 +136,10 @@ impl LoadedModel {
             model_id.push_str(&format!("+theta{theta}"));
         }
         let file = weights_path.display().to_string();
+        let thresholds = caip_thresholds(&tensors)?;
         let model = weights::from_tensors(&cfg, tensors, &file, &Device::Cpu)?;
         let mut info = model_info(&cfg, model_id, name, preset, parameters);
+        info.caip_thresholds = thresholds;
         if let Some(theta) = caip_theta {
             info.caip_theta = theta.to_string().parse().ok();
         }
@@ -152,7 +154,7 @@ impl LoadedModel {
         let model = weights::init(cfg, &varmap, &Device::Cpu, seed)?;
         let parameters = weights::count_parameters(&varmap, "") as u64;
         let mut hasher = Sha256::new();
-        {
+        let thresholds = {
             let names = varmap
                 .data()
                 .lock()
@@ -165,7 +167,12 @@ impl LoadedModel {
                     hasher.update(v.to_le_bytes());
                 }
             }
-        }
+            let tensors: HashMap<String, Tensor> = names
+                .iter()
+                .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
+                .collect();
+            caip_thresholds(&tensors)?
+        };
         let digest: String = hasher
             .finalize()
             .iter()
@@ -173,7 +180,8 @@ impl LoadedModel {
             .map(|b| format!("{b:02x}"))
             .collect();
         let name = format!("lanet-{preset}-random");
-        let info = model_info(cfg, format!("{name}@{digest}"), &name, preset, parameters);
+        let mut info = model_info(cfg, format!("{name}@{digest}"), &name, preset, parameters);
+        info.caip_thresholds = thresholds;
         Ok(LoadedModel { model, info })
     }
 
@@ -215,10 +223,32 @@ fn model_info(
             .caip
             .as_ref()
             .and_then(|c| c.theta.to_string().parse().ok()),
+        caip_thresholds: Vec::new(),
         has_scales: true,
     }
 }
 
+/// The CAIP thresholds held by named weights (`….caip_pl2m.theta` → `pl2m`), sorted by edge set.
+fn caip_thresholds(tensors: &HashMap<String, Tensor>) -> anyhow::Result<Vec<(String, f64)>> {
+    let mut out = Vec::new();
+    for (name, t) in tensors {
+        let Some(stem) = name.strip_suffix(".theta") else {
+            continue;
+        };
+        let set = stem.rsplit('.').next().unwrap_or(stem);
+        let set = set.strip_prefix("caip_").unwrap_or(set).to_string();
+        let theta = t
+            .flatten_all()?
+            .to_vec1::<f32>()?
+            .first()
+            .copied()
+            .with_context(|| format!("{name}: empty threshold"))?;
+        // Shortest decimal form, as `caip_theta`.
+        out.push((set, theta.to_string().parse()?));
+    }
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(out)
+}
 /// The global-frame forecasts of one scene's targets, in request order, modes most probable first.
 /// `origin` is added to the positions (a batch's forecasts are relative to each scene's origin).
 pub fn scene_forecasts(
@@ -319,5 +349,32 @@ impl Backend for LanetBackend {
             caip_kept: kept,
             caip_pruned: pruned,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The shipped model's thresholds moved away from the configured 0.7 in training; model info
+    /// reports what the weights hold.
+    #[test]
+    fn model_info_reports_the_learned_thresholds() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/lanet-small");
+        let loaded = LoadedModel::load(&dir, "lanet-small", "small").unwrap();
+        assert_eq!(loaded.info.caip_theta, Some(0.7));
+        let t = &loaded.info.caip_thresholds;
+        assert_eq!(
+            t.iter().map(|(s, _)| s.as_str()).collect::<Vec<_>>(),
+            ["pl2a", "pl2m"]
+        );
+        for (set, theta) in t {
+            assert!(
+                (0.0..1.0).contains(theta) && (theta - 0.7).abs() > 1e-3,
+                "{set}: {theta}"
+            );
+        }
+        let over = LoadedModel::load_with(&dir, "lanet-small", "small", Some(2.0)).unwrap();
+        assert!(over.info.caip_thresholds.iter().all(|(_, t)| *t == 2.0));
     }
 }

@@ -418,6 +418,7 @@ impl<P: Prepare> pb::predictor_server::Predictor for PredictorService<P> {
             num_modes: clamp(info.num_modes),
             horizon_steps: clamp(info.horizon_steps),
             caip_theta: info.caip_theta,
+            caip_thresholds: info.caip_thresholds.iter().cloned().collect(),
             has_scales: info.has_scales,
             max_agents: clamp(limits.max_agents),
             max_map_elements: clamp(limits.max_elements),

@@ -130,6 +130,13 @@ impl Telemetry {
         let theta = info
             .caip_theta
             .map_or_else(|| "none".to_string(), |t| t.to_string());
+        // e.g. "pl2a=0.6509257,pl2m=0.63123757": the learned values (`caip_theta` is the configured one).
+        let thresholds = info
+            .caip_thresholds
+            .iter()
+            .map(|(set, t)| format!("{set}={t}"))
+            .collect::<Vec<_>>()
+            .join(",");
         let labels = vec![
             Label::new("model_id", info.model_id.clone()),
             Label::new("name", info.name.clone()),
@@ -138,6 +145,7 @@ impl Telemetry {
             Label::new("modes", info.num_modes.to_string()),
             Label::new("horizon_steps", info.horizon_steps.to_string()),
             Label::new("caip_theta", theta),
+            Label::new("caip_thresholds", thresholds),
         ];
         telemetry
             .recorder
