@@ -123,17 +123,17 @@ impl<B: Backend> Engine<B> {
                         "the model answered {} scenes for a batch of {scenes}",
                         output.scenes.len()
                     ),
+                    None,
                 )
             }
             Ok(Err(e)) => {
                 // candle appends a backtrace to its errors when RUST_BACKTRACE is set: that goes
                 // to the log, the client gets the message line alone.
                 let full = format!("{e:#}");
-                tracing::error!(error = %full, "model failed");
                 let line = full.lines().next().unwrap_or("unknown error");
-                return fail(waiting, format!("the model failed: {line}"));
+                return fail(waiting, format!("the model failed: {line}"), Some(&full));
             }
-            Err(_) => return fail(waiting, "the model panicked".to_string()),
+            Err(_) => return fail(waiting, "the model panicked".to_string(), None),
         };
         let BatchOutput {
             scenes: outputs,
@@ -168,9 +168,14 @@ struct Waiting {
     cache_hit: bool,
 }
 
-/// Answers every scene of a failed batch with the same INTERNAL error (as TEI fans errors out).
-fn fail(batch: Vec<Waiting>, problem: String) {
-    tracing::error!(%problem, scenes = batch.len(), "batch failed");
+/// Answers every scene of a failed batch with the same INTERNAL error (as TEI fans errors out),
+/// logged once: with `detail` (the full error, backtrace included) when there is more to it than the
+/// client's one-line `problem`.
+fn fail(batch: Vec<Waiting>, problem: String, detail: Option<&str>) {
+    match detail {
+        Some(detail) => tracing::error!(%problem, detail, scenes = batch.len(), "batch failed"),
+        None => tracing::error!(%problem, scenes = batch.len(), "batch failed"),
+    }
     let error = ServeError::new(Code::Internal, problem);
     for w in batch {
         let _ = w.reply.send(Err(error.clone()));
