@@ -156,7 +156,11 @@ fn checkpoints_reload_and_resume_exactly() {
     let inputs: SceneInputs = scene_inputs(&mut scene, &micro_model()).unwrap().unwrap();
     let shipped = load_model(full.path(), None).unwrap();
     let x = shipped.forward(&inputs, None).unwrap();
-    let y = resumed_end.eval_model().forward(&inputs, None).unwrap();
+    let y = resumed_end
+        .eval_model()
+        .unwrap()
+        .forward(&inputs, None)
+        .unwrap();
     assert_eq!(max_abs_diff(&x.loc_refine_pos, &y.loc_refine_pos), 0.0);
     assert_eq!(max_abs_diff(&x.pi, &y.pi), 0.0);
 

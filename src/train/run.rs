@@ -35,7 +35,7 @@ enum LogLine<'a> {
 
 /// Scores the model alone on held-out scenes (evaluation mode: CAIP prunes).
 pub fn validate(trainer: &Trainer, scenes: &[Scene]) -> anyhow::Result<Report> {
-    let model = trainer.eval_model();
+    let model = trainer.eval_model()?;
     let mut ev = Evaluator::new(&[Method::Model], model.config().num_modes);
     for scene in scenes {
         let t0 = std::time::Instant::now();

@@ -143,11 +143,16 @@ impl Trainer {
         self.opt.group_sizes()
     }
 
-    /// The model in evaluation mode (CAIP prunes, no dropout), sharing this trainer's parameters.
-    pub fn eval_model(&self) -> LaNet {
-        let mut m = self.model.clone();
-        m.set_train(false);
-        m
+    /// A snapshot of the current parameters in evaluation mode (CAIP prunes, no dropout), built as
+    /// inference builds a model from saved weights: detached copies, so that it runs the same
+    /// inference kernels (the fused Fourier embedding) and gives the same outputs bit for bit as
+    /// the checkpoint or `model.safetensors` written from this state.
+    pub fn eval_model(&self) -> anyhow::Result<LaNet> {
+        Ok(weights::detached(
+            &self.cfg.model,
+            &self.varmap,
+            &Device::Cpu,
+        )?)
     }
 
     /// One optimisation step on `batch`.
