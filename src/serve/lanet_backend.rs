@@ -151,7 +151,10 @@ impl LoadedModel {
     /// blocks), so the model id carries a digest of the weights actually drawn.
     pub fn random(cfg: &Config, preset: &str, seed: u64) -> anyhow::Result<LoadedModel> {
         let varmap = candle_nn::VarMap::new();
-        let model = weights::init(cfg, &varmap, &Device::Cpu, seed)?;
+        weights::init(cfg, &varmap, &Device::Cpu, seed)?;
+        // Detached, as loaded weights are: training variables would take the composed (slower)
+        // path instead of the inference kernels.
+        let model = weights::detached(cfg, &varmap, &Device::Cpu)?;
         let parameters = weights::count_parameters(&varmap, "") as u64;
         let mut hasher = Sha256::new();
         let thresholds = {
