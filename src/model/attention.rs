@@ -529,16 +529,7 @@ mod tests {
             a.matmul(&kp).unwrap().reshape((n, inner)).unwrap()
         };
         let (a, b) = (edge_list(), padded());
-        let diff = (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = crate::model::layers::tests::max_abs_diff(&a, &b);
         println!(
             "edges {e}: edge list {:.2} ms, padded {:.2} ms (max diff {diff:.1e})",
             time(&edge_list),
