@@ -15,7 +15,7 @@ const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 /// Keep freed pages in the process instead of handing them back to the kernel after mimalloc's
 /// default 1 s purge delay. A forward pass frees and re-allocates the same large activations each
 /// layer; once purged, every re-touch is a page fault plus the kernel zeroing the page, which was
-/// half of the post-kernel profile and made batched forwards super-linear (BENCHMARKS.md §1c: QCNet
+/// half of the post-kernel profile and made batched forwards super-linear (BENCHMARKS.md §1b: QCNet
 /// batch of 8 on the fixture 15.7 s → 4.7 s, 280 k → 2 k minor faults). The cost is that resident
 /// memory stays at its high-water mark. `MIMALLOC_PURGE_DELAY` (milliseconds) in the environment
 /// takes precedence, e.g. `MIMALLOC_PURGE_DELAY=1000` to return memory to the OS again.

@@ -42,8 +42,9 @@ fn load(dir: &Path, caip_theta: Option<f32>) -> anyhow::Result<LoadedModel> {
 }
 
 /// One forward on a synthetic scene before the server accepts requests. A process's first forward
-/// pays for the first touch of every activation page (kernel page faults and zeroing: ≈ 1 s for the
-/// shipped model on this project's VMs, BENCHMARKS.md §1c); without this the first client would.
+/// pays for the first touch of every activation page (kernel page faults and zeroing: 0.14–0.66 s
+/// for the shipped model on this project's VMs against ≈ 0.1 s warm, BENCHMARKS.md §1); without
+/// this the first client would.
 fn warm_up(prepare: &LanetPrepare, backend: &mut LanetBackend) -> anyhow::Result<()> {
     let started = std::time::Instant::now();
     let scene = synth::generate(0, &SynthConfig::default());

@@ -78,6 +78,21 @@ impl FourierEmbedding {
         }
     }
 
+    /// [W_1 … W_n Σ b_d]: the second Linears side by side with their summed bias as a last column.
+    fn joint_second(&self) -> Result<Tensor> {
+        let mut ws: Vec<Tensor> = self.second.iter().map(|l| l.weight().clone()).collect();
+        let w = self.out.weight();
+        let mut b = Tensor::zeros(w.dim(0)?, w.dtype(), w.device())?;
+        for l in &self.second {
+            let Some(bd) = l.bias() else {
+                candle_core::bail!("Fourier embedding: second Linear without bias");
+            };
+            b = (b + bd)?;
+        }
+        ws.push(b.unsqueeze(1)?);
+        Tensor::cat(&ws, 1)
+    }
+
     fn fused_weights(&self) -> Result<Arc<FusedWeights>> {
         if let Some(w) = self.fused.get() {
             return Ok(w.clone());
@@ -94,15 +109,6 @@ impl FourierEmbedding {
             ln1_w.extend(flat(norm.weight())?);
             ln1_b.extend(flat(norm.bias())?);
         }
-        let mut ws: Vec<Tensor> = self.second.iter().map(|l| l.weight().clone()).collect();
-        let mut b = Tensor::zeros(d, freqs.dtype(), freqs.device())?;
-        for l in &self.second {
-            let Some(bd) = l.bias() else {
-                candle_core::bail!("Fourier embedding: second Linear without bias");
-            };
-            b = (b + bd)?;
-        }
-        ws.push(b.unsqueeze(1)?);
         let w = Arc::new(FusedWeights {
             din,
             nf,
@@ -111,7 +117,7 @@ impl FourierEmbedding {
             w1,
             ln1_w,
             ln1_b,
-            w2: flat(&Tensor::cat(&ws, 1)?)?,
+            w2: flat(&self.joint_second()?)?,
             ln_out_w: flat(self.out_norm.weight())?,
             ln_out_b: flat(self.out_norm.bias())?,
             w_out: flat(&with_bias_column(&self.out)?)?,
@@ -164,18 +170,9 @@ impl FourierEmbedding {
             let norms: Vec<&LayerNorm> = self.first.iter().map(|(_, n)| n).collect();
             let hcat = layer_norm_relu_cat(&h1, &norms)?;
             // Σ_d Linear_d(h_d) = [h_1 … h_n 1] · [W_1 … W_n Σ b_d]ᵀ: one matmul instead of n plus
-            // a stack-and-sum, the biases riding on the 1s column. The weights are concatenated per
-            // call so that training updates are seen.
-            let mut ws: Vec<Tensor> = self.second.iter().map(|l| l.weight().clone()).collect();
-            let mut b = Tensor::zeros(self.out.weight().dim(0)?, u.dtype(), u.device())?;
-            for l in &self.second {
-                let Some(bd) = l.bias() else {
-                    candle_core::bail!("Fourier embedding: second Linear without bias");
-                };
-                b = (b + bd)?;
-            }
-            ws.push(b.unsqueeze(1)?);
-            h = Some(matmul(&hcat, &Tensor::cat(&ws, 1)?.t()?)?);
+            // a stack-and-sum, the biases riding on the 1s column. The weights are joined per call
+            // so that training updates are seen.
+            h = Some(matmul(&hcat, &self.joint_second()?.t()?)?);
         }
         for c in categorical {
             h = Some(match h {

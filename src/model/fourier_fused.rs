@@ -6,7 +6,7 @@
 //! Why: the composed path (`FourierEmbedding::forward`'s training branch: six ops) writes four
 //! full-size intermediates per embedding ([D_in, N, 2F + 2], [D_in, N, D], [N, D_in·D + 1],
 //! [N, D + 1]) and dispatches each op to the worker pool separately. On the shipped model the
-//! embeddings were ≈ 45 % of a forward's time (BENCHMARKS.md §1), for ≈ 25 % of its FLOPs.
+//! embeddings were ≈ 45 % of a forward's time (BENCHMARKS.md §1).
 //!
 //! Inference only: no backward (training keeps the composed ops, whose gradients are tested); the
 //! two paths are checked against each other (`tests::fused_matches_composed`).

@@ -1,7 +1,7 @@
 //! Matmuls straight into `gemm`, without candle's zero-filled output. candle's CPU matmul allocates
 //! its destination with `vec![0; m·n]` and a Linear adds its bias in a second pass, so every
 //! projection wrote its output three times (zeros, product, product + bias) and allocated twice;
-//! after the fused attention kernels, that memset was 4–6 % of a forward (BENCHMARKS.md §1c).
+//! after the fused attention kernels, that memset was 4–6 % of a forward (BENCHMARKS.md §1b).
 //! Here the destination is uninitialised (plain matmul, gemm's `read_dst = false`) or filled with
 //! the bias rows and accumulated into (`read_dst = true`): one allocation, one fill at most.
 //!
