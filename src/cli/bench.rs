@@ -219,7 +219,7 @@ fn time_case(
         format!("{kept}/{pruned}")
     };
     let gflop = flops as f64 * 1e-9;
-    let rate = gflop / (t - g).as_secs_f64();
+    let rate = gflop / t.saturating_sub(g).as_secs_f64();
     let of_peak = peak.map_or_else(|| "-".into(), |p| format!("{:.0}", 100.0 * rate / p));
     println!(
         "{:<8} {:<20} {:>5} {:>5} {:>6} {:>7} {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>9.1} {:>17} {:>7.2} {:>8.1} {:>6}",
