@@ -173,15 +173,8 @@ impl AgentEncoder {
         let (t2t, rel) = upload("t2t", &inputs.t2t, 4, n, n, dev)?;
         let r_t = embed_rel(&self.r_t_emb, &t2t, &rel, &[])?;
         let (pl2a, rel) = upload("pl2a", &inputs.pl2a, 3, p, n, dev)?;
-        let (pl2a, rel, caip, caip_mean_weight) = prune_optional(
-            self.caip.as_ref(),
-            "pl2a",
-            pl2a,
-            rel,
-            &inputs.pl2a.src,
-            p,
-            train,
-        )?;
+        let (pl2a, rel, caip, caip_mean_weight) =
+            prune_optional(self.caip.as_ref(), "pl2a", pl2a, rel, p, train)?;
         let r_pl2a = embed_rel(&self.r_pl2a_emb, &pl2a, &rel, &[])?;
         let (a2a, rel) = upload("a2a", &inputs.a2a, 3, n, n, dev)?;
         let r_a2a = embed_rel(&self.r_a2a_emb, &a2a, &rel, &[])?;

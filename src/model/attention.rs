@@ -22,6 +22,7 @@ use super::layers::{dropout, linear, linear_forward, matmul, LayerNorm};
 use super::ops::{EdgeScores, GatherAdd, HeadShape, SegmentAggregate, SegmentSoftmax, Segments};
 use candle_core::{Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
+use std::sync::{Arc, OnceLock};
 
 /// Whether the layer attends within one node set (one shared pre-norm) or across two.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -52,6 +53,18 @@ pub struct AttentionLayer {
     postnorm: LayerNorm,
     ff_prenorm: LayerNorm,
     ff_postnorm: LayerNorm,
+    /// The joined projections ([`Joined`]), built once for weights that are not training variables.
+    joined: OnceLock<Arc<Joined>>,
+}
+
+/// The layer's projections joined for its fused matmuls: [q | s | W_g,dn] with their biases, W_g,a,
+/// [k | v] with both value biases on the node side, and [k_r | v_r].
+#[derive(Debug)]
+struct Joined {
+    qsg: Linear,
+    g_agg: Tensor,
+    kv: Linear,
+    r: Option<Linear>,
 }
 
 impl AttentionLayer {
@@ -99,7 +112,63 @@ impl AttentionLayer {
             postnorm: LayerNorm::new(&vb.pp("attn_postnorm"), hidden)?,
             ff_prenorm: LayerNorm::new(&vb.pp("ff_prenorm"), hidden)?,
             ff_postnorm: LayerNorm::new(&vb.pp("ff_postnorm"), hidden)?,
+            joined: OnceLock::new(),
         })
+    }
+
+    /// Joins the projections. The gate's input cat(a, dn) · W_gᵀ splits into a · W_g,aᵀ +
+    /// dn · W_g,dnᵀ, so everything computed from dn is one matmul [q | s | W_g,dn · dn + b_g] (no
+    /// [N, inner + D] cat of the input, two matmul calls fewer). Keys and values side by side:
+    /// k_j = W_k x_j + W_kr ρ, v_j = W_v x_j + b_v + W_vr ρ + b_vr, both biases on the node side
+    /// (N_s rows instead of E), the edge matmul without one.
+    fn join(&self) -> Result<Joined> {
+        let inner = self.heads * self.head_dim;
+        let wg = self.to_g.weight();
+        let w = Tensor::cat(
+            &[
+                self.to_q.weight(),
+                self.to_s.weight(),
+                &wg.narrow(1, inner, wg.dim(1)? - inner)?,
+            ],
+            0,
+        )?;
+        let b = Tensor::cat(
+            &[bias(&self.to_q)?, bias(&self.to_s)?, bias(&self.to_g)?],
+            0,
+        )?;
+        let bv = bias(&self.to_v)?;
+        let bv = match self.to_r.as_ref().and_then(|(_, v)| v.bias()) {
+            Some(b) => (bv + b)?,
+            None => bv,
+        };
+        let kv_b = Tensor::cat(&[&Tensor::zeros(inner, bv.dtype(), bv.device())?, &bv], 0)?;
+        let kv_w = Tensor::cat(&[self.to_k.weight(), self.to_v.weight()], 0)?;
+        let r = match &self.to_r {
+            Some((k, v)) => Some(Linear::new(
+                Tensor::cat(&[k.weight(), v.weight()], 0)?,
+                None,
+            )),
+            None => None,
+        };
+        Ok(Joined {
+            qsg: Linear::new(w, Some(b)),
+            g_agg: wg.narrow(1, 0, inner)?,
+            kv: Linear::new(kv_w, Some(kv_b)),
+            r,
+        })
+    }
+
+    /// [`Self::join`], once for inference weights; per call for training variables, so that
+    /// updates are seen and gradients reach the reference-named tensors.
+    fn joined(&self) -> Result<Arc<Joined>> {
+        if self.to_q.weight().is_variable() {
+            return Ok(Arc::new(self.join()?));
+        }
+        if let Some(j) = self.joined.get() {
+            return Ok(j.clone());
+        }
+        let j = Arc::new(self.join()?);
+        Ok(self.joined.get_or_init(|| j).clone())
     }
 
     /// Self-attention over one node set `x` [N, D] (K = 1).
@@ -152,24 +221,8 @@ impl AttentionLayer {
                 edges.num_dst
             );
         }
-        // Everything computed from dn in one matmul: [q | s | W_g,dn · dn + b_g]. The gate's input
-        // cat(a, dn) · W_gᵀ splits into a · W_g,aᵀ + dn · W_g,dnᵀ, which saves the [N, inner + D]
-        // copy of the cat as well as two matmul calls. Weights are joined per call (small) so that
-        // training updates and gradients reach the reference-named tensors.
-        let wg = self.to_g.weight();
-        let w = Tensor::cat(
-            &[
-                self.to_q.weight(),
-                self.to_s.weight(),
-                &wg.narrow(1, inner, wg.dim(1)? - inner)?,
-            ],
-            0,
-        )?;
-        let b = Tensor::cat(
-            &[bias(&self.to_q)?, bias(&self.to_s)?, bias(&self.to_g)?],
-            0,
-        )?;
-        let qsg = linear_forward(&Linear::new(w, Some(b)), dn)?;
+        let joined = self.joined()?;
+        let qsg = linear_forward(&joined.qsg, dn)?;
         let (q, s, g_dn) = (
             qsg.narrow(1, 0, inner)?,
             qsg.narrow(1, inner, inner)?,
@@ -179,9 +232,9 @@ impl AttentionLayer {
             // No incoming edge anywhere: a_i = 0 (the gated update below still runs).
             Tensor::zeros((nk, inner), dn.dtype(), dn.device())?
         } else {
-            self.aggregate(sn, &q, r, edges, modes, train)?
+            self.aggregate(&joined, sn, &q, r, edges, modes, train)?
         };
-        let g_agg = matmul(&agg, &wg.narrow(1, 0, inner)?.t()?)?;
+        let g_agg = matmul(&agg, &joined.g_agg.t()?)?;
         let g = candle_nn::ops::sigmoid(&(g_agg + g_dn)?)?;
         let u = (&agg + g.mul(&(s - &agg)?)?)?;
         let y = (x_dst + linear_forward(&self.to_out, &u)?.apply(&self.postnorm)?)?;
@@ -192,8 +245,10 @@ impl AttentionLayer {
 
     /// a_i = Σ_j α_ij v_ij for every destination row, [N_d·modes, inner], from the queries `q`
     /// [N_d·modes, inner]; the attention core runs in the fused kernels of `ops`.
+    #[allow(clippy::too_many_arguments)]
     fn aggregate(
         &self,
+        joined: &Joined,
         sn: &Tensor,
         q: &Tensor,
         r: Option<&Tensor>,
@@ -204,28 +259,16 @@ impl AttentionLayer {
         let (h, hd) = (self.heads, self.head_dim);
         let inner = h * hd;
         let e = edges.len();
-        // Keys and values side by side, [E, 2·inner]: k_j = W_k x_j + W_kr ρ, v_j = W_v x_j + b_v +
-        // W_vr ρ + b_vr, as one node matmul, one gather and one edge matmul. Both biases go on the
-        // node side (N_s rows instead of E), the edge matmul needs none.
-        let v_bias = |extra: Option<&Tensor>| -> Result<Tensor> {
-            let bv = bias(&self.to_v)?;
-            let bv = match extra {
-                Some(b) => (bv + b)?,
-                None => bv,
-            };
-            Tensor::cat(&[&Tensor::zeros(inner, bv.dtype(), bv.device())?, &bv], 0)
-        };
-        let w_kv = Tensor::cat(&[self.to_k.weight(), self.to_v.weight()], 0)?;
-        let kv = match (r, &self.to_r, &self.prenorm_r) {
-            (Some(r), Some((to_k_r, to_v_r)), Some(norm)) => {
-                let node = linear_forward(&Linear::new(w_kv, Some(v_bias(to_v_r.bias())?)), sn)?;
-                let w_r = Tensor::cat(&[to_k_r.weight(), to_v_r.weight()], 0)?;
-                let edge = linear_forward(&Linear::new(w_r, None), &r.apply(norm)?)?;
-                let src = edges.src.to_vec1::<u32>()?;
+        // Keys and values side by side, [E, 2·inner]: one node matmul, one gather and one edge
+        // matmul ([`Self::join`]).
+        let kv = match (r, &joined.r, &self.prenorm_r) {
+            (Some(r), Some(to_r), Some(norm)) => {
+                let node = linear_forward(&joined.kv, sn)?;
+                let edge = linear_forward(to_r, &r.apply(norm)?)?;
+                let src = edges.src_host.clone();
                 node.apply_op2(&edge, GatherAdd { src })?
             }
-            (None, None, None) => linear_forward(&Linear::new(w_kv, Some(v_bias(None)?)), sn)?
-                .index_select(&edges.src, 0)?,
+            (None, None, None) => linear_forward(&joined.kv, sn)?.index_select(&edges.src, 0)?,
             _ => candle_core::bail!(
                 "attention: edge embedding given to a layer without one, or missing"
             ),

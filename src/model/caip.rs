@@ -86,14 +86,13 @@ impl Caip {
         x.minimum(0f64)? - (x.abs()?.neg()?.exp()? + 1.0)?.log()?
     }
 
-    /// Prunes (inference) or re-weights (training) `edges` with features `rel`; `src_host` and
-    /// `num_src` are the edge sources and source count (needed to rebuild the kept subset).
+    /// Prunes (inference) or re-weights (training) `edges` with features `rel`; `num_src` is the
+    /// source count (needed to rebuild the kept subset).
     pub fn apply(
         &self,
         name: &str,
         edges: Edges,
         rel: Tensor,
-        src_host: &[u32],
         num_src: usize,
         train: bool,
     ) -> Result<Pruned> {
@@ -135,7 +134,7 @@ impl Caip {
         }
         let dev: &Device = rel.device();
         if kept == 0 {
-            let edges = edges.subset(name, src_host, &keep, num_src, dev)?;
+            let edges = edges.subset(name, &keep, num_src, dev)?;
             return Ok(Pruned {
                 edges,
                 rel: rel.narrow(0, 0, 0)?,
@@ -148,7 +147,7 @@ impl Caip {
             (edges, rel, log_w)
         } else {
             let idx = Tensor::from_slice(&keep, kept, dev)?;
-            let sub = edges.subset(name, src_host, &keep, num_src, dev)?;
+            let sub = edges.subset(name, &keep, num_src, dev)?;
             (
                 sub,
                 rel.index_select(&idx, 0)?,
@@ -178,13 +177,12 @@ pub fn prune_optional(
     name: &str,
     edges: Edges,
     rel: Tensor,
-    src_host: &[u32],
     num_src: usize,
     train: bool,
 ) -> Result<(Edges, Tensor, Option<super::CaipCounts>, Option<Tensor>)> {
     match caip {
         Some(c) => {
-            let pr = c.apply(name, edges, rel, src_host, num_src, train)?;
+            let pr = c.apply(name, edges, rel, num_src, train)?;
             let counts = super::CaipCounts {
                 kept: pr.kept,
                 pruned: pr.pruned,

@@ -255,15 +255,8 @@ impl Decoder {
         let (t2m, rel) = upload("t2m", &inputs.t2m, 4, a * HISTORY_STEPS, t, dev)?;
         let r_t2m = embed_rel(&self.r_t2m_emb, &t2m, &rel, &[])?;
         let (pl2m, rel) = upload("pl2m", &inputs.pl2m, 3, p, t, dev)?;
-        let (pl2m, rel, caip, caip_mean_weight) = prune_optional(
-            self.caip.as_ref(),
-            "pl2m",
-            pl2m,
-            rel,
-            &inputs.pl2m.src,
-            p,
-            train,
-        )?;
+        let (pl2m, rel, caip, caip_mean_weight) =
+            prune_optional(self.caip.as_ref(), "pl2m", pl2m, rel, p, train)?;
         let r_pl2m = embed_rel(&self.r_pl2m_emb, &pl2m, &rel, &[])?;
         let (a2m, rel) = upload("a2m", &inputs.a2m, 3, a, t, dev)?;
         let r_a2m = embed_rel(&self.r_a2m_emb, &a2m, &rel, &[])?;

@@ -4,13 +4,17 @@
 
 use crate::graph::EdgeSet;
 use candle_core::{Device, Result, Tensor};
+use std::sync::Arc;
 
-/// One edge set on the device: `src[e] → dst[e]`, `num_dst` destination nodes, and the host copy of
-/// `dst` that the segment softmax needs for its per-destination maximum.
+/// One edge set on the device: `src[e] → dst[e]`, `num_dst` destination nodes, and host copies of
+/// the indices (the segment softmax groups by `dst`, the gather-add and CAIP's subsets read `src`).
 #[derive(Clone, Debug)]
 pub struct Edges {
     pub src: Tensor,
     pub dst: Tensor,
+    /// Host copies of the indices: the kernels and CAIP's subsetting read them on the host, and
+    /// reading `src` back from the tensor on every layer call was a copy per call.
+    pub src_host: Arc<[u32]>,
     pub dst_host: Vec<u32>,
     pub num_dst: usize,
     /// Additive attention-logit bias per edge, [E] (CAIP's log w).
@@ -54,6 +58,7 @@ impl Edges {
         Ok(Self {
             src: Tensor::from_slice(src, src.len(), dev)?,
             dst: Tensor::from_slice(dst, dst.len(), dev)?,
+            src_host: Arc::from(src),
             dst_host: dst.to_vec(),
             num_dst,
             bias: None,
@@ -62,15 +67,8 @@ impl Edges {
     }
 
     /// The edges whose positions are listed in `keep` (in that order).
-    pub fn subset(
-        &self,
-        name: &str,
-        src_host: &[u32],
-        keep: &[u32],
-        num_src: usize,
-        dev: &Device,
-    ) -> Result<Self> {
-        let s: Vec<u32> = keep.iter().map(|&e| src_host[e as usize]).collect();
+    pub fn subset(&self, name: &str, keep: &[u32], num_src: usize, dev: &Device) -> Result<Self> {
+        let s: Vec<u32> = keep.iter().map(|&e| self.src_host[e as usize]).collect();
         let d: Vec<u32> = keep.iter().map(|&e| self.dst_host[e as usize]).collect();
         Self::new(name, &s, &d, num_src, self.num_dst, dev)
     }

@@ -3,7 +3,7 @@
 //! categorical sum, the closing LayerNorm + ReLU + Linear — with every intermediate in a small
 //! per-block buffer that stays in cache.
 //!
-//! Why: the composed path (`FourierEmbedding::forward`'s training branch: six ops) writes four
+//! Why: the composed path (`FourierEmbedding::forward_composed`: six ops) writes four
 //! full-size intermediates per embedding ([D_in, N, 2F + 2], [D_in, N, D], [N, D_in·D + 1],
 //! [N, D + 1]) and dispatches each op to the worker pool separately. On the shipped model the
 //! embeddings were ≈ 45 % of a forward's time (BENCHMARKS.md §1).
@@ -146,7 +146,7 @@ avx2_dispatch! {
 }
 
 /// The op: (u [N, D_in], categorical sum [N, D] or a [0] placeholder) → [N, D].
-pub struct FusedEmbedding(pub Arc<FusedWeights>);
+struct FusedEmbedding(Arc<FusedWeights>);
 
 fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     let v = match s {

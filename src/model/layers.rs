@@ -62,8 +62,9 @@ pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     Ok(out)
 }
 
-/// `l.forward(x)` with the bias fused into the matmul ([`super::gemm`]), counted in [`take_matmul_flops`]. `x` should be 2-D (rows × features): candle's
-/// 3-D Linear runs a slow batched loop.
+/// `l.forward(x)` with the bias fused into the matmul ([`super::gemm`]), counted in
+/// [`take_matmul_flops`]. `x` should be 2-D (rows × features): candle's 3-D Linear runs a slow
+/// batched loop.
 pub fn linear_forward(l: &candle_nn::Linear, x: &Tensor) -> Result<Tensor> {
     let out = super::gemm::linear(l, x)?;
     count_matmul(&out, x.dim(D::Minus1)?);

@@ -536,7 +536,7 @@ impl CustomOp2 for SegmentAggregate {
 /// per-edge ones `edge` [E, W] — `index_select` and `add` in one pass, without the gathered
 /// [E, W] intermediate.
 pub struct GatherAdd {
-    pub src: Vec<u32>,
+    pub src: Arc<[u32]>,
 }
 
 impl CustomOp2 for GatherAdd {
@@ -751,7 +751,12 @@ mod tests {
         let node = wide.as_tensor().narrow(1, 2, 3).unwrap();
         let idx = Tensor::from_slice(&src, 5, &dev).unwrap();
         let ours = node
-            .apply_op2(edge.as_tensor(), GatherAdd { src: src.to_vec() })
+            .apply_op2(
+                edge.as_tensor(),
+                GatherAdd {
+                    src: Arc::from(&src[..]),
+                },
+            )
             .unwrap();
         let theirs =
             (node.contiguous().unwrap().index_select(&idx, 0).unwrap() + edge.as_tensor()).unwrap();
@@ -765,7 +770,12 @@ mod tests {
         }
         assert!(Tensor::zeros((2, 3), candle_core::DType::F32, &dev)
             .unwrap()
-            .apply_op2(edge.as_tensor(), GatherAdd { src: src.to_vec() })
+            .apply_op2(
+                edge.as_tensor(),
+                GatherAdd {
+                    src: Arc::from(&src[..])
+                }
+            )
             .is_err());
     }
 

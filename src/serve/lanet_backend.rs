@@ -170,11 +170,7 @@ impl LoadedModel {
                     hasher.update(v.to_le_bytes());
                 }
             }
-            let tensors: HashMap<String, Tensor> = names
-                .iter()
-                .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
-                .collect();
-            caip_thresholds(&tensors)?
+            caip_thresholds(names.iter().map(|(n, v)| (n, v.as_tensor())))?
         };
         let digest: String = hasher
             .finalize()
@@ -232,7 +228,9 @@ fn model_info(
 }
 
 /// The CAIP thresholds held by named weights (`….caip_pl2m.theta` → `pl2m`), sorted by edge set.
-fn caip_thresholds(tensors: &HashMap<String, Tensor>) -> anyhow::Result<Vec<(String, f64)>> {
+fn caip_thresholds<'a>(
+    tensors: impl IntoIterator<Item = (&'a String, &'a Tensor)>,
+) -> anyhow::Result<Vec<(String, f64)>> {
     let mut out = Vec::new();
     for (name, t) in tensors {
         let Some(stem) = name.strip_suffix(".theta") else {
