@@ -351,7 +351,7 @@ impl Backend for Gated {
     type MapEncoding = lanet::model::MapEncoding;
     fn forecast(
         &mut self,
-        batch: Vec<Work<LanetInput, Self::MapEncoding>>,
+        batch: &[Work<LanetInput, Self::MapEncoding>],
     ) -> anyhow::Result<BatchOutput<Self::MapEncoding>> {
         let (lock, changed) = &*self.gate.state;
         let mut s = lock.lock().unwrap();
@@ -1104,7 +1104,7 @@ impl Backend for FailsOnce {
     type MapEncoding = lanet::model::MapEncoding;
     fn forecast(
         &mut self,
-        batch: Vec<Work<LanetInput, Self::MapEncoding>>,
+        batch: &[Work<LanetInput, Self::MapEncoding>],
     ) -> anyhow::Result<BatchOutput<Self::MapEncoding>> {
         if !self.failed {
             self.failed = true;

@@ -53,7 +53,7 @@ fn warm_up(prepare: &LanetPrepare, backend: &mut LanetBackend) -> anyhow::Result
         .collect();
     let input = prepare.prepare(&scene, &targets)?;
     backend
-        .forecast(vec![Work {
+        .forecast(&[Work {
             input,
             cached_map: None,
         }])

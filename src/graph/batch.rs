@@ -76,9 +76,10 @@ fn append_features(out: &mut SceneFeatures, f: &SceneFeatures, polygon_offset: u
 impl Batch {
     /// Concatenates `scenes`. Each edge set stays sorted by (dst, src) because offsets grow with the
     /// scene index.
-    pub fn collate(scenes: &[SceneInputs]) -> Batch {
+    pub fn collate<'a>(scenes: impl IntoIterator<Item = &'a SceneInputs>) -> Batch {
+        let scenes = scenes.into_iter();
         let mut inputs = SceneInputs::default();
-        let mut spans = Vec::with_capacity(scenes.len());
+        let mut spans = Vec::with_capacity(scenes.size_hint().0);
         let (mut agents, mut targets, mut polygons, mut points) = (0usize, 0usize, 0usize, 0usize);
         for s in scenes {
             let f = &s.features;

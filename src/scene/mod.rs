@@ -11,7 +11,7 @@ mod types;
 mod validate;
 
 pub use types::{AgentCategory, AgentType, LaneType, MarkType, RelationKind};
-pub use validate::{Limits, SceneError, ValidationReport};
+pub use validate::{quoted, Limits, SceneError, ValidationReport};
 
 use serde::{Deserialize, Serialize};
 

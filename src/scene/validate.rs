@@ -13,9 +13,16 @@ pub struct Limits {
     pub max_agents: usize,
     pub max_elements: usize,
     pub max_points: usize,
-    /// Largest accepted |x| or |y| in metres. AV2 city frames stay below ~10⁴ m; anything near this
-    /// bound is a unit or frame mistake, and f32 compute would lose centimetres out there anyway.
+    /// Largest accepted |x|, |y| (and map |z|) in metres. AV2 city frames stay below ~10⁴ m; anything
+    /// near this bound is a unit or frame mistake, and f32 compute would lose centimetres out there
+    /// anyway.
     pub max_abs_coordinate: f64,
+    /// Largest accepted |vx| or |vy| in m/s. The fastest road users move at ~70 m/s; a larger value is
+    /// a unit mistake or a tracker glitch, and far beyond it (≥ 3.4e38) f32 features overflow.
+    pub max_abs_velocity: f64,
+    /// Largest accepted |heading| in radians: 2π admits both (−π, π] and [0, 2π) conventions, while
+    /// degrees (or an unwrapped yaw that spun many turns) are refused rather than silently wrapped.
+    pub max_abs_heading: f64,
 }
 
 impl Default for Limits {
@@ -25,6 +32,9 @@ impl Default for Limits {
             max_elements: 8192,
             max_points: 200_000,
             max_abs_coordinate: 1.0e6,
+            max_abs_velocity: 100.0,
+            // f32-rounded angles near 2π may land a few ulps above it.
+            max_abs_heading: std::f64::consts::TAU + 1e-6,
         }
     }
 }
@@ -73,6 +83,12 @@ impl Scene {
             return Err(SceneError::new("agents", "the scene has no agents"));
         }
         over_limit("agents", self.agents.len(), limits.max_agents)?;
+        if self.map.elements.is_empty() {
+            return Err(SceneError::new(
+                "map.elements",
+                "the map has no elements (the model forecasts along a road map)",
+            ));
+        }
         over_limit("map.elements", self.map.elements.len(), limits.max_elements)?;
         over_limit("map (points)", self.map.num_points(), limits.max_points)?;
 
@@ -85,7 +101,7 @@ impl Scene {
             if !agent_ids.insert(agent.id.as_str()) {
                 return Err(SceneError::new(
                     at("id"),
-                    format!("duplicate agent id {:?}", agent.id),
+                    format!("duplicate agent id {}", quoted(&agent.id)),
                 ));
             }
             if agent.history.len() != HISTORY_STEPS {
@@ -149,7 +165,8 @@ fn check_coordinate(value: f64, field: String, limits: &Limits) -> Result<(), Sc
         return Err(SceneError::new(
             field,
             format!(
-                "{value} is beyond ±{} m (wrong units or frame?)",
+                "{} is beyond ±{} m (wrong units or frame?)",
+                shown(value),
                 limits.max_abs_coordinate
             ),
         ));
@@ -157,9 +174,16 @@ fn check_coordinate(value: f64, field: String, limits: &Limits) -> Result<(), Sc
     Ok(())
 }
 
-fn check_finite(value: f64, field: String) -> Result<(), SceneError> {
+/// A finite value with |value| ≤ `max` (`what` says what the bound is, for the message).
+fn check_bounded(value: f64, max: f64, what: &str, field: String) -> Result<(), SceneError> {
     if !value.is_finite() {
         return Err(SceneError::new(field, format!("is not finite ({value})")));
+    }
+    if value.abs() > max {
+        return Err(SceneError::new(
+            field,
+            format!("{} is beyond ±{max} {what}", shown(value)),
+        ));
     }
     Ok(())
 }
@@ -167,9 +191,35 @@ fn check_finite(value: f64, field: String) -> Result<(), SceneError> {
 fn check_state(s: &State, at: &str, limits: &Limits) -> Result<(), SceneError> {
     check_coordinate(s.x, format!("{at}.x"), limits)?;
     check_coordinate(s.y, format!("{at}.y"), limits)?;
-    check_finite(s.heading, format!("{at}.heading"))?;
-    check_finite(s.vx, format!("{at}.vx"))?;
-    check_finite(s.vy, format!("{at}.vy"))
+    check_bounded(
+        s.heading,
+        limits.max_abs_heading,
+        "rad (radians, within one turn either way)",
+        format!("{at}.heading"),
+    )?;
+    let speed = "m/s (wrong units?)";
+    check_bounded(s.vx, limits.max_abs_velocity, speed, format!("{at}.vx"))?;
+    check_bounded(s.vy, limits.max_abs_velocity, speed, format!("{at}.vy"))
+}
+
+/// A number as messages show it: plainly, or in exponent form when plain digits would run long.
+fn shown(value: f64) -> String {
+    if value.abs() < 1e9 {
+        format!("{value}")
+    } else {
+        format!("{value:e}")
+    }
+}
+
+/// A user-supplied string as error messages echo it: quoted, and cut to its first 64 characters
+/// (with its length in bytes) when longer, so that an error about a huge id still fits the few KiB
+/// of a gRPC status.
+pub fn quoted(s: &str) -> String {
+    const SHOWN: usize = 64;
+    match s.char_indices().nth(SHOWN) {
+        None => format!("{s:?}"),
+        Some((cut, _)) => format!("{:?}… ({} bytes)", &s[..cut], s.len()),
+    }
 }
 
 fn check_polyline(points: &[Point], at: &str, limits: &Limits) -> Result<(), SceneError> {
@@ -182,7 +232,7 @@ fn check_polyline(points: &[Point], at: &str, limits: &Limits) -> Result<(), Sce
     for (j, p) in points.iter().enumerate() {
         check_coordinate(p.x, format!("{at}[{j}].x"), limits)?;
         check_coordinate(p.y, format!("{at}[{j}].y"), limits)?;
-        check_finite(p.z, format!("{at}[{j}].z"))?;
+        check_coordinate(p.z, format!("{at}[{j}].z"), limits)?;
     }
     Ok(())
 }
@@ -311,6 +361,58 @@ mod tests {
         let mut s = scene();
         s.agents.clear();
         assert_eq!(refused(s).field, "agents");
+    }
+
+    #[test]
+    fn values_the_model_cannot_represent_are_refused() {
+        // Finite as f64 but not as f32: the features would overflow.
+        let mut s = scene();
+        s.agents[0].history[7].vx = 3.5e38;
+        let e = refused(s);
+        assert_eq!(e.field, "agents[0].history[7].vx");
+        assert!(e.problem.contains("3.5e38"), "{e}");
+
+        let mut s = scene();
+        s.agents[0].history[0].vy = -100.5;
+        assert_eq!(refused(s).field, "agents[0].history[0].vy");
+        let mut s = scene();
+        s.agents[0].history[0].vy = -100.0;
+        assert!(s.validate(&Limits::default()).is_ok());
+
+        let mut s = scene();
+        s.agents[0].history[49].heading = 180.0; // degrees
+        let e = refused(s);
+        assert_eq!(e.field, "agents[0].history[49].heading");
+        assert!(e.problem.contains("rad"), "{e}");
+        for ok in [std::f64::consts::TAU, -std::f64::consts::TAU, 3.0] {
+            let mut s = scene();
+            s.agents[0].history[49].heading = ok;
+            assert!(s.validate(&Limits::default()).is_ok(), "{ok}");
+        }
+
+        let mut s = scene();
+        s.map.elements[0].points[0].z = 1e30;
+        assert_eq!(refused(s).field, "map.elements[0].points[0].z");
+
+        let mut s = scene();
+        s.map.elements.clear();
+        s.map.relations.clear();
+        assert_eq!(refused(s).field, "map.elements");
+    }
+
+    #[test]
+    fn echoed_strings_are_cut_to_64_characters() {
+        assert_eq!(quoted("a"), "\"a\"");
+        let long = "é".repeat(100);
+        let q = quoted(&long);
+        assert_eq!(q, format!("{:?}… (200 bytes)", "é".repeat(64)));
+        let mut s = scene();
+        let id = "x".repeat(1 << 20);
+        s.agents[0].id = id.clone();
+        s.agents.push(s.agents[0].clone());
+        let e = refused(s);
+        assert!(e.problem.len() < 200, "{}", e.problem.len());
+        assert!(e.problem.contains("(1048576 bytes)"), "{e}");
     }
 
     #[test]

@@ -56,8 +56,7 @@ pub trait Prepare: Send + Sync + 'static {
     fn prepare(&self, scene: &Scene, targets: &[usize]) -> anyhow::Result<Self::Input>;
 }
 
-/// One scene of a batch: its input (handed over, so that collating moves rather than copies) and,
-/// when the map-encoding cache holds its map, the encoding.
+/// One scene of a batch: its input and, when the map-encoding cache holds its map, the encoding.
 pub struct Work<I, M> {
     pub input: I,
     pub cached_map: Option<M>,
@@ -87,8 +86,10 @@ pub trait Backend: Send + 'static {
     /// The map encoder's output for one scene's map, cached by map content hash: a scene whose map is
     /// cached skips the map encoder.
     type MapEncoding: Clone + Send + 'static;
+    /// The batch is lent, not handed over: when it fails, the engine reruns its scenes one by one
+    /// so that only a scene at fault gets the error.
     fn forecast(
         &mut self,
-        batch: Vec<Work<Self::Input, Self::MapEncoding>>,
+        batch: &[Work<Self::Input, Self::MapEncoding>],
     ) -> anyhow::Result<BatchOutput<Self::MapEncoding>>;
 }

@@ -35,6 +35,11 @@ pub struct ServeConfig {
     /// Maps kept for `map_id` references (least recently used forgotten first).
     #[arg(long, env = "LANET_MAP_STORE_CAPACITY", default_value_t = 256)]
     pub map_store_capacity: u32,
+    /// MiB the stored maps may hold together (least recently used forgotten first; a `PutMap` of a
+    /// map larger than this alone is refused with RESOURCE_EXHAUSTED). A map at the default point
+    /// limit holds ~5 MiB.
+    #[arg(long, env = "LANET_MAP_STORE_MIB", default_value_t = 256)]
+    pub map_store_mib: u32,
     /// Map encodings kept by the model thread (a cached map skips the map encoder).
     #[arg(long, env = "LANET_MAP_CACHE_CAPACITY", default_value_t = 64)]
     pub map_cache_capacity: u32,
@@ -77,6 +82,7 @@ impl Default for ServeConfig {
             max_wait_ms: 1,
             queue_capacity: 256,
             map_store_capacity: 256,
+            map_store_mib: 256,
             map_cache_capacity: 64,
             max_concurrent_requests: 512,
             stream_in_flight: 32,
@@ -97,6 +103,11 @@ impl ServeConfig {
             max_agents: self.max_batch_agents as usize,
             max_wait: Duration::from_millis(self.max_wait_ms),
         }
+    }
+
+    /// The map store's byte budget.
+    pub fn map_store_bytes(&self) -> usize {
+        (self.map_store_mib as usize).saturating_mul(1 << 20)
     }
 
     pub fn limits(&self) -> Limits {

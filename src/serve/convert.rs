@@ -8,8 +8,8 @@ use sha2::{Digest, Sha256};
 use super::error::ServeError;
 use super::pb;
 use crate::scene::{
-    Agent, AgentCategory, AgentType, ElementKind, LaneType, Limits, Map, MapElement, MarkType,
-    Point, Relation, RelationKind, Scene, SceneError, State, HISTORY_STEPS,
+    quoted, Agent, AgentCategory, AgentType, ElementKind, LaneType, Limits, Map, MapElement,
+    MarkType, Point, Relation, RelationKind, Scene, SceneError, State, HISTORY_STEPS,
 };
 
 /// The id of a map: SHA-256 (hex) of its protobuf encoding. prost encodes a decoded message
@@ -281,19 +281,22 @@ fn targets(req: &pb::SceneRequest, scene: &Scene) -> Result<Vec<usize>, ServeErr
         let Some(i) = scene.agents.iter().position(|a| &a.id == id) else {
             return Err(ServeError::invalid(
                 field,
-                format!("no agent has id {id:?}"),
+                format!("no agent has id {}", quoted(id)),
             ));
         };
         if scene.agents[i].current().is_none() {
             return Err(ServeError::invalid(
                 field,
-                format!("agent {id:?} is not observed at the current step (its last history state is missing)"),
+                format!(
+                    "agent {} is not observed at the current step (its last history state is missing)",
+                    quoted(id)
+                ),
             ));
         }
         if targets.contains(&i) {
             return Err(ServeError::invalid(
                 field,
-                format!("agent {id:?} is listed twice"),
+                format!("agent {} is listed twice", quoted(id)),
             ));
         }
         targets.push(i);

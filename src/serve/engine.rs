@@ -87,6 +87,7 @@ impl<B: Backend> Engine<B> {
         }
         let mut work = Vec::with_capacity(scenes);
         let mut waiting = Vec::with_capacity(scenes);
+        let scene_agents: Vec<usize> = batch.iter().map(|e| e.agents).collect();
         for e in batch {
             let cached_map = self.cache.get(&e.map_id).cloned();
             waiting.push(Waiting {
@@ -105,6 +106,45 @@ impl<B: Backend> Engine<B> {
         self.telemetry
             .map_cache_misses
             .increment((scenes - hits) as u64);
+        match self.forward(&work, agents) {
+            Ok((output, model_seconds)) => {
+                tracing::debug!(model_seconds, hits, "batch done");
+                self.deliver(output, waiting, started, model_seconds, agents);
+            }
+            // One scene can fail a whole batch (an input the model cannot handle): rerun each scene
+            // alone, so that only the scene at fault gets the error.
+            Err(failure) if scenes > 1 => {
+                tracing::warn!(
+                    problem = %failure.problem,
+                    scenes,
+                    "batch failed: running its scenes one by one"
+                );
+                for ((w, one), agents) in waiting.into_iter().zip(&work).zip(scene_agents) {
+                    if w.reply.is_closed() {
+                        continue;
+                    }
+                    let started = Instant::now();
+                    match self.forward(std::slice::from_ref(one), agents) {
+                        Ok((output, seconds)) => {
+                            self.deliver(output, vec![w], started, seconds, agents)
+                        }
+                        Err(failure) => failure.fail(vec![w]),
+                    }
+                }
+            }
+            Err(failure) => failure.fail(waiting),
+        }
+    }
+
+    /// Runs the backend on `work` (`agents` in all), counting the run; the output has one entry per
+    /// scene, and the time it took.
+    fn forward(
+        &mut self,
+        work: &[Work<B::Input, B::MapEncoding>],
+        agents: usize,
+    ) -> Result<(BatchOutput<B::MapEncoding>, f64), Failure> {
+        let scenes = work.len();
+        let started = Instant::now();
         // A panicking model must fail its batch, not the thread every later request needs.
         let result = catch_unwind(AssertUnwindSafe(|| self.backend.forecast(work)));
         let model_seconds = started.elapsed().as_secs_f64();
@@ -112,29 +152,42 @@ impl<B: Backend> Engine<B> {
         self.telemetry.batches.increment(1);
         self.telemetry.batch_scenes.record(scenes as f64);
         self.telemetry.batch_agents.record(agents as f64);
-        tracing::debug!(model_seconds, hits, "batch done");
-
-        let output = match result {
-            Ok(Ok(output)) if output.scenes.len() == scenes => output,
-            Ok(Ok(output)) => {
-                return fail(
-                    waiting,
-                    format!(
-                        "the model answered {} scenes for a batch of {scenes}",
-                        output.scenes.len()
-                    ),
-                    None,
-                )
-            }
+        match result {
+            Ok(Ok(output)) if output.scenes.len() == scenes => Ok((output, model_seconds)),
+            Ok(Ok(output)) => Err(Failure {
+                problem: format!(
+                    "the model answered {} scenes for a batch of {scenes}",
+                    output.scenes.len()
+                ),
+                detail: None,
+            }),
             Ok(Err(e)) => {
                 // candle appends a backtrace to its errors when RUST_BACKTRACE is set: that goes
                 // to the log, the client gets the message line alone.
                 let full = format!("{e:#}");
                 let line = full.lines().next().unwrap_or("unknown error");
-                return fail(waiting, format!("the model failed: {line}"), Some(&full));
+                Err(Failure {
+                    problem: format!("the model failed: {line}"),
+                    detail: Some(full),
+                })
             }
-            Err(_) => return fail(waiting, "the model panicked".to_string(), None),
-        };
+            Err(_) => Err(Failure {
+                problem: "the model panicked".to_string(),
+                detail: None,
+            }),
+        }
+    }
+
+    /// Routes each scene's output to its request and keeps fresh map encodings.
+    fn deliver(
+        &mut self,
+        output: BatchOutput<B::MapEncoding>,
+        waiting: Vec<Waiting>,
+        started: Instant,
+        model_seconds: f64,
+        agents: usize,
+    ) {
+        let scenes = waiting.len();
         let BatchOutput {
             scenes: outputs,
             caip_kept,
@@ -160,6 +213,19 @@ impl<B: Backend> Engine<B> {
     }
 }
 
+/// Why a model run gave no forecasts: the client's one-line `problem`, and the full error for the
+/// log when there is more to it.
+struct Failure {
+    problem: String,
+    detail: Option<String>,
+}
+
+impl Failure {
+    fn fail(self, batch: Vec<Waiting>) {
+        fail(batch, self.problem, self.detail.as_deref());
+    }
+}
+
 /// What the engine keeps of a scene while its input is with the backend.
 struct Waiting {
     map_id: String,
@@ -168,8 +234,8 @@ struct Waiting {
     cache_hit: bool,
 }
 
-/// Answers every scene of a failed batch with the same INTERNAL error (as TEI fans errors out),
-/// logged once: with `detail` (the full error, backtrace included) when there is more to it than the
+/// Answers every scene of a failed run with the same INTERNAL error (a batch's only after its scenes
+/// failed alone too), logged once: with `detail` (the full error, backtrace included) when there is more to it than the
 /// client's one-line `problem`.
 fn fail(batch: Vec<Waiting>, problem: String, detail: Option<&str>) {
     match detail {

@@ -65,7 +65,7 @@ impl Prepare for LanetPrepare {
                 .agent_ids
                 .iter()
                 .position(|a| a == id)
-                .with_context(|| format!("target {id:?} has no features"))?;
+                .with_context(|| format!("target {} has no features", crate::scene::quoted(id)))?;
             mapped.push((t, u32::try_from(f)?));
         }
         let list = mapped.iter().map(|&(_, f)| f).collect();
@@ -304,24 +304,20 @@ impl Backend for LanetBackend {
 
     fn forecast(
         &mut self,
-        batch: Vec<Work<LanetInput, MapEncoding>>,
+        batch: &[Work<LanetInput, MapEncoding>],
     ) -> anyhow::Result<BatchOutput<MapEncoding>> {
-        let mut inputs = Vec::with_capacity(batch.len());
-        let mut targets = Vec::with_capacity(batch.len());
         let mut encodings = Vec::with_capacity(batch.len());
         let mut fresh = Vec::with_capacity(batch.len());
         for w in batch {
-            let (encoding, computed) = match w.cached_map {
-                Some(m) => (m, false),
+            let (encoding, computed) = match &w.cached_map {
+                Some(m) => (m.clone(), false),
                 None => (self.model.encode_map(&w.input.inputs)?, true),
             };
             fresh.push(computed.then(|| encoding.clone()));
             encodings.push(encoding);
-            inputs.push(w.input.inputs);
-            targets.push(w.input.targets);
         }
-        let batch = Batch::collate(&inputs);
-        drop(inputs);
+        let targets: Vec<&[(usize, u32)]> = batch.iter().map(|w| &w.input.targets[..]).collect();
+        let batch = Batch::collate(batch.iter().map(|w| &w.input.inputs));
         // Scenes are concatenated in order, so are their polygons and points.
         let map = MapEncoding {
             x_pl: Tensor::cat(&encodings.iter().map(|e| &e.x_pl).collect::<Vec<_>>(), 0)?,

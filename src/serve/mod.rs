@@ -24,6 +24,7 @@ pub mod queue;
 pub mod server;
 pub mod service;
 pub mod telemetry;
+pub mod wire;
 
 pub use backend::{
     AgentForecast, Backend, BatchOutput, Mode, ModelInfo, Prepare, SceneOutput, Work,

@@ -95,7 +95,10 @@ impl Server {
         let shared = Arc::new(Shared {
             prepare,
             queue: queue.clone(),
-            maps: Mutex::new(Lru::new(config.map_store_capacity as usize)),
+            maps: Mutex::new(Lru::with_max_bytes(
+                config.map_store_capacity as usize,
+                config.map_store_bytes(),
+            )),
             limits: config.limits(),
             info: info.clone(),
             telemetry: telemetry.clone(),
@@ -112,7 +115,9 @@ impl Server {
         // outside the limit: a call over the limit is refused at once (RESOURCE_EXHAUSTED), not queued.
         let layers = tower::ServiceBuilder::new()
             .load_shed()
-            .concurrency_limit(config.max_concurrent_requests as usize);
+            .concurrency_limit(config.max_concurrent_requests as usize)
+            // Undecodable or over-size request messages: the client's fault, said so.
+            .map_response(super::wire::client_response);
         let (tonic_stop, tonic_stopped) = oneshot::channel::<()>();
         let router = tonic::transport::Server::builder()
             .timeout(Duration::from_secs_f64(config.request_timeout_s))

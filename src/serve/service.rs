@@ -18,7 +18,8 @@ use super::lru::Lru;
 use super::pb;
 use super::queue::{Done, Entry, PushError, Queue};
 use super::telemetry::Telemetry;
-use crate::scene::{Limits, Map};
+use super::wire::client_status;
+use crate::scene::{quoted, ElementKind, Limits, Map};
 
 /// State shared by every call.
 pub struct Shared<P: Prepare> {
@@ -50,9 +51,14 @@ impl<P: Prepare> Shared<P> {
         maps.get(&id.to_string()).cloned()
     }
 
-    fn store_map(&self, id: String, map: Arc<Map>) {
+    /// Keeps `map` for `map_id` references; false when it is larger than the whole store.
+    fn store_map(&self, id: String, map: Arc<Map>) -> bool {
+        let bytes = map_bytes(&map);
         let mut maps = self.maps.lock().unwrap_or_else(PoisonError::into_inner);
-        maps.insert(id, map);
+        let stored = maps.insert_sized(id, map, bytes);
+        self.telemetry.map_store_bytes.set(maps.bytes() as f64);
+        self.telemetry.map_store_maps.set(maps.len() as f64);
+        stored
     }
 
     /// Decode, validate and build model input: CPU work, run on the blocking pool.
@@ -78,6 +84,15 @@ impl<P: Prepare> Shared<P> {
                     ),
                 }
             }
+            Some(Source::MapId(id)) if !is_map_id(id) => {
+                return Err(ServeError::invalid(
+                    "map_id",
+                    format!(
+                        "{} is not a map id (64 lowercase hex digits, as PutMap returns)",
+                        quoted(id)
+                    ),
+                ))
+            }
             Some(Source::MapId(id)) => match self.stored_map(id) {
                 Some(stored) => ((*stored).clone(), id.clone(), MapSource::Reference, true),
                 None => {
@@ -85,7 +100,7 @@ impl<P: Prepare> Shared<P> {
                         code: Code::NotFound,
                         field: "map_id".into(),
                         problem: format!(
-                        "no map with id {id:?} is stored (never sent, or forgotten to make room): \
+                        "no map with id {id} is stored (never sent, or forgotten to make room): \
                              send the map inline or with PutMap"
                     ),
                     })
@@ -94,6 +109,7 @@ impl<P: Prepare> Shared<P> {
         };
         let decoded = convert::scene_from_request(req, map, source, &self.limits)?;
         if !stored {
+            // A map too large for the store still serves this scene; it just is not kept.
             self.store_map(map_id.clone(), Arc::new(decoded.scene.map.clone()));
         }
         let input = self
@@ -114,6 +130,31 @@ impl<P: Prepare> Shared<P> {
             agents: decoded.scene.agents.len(),
         })
     }
+}
+
+/// What a map holds in memory (its point and relation arrays dominate).
+fn map_bytes(map: &Map) -> usize {
+    use std::mem::size_of;
+    let points: usize = map
+        .elements
+        .iter()
+        .map(|e| {
+            e.points.len()
+                + match &e.kind {
+                    ElementKind::Crosswalk { edge2 } => edge2.len(),
+                    _ => 0,
+                }
+        })
+        .sum();
+    size_of::<Map>()
+        + map.elements.len() * size_of::<crate::scene::MapElement>()
+        + points * size_of::<crate::scene::Point>()
+        + map.relations.len() * size_of::<crate::scene::Relation>()
+}
+
+/// Whether `id` has the form of a map id ([`convert::map_id`]: SHA-256 in lowercase hex).
+fn is_map_id(id: &str) -> bool {
+    id.len() == 64 && id.bytes().all(|b| matches!(b, b'0'..=b'9' | b'a'..=b'f'))
 }
 
 /// Runs one scene end to end. `deadline` is the call's; the request's own `timeout_ms` may shorten it.
@@ -358,7 +399,8 @@ impl<P: Prepare> pb::predictor_server::Predictor for PredictorService<P> {
         let started = Instant::now();
         let deadline = grpc_deadline(request.metadata());
         let req = request.into_inner();
-        let span = tracing::info_span!("scene", rpc = "PredictOne", request_id = %req.request_id);
+        let span =
+            tracing::info_span!("scene", rpc = "PredictOne", request_id = %quoted(&req.request_id));
         let result = forecast_scene(self.shared.clone(), req, deadline)
             .instrument(span)
             .await;
@@ -377,11 +419,23 @@ impl<P: Prepare> pb::predictor_server::Predictor for PredictorService<P> {
     ) -> Result<Response<pb::PutMapResponse>, Status> {
         let shared = self.shared.clone();
         let result = tokio::task::spawn_blocking(move || {
-            let map = request.into_inner().map.unwrap_or_default();
+            let Some(map) = request.into_inner().map else {
+                return Err(ServeError::invalid("map", "is not set"));
+            };
             let id = convert::map_id(&map);
             let decoded = convert::map_from_proto(&map, "map")?;
             let valid = convert::validate_map(decoded, &shared.limits)?;
-            shared.store_map(id.clone(), Arc::new(valid));
+            let bytes = map_bytes(&valid);
+            if !shared.store_map(id.clone(), Arc::new(valid)) {
+                return Err(ServeError {
+                    code: Code::ResourceExhausted,
+                    field: "map".into(),
+                    problem: format!(
+                        "the map holds {bytes} bytes, more than the whole map store \
+                         (--map-store-mib)"
+                    ),
+                });
+            }
             Ok::<_, ServeError>(id)
         })
         .await
@@ -429,7 +483,9 @@ impl<P: Prepare> pb::predictor_server::Predictor for PredictorService<P> {
 
 /// Reads a `Predict` stream and answers each scene in order, with at most `in_flight` scenes
 /// outstanding. Ends when the client closes its side and every scene is answered, or when the client
-/// goes away (dropping the outstanding scenes, which the engine then skips). Returns the call's code.
+/// goes away (dropping the outstanding scenes, which the engine then skips). A message that cannot be
+/// read (undecodable, over-size, a broken frame) ends the reading: the scenes already accepted are
+/// still answered, then the stream ends with that message's status. Returns the call's code.
 async fn pump<P: Prepare>(
     shared: Arc<Shared<P>>,
     mut inbound: Streaming<pb::SceneRequest>,
@@ -439,15 +495,26 @@ async fn pump<P: Prepare>(
 ) -> Code {
     let mut pending = FuturesOrdered::new();
     let mut inbound_open = true;
+    // Why reading stopped early, sent as the stream's final status once `pending` is answered.
+    let mut broken: Option<Status> = None;
     loop {
         if !inbound_open && pending.is_empty() {
-            return Code::Ok;
+            return match broken {
+                None => Code::Ok,
+                Some(status) => {
+                    let code = status.code();
+                    match tx.send(Err(status)).await {
+                        Ok(()) => code,
+                        Err(_) => Code::Cancelled,
+                    }
+                }
+            };
         }
         tokio::select! {
             message = inbound.message(), if inbound_open && pending.len() < in_flight => match message {
                 Ok(Some(req)) => {
                     let shared = shared.clone();
-                    let span = tracing::info_span!("scene", rpc = "Predict", request_id = %req.request_id);
+                    let span = tracing::info_span!("scene", rpc = "Predict", request_id = %quoted(&req.request_id));
                     pending.push_back(async move {
                         let started = Instant::now();
                         let request_id = req.request_id.clone();
@@ -463,9 +530,10 @@ async fn pump<P: Prepare>(
                 }
                 Ok(None) => inbound_open = false,
                 Err(status) => {
-                    // The client's side broke (reset, bad frame): nobody to answer.
-                    tracing::info!(%status, "stream closed by the client");
-                    return status.code();
+                    let status = client_status(status);
+                    tracing::info!(%status, "stream message unreadable: answering the accepted scenes, then ending");
+                    inbound_open = false;
+                    broken = Some(status);
                 }
             },
             Some(response) = pending.next(), if !pending.is_empty() => {

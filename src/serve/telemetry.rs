@@ -55,6 +55,8 @@ pub mod names {
     pub const CAIP_KEPT: &str = "lanet_caip_edges_kept_total";
     pub const CAIP_PRUNED: &str = "lanet_caip_edges_pruned_total";
     pub const MODEL_INFO: &str = "lanet_model_info";
+    pub const MAP_STORE_BYTES: &str = "lanet_map_store_bytes";
+    pub const MAP_STORE_MAPS: &str = "lanet_map_store_maps";
 }
 
 /// The metrics of one server.
@@ -75,6 +77,8 @@ pub struct Telemetry {
     pub map_cache_misses: Counter,
     pub caip_kept: Counter,
     pub caip_pruned: Counter,
+    pub map_store_bytes: Gauge,
+    pub map_store_maps: Gauge,
 }
 
 impl Telemetry {
@@ -115,6 +119,10 @@ impl Telemetry {
             map_cache_misses: counter(names::MAP_CACHE_MISSES),
             caip_kept: counter(names::CAIP_KEPT),
             caip_pruned: counter(names::CAIP_PRUNED),
+            map_store_bytes: recorder
+                .register_gauge(&Key::from_static_name(names::MAP_STORE_BYTES), &META),
+            map_store_maps: recorder
+                .register_gauge(&Key::from_static_name(names::MAP_STORE_MAPS), &META),
             recorder,
             handle,
         };
@@ -257,6 +265,16 @@ fn describe(recorder: &PrometheusRecorder) {
         KeyName::from_const_str(names::QUEUE_DEPTH),
         Some(Unit::Count),
         SharedString::const_str("Scenes waiting in the queue."),
+    );
+    recorder.describe_gauge(
+        KeyName::from_const_str(names::MAP_STORE_BYTES),
+        Some(Unit::Bytes),
+        SharedString::const_str("Bytes held by the stored maps (bounded by --map-store-mib)."),
+    );
+    recorder.describe_gauge(
+        KeyName::from_const_str(names::MAP_STORE_MAPS),
+        Some(Unit::Count),
+        SharedString::const_str("Maps stored for map_id references."),
     );
     recorder.describe_gauge(
         KeyName::from_const_str(names::MODEL_INFO),
