@@ -81,6 +81,7 @@ fn options(server: &Server, mode: Mode, stop: Stop) -> Options {
         timeout: Duration::from_secs(60),
         connect_timeout: Duration::from_secs(5),
         progress: false,
+        security: Default::default(),
     }
 }
 
@@ -208,6 +209,7 @@ async fn an_address_nobody_answers_on_is_an_error_not_a_hang() {
             timeout: Duration::from_secs(1),
             connect_timeout: Duration::from_secs(1),
             progress: false,
+            security: Default::default(),
         };
         let t = Instant::now();
         let e = bounded(loadtest::run(&o, sources())).await.unwrap_err();

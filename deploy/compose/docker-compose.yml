@@ -2,6 +2,8 @@
 #   gRPC      localhost:50051   (lanet predict --addr http://localhost:50051 …)
 #   metrics   localhost:9090/metrics
 #   Prometheus localhost:9091   Grafana localhost:3000 (dashboard "lanet", anonymous viewer)
+# Every port is published on the host's loopback only. With TLS and bearer tokens (files mounted as
+# compose secrets): docker compose -f docker-compose.yml -f docker-compose.secure.yml up --build
 name: lanet
 
 services:
@@ -16,8 +18,8 @@ services:
       LANET_DRAIN_TIMEOUT_S: "30"
       RAYON_NUM_THREADS: "4"
     ports:
-      - "50051:50051"
-      - "9090:9090"
+      - "127.0.0.1:50051:50051"
+      - "127.0.0.1:9090:9090"
     # The drain (LANET_DRAIN_TIMEOUT_S) plus a margin, so that SIGKILL never cuts it short.
     stop_grace_period: 40s
     restart: unless-stopped
@@ -31,7 +33,7 @@ services:
       - ./prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro
     ports:
       # 9090 on the host is lanet's /metrics.
-      - "9091:9090"
+      - "127.0.0.1:9091:9090"
     depends_on:
       - lanet
     restart: unless-stopped
@@ -46,7 +48,7 @@ services:
       - ./grafana/provisioning:/etc/grafana/provisioning:ro
       - ./grafana/dashboards:/var/lib/grafana/dashboards:ro
     ports:
-      - "3000:3000"
+      - "127.0.0.1:3000:3000"
     depends_on:
       - prometheus
     restart: unless-stopped

@@ -51,6 +51,9 @@ spec:
             - name: metrics
               containerPort: 9090
               protocol: TCP
+            - name: probe
+              containerPort: 50052
+              protocol: TCP
           # Requests = limits (Guaranteed QoS): the forward pass is CPU-bound and latency suffers from
           # throttling; RAYON_NUM_THREADS in the ConfigMap matches the CPU count.
           resources:
@@ -60,23 +63,24 @@ spec:
             limits:
               cpu: "2"
               memory: 2Gi
-          # Native gRPC probes (grpc.health.v1): the server answers NOT_SERVING while loading and
-          # while draining, so a draining pod leaves the Service endpoints at once.
+          # Native gRPC probes (grpc.health.v1) on the plaintext health-only listener (LANET_PROBE_ADDR:
+          # these probes can do neither TLS nor tokens): the server answers NOT_SERVING while loading
+          # and while draining, so a draining pod leaves the Service endpoints at once.
           startupProbe:
             grpc:
-              port: 50051
+              port: 50052
             periodSeconds: 2
             failureThreshold: 60
           readinessProbe:
             grpc:
-              port: 50051
+              port: 50052
               service: lanet.v1.Predictor
             periodSeconds: 5
             timeoutSeconds: 3
             failureThreshold: 2
           livenessProbe:
             grpc:
-              port: 50051
+              port: 50052
             periodSeconds: 10
             timeoutSeconds: 5
             failureThreshold: 3
@@ -94,7 +98,23 @@ spec:
           volumeMounts:
             - name: tmp
               mountPath: /tmp
+            - name: tls
+              mountPath: /etc/lanet/tls
+              readOnly: true
+            - name: auth
+              mountPath: /etc/lanet/auth
+              readOnly: true
       volumes:
         - name: tmp
           emptyDir:
             sizeLimit: 64Mi
+        # Not optional: a pod without its certificate or tokens does not start (it would otherwise
+        # serve in plaintext, or to anyone).
+        - name: tls
+          secret:
+            secretName: lanet-tls
+            defaultMode: 0440
+        - name: auth
+          secret:
+            secretName: lanet-auth
+            defaultMode: 0440

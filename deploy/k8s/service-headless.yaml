@@ -17,4 +17,5 @@ spec:
       port: 50051
       targetPort: grpc
       protocol: TCP
-      appProtocol: kubernetes.io/h2c
+      # gRPC over TLS (HTTP/2 with ALPN h2); without LANET_TLS_* it would be kubernetes.io/h2c.
+      appProtocol: https

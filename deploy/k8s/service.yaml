@@ -16,7 +16,8 @@ spec:
       port: 50051
       targetPort: grpc
       protocol: TCP
-      appProtocol: kubernetes.io/h2c
+      # gRPC over TLS (HTTP/2 with ALPN h2); without LANET_TLS_* it would be kubernetes.io/h2c.
+      appProtocol: https
     - name: metrics
       port: 9090
       targetPort: metrics

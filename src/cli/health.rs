@@ -4,13 +4,14 @@
 use std::time::Duration;
 
 use anyhow::Context;
+use lanet::serve::client::ClientSecurity;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 use tonic_health::pb::HealthCheckRequest;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Server address, `host:port` or `http://host:port`.
+    /// Server address, `host:port`, `http://host:port` or (TLS) `https://host:port`.
     #[arg(long, env = "LANET_HEALTH_ADDR", default_value = "127.0.0.1:50051")]
     addr: String,
     /// Health service name to ask about ("" is the whole server; `lanet.v1.Predictor` also works).
@@ -19,16 +20,8 @@ pub struct Args {
     /// Seconds to wait for the connection and for the answer, each.
     #[arg(long, default_value_t = 5.0)]
     timeout_s: f64,
-}
-
-/// A bare `host:port` (the form a HEALTHCHECK line or a probe usually carries) gets `http://`:
-/// the server speaks plaintext HTTP/2.
-fn endpoint_uri(addr: &str) -> String {
-    if addr.contains("://") {
-        addr.to_string()
-    } else {
-        format!("http://{addr}")
-    }
+    #[command(flatten)]
+    security: ClientSecurity,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -39,20 +32,23 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     let timeout = Duration::from_secs_f64(args.timeout_s);
-    let uri = endpoint_uri(&args.addr);
+    // A bare `host:port` (the form a HEALTHCHECK line or a probe usually carries) gets `http://`,
+    // or `https://` with `--tls-ca`.
+    let uri = args.security.uri(&args.addr)?;
+    let endpoint = args.security.endpoint(&args.addr)?;
+    let bearer = args.security.bearer()?;
     // One short call: a current-thread runtime is all it needs.
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
     let status = runtime.block_on(async {
-        let channel = tonic::transport::Endpoint::from_shared(uri.clone())
-            .with_context(|| format!("--addr {:?} is not a valid address", args.addr))?
+        let channel = endpoint
             .connect_timeout(timeout)
             .timeout(timeout)
             .connect()
             .await
             .with_context(|| format!("cannot connect to {uri}"))?;
-        let response = HealthClient::new(channel)
+        let response = HealthClient::with_interceptor(channel, bearer)
             .check(HealthCheckRequest {
                 service: args.service.clone(),
             })
@@ -71,16 +67,5 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             Ok(())
         }
         other => anyhow::bail!("{uri}: {service} is {} (not SERVING)", other.as_str_name()),
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::endpoint_uri;
-
-    #[test]
-    fn a_bare_address_gets_the_http_scheme_and_a_full_uri_is_kept() {
-        assert_eq!(endpoint_uri("127.0.0.1:50051"), "http://127.0.0.1:50051");
-        assert_eq!(endpoint_uri("http://lanet:50051"), "http://lanet:50051");
     }
 }

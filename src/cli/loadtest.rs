@@ -6,15 +6,12 @@ use std::time::Duration;
 
 use anyhow::Context;
 use lanet::loadtest::{self, workload, Mode, Options, Stop};
+use lanet::serve::client::ClientSecurity;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Server address, `host:port` or `http://host:port`.
-    #[arg(
-        long,
-        env = "LANET_LOADTEST_ADDR",
-        default_value = "http://127.0.0.1:50051"
-    )]
+    /// Server address, `host:port`, `http://host:port` or (TLS) `https://host:port`.
+    #[arg(long, env = "LANET_LOADTEST_ADDR", default_value = "127.0.0.1:50051")]
     addr: String,
     /// Scenes to send: request files (`*.pb`, from `lanet record`), AV2 scenario folders or
     /// `scenario_<id>.parquet` files, or folders of them. Repeatable.
@@ -65,6 +62,8 @@ pub struct Args {
     /// Also write the report as JSON to this file.
     #[arg(long, value_name = "FILE")]
     json: Option<PathBuf>,
+    #[command(flatten)]
+    security: ClientSecurity,
 }
 
 /// `1.5s`, `500ms`, `2m`, `1h`, or a bare number of seconds.
@@ -133,6 +132,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         timeout: args.timeout,
         connect_timeout: args.connect_timeout,
         progress: true,
+        security: args.security,
     };
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()

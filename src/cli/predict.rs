@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use lanet::scene::{av2, Limits};
+use lanet::serve::client::ClientSecurity;
 use lanet::serve::convert::record_scene;
 use lanet::serve::pb::predictor_client::PredictorClient;
 use lanet::serve::pb::{self, SceneResponse};
@@ -14,12 +15,8 @@ use prost::Message;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Server address.
-    #[arg(
-        long,
-        env = "LANET_PREDICT_ADDR",
-        default_value = "http://127.0.0.1:50051"
-    )]
+    /// Server address, `host:port`, `http://host:port` or (TLS) `https://host:port`.
+    #[arg(long, env = "LANET_PREDICT_ADDR", default_value = "127.0.0.1:50051")]
     addr: String,
     /// Request files (`*.pb`, from `lanet record`) or AV2 scenario folders, sent in this order.
     #[arg(required = true)]
@@ -33,6 +30,8 @@ pub struct Args {
     /// Print each response as one JSON object per line (every trajectory) instead of a summary.
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    security: ClientSecurity,
 }
 
 fn load(path: &PathBuf) -> anyhow::Result<pb::SceneRequest> {
@@ -55,16 +54,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         request.timeout_ms = args.timeout_ms;
         requests.push(request);
     }
+    let endpoint = args.security.endpoint(&args.addr)?;
+    let bearer = args.security.bearer()?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
     runtime.block_on(async {
-        let channel = tonic::transport::Endpoint::from_shared(args.addr.clone())?
+        let channel = endpoint
             .connect_timeout(Duration::from_secs(10))
             .connect()
             .await
             .with_context(|| format!("cannot connect to {}", args.addr))?;
-        let mut client = PredictorClient::new(channel).max_decoding_message_size(64 << 20);
+        let mut client =
+            PredictorClient::with_interceptor(channel, bearer).max_decoding_message_size(64 << 20);
         let mut responses = client
             .predict(tokio_stream::iter(requests))
             .await?

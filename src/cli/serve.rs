@@ -69,6 +69,12 @@ fn warm_up(prepare: &LanetPrepare, backend: &mut LanetBackend) -> anyhow::Result
 pub fn run(args: Args) -> anyhow::Result<()> {
     init_tracing(args.log_format);
     args.config.check()?;
+    // Each connection holds a descriptor: the soft limit (often 1,024) would cap the server far
+    // below what the hard limit allows.
+    match lanet::serve::listener::raise_fd_limit() {
+        Ok(limit) => tracing::info!(open_files = limit, "open-file limit"),
+        Err(e) => tracing::warn!(error = %e, "cannot raise the open-file limit"),
+    }
     // Unset, every matmul re-reads /proc/cpuinfo (FIELD_NOTES); set it before rayon starts.
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());

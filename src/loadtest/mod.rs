@@ -27,7 +27,8 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use tokio::sync::mpsc;
 use tokio::time::Instant;
 use tokio_stream::wrappers::ReceiverStream;
-use tonic::transport::{Channel, Endpoint};
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::Channel;
 use tonic::{Code, Streaming};
 
 pub use check::Shape;
@@ -35,6 +36,7 @@ pub use prom::ServerView;
 pub use report::{Latency, Report};
 pub use workload::Source;
 
+use crate::serve::client::{AuthChannel, Client, ClientSecurity};
 use crate::serve::error::code_label;
 use crate::serve::pb::predictor_client::PredictorClient;
 use crate::serve::pb::{self, SceneRequest, SceneResponse};
@@ -85,6 +87,8 @@ pub struct Options {
     pub connect_timeout: Duration,
     /// Draw a progress bar on stderr (when it is a terminal).
     pub progress: bool,
+    /// TLS and the bearer token.
+    pub security: ClientSecurity,
 }
 
 /// `http://host:port` for a bare `host:port`: the server speaks plaintext HTTP/2.
@@ -261,9 +265,11 @@ fn example(message: &str) -> String {
 /// answer `GetModelInfo`; failures of individual requests are counted in the report.
 pub async fn run(options: &Options, sources: Vec<Source>) -> anyhow::Result<Report> {
     options.check(&sources)?;
-    let uri = endpoint_uri(&options.addr);
-    let endpoint = Endpoint::from_shared(uri.clone())
-        .with_context(|| format!("--addr {:?} is not a valid address", options.addr))?
+    let uri = options.security.uri(&options.addr)?;
+    let bearer = options.security.bearer()?;
+    let endpoint = options
+        .security
+        .endpoint(&options.addr)?
         .connect_timeout(options.connect_timeout)
         .tcp_nodelay(true);
     // One connection per client, as separate simulators or planners would hold.
@@ -280,7 +286,10 @@ pub async fn run(options: &Options, sources: Vec<Source>) -> anyhow::Result<Repo
     })?
     .into_iter()
     .collect::<Result<Vec<Channel>, _>>()
-    .with_context(|| format!("cannot connect to {uri}"))?;
+    .with_context(|| format!("cannot connect to {uri}"))?
+    .into_iter()
+    .map(|channel| InterceptedService::new(channel, bearer.clone()))
+    .collect::<Vec<AuthChannel>>();
     let info = {
         let mut c = PredictorClient::new(channels[0].clone());
         let mut req = tonic::Request::new(pb::GetModelInfoRequest {});
@@ -424,7 +433,7 @@ struct Open {
     map_id: String,
 }
 
-async fn client(c: usize, channel: Channel, shared: Arc<Shared>) {
+async fn client(c: usize, channel: AuthChannel, shared: Arc<Shared>) {
     let o = &shared.options;
     let mut client = PredictorClient::new(channel).max_decoding_message_size(MAX_MESSAGE);
     let mut stream: Option<Open> = None;
@@ -497,7 +506,7 @@ async fn client(c: usize, channel: Channel, shared: Arc<Shared>) {
 }
 
 async fn unary(
-    client: &mut PredictorClient<Channel>,
+    client: &mut Client,
     request: SceneRequest,
     expected: &[String],
     shared: &Shared,
@@ -516,11 +525,7 @@ async fn unary(
 }
 
 /// `PutMap` the source's map, then open a `Predict` stream that refers to it.
-async fn open(
-    client: &mut PredictorClient<Channel>,
-    source: &Source,
-    limit: Duration,
-) -> Result<Open, Failure> {
+async fn open(client: &mut Client, source: &Source, limit: Duration) -> Result<Open, Failure> {
     let mut put = tonic::Request::new(pb::PutMapRequest {
         map: Some(source.map.clone()),
     });

@@ -2,20 +2,61 @@
 //! variable (a flag wins over the variable), with defaults that serve a single machine sensibly.
 
 use std::net::SocketAddr;
+use std::path::PathBuf;
 use std::time::Duration;
 
 use crate::scene::Limits;
 
+use super::auth::Token;
 use super::queue::BatchPolicy;
 
 #[derive(Clone, Debug, clap::Args)]
 pub struct ServeConfig {
-    /// gRPC listen address.
-    #[arg(long, env = "LANET_ADDR", default_value = "0.0.0.0:50051")]
+    /// gRPC listen address. Loopback unless told otherwise: a container or a host that serves
+    /// others sets `0.0.0.0:50051` (the image does).
+    #[arg(long, env = "LANET_ADDR", default_value = "127.0.0.1:50051")]
     pub addr: SocketAddr,
-    /// Prometheus `/metrics` listen address.
-    #[arg(long, env = "LANET_METRICS_ADDR", default_value = "0.0.0.0:9090")]
+    /// Prometheus `/metrics` listen address (plain HTTP, no authentication): loopback unless told
+    /// otherwise, so that only a scraper that is meant to reach it can.
+    #[arg(long, env = "LANET_METRICS_ADDR", default_value = "127.0.0.1:9090")]
     pub metrics_addr: SocketAddr,
+    /// Also serve `grpc.health.v1` alone, in plaintext and without authentication, on this address
+    /// (for probes that can do neither TLS nor tokens, such as the kubelet's gRPC probes).
+    #[arg(long, env = "LANET_PROBE_ADDR")]
+    pub probe_addr: Option<SocketAddr>,
+    /// Certificate chain (PEM) of the server: serve gRPC over TLS (with `--tls-key`).
+    #[arg(long, env = "LANET_TLS_CERT")]
+    pub tls_cert: Option<PathBuf>,
+    /// Private key (PEM) of `--tls-cert`.
+    #[arg(long, env = "LANET_TLS_KEY")]
+    pub tls_key: Option<PathBuf>,
+    /// CA certificate(s) (PEM): clients must present a certificate it issued (mutual TLS).
+    #[arg(long, env = "LANET_TLS_CLIENT_CA")]
+    pub tls_client_ca: Option<PathBuf>,
+    /// File of bearer tokens, one per line (blank and `#` lines skipped): every call must carry
+    /// `authorization: Bearer <one of them>`, or it is answered UNAUTHENTICATED.
+    #[arg(long, env = "LANET_AUTH_TOKEN_FILE")]
+    pub auth_token_file: Option<PathBuf>,
+    /// Bearer tokens, comma-separated, accepted besides those of `--auth-token-file` (prefer the
+    /// file or `LANET_AUTH_TOKENS`: a flag shows in the process list).
+    #[arg(
+        long,
+        env = "LANET_AUTH_TOKENS",
+        value_delimiter = ',',
+        hide_env_values = true
+    )]
+    pub auth_tokens: Vec<Token>,
+    /// With tokens configured, still let `grpc.health.v1` calls through without one (probes send
+    /// none). Reflection and the Predictor need a token either way.
+    #[arg(long, env = "LANET_AUTH_EXEMPT_HEALTH", default_value_t = true, action = clap::ArgAction::Set)]
+    pub auth_exempt_health: bool,
+    /// Open client connections at most; one more is accepted and closed at once (counted in
+    /// `lanet_connections_refused_total`). Lowered at start to what the open-file limit allows.
+    #[arg(long, env = "LANET_MAX_CONNECTIONS", default_value_t = 1024, value_parser = clap::value_parser!(u32).range(1..))]
+    pub max_connections: u32,
+    /// Seconds a connection may stay silent with no call open before it is closed.
+    #[arg(long, env = "LANET_IDLE_TIMEOUT_S", default_value_t = 120.0)]
+    pub idle_timeout_s: f64,
     /// Most scenes in one model batch. A batched forward is not linear in its size on CPU: with
     /// `small` weights 2–4 scenes cost less per scene than one alone and 8 twice as much per scene,
     /// hence 4 (re-measure when the model changes: 1 turns cross-client batching off).
@@ -70,8 +111,17 @@ impl Default for ServeConfig {
     fn default() -> Self {
         let limits = Limits::default();
         ServeConfig {
-            addr: SocketAddr::from(([0, 0, 0, 0], 50051)),
-            metrics_addr: SocketAddr::from(([0, 0, 0, 0], 9090)),
+            addr: SocketAddr::from(([127, 0, 0, 1], 50051)),
+            metrics_addr: SocketAddr::from(([127, 0, 0, 1], 9090)),
+            probe_addr: None,
+            tls_cert: None,
+            tls_key: None,
+            tls_client_ca: None,
+            auth_token_file: None,
+            auth_tokens: Vec::new(),
+            auth_exempt_health: true,
+            max_connections: 1024,
+            idle_timeout_s: 120.0,
             max_batch_scenes: 4,
             max_batch_agents: 512,
             max_wait_ms: 1,
@@ -113,12 +163,30 @@ impl ServeConfig {
         for (name, value) in [
             ("--request-timeout-s", self.request_timeout_s),
             ("--drain-timeout-s", self.drain_timeout_s),
+            ("--idle-timeout-s", self.idle_timeout_s),
         ] {
             if !(value.is_finite() && value > 0.0 && value < 1.0e6) {
                 anyhow::bail!("{name}: {value} is not a positive number of seconds below 1e6");
             }
         }
+        match (&self.tls_cert, &self.tls_key) {
+            (Some(_), None) => anyhow::bail!("--tls-cert needs --tls-key"),
+            (None, Some(_)) => anyhow::bail!("--tls-key needs --tls-cert"),
+            _ => {}
+        }
+        if self.tls_client_ca.is_some() && self.tls_cert.is_none() {
+            anyhow::bail!("--tls-client-ca needs --tls-cert and --tls-key (mutual TLS is TLS)");
+        }
         Ok(())
+    }
+
+    /// The accepted bearer tokens (`--auth-tokens` and the token file); empty: authentication off.
+    pub fn tokens(&self) -> anyhow::Result<Vec<Token>> {
+        let mut tokens = self.auth_tokens.clone();
+        if let Some(path) = &self.auth_token_file {
+            tokens.extend(super::auth::read_token_file(path)?);
+        }
+        Ok(tokens)
     }
 }
 
@@ -153,5 +221,34 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("--drain-timeout-s"));
+        let c = ServeConfig {
+            tls_cert: Some("cert.pem".into()),
+            ..ServeConfig::default()
+        };
+        assert!(c.check().unwrap_err().to_string().contains("--tls-key"));
+        let c = ServeConfig {
+            tls_client_ca: Some("ca.pem".into()),
+            ..ServeConfig::default()
+        };
+        assert!(c.check().unwrap_err().to_string().contains("--tls-cert"));
+    }
+
+    #[test]
+    fn both_listeners_default_to_loopback_and_tokens_come_from_flags_and_env() {
+        let parsed = Cli::try_parse_from(["lanet"]).unwrap().config;
+        assert!(parsed.addr.ip().is_loopback() && parsed.metrics_addr.ip().is_loopback());
+        assert!(parsed.auth_exempt_health && parsed.tokens().unwrap().is_empty());
+        let parsed = Cli::try_parse_from([
+            "lanet",
+            "--auth-tokens",
+            "first-token-0123456789,second-token-abcdefgh",
+            "--auth-exempt-health",
+            "false",
+        ])
+        .unwrap()
+        .config;
+        assert_eq!(parsed.tokens().unwrap().len(), 2);
+        assert!(!parsed.auth_exempt_health);
+        assert!(Cli::try_parse_from(["lanet", "--auth-tokens", "short"]).is_err());
     }
 }

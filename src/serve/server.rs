@@ -1,5 +1,6 @@
-//! Starting and stopping a server: the engine thread, the gRPC server with its tower layers, health,
-//! reflection, and `/metrics`; graceful shutdown.
+//! Starting and stopping a server: the engine thread, the gRPC server with its listener, TLS and
+//! tower layers, health, reflection, `/metrics` and the optional plaintext health listener; graceful
+//! shutdown.
 
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -11,18 +12,20 @@ use tokio::net::TcpListener;
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
 use tonic::server::NamedService;
-use tonic::transport::server::TcpIncoming;
 use tonic_health::server::HealthReporter;
 use tonic_health::ServingStatus;
 
+use super::auth::{self, AuthLayer};
 use super::backend::{Backend, ModelInfo, Prepare};
 use super::config::ServeConfig;
 use super::engine::Engine;
+use super::listener::{self, CallsLayer, ConnLimits};
 use super::lru::Lru;
 use super::pb;
 use super::queue::Queue;
 use super::service::{PredictorService, Shared};
 use super::telemetry::{serve_metrics, Telemetry};
+use super::tls;
 
 /// The health service names this server reports: the whole server, and the Predictor service.
 const HEALTH_NAMES: [&str; 2] = [
@@ -30,10 +33,17 @@ const HEALTH_NAMES: [&str; 2] = [
     <pb::predictor_server::PredictorServer<()> as NamedService>::NAME,
 ];
 
+/// Connections of the plaintext health listener: probes open a few and close them.
+const PROBE_LIMITS: ConnLimits = ConnLimits {
+    max_connections: 64,
+    idle_timeout: Duration::from_secs(30),
+};
+
 /// A running server. Dropping it does not stop it: call [`Server::shutdown`].
 pub struct Server {
     addr: SocketAddr,
     metrics_addr: SocketAddr,
+    probe_addr: Option<SocketAddr>,
     telemetry: Arc<Telemetry>,
     stop: Option<oneshot::Sender<()>>,
     done: JoinHandle<anyhow::Result<()>>,
@@ -66,8 +76,26 @@ impl Server {
         let metrics_listener = TcpListener::bind(config.metrics_addr)
             .await
             .with_context(|| format!("cannot listen for /metrics on {}", config.metrics_addr))?;
+        let probe_listener = match config.probe_addr {
+            Some(a) => Some(
+                TcpListener::bind(a)
+                    .await
+                    .with_context(|| format!("cannot listen for health probes on {a}"))?,
+            ),
+            None => None,
+        };
         let addr = listener.local_addr()?;
         let metrics_addr = metrics_listener.local_addr()?;
+        let probe_addr = match &probe_listener {
+            Some(l) => Some(l.local_addr()?),
+            None => None,
+        };
+        let Transport {
+            builder,
+            auth,
+            limits,
+            tokens,
+        } = transport(config, &telemetry)?;
 
         let (reporter, health) = tonic_health::server::health_reporter();
         set_health(&reporter, ServingStatus::NotServing).await;
@@ -110,25 +138,47 @@ impl Server {
 
         // Layers are built once and cloned per connection, so the limit is global. Load shedding sits
         // outside the limit: a call over the limit is refused at once (RESOURCE_EXHAUSTED), not queued.
+        // Authentication comes before both, so that refused calls spend no capacity.
         let layers = tower::ServiceBuilder::new()
+            .layer(CallsLayer)
+            .layer(auth)
             .load_shed()
             .concurrency_limit(config.max_concurrent_requests as usize);
         let (tonic_stop, tonic_stopped) = oneshot::channel::<()>();
-        let router = tonic::transport::Server::builder()
+        // Health alone, plaintext and open: it tells nothing but whether the server is serving. It
+        // answers through the drain (NOT_SERVING) and stops with the server. Its few connections
+        // are bounded too, so that it cannot be used to exhaust descriptors.
+        let probe = probe_listener.map(|l| {
+            let incoming = listener::incoming(l, PROBE_LIMITS, telemetry.clone());
+            let health = tonic::transport::Server::builder()
+                .layer(CallsLayer)
+                .add_service(health.clone());
+            tokio::spawn(health.serve_with_incoming(incoming))
+        });
+        let router = builder
             .timeout(Duration::from_secs_f64(config.request_timeout_s))
             .trace_fn(|request| tracing::info_span!("grpc", path = %request.uri().path()))
             .layer(layers)
             .add_service(health)
             .add_service(reflection)
             .add_service(predictor);
-        // Without TCP_NODELAY every small response waits for Nagle (~40 ms).
-        let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+        let incoming = listener::incoming(listener, limits, telemetry.clone());
         let mut grpc = tokio::spawn(router.serve_with_incoming_shutdown(incoming, async {
             let _ = tonic_stopped.await;
         }));
         let metrics = tokio::spawn(serve_metrics(metrics_listener, telemetry.clone()));
         set_health(&reporter, ServingStatus::Serving).await;
-        tracing::info!(%addr, %metrics_addr, model = %info.model_id, "serving");
+        tracing::info!(
+            %addr,
+            %metrics_addr,
+            ?probe_addr,
+            tls = config.tls_cert.is_some(),
+            mutual_tls = config.tls_client_ca.is_some(),
+            tokens,
+            max_connections = limits.max_connections,
+            model = %info.model_id,
+            "serving"
+        );
 
         let (stop, stopped) = oneshot::channel::<()>();
         let drain = Duration::from_secs_f64(config.drain_timeout_s);
@@ -159,12 +209,16 @@ impl Server {
                 .context("cannot join the engine thread")?
                 .map_err(|_| anyhow::anyhow!("the engine thread panicked"))?;
             metrics.abort();
+            if let Some(probe) = probe {
+                probe.abort();
+            }
             tracing::info!("stopped");
             served
         });
         Ok(Server {
             addr,
             metrics_addr,
+            probe_addr,
             telemetry,
             stop: Some(stop),
             done,
@@ -179,6 +233,11 @@ impl Server {
     /// The bound `/metrics` address.
     pub fn metrics_addr(&self) -> SocketAddr {
         self.metrics_addr
+    }
+
+    /// The bound address of the plaintext health listener, when configured.
+    pub fn probe_addr(&self) -> Option<SocketAddr> {
+        self.probe_addr
     }
 
     /// The server's metrics, rendered as `/metrics` serves them.
@@ -200,6 +259,48 @@ impl Server {
         shutdown_signal().await;
         self.shutdown().await
     }
+}
+
+/// How the gRPC server meets its clients: TLS, the token check, the connection limits.
+struct Transport {
+    builder: tonic::transport::Server,
+    auth: AuthLayer,
+    limits: ConnLimits,
+    /// How many tokens are accepted (0: authentication off).
+    tokens: usize,
+}
+
+fn transport(config: &ServeConfig, telemetry: &Telemetry) -> anyhow::Result<Transport> {
+    let mut builder = tonic::transport::Server::builder();
+    if let (Some(cert), Some(key)) = (&config.tls_cert, &config.tls_key) {
+        let tls = tls::server_config(cert, key, config.tls_client_ca.as_deref())?;
+        builder = builder
+            .tls_config(tls)
+            .context("cannot configure TLS from --tls-cert / --tls-key / --tls-client-ca")?;
+    }
+    let tokens = config.tokens()?;
+    let auth = AuthLayer::new((!tokens.is_empty()).then(|| auth::Policy {
+        tokens: auth::Tokens::new(&tokens),
+        exempt_health: config.auth_exempt_health,
+        refused: telemetry.unauthenticated.clone(),
+    }));
+    let max_connections = listener::fitting_connection_limit(config.max_connections as usize);
+    if max_connections < config.max_connections as usize {
+        tracing::warn!(
+            wanted = config.max_connections,
+            max_connections,
+            "--max-connections lowered to fit the open-file limit"
+        );
+    }
+    Ok(Transport {
+        builder,
+        auth,
+        limits: ConnLimits {
+            max_connections,
+            idle_timeout: Duration::from_secs_f64(config.idle_timeout_s),
+        },
+        tokens: tokens.len(),
+    })
 }
 
 /// Resolves on Ctrl-C (SIGINT) or SIGTERM.

@@ -55,6 +55,11 @@ pub mod names {
     pub const CAIP_KEPT: &str = "lanet_caip_edges_kept_total";
     pub const CAIP_PRUNED: &str = "lanet_caip_edges_pruned_total";
     pub const MODEL_INFO: &str = "lanet_model_info";
+    pub const CONNECTIONS_OPEN: &str = "lanet_connections_open";
+    pub const CONNECTIONS_REFUSED: &str = "lanet_connections_refused_total";
+    pub const CONNECTIONS_IDLE_CLOSED: &str = "lanet_connections_idle_closed_total";
+    pub const ACCEPT_ERRORS: &str = "lanet_accept_errors_total";
+    pub const UNAUTHENTICATED: &str = "lanet_unauthenticated_total";
 }
 
 /// The metrics of one server.
@@ -75,6 +80,11 @@ pub struct Telemetry {
     pub map_cache_misses: Counter,
     pub caip_kept: Counter,
     pub caip_pruned: Counter,
+    pub connections_open: Gauge,
+    pub connections_refused: Counter,
+    pub connections_idle_closed: Counter,
+    pub accept_errors: Counter,
+    pub unauthenticated: Counter,
 }
 
 impl Telemetry {
@@ -115,6 +125,12 @@ impl Telemetry {
             map_cache_misses: counter(names::MAP_CACHE_MISSES),
             caip_kept: counter(names::CAIP_KEPT),
             caip_pruned: counter(names::CAIP_PRUNED),
+            connections_open: recorder
+                .register_gauge(&Key::from_static_name(names::CONNECTIONS_OPEN), &META),
+            connections_refused: counter(names::CONNECTIONS_REFUSED),
+            connections_idle_closed: counter(names::CONNECTIONS_IDLE_CLOSED),
+            accept_errors: counter(names::ACCEPT_ERRORS),
+            unauthenticated: counter(names::UNAUTHENTICATED),
             recorder,
             handle,
         };
@@ -219,6 +235,22 @@ fn describe(recorder: &PrometheusRecorder) {
     );
     counter(names::CAIP_KEPT, "Interaction edges CAIP kept.");
     counter(names::CAIP_PRUNED, "Interaction edges CAIP pruned.");
+    counter(
+        names::CONNECTIONS_REFUSED,
+        "gRPC connections closed at once because the connection limit was reached.",
+    );
+    counter(
+        names::CONNECTIONS_IDLE_CLOSED,
+        "gRPC connections closed after the idle timeout.",
+    );
+    counter(
+        names::ACCEPT_ERRORS,
+        "Failed accepts of gRPC connections (e.g. out of file descriptors).",
+    );
+    counter(
+        names::UNAUTHENTICATED,
+        "Calls refused UNAUTHENTICATED (no or unknown bearer token).",
+    );
     let histogram = |name: &'static str, unit: Option<Unit>, text: &'static str| {
         recorder.describe_histogram(
             KeyName::from_const_str(name),
@@ -257,6 +289,11 @@ fn describe(recorder: &PrometheusRecorder) {
         KeyName::from_const_str(names::QUEUE_DEPTH),
         Some(Unit::Count),
         SharedString::const_str("Scenes waiting in the queue."),
+    );
+    recorder.describe_gauge(
+        KeyName::from_const_str(names::CONNECTIONS_OPEN),
+        Some(Unit::Count),
+        SharedString::const_str("Open gRPC client connections."),
     );
     recorder.describe_gauge(
         KeyName::from_const_str(names::MODEL_INFO),

@@ -152,6 +152,9 @@ def check_compose():
     for key in env:
         if key.startswith("LANET_") and key not in server_env_vars():
             fail(rel(path), f"lanet sets {key}, which the server does not read")
+    for port in lanet.get("ports") or []:
+        if not str(port).startswith("127.0.0.1:"):
+            fail(rel(path), f"lanet publishes {port} on every host interface (use 127.0.0.1:…)")
     grace = lanet.get("stop_grace_period", "10s")
     drain = float(env.get("LANET_DRAIN_TIMEOUT_S", 30))
     if not (str(grace).endswith("s") and float(str(grace)[:-1]) > drain):
@@ -163,6 +166,8 @@ def check_compose():
                    for sc in job.get("static_configs") or [] for t in sc.get("targets") or []]
         if "lanet:9090" not in targets:
             fail(rel(PROM_CONFIG), f"does not scrape lanet:9090 (targets: {targets})")
+
+    check_compose_secure()
 
     grafana = COMPOSE / "grafana/provisioning"
     for ds in load_yaml(grafana / "datasources/prometheus.yml")[:1]:
@@ -181,6 +186,33 @@ def check_compose():
                    if v.startswith("./grafana/dashboards")]
         if not set(paths) & set(mounted):
             fail("grafana dashboard provider", f"reads {paths}, but the dashboards are mounted at {mounted}")
+
+
+# Variables that name a file the server reads at start (certificates, keys, tokens).
+FILE_VARS = ("LANET_TLS_CERT", "LANET_TLS_KEY", "LANET_TLS_CLIENT_CA", "LANET_AUTH_TOKEN_FILE")
+
+
+def check_compose_secure():
+    """The TLS + token override: every file variable names a compose secret of the service."""
+    path = COMPOSE / "docker-compose.secure.yml"
+    docs = load_yaml(path)
+    if not docs:
+        fail(rel(path), "is missing or empty")
+        return
+    lanet = (docs[0].get("services") or {}).get("lanet") or {}
+    env = lanet.get("environment") or {}
+    defined = set((docs[0].get("secrets") or {}).keys())
+    used = {s if isinstance(s, str) else s.get("source") for s in lanet.get("secrets") or []}
+    for key, value in env.items():
+        if key.startswith("LANET_") and key not in server_env_vars():
+            fail(rel(path), f"lanet sets {key}, which the server does not read")
+        if key in FILE_VARS:
+            name = str(value).removeprefix("/run/secrets/")
+            if name not in used or name not in defined:
+                fail(rel(path), f"{key}={value} is not a secret of the lanet service")
+    for key in ("LANET_TLS_CERT", "LANET_TLS_KEY", "LANET_AUTH_TOKEN_FILE"):
+        if key not in env:
+            fail(rel(path), f"does not set {key}")
 
 
 def dockerfile_instructions():
@@ -226,8 +258,16 @@ def check_dockerfile():
                 else:
                     fail("Dockerfile", f"copies {source}, which does not exist")
     exposed = {p for l in lines if l.startswith("EXPOSE") for p in l.split()[1:]}
-    if exposed != {"50051", "9090"}:
-        fail("Dockerfile", f"exposes {sorted(exposed)}, not 50051 and 9090")
+    if exposed != {"50051", "50052", "9090"}:
+        fail("Dockerfile", f"exposes {sorted(exposed)}, not 50051, 50052 and 9090")
+    # The binary listens on loopback by default: the image must say where to listen.
+    env = dict(re.findall(r"\b(LANET_[A-Z_]+)=(\S+)", " ".join(l for l in lines if l.startswith("ENV"))))
+    for key, port in (("LANET_ADDR", "50051"), ("LANET_METRICS_ADDR", "9090"), ("LANET_PROBE_ADDR", "50052")):
+        if env.get(key) != f"0.0.0.0:{port}":
+            fail("Dockerfile", f"ENV {key} is {env.get(key)!r}, not 0.0.0.0:{port}")
+    health = [l for l in lines if l.startswith("HEALTHCHECK")]
+    if health and "127.0.0.1:50052" not in health[0]:
+        fail("Dockerfile", "the HEALTHCHECK does not ask the probe listener (127.0.0.1:50052)")
     if not any(l.startswith("USER") and not l.split()[1].startswith(("root", "0")) for l in lines):
         fail("Dockerfile", "runs as root (no non-root USER)")
     if not any(l.startswith("HEALTHCHECK") and "lanet" in l and "health" in l for l in lines):
@@ -261,12 +301,26 @@ def check_k8s():
         fail("deploy/k8s/deployment.yaml", f"terminationGracePeriodSeconds {grace} < preStop "
                                            f"{pre_stop_s} + drain {drain} + 5 s margin")
     ports = {p["name"]: p["containerPort"] for p in container.get("ports", [])}
-    if ports.get("grpc") != 50051 or ports.get("metrics") != 9090:
-        fail("deploy/k8s/deployment.yaml", f"container ports {ports} are not grpc 50051, metrics 9090")
+    if ports.get("grpc") != 50051 or ports.get("metrics") != 9090 or ports.get("probe") != 50052:
+        fail("deploy/k8s/deployment.yaml",
+             f"container ports {ports} are not grpc 50051, metrics 9090, probe 50052")
+    for key, port in (("LANET_ADDR", 50051), ("LANET_METRICS_ADDR", 9090), ("LANET_PROBE_ADDR", 50052)):
+        if config.get(key) != f"0.0.0.0:{port}":
+            fail("deploy/k8s/configmap.yaml", f"{key} is {config.get(key)!r}, not 0.0.0.0:{port}")
     for probe in ("startupProbe", "readinessProbe", "livenessProbe"):
         grpc = container.get(probe, {}).get("grpc")
-        if not grpc or grpc.get("port") != 50051:
-            fail("deploy/k8s/deployment.yaml", f"{probe} is not a native gRPC probe on 50051")
+        if not grpc or grpc.get("port") != 50052:
+            fail("deploy/k8s/deployment.yaml",
+                 f"{probe} is not a native gRPC probe on the probe listener (50052)")
+    # Certificates and tokens come from Secrets mounted where the ConfigMap says.
+    secret_volumes = {v["name"] for v in pod["spec"].get("volumes", []) if "secret" in v}
+    mounts = [(m["mountPath"].rstrip("/") + "/", m["name"]) for m in container.get("volumeMounts", [])]
+    for key in FILE_VARS:
+        if key not in config:
+            continue
+        under = [name for mount, name in mounts if config[key].startswith(mount)]
+        if not under or under[0] not in secret_volumes:
+            fail("deploy/k8s/configmap.yaml", f"{key}={config[key]} is not inside a mounted Secret")
     if "resources" not in container or "limits" not in container["resources"]:
         fail("deploy/k8s/deployment.yaml", "no resource requests/limits")
     labels = pod["metadata"]["labels"]

@@ -49,7 +49,11 @@ wait_for() {
 }
 
 # The server serves models/lanet-small when it has weights, else random `small` weights (a warning).
-RUST_LOG=warn "$lanet" serve --addr "$grpc" --metrics-addr "$metrics" > "$work/lanet.log" 2>&1 &
+# Calls need a bearer token (health is exempt, as probes send none); the clients read it from
+# LANET_TOKEN.
+token="integration-$(od -An -N16 -tx1 /dev/urandom | tr -d ' \n')"
+LANET_AUTH_TOKENS="$token" RUST_LOG=warn "$lanet" serve --addr "$grpc" --metrics-addr "$metrics" \
+  > "$work/lanet.log" 2>&1 &
 pids+=("$!")
 wait_for 90 "lanet health SERVING on $grpc" "$lanet" health --addr "$grpc" --timeout-s 1
 note "lanet serve SERVING on $grpc, /metrics on $metrics"
@@ -81,9 +85,14 @@ before_latency="$(query 'sum(lanet_request_duration_seconds_count)')"
 # A short bounded load: three streams of the same two recorded scenes (one synthetic, one AV2: the
 # smallest of each, since the machine may be busy), so the later rounds hit the map cache.
 files=(tests/data/recorded/synth-0.pb tests/data/recorded/av2-01844147-17ff-4335-8186-c10c2b989260.pb)
+if timeout 60 "$lanet" predict --addr "http://$grpc" "${files[0]}" > /dev/null 2> "$work/unauthenticated.log"; then
+  die "lanet predict without a token was served"
+fi
+grep -qi "bearer token" "$work/unauthenticated.log" || die "lanet predict without a token: not UNAUTHENTICATED"
+note "a call without a token: UNAUTHENTICATED"
 sent=0
 for _ in 1 2 3; do
-  timeout 60 "$lanet" predict --addr "http://$grpc" "${files[@]}" > "$work/predict.out" 2> "$work/predict.log" \
+  LANET_TOKEN="$token" timeout 60 "$lanet" predict --addr "http://$grpc" "${files[@]}" > "$work/predict.out" 2> "$work/predict.log" \
     || die "lanet predict failed"
   sent=$(( sent + ${#files[@]} ))
 done
