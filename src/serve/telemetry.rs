@@ -57,6 +57,11 @@ pub mod names {
     pub const MODEL_INFO: &str = "lanet_model_info";
     pub const MAP_STORE_BYTES: &str = "lanet_map_store_bytes";
     pub const MAP_STORE_MAPS: &str = "lanet_map_store_maps";
+    pub const CONNECTIONS_OPEN: &str = "lanet_connections_open";
+    pub const CONNECTIONS_REFUSED: &str = "lanet_connections_refused_total";
+    pub const CONNECTIONS_IDLE_CLOSED: &str = "lanet_connections_idle_closed_total";
+    pub const ACCEPT_ERRORS: &str = "lanet_accept_errors_total";
+    pub const UNAUTHENTICATED: &str = "lanet_unauthenticated_total";
 }
 
 /// The metrics of one server.
@@ -79,6 +84,11 @@ pub struct Telemetry {
     pub caip_pruned: Counter,
     pub map_store_bytes: Gauge,
     pub map_store_maps: Gauge,
+    pub connections_open: Gauge,
+    pub connections_refused: Counter,
+    pub connections_idle_closed: Counter,
+    pub accept_errors: Counter,
+    pub unauthenticated: Counter,
 }
 
 impl Telemetry {
@@ -123,6 +133,12 @@ impl Telemetry {
                 .register_gauge(&Key::from_static_name(names::MAP_STORE_BYTES), &META),
             map_store_maps: recorder
                 .register_gauge(&Key::from_static_name(names::MAP_STORE_MAPS), &META),
+            connections_open: recorder
+                .register_gauge(&Key::from_static_name(names::CONNECTIONS_OPEN), &META),
+            connections_refused: counter(names::CONNECTIONS_REFUSED),
+            connections_idle_closed: counter(names::CONNECTIONS_IDLE_CLOSED),
+            accept_errors: counter(names::ACCEPT_ERRORS),
+            unauthenticated: counter(names::UNAUTHENTICATED),
             recorder,
             handle,
         };
@@ -227,6 +243,22 @@ fn describe(recorder: &PrometheusRecorder) {
     );
     counter(names::CAIP_KEPT, "Interaction edges CAIP kept.");
     counter(names::CAIP_PRUNED, "Interaction edges CAIP pruned.");
+    counter(
+        names::CONNECTIONS_REFUSED,
+        "gRPC connections closed at once because the connection limit was reached.",
+    );
+    counter(
+        names::CONNECTIONS_IDLE_CLOSED,
+        "gRPC connections closed after the idle timeout.",
+    );
+    counter(
+        names::ACCEPT_ERRORS,
+        "Failed accepts of gRPC connections (e.g. out of file descriptors).",
+    );
+    counter(
+        names::UNAUTHENTICATED,
+        "Calls refused UNAUTHENTICATED (no or unknown bearer token).",
+    );
     let histogram = |name: &'static str, unit: Option<Unit>, text: &'static str| {
         recorder.describe_histogram(
             KeyName::from_const_str(name),
@@ -275,6 +307,11 @@ fn describe(recorder: &PrometheusRecorder) {
         KeyName::from_const_str(names::MAP_STORE_MAPS),
         Some(Unit::Count),
         SharedString::const_str("Maps stored for map_id references."),
+    );
+    recorder.describe_gauge(
+        KeyName::from_const_str(names::CONNECTIONS_OPEN),
+        Some(Unit::Count),
+        SharedString::const_str("Open gRPC client connections."),
     );
     recorder.describe_gauge(
         KeyName::from_const_str(names::MODEL_INFO),
