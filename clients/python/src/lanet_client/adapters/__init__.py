@@ -1,0 +1,1 @@
+"""Adapters that turn simulators into lanet clients (each needs its simulator installed)."""
