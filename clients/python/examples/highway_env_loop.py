@@ -33,6 +33,12 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=1, help="seed of the first episode")
     parser.add_argument("--vehicles", type=int, default=20, help="vehicles_count of the road")
     parser.add_argument("--lanes", type=int, default=4, help="lanes_count of the road")
+    parser.add_argument(
+        "--speed-scale",
+        type=float,
+        default=1.0,
+        help="multiply every vehicle's speed by this (0.5: urban speeds, 10-15 m/s)",
+    )
     parser.add_argument("--json", help="also write the scores to this file")
     args = parser.parse_args()
 
@@ -45,7 +51,10 @@ def main() -> int:
     started = time.monotonic()
     with lanet_client.Client(args.addr, timeout=30) as client:
         info = client.model_info()
-        print(f"{args.addr}: {info.model_id} (K = {info.num_modes}); {args.env}, seed {args.seed}")
+        print(
+            f"{args.addr}: {info.model_id} (K = {info.num_modes}); {args.env}, seed {args.seed},"
+            f" {args.vehicles} vehicles on {args.lanes} lanes, speeds x{args.speed_scale}"
+        )
 
         def progress(i: int, forecast: lanet_client.Forecast) -> None:
             if i % 50 == 0:
@@ -56,9 +65,17 @@ def main() -> int:
                     file=sys.stderr,
                 )
 
+        def slow(env: gym.Env) -> None:
+            adapter.scale_speeds(env, args.speed_scale)
+
         with client.stream() as session:
             scores, _ = adapter.run_episode(
-                env, session, steps=args.steps, seed=args.seed, on_step=progress
+                env,
+                session,
+                steps=args.steps,
+                seed=args.seed,
+                on_reset=slow if args.speed_scale != 1.0 else None,
+                on_step=progress,
             )
     wall = time.monotonic() - started
     s = scores

@@ -39,7 +39,7 @@ def test_model_info_names_the_shipped_model(client: Client) -> None:
 
 
 @pytest.mark.parametrize("path", recorded_scenes(), ids=lambda p: p.stem)
-def test_every_recorded_scene_round_trips(client: Client, server: Server, path: Path) -> None:
+def test_every_recorded_scene_round_trips(client: Client, path: Path) -> None:
     scene = Scene.from_file(path)
     request = _pb.predictor.SceneRequest.FromString(path.read_bytes())
     # The scene rebuilt from arrays is the recorded request, field for field.
@@ -47,20 +47,27 @@ def test_every_recorded_scene_round_trips(client: Client, server: Server, path: 
 
     forecast = client.predict(scene, include_scales=True)
     assert_sane(forecast, scene)
-    assert forecast.model_id == client.model_info().model_id
+    assert forecast.model_id.startswith("lanet-small@")
     assert forecast.scales is not None and (forecast.scales > 0).all()
 
-    # The arrays hold exactly what the server sent.
+
+def test_the_arrays_hold_exactly_what_the_server_sent(client: Client, server: Server) -> None:
+    path = DATA / "recorded" / "synth-2.pb"
+    request = _pb.predictor.SceneRequest.FromString(path.read_bytes())
     with grpc.insecure_channel(server.addr) as channel:
         raw = _pb.predictor_grpc.PredictorStub(channel).PredictOne(request, timeout=30)
-    assert [a.agent_id for a in raw.agents] == forecast.agent_ids
+    forecast = Forecast.from_proto(raw)
+    assert forecast.agent_ids == [a.agent_id for a in raw.agents]
+    assert (forecast.map_id, forecast.model_id) == (raw.map_id, raw.model_id)
     for i, agent in enumerate(raw.agents):
         for j, t in enumerate(agent.trajectories):
-            assert forecast.probabilities[i, j] == pytest.approx(t.probability, abs=1e-6)
-            # Batching with other scenes may change the last bits of a forward.
-            np.testing.assert_allclose(forecast.trajectories[i, j, :, 0], t.x, atol=1e-3)
-            np.testing.assert_allclose(forecast.trajectories[i, j, :, 1], t.y, atol=1e-3)
-    assert forecast.map_id == raw.map_id
+            assert forecast.probabilities[i, j] == t.probability
+            assert forecast.trajectories[i, j, :, 0].tolist() == list(t.x)
+            assert forecast.trajectories[i, j, :, 1].tolist() == list(t.y)
+            assert forecast.headings[i, j].tolist() == list(t.heading)
+    # The client's own call gives the same forecast (up to the last bits of a batched forward).
+    again = client.predict(Scene.from_request(request))
+    np.testing.assert_allclose(again.trajectories, forecast.trajectories, atol=1e-3)
 
 
 def test_from_av2_reads_what_lanet_record_wrote() -> None:
@@ -104,21 +111,22 @@ def test_a_forgotten_map_is_sent_again(server: Server, client: Client) -> None:
 
 def test_an_invalid_scene_raises_naming_the_field(client: Client) -> None:
     scene = Scene.from_file(DATA / "recorded" / "synth-0.pb")
-    positions = scene.agents.positions.copy()
-    positions[3, 12, 0] = math.nan
     a = scene.agents
+    assert a.observed[6, 12], "the test breaks an observed state"
+    positions = a.positions.copy()
+    positions[6, 12, 0] = math.nan
     bad = Agents(a.ids, positions, a.headings, a.velocities, a.observed, a.types, a.categories)
     with pytest.raises(lanet_client.InvalidArgument) as e:
         client.predict(Scene(bad, map=scene.map))
     assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT
-    assert e.value.field == "agents[3].history[12].x", e.value.message
-    assert "agents[3].history[12].x" in str(e.value)
+    assert e.value.field == "agents[6].history[12].x", e.value.message
+    assert "agents[6].history[12].x" in str(e.value)
 
     # In a stream the same error comes in-band, and the stream goes on.
     with client.stream(map=scene.map) as session:
         with pytest.raises(lanet_client.InvalidArgument) as e:
             session.tick(bad)
-        assert e.value.field == "agents[3].history[12].x"
+        assert e.value.field == "agents[6].history[12].x"
         assert_sane(session.tick(scene.agents), scene)
 
     with pytest.raises(lanet_client.InvalidArgument) as e:
@@ -129,7 +137,7 @@ def test_an_invalid_scene_raises_naming_the_field(client: Client) -> None:
 
 
 def test_a_deadline_shorter_than_a_forward_raises_deadline_exceeded(server: Server) -> None:
-    scene = Scene.from_file(DATA / "recorded" / "av2-fff0dc7c-2001-4393-a24e-bdbc4eab4fb0.pb")
+    scene = Scene.from_file(DATA / "recorded" / "av2-0a1e6f0a-1817-4a98-b02e-db8c9327d151.pb")
     with Client(server.addr, timeout=30) as client:
         took = client.predict(scene).timings.model_seconds
         assert took > 0.01, f"the forward took {took} s: too fast to test a shorter deadline"

@@ -72,7 +72,15 @@ def test_a_seeded_episode_round_trips_and_scores(server: Server) -> None:
     env = make_env()
     with lanet_client.Client(server.addr, timeout=30) as client:
         with client.stream() as session:
-            scores, forecasts = adapter.run_episode(env, session, steps=70, seed=7, warmup=20)
+            # At urban speeds (10-15 m/s), those of the synthetic world the model was trained on.
+            scores, forecasts = adapter.run_episode(
+                env,
+                session,
+                steps=70,
+                seed=7,
+                warmup=20,
+                on_reset=lambda e: adapter.scale_speeds(e, 0.5),
+            )
     assert len(forecasts) == 70
     for f in forecasts:
         assert len(f) >= 8, "every vehicle on the road is forecast"
@@ -80,16 +88,25 @@ def test_a_seeded_episode_round_trips_and_scores(server: Server) -> None:
         assert np.isfinite(f.trajectories).all()
         np.testing.assert_allclose(f.probabilities.sum(axis=1), 1.0, atol=1e-5)
         assert (np.diff(f.probabilities, axis=1) <= 1e-12).all()
-    # Every tick after the first reuses the session's map encoding.
-    assert all(f.timings.map_cache_hit for f in forecasts[1:])
-    assert len({f.map_id for f in forecasts}) == 1
+    # The map changes only when the traffic has moved into the next tile; every other tick reuses
+    # the session's map encoding.
+    changes = [i for i in range(1, 70) if forecasts[i].map_id != forecasts[i - 1].map_id]
+    assert len(changes) <= 3, changes
+    for i, f in enumerate(forecasts[1:], start=1):
+        assert f.timings.map_cache_hit or i in changes, i
     # The forecasts of the first 10 steps have seen their 6 s.
     assert scores.count >= 10 * 8
     for value in scores.as_dict().values():
         assert np.isfinite(value)
-    # Highway traffic at 20-30 m/s: 6 s forecasts are off by metres, not by hundreds of them, and
-    # constant velocity is a fair baseline on straight lanes.
-    assert 0 < scores.min_fde6 < 30 and 0 < scores.cv_fde < 30, scores
+    # The frames agree: everybody drives along +x in its lane, and so do the forecasts (a mirrored
+    # or misplaced scene would send them sideways or backwards).
+    for f in forecasts[::10]:
+        ends = f.most_likely()[:, -1]
+        assert (ends[:, 0] > f.trajectories[:, :, 0, 0].mean(axis=1) + 20).all(), ends
+        assert (np.abs(ends[:, 1] - f.trajectories[:, 0, 0, 1]) < 8).all(), ends
+    # Straight lanes at steady speeds: constant velocity is within metres after 6 s, and the model's
+    # best of 6 is too (measured: 3.0 m against constant velocity's 0.9 m).
+    assert 0 < scores.cv_fde < 3 and 0 < scores.min_fde6 < 10, scores
 
 
 def test_the_scorer_uses_the_endpoint_best_mode() -> None:

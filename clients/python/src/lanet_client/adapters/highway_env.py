@@ -238,12 +238,13 @@ class HighwayEnvAdapter:
 
     Args:
         env: a highway-env environment whose steps are 0.1 s (see :func:`config`).
-        tile: the map covers the vehicles plus ``behind`` / ``ahead`` metres, rounded out to
-            multiples of ``tile`` metres, so that it changes only every few hundred metres.
+        tile, behind, ahead: the map covers the vehicles plus ``behind`` metres (and sideways) and
+            ``ahead`` metres along x (6 s at 30 m/s is 180 m), rounded out to multiples of ``tile``
+            metres, so that it changes only every few hundred metres.
     """
 
     def __init__(
-        self, env: Any, *, tile: float = 250.0, behind: float = 100.0, ahead: float = 300.0
+        self, env: Any, *, tile: float = 200.0, behind: float = 50.0, ahead: float = 200.0
     ) -> None:
         check_step(env)
         self.env = env
@@ -412,6 +413,7 @@ def run_episode(
     seed: int,
     warmup: int = HISTORY_STEPS,
     policy: Callable[[Any], Any] | None = None,
+    on_reset: Callable[[Any], None] | None = None,
     on_step: Callable[[int, Forecast], None] | None = None,
 ) -> tuple[Scores, list[Forecast]]:
     """Drives ``env`` through ``steps`` forecasts: after ``warmup`` steps of history, every 0.1 s
@@ -420,13 +422,16 @@ def run_episode(
     is scored once its 6 s have been simulated. When an episode ends early (the ego crashed) the
     environment is reset with the next seed and the run goes on (the forecasts still waiting for
     their future are dropped). ``policy(env)`` picks the ego's action (default: keep lane and speed);
-    ``on_step(i, forecast)`` is called after every tick. Returns the scores and the forecasts."""
+    ``on_reset(env)`` is called after every ``env.reset`` (e.g. to change the vehicles' speeds),
+    ``on_step(i, forecast)`` after every tick. Returns the scores and the forecasts."""
     adapter = HighwayEnvAdapter(env)
     scorer = Scorer()
     forecasts: list[Forecast] = []
     act = policy or _idle
     episode_seed = seed
     env.reset(seed=episode_seed)
+    if on_reset is not None:
+        on_reset(env)
     adapter.record()
     history = 0
     road: Map | None = None
@@ -446,6 +451,8 @@ def run_episode(
         if terminated or truncated:
             episode_seed += 1
             env.reset(seed=episode_seed)
+            if on_reset is not None:
+                on_reset(env)
             adapter.reset()
             scorer.new_episode()
             adapter.record()
@@ -455,6 +462,20 @@ def run_episode(
         scorer.observe(adapter.step, positions)
         history += 1
     return scorer.scores(), forecasts
+
+
+def scale_speeds(env: Any, factor: float) -> None:
+    """Multiplies every vehicle's speed and target speed by ``factor`` (call after ``env.reset``).
+    highway-env's traffic drives at 20–30 m/s; ``factor=0.5`` brings it to the 10–15 m/s of urban
+    roads."""
+    for v in env.unwrapped.road.vehicles:
+        v.speed *= factor
+        if hasattr(v, "target_speeds"):  # the controlled vehicle picks among fixed target speeds
+            v.target_speeds = np.asarray(v.target_speeds) * factor
+            v.speed_index = v.speed_to_index(v.speed)
+            v.target_speed = v.index_to_speed(v.speed_index)
+        elif hasattr(v, "target_speed"):
+            v.target_speed *= factor
 
 
 def _idle(env: Any) -> Any:
