@@ -4,7 +4,7 @@
 
     ./target/release/lanet serve &                     # the shipped model, gRPC on :50051
     pip install './clients/python[highway]'
-    python clients/python/examples/highway_env_loop.py --steps 600 --seed 1
+    python clients/python/examples/highway_env_loop.py --steps 300 --seed 1
 
 It prints minADE6 / minFDE6 / miss rate of the forecasts (K = 6) and minFDE of the most probable
 mode, beside a constant-velocity extrapolation, over the vehicles that drove on for the 6 s after
@@ -29,7 +29,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--addr", default="127.0.0.1:50051", help="lanet serve's gRPC address")
     parser.add_argument("--env", default="highway-v0", help="highway-env environment id")
-    parser.add_argument("--steps", type=int, default=600, help="forecasts to make (0.1 s each)")
+    parser.add_argument("--steps", type=int, default=300, help="forecasts to make (0.1 s each)")
     parser.add_argument("--seed", type=int, default=1, help="seed of the first episode")
     parser.add_argument("--vehicles", type=int, default=20, help="vehicles_count of the road")
     parser.add_argument("--lanes", type=int, default=4, help="lanes_count of the road")
