@@ -275,3 +275,55 @@ fn synthetic_ticks_advance_the_agents_ten_times_a_second() {
         );
     }
 }
+
+#[test]
+fn with_no_scenes_given_synthetic_ones_are_sent() {
+    let sources = workload::select(&[], 0, 5).unwrap();
+    let names: Vec<&str> = sources.iter().map(|s| s.name.as_str()).collect();
+    assert_eq!(
+        names,
+        (5..5 + workload::DEFAULT_SYNTHETIC)
+            .map(|s| format!("synth-{s}"))
+            .collect::<Vec<_>>()
+    );
+    // Scenes given: only those (and any synthetic ones asked for).
+    let recorded = root().join("tests/data/recorded/synth-0.pb");
+    assert_eq!(
+        workload::select(std::slice::from_ref(&recorded), 0, 5)
+            .unwrap()
+            .len(),
+        1
+    );
+    assert_eq!(workload::select(&[recorded], 2, 5).unwrap().len(), 3);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn lanet_loadtest_alone_sends_synthetic_scenes() {
+    let server = start().await;
+    let addr = server.addr().to_string();
+    let run = tokio::task::spawn_blocking(move || {
+        std::process::Command::new(env!("CARGO_BIN_EXE_lanet"))
+            .args([
+                "loadtest",
+                "--addr",
+                &addr,
+                "--requests",
+                "2",
+                "--warmup",
+                "0s",
+            ])
+            .arg("--no-metrics")
+            .output()
+            .unwrap()
+    });
+    let out = bounded(run).await.unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(out.status.success(), "{stdout}\n{stderr}");
+    assert!(stderr.contains("sending 8 synthetic scenes"), "{stderr}");
+    assert!(stdout.contains("8 scenes"), "{stdout}");
+    assert!(stdout.contains("2 sent, 2 ok, 0 errors"), "{stdout}");
+    server.shutdown().await.unwrap();
+}

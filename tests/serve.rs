@@ -991,34 +991,45 @@ async fn health_reflection_model_info_and_metrics_before_the_first_request() {
     );
     assert!(info.parameter_count > 10_000 && info.has_scales);
 
-    // Reflection lists the services.
-    {
-        use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
-        use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
-        use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
-        use tonic_reflection::pb::v1::ServerReflectionRequest;
-        let mut r = ServerReflectionClient::new(channel.clone());
-        let request = ServerReflectionRequest {
-            host: String::new(),
-            message_request: Some(MessageRequest::ListServices(String::new())),
-        };
-        let mut responses = bounded(r.server_reflection_info(tokio_stream::iter(vec![request])))
-            .await
-            .unwrap()
-            .into_inner();
-        let response = bounded(responses.message()).await.unwrap().unwrap();
-        let Some(MessageResponse::ListServicesResponse(list)) = response.message_response else {
-            panic!("{response:?}")
-        };
-        let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
-        assert!(
-            names.contains(&"lanet.v1.Predictor".to_string()),
-            "{names:?}"
-        );
-        assert!(
-            names.contains(&"grpc.health.v1.Health".to_string()),
-            "{names:?}"
-        );
+    // Reflection lists the services, in both versions (grpcurl speaks v1; Python's grpcio-reflection
+    // only v1alpha).
+    macro_rules! list_services {
+        ($version:ident) => {{
+            use tonic_reflection::pb::$version::server_reflection_client::ServerReflectionClient;
+            use tonic_reflection::pb::$version::server_reflection_request::MessageRequest;
+            use tonic_reflection::pb::$version::server_reflection_response::MessageResponse;
+            use tonic_reflection::pb::$version::ServerReflectionRequest;
+            let mut r = ServerReflectionClient::new(channel.clone());
+            let request = ServerReflectionRequest {
+                host: String::new(),
+                message_request: Some(MessageRequest::ListServices(String::new())),
+            };
+            let mut responses =
+                bounded(r.server_reflection_info(tokio_stream::iter(vec![request])))
+                    .await
+                    .unwrap()
+                    .into_inner();
+            let response = bounded(responses.message()).await.unwrap().unwrap();
+            let Some(MessageResponse::ListServicesResponse(list)) = response.message_response
+            else {
+                panic!("{response:?}")
+            };
+            list.service
+                .into_iter()
+                .map(|s| s.name)
+                .collect::<Vec<String>>()
+        }};
+    }
+    for (version, names) in [
+        ("v1", list_services!(v1)),
+        ("v1alpha", list_services!(v1alpha)),
+    ] {
+        for service in ["lanet.v1.Predictor", "grpc.health.v1.Health"] {
+            assert!(
+                names.iter().any(|n| n == service),
+                "reflection {version}: {service} missing from {names:?}"
+            );
+        }
     }
 
     // Graceful shutdown: NOT_SERVING while a queued call drains, and that call still completes.

@@ -20,7 +20,8 @@ pub struct Args {
     /// `scenario_<id>.parquet` files, or folders of them. Repeatable.
     #[arg(long, value_name = "PATH")]
     scenes: Vec<PathBuf>,
-    /// Also (or instead) send this many synthetic scenes, seeds `--seed`, `--seed + 1`, ….
+    /// Also (or instead) send this many synthetic scenes, seeds `--seed`, `--seed + 1`, …. With
+    /// neither `--scenes` nor `--synthetic`, 8 synthetic scenes are sent.
     #[arg(long, value_name = "N", default_value_t = 0)]
     synthetic: u64,
     /// First synthetic seed.
@@ -88,14 +89,14 @@ fn parse_duration(text: &str) -> Result<Duration, String> {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let mut sources = Vec::new();
-    for path in &args.scenes {
-        sources.extend(workload::load(path)?);
+    if args.scenes.is_empty() && args.synthetic == 0 {
+        eprintln!(
+            "no --scenes or --synthetic given: sending {} synthetic scenes (seeds {}..)",
+            workload::DEFAULT_SYNTHETIC,
+            args.seed
+        );
     }
-    sources.extend(workload::synthetic(args.synthetic, args.seed)?);
-    if sources.is_empty() {
-        anyhow::bail!("nothing to send: give --scenes PATH and/or --synthetic N");
-    }
+    let sources = workload::select(&args.scenes, args.synthetic, args.seed)?;
     let rate = match (args.stream, args.rate, args.tick_hz) {
         (_, Some(r), _) => Some(r),
         (true, None, hz) => {

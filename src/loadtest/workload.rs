@@ -159,6 +159,28 @@ fn window(scene: &Scene, start: usize) -> Vec<pb::Agent> {
     request_from_scene(&windowed, "").agents
 }
 
+/// How many synthetic scenes a load test sends when it is given no scenes at all.
+pub const DEFAULT_SYNTHETIC: u64 = 8;
+
+/// The scenes of a load test: those under `paths`, then `synthetic` synthetic ones from `seed`; with
+/// neither, [`DEFAULT_SYNTHETIC`] synthetic ones (so that `lanet loadtest` alone runs).
+pub fn select(paths: &[PathBuf], synthetic: u64, seed: u64) -> anyhow::Result<Vec<Source>> {
+    let mut sources = Vec::new();
+    for path in paths {
+        sources.extend(load(path)?);
+    }
+    let synthetic = if paths.is_empty() && synthetic == 0 {
+        DEFAULT_SYNTHETIC
+    } else {
+        synthetic
+    };
+    sources.extend(self::synthetic(synthetic, seed)?);
+    if sources.is_empty() {
+        anyhow::bail!("nothing to send: the --scenes paths hold no scenes");
+    }
+    Ok(sources)
+}
+
 /// `count` synthetic scenes from seeds `seed`, `seed + 1`, ….
 pub fn synthetic(count: u64, seed: u64) -> anyhow::Result<Vec<Source>> {
     (0..count)

@@ -74,11 +74,19 @@ impl Server {
 
         // Everything that can fail comes before the engine thread starts (it runs until the queue
         // closes).
-        let reflection = tonic_reflection::server::Builder::configure()
-            .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
-            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        // Both reflection versions: grpcurl speaks v1, while Python's grpcio-reflection and several
+        // GUI clients speak only v1alpha.
+        let reflection = || {
+            tonic_reflection::server::Builder::configure()
+                .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+                .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        };
+        let reflection_v1 = reflection()
             .build_v1()
-            .context("cannot build the reflection service")?;
+            .context("cannot build the reflection service (v1)")?;
+        let reflection_v1alpha = reflection()
+            .build_v1alpha()
+            .context("cannot build the reflection service (v1alpha)")?;
         let queue = Arc::new(Queue::new(config.queue_capacity as usize));
         let engine = Engine::new(
             backend,
@@ -119,7 +127,8 @@ impl Server {
             .trace_fn(|request| tracing::info_span!("grpc", path = %request.uri().path()))
             .layer(layers)
             .add_service(health)
-            .add_service(reflection)
+            .add_service(reflection_v1)
+            .add_service(reflection_v1alpha)
             .add_service(predictor);
         // Without TCP_NODELAY every small response waits for Nagle (~40 ms).
         let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));

@@ -176,7 +176,6 @@ class StreamSession:
         self._timeout = timeout
         self._requests: queue.Queue[object] = queue.Queue()
         self._responses: Iterator[_pb.predictor.SceneResponse] | None = None
-        self._call: grpc.Future | None = None
         self._lock = threading.Lock()
         self._ticks = itertools.count()
         #: How many ticks were sent.
@@ -201,9 +200,7 @@ class StreamSession:
         if self._map is not None and self.map_id is None:
             self.map_id = self._client.put_map(self._map)
         requests = iter(self._requests.get, _CLOSE)
-        call = self._client._stub.Predict(requests, timeout=self._timeout)
-        self._call = call
-        self._responses = call
+        self._responses = self._client._stub.Predict(requests, timeout=self._timeout)
 
     def close(self) -> None:
         """Ends the stream after the answers already asked for."""
