@@ -293,7 +293,7 @@ fn describe(recorder: &PrometheusRecorder) {
     recorder.describe_gauge(
         KeyName::from_const_str(names::CONNECTIONS_OPEN),
         Some(Unit::Count),
-        SharedString::const_str("Open gRPC client connections."),
+        SharedString::const_str("Open client connections (gRPC and probe listeners)."),
     );
     recorder.describe_gauge(
         KeyName::from_const_str(names::MODEL_INFO),
