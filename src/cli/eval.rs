@@ -5,8 +5,8 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use lanet::eval::evaluate::{evaluate_with, load_model};
-use lanet::eval::metrics::Forecast;
+use lanet::eval::evaluate::{evaluate_with, load_model, SceneForecasts};
+use lanet::eval::metrics::{agent_metrics, Forecast, Truth};
 use lanet::eval::submission::{self, Prediction};
 use lanet::scene::synth::{self, SynthConfig};
 use lanet::scene::{av2, AgentCategory, Limits, Scene};
@@ -39,6 +39,75 @@ pub struct Args {
     /// Compute threads (default: $RAYON_NUM_THREADS, else all cores).
     #[arg(long)]
     threads: Option<usize>,
+    /// Draw the model's worst focal forecasts (largest minFDE6) into this folder, one PNG each,
+    /// named `<rank>-<scenario id>-minFDE6-<metres>m.png`.
+    #[arg(long, value_name = "DIR", requires = "model")]
+    render: Option<PathBuf>,
+    /// How many of the worst focal agents --render draws [default: 10].
+    #[arg(long, value_name = "N", requires = "render")]
+    worst: Option<usize>,
+    #[command(flatten)]
+    picture: super::render::PictureArgs,
+}
+
+/// The `n` scenes whose focal agent the model forecast worst, worst first.
+struct Worst {
+    n: usize,
+    /// (minFDE6, minADE6, scene, the model's forecasts of it).
+    cases: Vec<(f64, f64, Scene, SceneForecasts)>,
+    /// Focal agents scored.
+    seen: usize,
+}
+
+impl Worst {
+    fn add(&mut self, scene: &Scene, forecasts: &SceneForecasts) {
+        let Some(focal) = scene.focal() else {
+            return;
+        };
+        let (Some(truth), Some(f)) = (Truth::of(focal), forecasts.get(&focal.id)) else {
+            return;
+        };
+        let Some(m) = agent_metrics(f, &truth, 6) else {
+            return;
+        };
+        self.seen += 1;
+        let worse = |c: &(f64, f64, Scene, SceneForecasts)| m.fde > c.0;
+        if self.cases.len() < self.n || self.cases.last().is_some_and(worse) {
+            self.cases
+                .push((m.fde, m.ade, scene.clone(), forecasts.clone()));
+            self.cases.sort_by(|a, b| b.0.total_cmp(&a.0));
+            self.cases.truncate(self.n);
+        }
+    }
+
+    fn draw(&self, dir: &Path, picture: &super::render::PictureArgs) -> anyhow::Result<()> {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("{}: cannot create the folder", dir.display()))?;
+        for (rank, (fde, ade, scene, forecasts)) in self.cases.iter().enumerate() {
+            let name = format!(
+                "{:02}-{}-minFDE6-{fde:.2}m.png",
+                rank + 1,
+                super::render::file_stem(&scene.scenario_id)
+            );
+            let note = format!(
+                "minFDE6 {fde:.2} m, minADE6 {ade:.2} m: #{} worst of {} focal agents",
+                rank + 1,
+                self.seen
+            );
+            super::render::write_picture(
+                scene,
+                forecasts,
+                &picture.options(vec![note]),
+                &dir.join(name),
+            )?;
+        }
+        println!(
+            "drew the {} worst focal forecasts into {}",
+            self.cases.len(),
+            dir.display()
+        );
+        Ok(())
+    }
 }
 
 /// The scenario folders under `path`: itself when it holds a scenario, else its sub-folders.
@@ -89,7 +158,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if want_submission && model.is_none() {
         anyhow::bail!("--submission needs --model");
     }
+    let mut worst = Worst {
+        n: args.worst.unwrap_or(10),
+        cases: Vec::new(),
+        seen: 0,
+    };
     let report = evaluate_with(model.as_ref(), scenes, |scene, forecasts| {
+        if args.render.is_some() {
+            worst.add(scene, forecasts);
+        }
         if !want_submission {
             return Ok(());
         }
@@ -126,6 +203,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             predictions.len(),
             path.display()
         );
+    }
+    if let Some(dir) = &args.render {
+        worst.draw(dir, &args.picture)?;
     }
     if let Some(path) = &args.json {
         std::fs::write(path, serde_json::to_string_pretty(&report)?)

@@ -7,6 +7,7 @@ mod inspect;
 mod loadtest;
 mod predict;
 mod record;
+mod render;
 mod serve;
 mod synth;
 mod train;
@@ -40,6 +41,8 @@ enum Command {
     Record(record::Args),
     /// Generate synthetic driving scenes and write them as AV2 scenario folders.
     Synth(synth::Args),
+    /// Draw a scene and its forecasts (from `lanet predict --json` or a model) as PNG or SVG.
+    Render(render::Args),
     /// Print a summary of scenes: agents by type and category, map elements by kind, points, relations.
     Inspect(inspect::Args),
     /// Train a model (synthetic world or an AV2 split) into a run folder.
@@ -58,6 +61,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Loadtest(args) => loadtest::run(args),
         Command::Record(args) => record::run(args),
         Command::Synth(args) => synth::run(args),
+        Command::Render(args) => render::run(args),
         Command::Inspect(args) => inspect::run(args),
         Command::Train(args) => train::run(args),
         Command::Eval(args) => eval::run(args),

@@ -1,6 +1,7 @@
 //! `lanet predict`: a client of `lanet serve`. Sends scenes (request files from `lanet record`, or
 //! AV2 scenario folders) on one `Predict` stream and prints the forecasts.
 
+use std::collections::HashMap;
 use std::io::Write;
 use std::path::PathBuf;
 use std::time::Duration;
@@ -11,6 +12,8 @@ use lanet::serve::convert::record_scene;
 use lanet::serve::pb::predictor_client::PredictorClient;
 use lanet::serve::pb::{self, SceneResponse};
 use prost::Message;
+
+use super::render;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -33,6 +36,12 @@ pub struct Args {
     /// Print each response as one JSON object per line (every trajectory) instead of a summary.
     #[arg(long)]
     json: bool,
+    /// Also draw each forecast over its scene into this folder (`<request_id>.png`; AV2 folders show
+    /// their ground truth too).
+    #[arg(long, value_name = "DIR")]
+    render: Option<PathBuf>,
+    #[command(flatten)]
+    picture: super::render::PictureArgs,
 }
 
 fn load(path: &PathBuf) -> anyhow::Result<pb::SceneRequest> {
@@ -49,12 +58,27 @@ fn load(path: &PathBuf) -> anyhow::Result<pb::SceneRequest> {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let mut requests = Vec::with_capacity(args.scenes.len());
+    // The scenes to draw the responses over, by request id.
+    let mut scenes = HashMap::new();
+    if let Some(dir) = &args.render {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("{}: cannot create the folder", dir.display()))?;
+    }
     for path in &args.scenes {
         let mut request = load(path)?;
         request.target_agent_ids = args.targets.clone();
         request.timeout_ms = args.timeout_ms;
+        if args.render.is_some() {
+            let scene = if path.is_dir() {
+                render::read_scene(path)?
+            } else {
+                render::scene_of_request(&request).with_context(|| format!("{}", path.display()))?
+            };
+            scenes.insert(request.request_id.clone(), scene);
+        }
         requests.push(request);
     }
+    let options = args.picture.options(Vec::new());
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
@@ -70,7 +94,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .await?
             .into_inner();
         let mut out = std::io::stdout().lock();
+        let mut drawn = 0;
         while let Some(response) = responses.message().await? {
+            if let (Some(dir), Some(scene)) = (&args.render, scenes.get(&response.request_id)) {
+                if response.error.is_none() {
+                    let path = dir.join(format!("{}.png", render::file_stem(&response.request_id)));
+                    let forecasts = render::forecasts_of_response(&response);
+                    render::write_picture(scene, &forecasts, &options, &path)?;
+                    drawn += 1;
+                }
+            }
             let text = if args.json {
                 to_json(&response).to_string()
             } else {
@@ -82,6 +115,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => return Ok(()),
                 Err(e) => return Err(e.into()),
             }
+        }
+        if let Some(dir) = &args.render {
+            eprintln!("drew {drawn} pictures into {}", dir.display());
         }
         Ok(())
     })
