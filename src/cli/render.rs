@@ -91,7 +91,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         &forecasts,
         &args.picture.options(Vec::new()),
         &args.out,
-    )?;
+    )
+    .with_context(|| format!("{}", args.scene.display()))?;
     println!("wrote {}", args.out.display());
     Ok(())
 }
