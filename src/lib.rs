@@ -1,5 +1,6 @@
 pub mod eval;
 pub mod graph;
+pub mod import;
 pub mod loadtest;
 pub mod model;
 pub mod scene;

@@ -3,6 +3,7 @@
 mod bench;
 mod eval;
 mod health;
+mod import;
 mod inspect;
 mod loadtest;
 mod predict;
@@ -48,6 +49,8 @@ enum Command {
     Eval(eval::Args),
     /// Time the forward pass per preset and per stage, with edge counts and CAIP pruning.
     Bench(bench::Args),
+    /// Import weights trained elsewhere (an official QCNet checkpoint) into a model folder.
+    Import(import::Args),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -62,5 +65,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train(args) => train::run(args),
         Command::Eval(args) => eval::run(args),
         Command::Bench(args) => bench::run(args),
+        Command::Import(args) => import::run(args),
     }
 }

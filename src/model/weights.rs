@@ -18,20 +18,48 @@ struct Tracking {
     file: String,
     tensors: Arc<HashMap<String, Tensor>>,
     used: Arc<Mutex<HashSet<String>>>,
+    /// Tensors the model asked for that are absent or of another shape. The model is built on with
+    /// zeros in their place, so that one error lists every problem rather than the first.
+    problems: Arc<Mutex<Problems>>,
+}
+
+#[derive(Default)]
+struct Problems {
+    missing: Vec<String>,
+    misshaped: Vec<String>,
+}
+
+fn poisoned() -> candle_core::Error {
+    candle_core::Error::Msg("weight loader lock poisoned".into())
 }
 
 impl SimpleBackend for Tracking {
     fn get(&self, s: Shape, name: &str, _: Init, dtype: DType, dev: &Device) -> Result<Tensor> {
-        let t = self.get_unchecked(name, dtype, dev)?;
+        let Some(t) = self.tensors.get(name) else {
+            self.problems
+                .lock()
+                .map_err(|_| poisoned())?
+                .missing
+                .push(name.to_string());
+            return Tensor::zeros(s, dtype, dev);
+        };
         if t.shape() != &s {
-            candle_core::bail!(
-                "{}: tensor {name} has shape {:?}, the model expects {:?}",
-                self.file,
-                t.dims(),
-                s.dims()
-            );
+            self.used
+                .lock()
+                .map_err(|_| poisoned())?
+                .insert(name.to_string());
+            self.problems
+                .lock()
+                .map_err(|_| poisoned())?
+                .misshaped
+                .push(format!(
+                    "{name} has shape {:?}, the model expects {:?}",
+                    t.dims(),
+                    s.dims()
+                ));
+            return Tensor::zeros(s, dtype, dev);
         }
-        Ok(t)
+        self.get_unchecked(name, dtype, dev)
     }
 
     fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> Result<Tensor> {
@@ -40,7 +68,7 @@ impl SimpleBackend for Tracking {
         };
         self.used
             .lock()
-            .map_err(|_| candle_core::Error::Msg("weight loader lock poisoned".into()))?
+            .map_err(|_| poisoned())?
             .insert(name.to_string());
         t.to_dtype(dtype)?.to_device(dev)
     }
@@ -73,20 +101,52 @@ pub fn from_tensors(
     file: &str,
     dev: &Device,
 ) -> Result<LaNet> {
+    Ok(from_tensors_with_usage(cfg, tensors, file, dev)?.0)
+}
+
+/// At most this many names per kind of problem in a loading error (a checkpoint of another size
+/// mis-shapes nearly every tensor).
+const LISTED: usize = 20;
+
+fn listing(what: &str, mut names: Vec<String>) -> Option<String> {
+    if names.is_empty() {
+        return None;
+    }
+    names.sort();
+    let n = names.len();
+    let more = n.saturating_sub(LISTED);
+    names.truncate(LISTED);
+    let tail = if more > 0 {
+        format!(" (and {more} more)")
+    } else {
+        String::new()
+    };
+    Some(format!("{n} {what}: {}{tail}", names.join(", ")))
+}
+
+/// [`from_tensors`], also returning the names the model read: the tensors not among them are the
+/// reference's duplicate names of shared self-attention pre-norms (checked equal to what was read).
+pub fn from_tensors_with_usage(
+    cfg: &Config,
+    tensors: HashMap<String, Tensor>,
+    file: &str,
+    dev: &Device,
+) -> Result<(LaNet, HashSet<String>)> {
     let tensors = Arc::new(tensors);
     let used = Arc::new(Mutex::new(HashSet::new()));
+    let problems = Arc::new(Mutex::new(Problems::default()));
     let backend = Tracking {
         file: file.to_string(),
         tensors: tensors.clone(),
         used: used.clone(),
+        problems: problems.clone(),
     };
     let model = LaNet::new(
         cfg,
         VarBuilder::from_backend(Box::new(backend), DType::F32, dev.clone()),
     )?;
-    let used = used
-        .lock()
-        .map_err(|_| candle_core::Error::Msg("weight loader lock poisoned".into()))?;
+    let used = std::mem::take(&mut *used.lock().map_err(|_| poisoned())?);
+    let problems = std::mem::take(&mut *problems.lock().map_err(|_| poisoned())?);
     let mut extra = Vec::new();
     for (name, t) in tensors.iter() {
         if used.contains(name) {
@@ -94,23 +154,35 @@ pub fn from_tensors(
         }
         match alias_of(name) {
             Some(src) if used.contains(&src) => {
-                let diff = (t - &tensors[&src])?.abs()?.max_all()?.to_scalar::<f32>()?;
-                if diff != 0.0 {
+                let same = match tensors.get(&src) {
+                    Some(s) if s.shape() == t.shape() => {
+                        (t - s)?.abs()?.max_all()?.to_scalar::<f32>()? == 0.0
+                    }
+                    _ => false,
+                };
+                if !same {
                     candle_core::bail!("{file}: {name} differs from {src}, but a self-attention layer has one pre-norm");
                 }
             }
             _ => extra.push(name.clone()),
         }
     }
-    if !extra.is_empty() {
-        extra.sort();
-        candle_core::bail!(
-            "{file}: {} tensor(s) the model does not use: {}",
-            extra.len(),
-            extra.join(", ")
-        );
+    let report: Vec<String> = [
+        listing("missing tensor(s)", problems.missing),
+        listing("mis-shaped tensor(s)", problems.misshaped),
+        listing("tensor(s) the model does not use", extra),
+    ]
+    .into_iter()
+    .flatten()
+    .collect();
+    if !report.is_empty() {
+        // Not `bail!`: a loading error is for the user, without a backtrace of the loader.
+        return Err(candle_core::Error::Msg(format!(
+            "{file}: {}",
+            report.join("; ")
+        )));
     }
-    Ok(model)
+    Ok((model, used))
 }
 
 /// Replaces every CAIP threshold θ (tensors named `*.theta`) by `theta`, for threshold sweeps on

@@ -27,6 +27,9 @@ pub struct ModelInfo {
     pub caip_thresholds: Vec<(String, f64)>,
     /// Whether trajectories carry Laplace scales.
     pub has_scales: bool,
+    /// SHA-256 of the checkpoint the weights were imported from (`provenance.json` of an imported
+    /// model folder); `None` for weights trained here.
+    pub source_sha256: Option<String>,
 }
 
 /// One forecast mode of one agent, in the caller's frame.

@@ -14,6 +14,7 @@ use super::backend::{
     AgentForecast, Backend, BatchOutput, Mode, ModelInfo, Prepare, SceneOutput, Work,
 };
 use crate::graph::{Batch, GraphConfig, SceneFeatures, SceneInputs, Targets};
+use crate::import::provenance::Provenance;
 use crate::model::{weights, Config, LaNet, MapEncoding};
 use crate::scene::Scene;
 
@@ -101,7 +102,8 @@ pub struct LoadedModel {
 }
 
 impl LoadedModel {
-    /// `dir/config.json` and `dir/model.safetensors`.
+    /// `dir/config.json` and `dir/model.safetensors` (and `dir/provenance.json` when the weights
+    /// were imported).
     pub fn load(dir: &Path, name: &str, preset: &str) -> anyhow::Result<LoadedModel> {
         Self::load_with(dir, name, preset, None)
     }
@@ -140,6 +142,7 @@ impl LoadedModel {
         let model = weights::from_tensors(&cfg, tensors, &file, &Device::Cpu)?;
         let mut info = model_info(&cfg, model_id, name, preset, parameters);
         info.caip_thresholds = thresholds;
+        info.source_sha256 = Provenance::load_from_dir(dir)?.map(|p| p.source.sha256);
         if let Some(theta) = caip_theta {
             info.caip_theta = theta.to_string().parse().ok();
         }
@@ -224,6 +227,7 @@ fn model_info(
             .and_then(|c| c.theta.to_string().parse().ok()),
         caip_thresholds: Vec::new(),
         has_scales: true,
+        source_sha256: None,
     }
 }
 

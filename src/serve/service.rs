@@ -420,6 +420,7 @@ impl<P: Prepare> pb::predictor_server::Predictor for PredictorService<P> {
             caip_theta: info.caip_theta,
             caip_thresholds: info.caip_thresholds.iter().cloned().collect(),
             has_scales: info.has_scales,
+            source_sha256: info.source_sha256.clone().unwrap_or_default(),
             max_agents: clamp(limits.max_agents),
             max_map_elements: clamp(limits.max_elements),
             max_map_points: clamp(limits.max_points),
