@@ -302,6 +302,15 @@ fn truncated_and_foreign_files_are_refused_naming_the_file() {
     }
     let e = import_err(&dir.path().join("absent.ckpt"));
     assert!(e.contains("cannot read"), "{e}");
+    // A well-formed archive whose pickle stops half-way.
+    let cut = rewritten(
+        &fixture("qcnet-h32.ckpt"),
+        dir.path(),
+        "cut-pickle.ckpt",
+        |d| d.truncate(d.len() / 2),
+    );
+    let e = import_err(&cut);
+    assert!(e.contains("data.pkl: unreadable pickle"), "{e}");
 }
 
 #[test]
