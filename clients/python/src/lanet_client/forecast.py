@@ -128,6 +128,8 @@ class ModelInfo:
     max_agents: int
     max_map_elements: int
     max_map_points: int
+    #: SHA-256 of the checkpoint the weights were imported from (``lanet import``); ``""`` otherwise.
+    source_sha256: str = ""
 
     @classmethod
     def from_proto(cls, m: _pb.predictor.ModelInfo) -> "ModelInfo":
@@ -144,4 +146,5 @@ class ModelInfo:
             max_agents=m.max_agents,
             max_map_elements=m.max_map_elements,
             max_map_points=m.max_map_points,
+            source_sha256=m.source_sha256,
         )

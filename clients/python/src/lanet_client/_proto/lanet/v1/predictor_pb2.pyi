@@ -130,7 +130,7 @@ class GetModelInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("model_id", "name", "preset", "parameter_count", "num_modes", "horizon_steps", "caip_theta", "has_scales", "max_agents", "max_map_elements", "max_map_points", "caip_thresholds")
+    __slots__ = ("model_id", "name", "preset", "parameter_count", "num_modes", "horizon_steps", "caip_theta", "has_scales", "max_agents", "max_map_elements", "max_map_points", "caip_thresholds", "source_sha256")
     class CaipThresholdsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -150,6 +150,7 @@ class ModelInfo(_message.Message):
     MAX_MAP_ELEMENTS_FIELD_NUMBER: _ClassVar[int]
     MAX_MAP_POINTS_FIELD_NUMBER: _ClassVar[int]
     CAIP_THRESHOLDS_FIELD_NUMBER: _ClassVar[int]
+    SOURCE_SHA256_FIELD_NUMBER: _ClassVar[int]
     model_id: str
     name: str
     preset: str
@@ -162,4 +163,5 @@ class ModelInfo(_message.Message):
     max_map_elements: int
     max_map_points: int
     caip_thresholds: _containers.ScalarMap[str, float]
-    def __init__(self, model_id: _Optional[str] = ..., name: _Optional[str] = ..., preset: _Optional[str] = ..., parameter_count: _Optional[int] = ..., num_modes: _Optional[int] = ..., horizon_steps: _Optional[int] = ..., caip_theta: _Optional[float] = ..., has_scales: _Optional[bool] = ..., max_agents: _Optional[int] = ..., max_map_elements: _Optional[int] = ..., max_map_points: _Optional[int] = ..., caip_thresholds: _Optional[_Mapping[str, float]] = ...) -> None: ...
+    source_sha256: str
+    def __init__(self, model_id: _Optional[str] = ..., name: _Optional[str] = ..., preset: _Optional[str] = ..., parameter_count: _Optional[int] = ..., num_modes: _Optional[int] = ..., horizon_steps: _Optional[int] = ..., caip_theta: _Optional[float] = ..., has_scales: _Optional[bool] = ..., max_agents: _Optional[int] = ..., max_map_elements: _Optional[int] = ..., max_map_points: _Optional[int] = ..., caip_thresholds: _Optional[_Mapping[str, float]] = ..., source_sha256: _Optional[str] = ...) -> None: ...
