@@ -17,10 +17,11 @@
 //! and broadcast over the K modes — the reference repeats r K times, so this is ~K× less edge work
 //! with identical results (QCNET_SPEC §9).
 
+use super::attention_fused::{self, Core, EdgeProjection};
 use super::edges::Edges;
 use super::layers::{dropout, linear, linear_forward, matmul, LayerNorm};
 use super::ops::{EdgeScores, GatherAdd, HeadShape, SegmentAggregate, SegmentSoftmax, Segments};
-use candle_core::{Result, Tensor};
+use candle_core::{DType, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use std::sync::{Arc, OnceLock};
 
@@ -58,13 +59,37 @@ pub struct AttentionLayer {
 }
 
 /// The layer's projections joined for its fused matmuls: [q | s | W_g,dn] with their biases, W_g,a,
-/// [k | v] with both value biases on the node side, and [k_r | v_r].
+/// [k | v] with both value biases on the node side, and [k_r | v_r]; for inference weights also
+/// the host copies the fused kernel ([`attention_fused`]) projects edge embeddings with.
 #[derive(Debug)]
 struct Joined {
     qsg: Linear,
     g_agg: Tensor,
     kv: Linear,
     r: Option<Linear>,
+    fused_r: Option<EdgeProjection>,
+}
+
+/// A layer's keys and values over one source set and edge list ([`AttentionLayer::keys_values`]),
+/// for calls that attend to the same sources repeatedly: the decoder's recurrent propose steps
+/// query the same agent history, map and agents with the same layers, so the per-edge
+/// [k | v] projections (the most expensive part of a layer) are computed once instead of once per
+/// step.
+#[derive(Clone, Debug)]
+pub struct KeysValues {
+    /// [E, 2·inner] per edge (with an edge embedding), or [N_s, 2·inner] per source (without).
+    kv: Tensor,
+    per_edge: bool,
+}
+
+/// What a layer call attends over: normalised sources (and raw edge embeddings), or keys and
+/// values computed before.
+enum Sources<'a> {
+    Fresh {
+        sn: &'a Tensor,
+        r: Option<&'a Tensor>,
+    },
+    Cached(&'a KeysValues),
 }
 
 impl AttentionLayer {
@@ -121,7 +146,7 @@ impl AttentionLayer {
     /// [N, inner + D] cat of the input, two matmul calls fewer). Keys and values side by side:
     /// k_j = W_k x_j + W_kr ρ, v_j = W_v x_j + b_v + W_vr ρ + b_vr, both biases on the node side
     /// (N_s rows instead of E), the edge matmul without one.
-    fn join(&self) -> Result<Joined> {
+    fn join(&self, host_copies: bool) -> Result<Joined> {
         let inner = self.heads * self.head_dim;
         let wg = self.to_g.weight();
         let w = Tensor::cat(
@@ -150,11 +175,24 @@ impl AttentionLayer {
             )),
             None => None,
         };
+        let fused_r = match (&r, &self.prenorm_r) {
+            (Some(r), Some(norm)) if host_copies => {
+                let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+                Some(EdgeProjection {
+                    d: r.weight().dim(1)?,
+                    ln_w: flat(norm.weight())?,
+                    ln_b: flat(norm.bias())?,
+                    w: flat(r.weight())?,
+                })
+            }
+            _ => None,
+        };
         Ok(Joined {
             qsg: Linear::new(w, Some(b)),
             g_agg: wg.narrow(1, 0, inner)?,
             kv: Linear::new(kv_w, Some(kv_b)),
             r,
+            fused_r,
         })
     }
 
@@ -162,12 +200,12 @@ impl AttentionLayer {
     /// updates are seen and gradients reach the reference-named tensors.
     fn joined(&self) -> Result<Arc<Joined>> {
         if self.to_q.weight().is_variable() {
-            return Ok(Arc::new(self.join()?));
+            return Ok(Arc::new(self.join(false)?));
         }
         if let Some(j) = self.joined.get() {
             return Ok(j.clone());
         }
-        let j = Arc::new(self.join()?);
+        let j = Arc::new(self.join(self.to_q.weight().dtype() == DType::F32)?);
         Ok(self.joined.get_or_init(|| j).clone())
     }
 
@@ -180,7 +218,7 @@ impl AttentionLayer {
         train: bool,
     ) -> Result<Tensor> {
         let xn = x.apply(&self.prenorm_src)?;
-        self.attend(x, &xn, &xn, r, edges, 1, train)
+        self.attend(x, Sources::Fresh { sn: &xn, r }, &xn, edges, 1, train)
     }
 
     /// Bipartite attention from `x_src` [N_s, D] to `x_dst` [N_d·modes, D].
@@ -193,22 +231,104 @@ impl AttentionLayer {
         modes: usize,
         train: bool,
     ) -> Result<Tensor> {
-        let Some(prenorm_dst) = &self.prenorm_dst else {
-            candle_core::bail!("bipartite forward on a self-attention layer");
-        };
         let sn = x_src.apply(&self.prenorm_src)?;
-        let dn = x_dst.apply(prenorm_dst)?;
-        self.attend(x_dst, &sn, &dn, r, edges, modes, train)
+        let dn = x_dst.apply(self.prenorm_dst()?)?;
+        self.attend(
+            x_dst,
+            Sources::Fresh { sn: &sn, r },
+            &dn,
+            edges,
+            modes,
+            train,
+        )
     }
 
-    /// Steps 2–8 of §2.3 on normalised sources `sn` and destinations `dn`; `x_dst` is the residual.
+    fn prenorm_dst(&self) -> Result<&LayerNorm> {
+        match &self.prenorm_dst {
+            Some(n) => Ok(n),
+            None => candle_core::bail!("bipartite forward on a self-attention layer"),
+        }
+    }
+
+    /// The keys and values of a bipartite layer over sources `x_src` [N_s, D] (with edge
+    /// embeddings `r`), for [`Self::forward_bipartite_with`]: what [`Self::forward_bipartite`]
+    /// computes from its sources on every call.
+    pub fn keys_values(
+        &self,
+        x_src: &Tensor,
+        r: Option<&Tensor>,
+        edges: &Edges,
+    ) -> Result<KeysValues> {
+        let joined = self.joined()?;
+        if edges.is_empty() {
+            // Nothing to attend to (r is absent then): the layer's call gives a_i = 0.
+            let w = joined.kv.weight();
+            return Ok(KeysValues {
+                kv: Tensor::zeros((0, w.dim(0)?), w.dtype(), w.device())?,
+                per_edge: true,
+            });
+        }
+        let sn = x_src.apply(&self.prenorm_src)?;
+        let node = linear_forward(&joined.kv, &sn)?;
+        match (r, &joined.r, &self.prenorm_r) {
+            (Some(r), Some(to_r), Some(norm)) => {
+                let edge = linear_forward(to_r, &r.apply(norm)?)?;
+                let src = edges.src_host.clone();
+                Ok(KeysValues {
+                    kv: node.apply_op2(&edge, GatherAdd { src })?,
+                    per_edge: true,
+                })
+            }
+            (None, None, None) => Ok(KeysValues {
+                kv: node,
+                per_edge: false,
+            }),
+            _ => candle_core::bail!(
+                "attention: edge embedding given to a layer without one, or missing"
+            ),
+        }
+    }
+
+    /// [`Self::forward_bipartite`] with the sources' keys and values computed before (by
+    /// [`Self::keys_values`] of this layer, on the same edges): the same result.
+    pub fn forward_bipartite_with(
+        &self,
+        kv: &KeysValues,
+        x_dst: &Tensor,
+        edges: &Edges,
+        modes: usize,
+        train: bool,
+    ) -> Result<Tensor> {
+        let expected = if kv.per_edge {
+            edges.len()
+        } else {
+            edges
+                .src_host
+                .iter()
+                .map(|&s| s as usize + 1)
+                .max()
+                .unwrap_or(0)
+        };
+        if (kv.per_edge && kv.kv.dim(0)? != expected) || (!kv.per_edge && kv.kv.dim(0)? < expected)
+        {
+            candle_core::bail!(
+                "attention: keys and values of {} rows for {} edges",
+                kv.kv.dim(0)?,
+                edges.len()
+            );
+        }
+        let dn = x_dst.apply(self.prenorm_dst()?)?;
+        self.attend(x_dst, Sources::Cached(kv), &dn, edges, modes, train)
+    }
+
+    /// Steps 2–8 of §2.3 on normalised sources (or their keys and values) and destinations `dn`;
+    /// `x_dst` is the residual.
     #[allow(clippy::too_many_arguments)]
     fn attend(
         &self,
         x_dst: &Tensor,
-        sn: &Tensor,
+        sources: Sources,
         dn: &Tensor,
-        r: Option<&Tensor>,
         edges: &Edges,
         modes: usize,
         train: bool,
@@ -232,11 +352,15 @@ impl AttentionLayer {
             // No incoming edge anywhere: a_i = 0 (the gated update below still runs).
             Tensor::zeros((nk, inner), dn.dtype(), dn.device())?
         } else {
-            self.aggregate(&joined, sn, &q, r, edges, modes, train)?
+            self.aggregate(&joined, sources, &q, edges, modes, train)?
         };
         let g_agg = matmul(&agg, &joined.g_agg.t()?)?;
-        let g = candle_nn::ops::sigmoid(&(g_agg + g_dn)?)?;
-        let u = (&agg + g.mul(&(s - &agg)?)?)?;
+        let u = if !train && self.fusable(&agg) {
+            attention_fused::gated_update(&agg, &g_agg, &qsg)?
+        } else {
+            let g = candle_nn::ops::sigmoid(&(g_agg + g_dn)?)?;
+            (&agg + g.mul(&(s - &agg)?)?)?
+        };
         let y = (x_dst + linear_forward(&self.to_out, &u)?.apply(&self.postnorm)?)?;
         let h = linear_forward(&self.ff1, &y.apply(&self.ff_prenorm)?)?.relu()?;
         let h = linear_forward(&self.ff2, &dropout(&h, self.dropout, train)?)?;
@@ -244,14 +368,13 @@ impl AttentionLayer {
     }
 
     /// a_i = Σ_j α_ij v_ij for every destination row, [N_d·modes, inner], from the queries `q`
-    /// [N_d·modes, inner]; the attention core runs in the fused kernels of `ops`.
-    #[allow(clippy::too_many_arguments)]
+    /// [N_d·modes, inner]: in inference the fused kernel of [`attention_fused`], in training the
+    /// differentiable kernels of `ops`.
     fn aggregate(
         &self,
         joined: &Joined,
-        sn: &Tensor,
+        sources: Sources,
         q: &Tensor,
-        r: Option<&Tensor>,
         edges: &Edges,
         modes: usize,
         train: bool,
@@ -259,33 +382,71 @@ impl AttentionLayer {
         let (h, hd) = (self.heads, self.head_dim);
         let inner = h * hd;
         let e = edges.len();
-        // Keys and values side by side, [E, 2·inner]: one node matmul, one gather and one edge
-        // matmul ([`Self::join`]).
-        let kv = match (r, &joined.r, &self.prenorm_r) {
-            (Some(r), Some(to_r), Some(norm)) => {
-                let node = linear_forward(&joined.kv, sn)?;
-                let edge = linear_forward(to_r, &r.apply(norm)?)?;
-                let src = edges.src_host.clone();
-                node.apply_op2(&edge, GatherAdd { src })?
-            }
-            (None, None, None) => linear_forward(&joined.kv, sn)?.index_select(&edges.src, 0)?,
-            _ => candle_core::bail!(
-                "attention: edge embedding given to a layer without one, or missing"
-            ),
-        };
-        let (k, v) = (kv.narrow(1, 0, inner)?, kv.narrow(1, inner, inner)?);
         let seg = Segments::new(&edges.dst_host, edges.num_dst)?;
         let shape = HeadShape {
             modes,
             heads: h,
             head_dim: hd,
         };
+        let scale = 1.0 / (hd as f32).sqrt();
+        if !train && self.fusable(q) {
+            let host = |t: &Option<Tensor>| t.as_ref().map(|t| t.to_vec1::<f32>()).transpose();
+            let (bias, gate) = (host(&edges.bias)?, host(&edges.gate)?);
+            let gathered = Some(&edges.src_host[..]);
+            let fresh;
+            let (kv, src, edge) = match sources {
+                Sources::Fresh { sn, r } => {
+                    fresh = linear_forward(&joined.kv, sn)?;
+                    let edge = match (r, &joined.fused_r) {
+                        (Some(r), Some(proj)) => Some((r, proj)),
+                        (None, None) => None,
+                        _ => candle_core::bail!(
+                            "attention: edge embedding given to a layer without one, or missing"
+                        ),
+                    };
+                    (&fresh, gathered, edge)
+                }
+                Sources::Cached(c) => (&c.kv, if c.per_edge { None } else { gathered }, None),
+            };
+            return attention_fused::attend(&Core {
+                q,
+                kv,
+                src,
+                edge,
+                seg: &seg,
+                shape,
+                scale,
+                bias: bias.as_deref(),
+                gate: gate.as_deref(),
+            });
+        }
+        // Keys and values side by side, [E, 2·inner]: one node matmul, one gather and one edge
+        // matmul ([`Self::join`]).
+        let kv = match sources {
+            Sources::Cached(c) if c.per_edge => c.kv.clone(),
+            Sources::Cached(c) => c.kv.index_select(&edges.src, 0)?,
+            Sources::Fresh { sn, r } => match (r, &joined.r, &self.prenorm_r) {
+                (Some(r), Some(to_r), Some(norm)) => {
+                    let node = linear_forward(&joined.kv, sn)?;
+                    let edge = linear_forward(to_r, &r.apply(norm)?)?;
+                    let src = edges.src_host.clone();
+                    node.apply_op2(&edge, GatherAdd { src })?
+                }
+                (None, None, None) => {
+                    linear_forward(&joined.kv, sn)?.index_select(&edges.src, 0)?
+                }
+                _ => candle_core::bail!(
+                    "attention: edge embedding given to a layer without one, or missing"
+                ),
+            },
+        };
+        let (k, v) = (kv.narrow(1, 0, inner)?, kv.narrow(1, inner, inner)?);
         let scores = q.apply_op2(
             &k,
             EdgeScores {
                 seg: seg.clone(),
                 shape,
-                scale: 1.0 / (hd as f32).sqrt(),
+                scale,
             },
         )?;
         let scores = match &edges.bias {
@@ -300,6 +461,12 @@ impl AttentionLayer {
             alpha = alpha.broadcast_mul(&g.reshape((e, 1))?)?;
         }
         alpha.apply_op2(&v, SegmentAggregate { seg, shape })
+    }
+
+    /// Whether the fused inference kernel applies: f32 on the CPU and weights that are not
+    /// training variables (those need the composed ops' backward).
+    fn fusable(&self, q: &Tensor) -> bool {
+        !self.to_q.weight().is_variable() && q.device().is_cpu() && q.dtype() == DType::F32
     }
 }
 
@@ -473,6 +640,148 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// The layer twice: with training variables (composed ops) and with the same values as plain
+    /// tensors (the fused inference kernel).
+    fn both_paths(
+        d: usize,
+        heads: usize,
+        hd: usize,
+        flavour: Flavour,
+        has_r: bool,
+    ) -> (AttentionLayer, AttentionLayer) {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let composed = AttentionLayer::new(&vb.pp("l"), d, heads, hd, 0.0, flavour, has_r).unwrap();
+        // Perturb every weight, LayerNorms and biases included, so none is trivial.
+        let mut tensors = std::collections::HashMap::new();
+        for (name, var) in vm.data().lock().unwrap().iter() {
+            let t =
+                (var.as_tensor() + Tensor::randn(0f32, 0.3, var.shape(), &dev).unwrap()).unwrap();
+            var.set(&t).unwrap();
+            tensors.insert(name.clone(), var.as_tensor().detach().copy().unwrap());
+        }
+        let vb = VarBuilder::from_tensors(tensors, DType::F32, &dev);
+        let fused = AttentionLayer::new(&vb.pp("l"), d, heads, hd, 0.0, flavour, has_r).unwrap();
+        let probe = Tensor::zeros(1, DType::F32, &dev).unwrap();
+        assert!(!composed.fusable(&probe) && fused.fusable(&probe));
+        (composed, fused)
+    }
+
+    /// A skewed edge list: destination i gets (i · 37) mod 150 edges (some none, some more than
+    /// the kernel's block of 64), sources spread over `ns`.
+    fn skewed_edges(ns: usize, nd: usize) -> (Vec<u32>, Vec<u32>) {
+        let (mut src, mut dst) = (Vec::new(), Vec::new());
+        for i in 0..nd {
+            for j in 0..(i * 37) % 150 {
+                src.push(((i * 31 + j * 17) % ns) as u32);
+                dst.push(i as u32);
+            }
+        }
+        // Not destination-sorted, as the graph builder's lists need not be.
+        let n = src.len();
+        let perm: Vec<usize> = (0..n).map(|e| (e * 7919) % n).collect();
+        (
+            perm.iter().map(|&e| src[e]).collect(),
+            perm.iter().map(|&e| dst[e]).collect(),
+        )
+    }
+
+    /// The fused inference kernel against the composed ops at the shipped size (hidden 32, 2
+    /// heads) and QCNet's (hidden 128, 8 heads): bipartite with edge embeddings, K = 1 and the
+    /// decoder's K = 6, with CAIP's logit bias and value gate; self-attention without edge
+    /// embeddings; and keys and values computed once ([`AttentionLayer::keys_values`]) on both
+    /// paths.
+    #[test]
+    fn fused_matches_composed() {
+        use crate::model::layers::tests::{max_abs, max_abs_diff};
+        let dev = Device::Cpu;
+        for (d, heads, hd) in [(32, 2, 16), (128, 8, 16)] {
+            let (ns, nd) = (45, 30);
+            let (src, dst) = skewed_edges(ns, nd);
+            let e = src.len();
+            for (modes, caip) in [(1, false), (6, true), (1, true)] {
+                let (composed, fused) = both_paths(d, heads, hd, Flavour::Bipartite, true);
+                let mut edges = Edges::new("test", &src, &dst, ns, nd, &dev).unwrap();
+                if caip {
+                    let w = Tensor::rand(0.05f32, 1.0, e, &dev).unwrap();
+                    edges.bias = Some(w.log().unwrap());
+                    edges.gate = Some(w);
+                }
+                let xs = Tensor::randn(0f32, 1.0, (ns, d), &dev).unwrap();
+                let xd = Tensor::randn(0f32, 1.0, (nd * modes, d), &dev).unwrap();
+                let r = Tensor::randn(0f32, 1.0, (e, d), &dev).unwrap();
+                let c = composed
+                    .forward_bipartite(&xs, &xd, Some(&r), &edges, modes, false)
+                    .unwrap();
+                let f = fused
+                    .forward_bipartite(&xs, &xd, Some(&r), &edges, modes, false)
+                    .unwrap();
+                let diff = max_abs_diff(&c, &f);
+                assert!(
+                    diff < 1e-4 * max_abs(&c).max(1.0),
+                    "hidden {d} modes {modes} caip {caip}: fused differs by {diff}"
+                );
+                for (layer, reference, what) in [(&composed, &c, "composed"), (&fused, &f, "fused")]
+                {
+                    let kv = layer.keys_values(&xs, Some(&r), &edges).unwrap();
+                    let y = layer
+                        .forward_bipartite_with(&kv, &xd, &edges, modes, false)
+                        .unwrap();
+                    let diff = max_abs_diff(&y, reference);
+                    assert!(
+                        diff < 1e-4 * max_abs(reference).max(1.0),
+                        "hidden {d} modes {modes}: {what} with cached keys differs by {diff}"
+                    );
+                }
+            }
+            let (composed, fused) = both_paths(d, heads, hd, Flavour::SelfAttn, false);
+            let (src, dst) = skewed_edges(nd, nd);
+            let edges = Edges::new("self", &src, &dst, nd, nd, &dev).unwrap();
+            let x = Tensor::randn(0f32, 1.0, (nd, d), &dev).unwrap();
+            let c = composed.forward_self(&x, None, &edges, false).unwrap();
+            let f = fused.forward_self(&x, None, &edges, false).unwrap();
+            let diff = max_abs_diff(&c, &f);
+            assert!(
+                diff < 1e-4 * max_abs(&c).max(1.0),
+                "hidden {d} self: {diff}"
+            );
+        }
+    }
+
+    /// Keys and values for other edges than a call's are refused, not read out of range.
+    #[test]
+    fn cached_keys_must_fit_the_edges() {
+        let dev = Device::Cpu;
+        let (_, layer) = both_paths(8, 2, 4, Flavour::Bipartite, true);
+        let few = Edges::new("few", &[0, 1], &[0, 0], 2, 1, &dev).unwrap();
+        let many = Edges::new("many", &[0, 1, 1], &[0, 0, 0], 2, 1, &dev).unwrap();
+        let xs = Tensor::randn(0f32, 1.0, (2, 8), &dev).unwrap();
+        let r = Tensor::randn(0f32, 1.0, (2, 8), &dev).unwrap();
+        let kv = layer.keys_values(&xs, Some(&r), &few).unwrap();
+        let xd = Tensor::randn(0f32, 1.0, (1, 8), &dev).unwrap();
+        assert!(layer
+            .forward_bipartite_with(&kv, &xd, &few, 1, false)
+            .is_ok());
+        assert!(layer
+            .forward_bipartite_with(&kv, &xd, &many, 1, false)
+            .is_err());
+        // No edges (CAIP pruned them all): no edge embedding either, and the same result as the
+        // uncached call.
+        let none = Edges::new("none", &[], &[], 2, 1, &dev).unwrap();
+        let kv = layer.keys_values(&xs, None, &none).unwrap();
+        let cached = layer
+            .forward_bipartite_with(&kv, &xd, &none, 1, false)
+            .unwrap();
+        let fresh = layer
+            .forward_bipartite(&xs, &xd, None, &none, 1, false)
+            .unwrap();
+        assert_eq!(
+            crate::model::layers::tests::max_abs_diff(&cached, &fresh),
+            0.0
+        );
     }
 
     /// Edge list vs padded neighbours on the golden pl2a shape (24,531 edges into 1,900

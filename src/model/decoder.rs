@@ -7,7 +7,7 @@
 //! Query nodes are `target · K + mode`; context edges are per target (one embedding per agent edge,
 //! broadcast over the K modes inside the attention layer).
 
-use super::attention::{AttentionLayer, Flavour};
+use super::attention::{AttentionLayer, Flavour, KeysValues};
 use super::caip::{prune_optional, Caip};
 use super::config::Config;
 use super::edges::{upload, Edges};
@@ -106,6 +106,43 @@ impl Stage {
             m = t2m.forward_bipartite(c.x_t, &m, c.t2m.1.as_ref(), &c.t2m.0, c.modes, train)?;
             m = pl2m.forward_bipartite(c.x_pl, &m, c.pl2m.1.as_ref(), &c.pl2m.0, c.modes, train)?;
             m = a2m.forward_bipartite(c.x_a_now, &m, c.a2m.1.as_ref(), &c.a2m.0, c.modes, train)?;
+        }
+        Ok(m)
+    }
+
+    /// Every context layer's keys and values, [t2m, pl2m, a2m] per layer: the context (sources
+    /// and edges) is the same for every pass of a stage, so a stage that runs several passes
+    /// computes them once.
+    fn keys_values(&self, c: &Context) -> Result<Vec<[KeysValues; 3]>> {
+        self.t2m
+            .iter()
+            .zip(&self.pl2m)
+            .zip(&self.a2m)
+            .map(|((t2m, pl2m), a2m)| {
+                Ok([
+                    t2m.keys_values(c.x_t, c.t2m.1.as_ref(), &c.t2m.0)?,
+                    pl2m.keys_values(c.x_pl, c.pl2m.1.as_ref(), &c.pl2m.0)?,
+                    a2m.keys_values(c.x_a_now, c.a2m.1.as_ref(), &c.a2m.0)?,
+                ])
+            })
+            .collect()
+    }
+
+    /// [`Self::context`] with the keys and values of [`Self::keys_values`].
+    fn context_with(
+        &self,
+        m: Tensor,
+        c: &Context,
+        kv: &[[KeysValues; 3]],
+        train: bool,
+    ) -> Result<Tensor> {
+        let mut m = m;
+        for (((t2m, pl2m), a2m), [kt, kp, ka]) in
+            self.t2m.iter().zip(&self.pl2m).zip(&self.a2m).zip(kv)
+        {
+            m = t2m.forward_bipartite_with(kt, &m, &c.t2m.0, c.modes, train)?;
+            m = pl2m.forward_bipartite_with(kp, &m, &c.pl2m.0, c.modes, train)?;
+            m = a2m.forward_bipartite_with(ka, &m, &c.a2m.0, c.modes, train)?;
         }
         Ok(m)
     }
@@ -292,8 +329,16 @@ impl Decoder {
             .reshape((t * k, d))?;
         let (mut locs, mut scales, mut heads, mut concs) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let propose_kv = if self.recurrent_steps > 1 {
+            Some(self.propose.keys_values(&ctx)?)
+        } else {
+            None
+        };
         for _ in 0..self.recurrent_steps {
-            m = self.propose.context(m, &ctx, train)?;
+            m = match &propose_kv {
+                Some(kv) => self.propose.context_with(m, &ctx, kv, train)?,
+                None => self.propose.context(m, &ctx, train)?,
+            };
             m = self.propose.modes(&m, &ctx, train)?;
             locs.push(self.to_loc_propose_pos.forward(&m)?);
             scales.push(self.to_scale_propose_pos.forward(&m)?);

@@ -45,7 +45,7 @@ const BLOCK: usize = 64;
 ///
 /// # Safety
 /// The slices must hold m·k, n·k and m·n values.
-unsafe fn block_matmul(m: usize, n: usize, k: usize, x: &[f32], w: &[f32], y: *mut f32) {
+pub(super) unsafe fn block_matmul(m: usize, n: usize, k: usize, x: &[f32], w: &[f32], y: *mut f32) {
     debug_assert!(x.len() >= m * k && w.len() >= n * k);
     gemm::gemm(
         m,

@@ -101,9 +101,21 @@ pub fn par_rows<T: Send>(out: &mut [T], width: usize, f: impl Fn(usize, &mut [T]
 /// one its own elementwise ops use: spawning threads per call cost tens of µs, and an op runs
 /// hundreds of times per forward.
 pub fn par_row_blocks<T: Send>(out: &mut [T], width: usize, f: impl Fn(usize, &mut [T]) + Sync) {
+    let big = out.len() >= 1 << 16;
+    par_row_blocks_when(out, width, big, f)
+}
+
+/// As [`par_row_blocks`], split over the threads only when `big` (for kernels whose work is not
+/// proportional to the size of their output).
+pub fn par_row_blocks_when<T: Send>(
+    out: &mut [T],
+    width: usize,
+    big: bool,
+    f: impl Fn(usize, &mut [T]) + Sync,
+) {
     let width = width.max(1);
     let rows = out.len() / width;
-    if candle_core::utils::get_num_threads() == 1 || out.len() < 1 << 16 {
+    if candle_core::utils::get_num_threads() == 1 || !big || rows < 2 {
         f(0, out);
         return;
     }

@@ -4,6 +4,7 @@
 
 pub mod agent_encoder;
 pub mod attention;
+pub mod attention_fused;
 pub mod caip;
 pub mod config;
 pub mod decoder;

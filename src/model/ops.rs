@@ -55,16 +55,27 @@ impl Segments {
         }))
     }
 
-    fn num_dst(&self) -> usize {
+    pub(super) fn num_dst(&self) -> usize {
         self.offsets.len() - 1
     }
 
-    fn num_edges(&self) -> usize {
+    pub(super) fn num_edges(&self) -> usize {
         self.dst.len()
     }
 
-    fn edges_of(&self, d: usize) -> &[u32] {
+    pub(super) fn edges_of(&self, d: usize) -> &[u32] {
         &self.order[self.offsets[d]..self.offsets[d + 1]]
+    }
+
+    /// The edges of destinations `ds` (consecutive), in CSR order, and where the first one's start.
+    pub(super) fn edges_of_range(&self, ds: std::ops::Range<usize>) -> (&[u32], usize) {
+        let start = self.offsets[ds.start];
+        (&self.order[start..self.offsets[ds.end]], start)
+    }
+
+    /// Position of destination `d`'s first edge in CSR order.
+    pub(super) fn offset(&self, d: usize) -> usize {
+        self.offsets[d]
     }
 }
 
@@ -78,27 +89,27 @@ pub struct HeadShape {
 }
 
 impl HeadShape {
-    fn inner(&self) -> usize {
+    pub(super) fn inner(&self) -> usize {
         self.heads * self.head_dim
     }
 
     /// Columns of the score / weight tensors: one per mode and head.
-    fn cols(&self) -> usize {
+    pub(super) fn cols(&self) -> usize {
         self.modes * self.heads
     }
 }
 
 /// A 2-D f32 tensor whose rows are contiguous but may lie `stride` apart (a column slice).
-struct Rows<'a> {
+pub(super) struct Rows<'a> {
     data: &'a [f32],
     stride: usize,
-    rows: usize,
-    width: usize,
+    pub(super) rows: usize,
+    pub(super) width: usize,
 }
 
 impl Rows<'_> {
     #[inline]
-    fn row(&self, i: usize) -> &[f32] {
+    pub(super) fn row(&self, i: usize) -> &[f32] {
         &self.data[i * self.stride..i * self.stride + self.width]
     }
 }
@@ -128,7 +139,7 @@ fn rows<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<Rows<'a>> {
 }
 
 /// Runs `f` on the rows of a CPU tensor without copying it (the backward passes get tensors).
-fn with_rows<R>(t: &Tensor, what: &str, f: impl FnOnce(Rows) -> Result<R>) -> Result<R> {
+pub(super) fn with_rows<R>(t: &Tensor, what: &str, f: impl FnOnce(Rows) -> Result<R>) -> Result<R> {
     let (storage, layout) = t.storage_and_layout();
     match &*storage {
         Storage::Cpu(s) => f(rows(s, layout, what)?),
@@ -136,7 +147,7 @@ fn with_rows<R>(t: &Tensor, what: &str, f: impl FnOnce(Rows) -> Result<R>) -> Re
     }
 }
 
-fn check(r: &Rows, rows: usize, width: usize, what: &str) -> Result<()> {
+pub(super) fn check(r: &Rows, rows: usize, width: usize, what: &str) -> Result<()> {
     if r.rows != rows || r.width != width {
         candle_core::bail!(
             "attention kernel: {what} is [{}, {}], expected [{rows}, {width}]",
@@ -150,7 +161,7 @@ fn check(r: &Rows, rows: usize, width: usize, what: &str) -> Result<()> {
 /// a · b with 8 independent partial sums, so that the loop vectorises (a float sum may not be
 /// reordered by the compiler on its own).
 #[inline(always)]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
+pub(super) fn dot(a: &[f32], b: &[f32]) -> f32 {
     let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
     let tail = ca
         .remainder()
@@ -167,7 +178,7 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 }
 
 #[inline(always)]
-fn axpy(alpha: f32, x: &[f32], y: &mut [f32]) {
+pub(super) fn axpy(alpha: f32, x: &[f32], y: &mut [f32]) {
     for (yi, xi) in y.iter_mut().zip(x) {
         *yi += alpha * xi;
     }
