@@ -110,7 +110,7 @@ avx2_dispatch! {
                 }
                 for (row, &e) in kvb.chunks_exact_mut(w2).zip(edges) {
                     for (o, &x) in row.iter_mut().zip(p.kv.row(p.source(e as usize))) {
-                        *o = x + *o;
+                        *o += x;
                     }
                 }
             }
