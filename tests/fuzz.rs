@@ -687,3 +687,53 @@ fn mutated_map_json_is_read_or_refused_naming_the_file() {
     eprintln!("{read} of {iterations} mutated map archives read");
     findings.assert_none(iterations);
 }
+
+// ---------------------------------------------------------------- what the fuzzers found
+
+/// Found by the map fuzzer: a drivable area with a point far out made the reader densify its ring
+/// into ~10²⁹⁸ points (an allocation abort). Such coordinates are refused, and so are rings within
+/// bounds that would still give more road-edge points than a scene may hold.
+#[test]
+fn map_archives_with_far_or_endless_rings_are_refused_naming_the_file() {
+    let (_, map) = av2::scenario_files(&scenario_dirs()[0]).unwrap();
+    let original: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&map).unwrap()).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("log_map_archive_far.json");
+    let first_area = |v: &mut serde_json::Value| -> serde_json::Value {
+        let areas = v["drivable_areas"].as_object_mut().unwrap();
+        let (_, area) = areas.iter_mut().next().unwrap();
+        area["area_boundary"].take()
+    };
+
+    let mut far = original.clone();
+    let mut ring = first_area(&mut far);
+    ring[0]["x"] = serde_json::json!(1e300);
+    far["drivable_areas"]
+        .as_object_mut()
+        .unwrap()
+        .values_mut()
+        .next()
+        .unwrap()["area_boundary"] = ring;
+    std::fs::write(&path, serde_json::to_vec(&far).unwrap()).unwrap();
+    let e = av2::read_log_map(&path).unwrap_err().to_string();
+    assert!(
+        e.contains("log_map_archive_far.json") && e.contains("area_boundary"),
+        "{e}"
+    );
+
+    // Within ±10⁶ m, but 400 segments of ~1.4·10⁶ m: ~2.8·10⁷ road-edge points.
+    let mut endless = original;
+    let zigzag: Vec<serde_json::Value> = (0..400)
+        .map(|i| serde_json::json!({"x": if i % 2 == 0 { -7e5 } else { 7e5 }, "y": i as f64, "z": 0.0}))
+        .collect();
+    endless["drivable_areas"]
+        .as_object_mut()
+        .unwrap()
+        .values_mut()
+        .next()
+        .unwrap()["area_boundary"] = serde_json::Value::Array(zigzag);
+    std::fs::write(&path, serde_json::to_vec(&endless).unwrap()).unwrap();
+    let e = av2::read_log_map(&path).unwrap_err().to_string();
+    assert!(e.contains("road-edge points"), "{e}");
+}

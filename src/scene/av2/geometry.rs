@@ -130,6 +130,28 @@ fn cut_point(a: &Point, b: &Point, k: usize, m: usize) -> Point {
     lerp(a, b, m as f64 / k as f64)
 }
 
+/// How many points [`cut_ring`] makes of `ring` (in f64, so that a ring too long for memory counts
+/// without overflowing): readers refuse rings that would give more than a scene may hold.
+pub fn cut_ring_points(ring: &[Point]) -> f64 {
+    let Some(first) = ring.first() else {
+        return 0.0;
+    };
+    let closing = [*ring.last().unwrap_or(first), *first];
+    let parts: f64 = ring
+        .windows(2)
+        .chain(std::iter::once(&closing[..]))
+        .map(|w| {
+            let length = dist2(&w[0], &w[1]);
+            match is_too_long(length) {
+                true => (length / ROAD_EDGE_MAX_LENGTH).ceil(),
+                false => 1.0,
+            }
+        })
+        .sum();
+    // Each piece repeats the point where the previous one ended; at most one piece per part.
+    2.0 * parts + 1.0
+}
+
 /// Cuts a drivable-area ring (open: the first point is not repeated) into road-edge pieces of at most
 /// [`ROAD_EDGE_MAX_LENGTH`]. The ring is closed by appending its first point; every segment longer than
 /// the maximum is first split into equal parts; then pieces are grown greedily from the ring's first

@@ -7,8 +7,9 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use super::geometry::cut_ring_points;
 use super::Av2Error;
-use crate::scene::{LaneType, MarkType, Point};
+use crate::scene::{LaneType, Limits, MarkType, Point};
 
 /// A whole map archive. Keys are the element ids as strings, as in the files; unknown fields are ignored.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -90,12 +91,24 @@ impl LogMap {
             }
             Ok(())
         }
-        fn points(what: &str, id: u64, points: &[Point]) -> Result<(), String> {
+        // Coordinates beyond what a scene accepts are refused here already: geometry derived from
+        // them (a densified ring) could not even be held in memory.
+        let bound = Limits::default().max_abs_coordinate;
+        let points = |what: &str, id: u64, points: &[Point]| -> Result<(), String> {
             if points.is_empty() {
                 return Err(format!("{what} of {id} has no points"));
             }
+            for (i, p) in points.iter().enumerate() {
+                for (axis, v) in [("x", p.x), ("y", p.y), ("z", p.z)] {
+                    if !(v.is_finite() && v.abs() <= bound) {
+                        return Err(format!(
+                            "{what} of {id}: point {i} has {axis} = {v}, not finite within ±{bound} m"
+                        ));
+                    }
+                }
+            }
             Ok(())
-        }
+        };
         for (k, lane) in &self.lane_segments {
             key("lane_segments", k, lane.id)?;
             points("left_lane_boundary", lane.id, &lane.left_lane_boundary)?;
@@ -109,9 +122,19 @@ impl LogMap {
             points("edge1", crossing.id, &crossing.edge1)?;
             points("edge2", crossing.id, &crossing.edge2)?;
         }
+        let max_points = Limits::default().max_points as f64;
+        let mut edge_points = 0.0;
         for (k, area) in &self.drivable_areas {
             key("drivable_areas", k, area.id)?;
             points("area_boundary", area.id, &area.area_boundary)?;
+            edge_points += cut_ring_points(&area.area_boundary);
+            if edge_points > max_points {
+                return Err(format!(
+                    "the drivable areas' boundaries (up to area {}) make more than {max_points} \
+                     road-edge points",
+                    area.id
+                ));
+            }
         }
         Ok(())
     }

@@ -104,6 +104,24 @@ struct Constants {
 
 /// Reads a scenario parquet file. Columns may come in any order and any integer/float width.
 pub fn read_tracks(path: &Path) -> Result<ScenarioTracks, Av2Error> {
+    // The parquet crate panics on some corrupt files (a dictionary page missing, found by
+    // tests/fuzz.rs) instead of returning an error: a corrupt file is refused, naming it, either way.
+    // Everything the read touches is its own, so nothing is left half-changed by the unwinding.
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| read_tracks_unguarded(path)))
+        .unwrap_or_else(|panic| {
+            let why = panic
+                .downcast_ref::<String>()
+                .map(String::as_str)
+                .or_else(|| panic.downcast_ref::<&str>().copied())
+                .unwrap_or("unknown failure");
+            Err(Av2Error::content(
+                path,
+                format!("not a readable parquet file: the decoder failed ({why})"),
+            ))
+        })
+}
+
+fn read_tracks_unguarded(path: &Path) -> Result<ScenarioTracks, Av2Error> {
     let parquet_error = |source| Av2Error::Parquet {
         path: path.to_path_buf(),
         source,
