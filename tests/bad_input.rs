@@ -1223,7 +1223,7 @@ fn tiled(agents: usize, points: usize) -> lanet::scene::Scene {
                 out.map.elements.push(e);
             }
             for r in &base.map.relations {
-                let mut r = r.clone();
+                let mut r = *r;
                 r.from += offset;
                 r.to += offset;
                 out.map.relations.push(r);

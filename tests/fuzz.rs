@@ -285,7 +285,7 @@ fn mutate_request(rng: &mut ChaCha8Rng, req: &mut pb::SceneRequest) {
             if let Some(e) = map.and_then(|m| pick(rng, &mut m.elements)) {
                 if let Some(first) = e.points.first().cloned() {
                     for p in &mut e.points {
-                        *p = first.clone();
+                        *p = first;
                     }
                 }
             }
@@ -353,7 +353,7 @@ fn mutate_request(rng: &mut ChaCha8Rng, req: &mut pb::SceneRequest) {
                 for s in &mut a.history {
                     s.vx = rng.random_range(-100.0..=100.0);
                     s.vy = rng.random_range(-100.0..=100.0);
-                    s.heading = rng.random_range(-6.283..=6.283);
+                    s.heading = rng.random_range(-std::f64::consts::TAU..=std::f64::consts::TAU);
                 }
             }
         }
