@@ -1248,13 +1248,9 @@ fn the_size_limits_cost() {
         .unwrap()
         .into_parts();
     let limits = lanet::scene::Limits::default();
-    let mut cases = vec![
-        (50, 0),
-        (50, 0),
-        (256, 0),
-        (1024, 0),
-        (50, limits.max_points),
-    ];
+    // (The fixture's map has ~8 points per element: tiling it to the point limit would exceed the
+    // element limit first, so the point limit's cost is not measured here.)
+    let mut cases = vec![(50, 0), (50, 0), (256, 0), (1024, 0)];
     if let Ok(extra) = std::env::var("LANET_COST_CASES") {
         // e.g. "512:0,128:100000"
         cases = extra
