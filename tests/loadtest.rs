@@ -30,6 +30,7 @@ async fn start() -> Server {
     let config = ServeConfig {
         addr: "127.0.0.1:0".parse().unwrap(),
         metrics_addr: "127.0.0.1:0".parse().unwrap(),
+        drain_grace_s: 0.0,
         ..ServeConfig::default()
     };
     Server::start(&config, prepare, backend, info)

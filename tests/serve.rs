@@ -148,6 +148,7 @@ fn config() -> ServeConfig {
     ServeConfig {
         addr: "127.0.0.1:0".parse().unwrap(),
         metrics_addr: "127.0.0.1:0".parse().unwrap(),
+        drain_grace_s: 0.0,
         drain_timeout_s: 20.0,
         ..ServeConfig::default()
     }
@@ -679,7 +680,8 @@ async fn a_full_queue_answers_resource_exhausted_at_once() {
     let gate = Gate::closed();
     let server = start_gated(
         &ServeConfig {
-            queue_capacity: 2,
+            // The scene at the model and two queued: the capacity counts every scene held.
+            queue_capacity: 3,
             max_batch_scenes: 1,
             ..config()
         },

@@ -16,6 +16,8 @@ data:
   LANET_REQUEST_TIMEOUT_S: "30"
   # deployment.yaml's terminationGracePeriodSeconds (45) = preStop 5 + this 30 + 10 margin: change together.
   LANET_DRAIN_TIMEOUT_S: "30"
+  # The preStop hook's 5 s sleep already lets endpoints drop the pod before SIGTERM: no second grace.
+  LANET_DRAIN_GRACE_S: "0"
   LANET_LOG_FORMAT: "json"
   RUST_LOG: "info"
   # Compute threads = the CPU the pod gets (resources in deployment.yaml).

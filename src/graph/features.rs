@@ -125,4 +125,60 @@ impl SceneFeatures {
     pub fn num_points(&self) -> usize {
         self.point_type.len()
     }
+
+    /// Bytes of its arrays. Every field is named, so a new one cannot be forgotten here.
+    pub fn heap_bytes(&self) -> usize {
+        let SceneFeatures {
+            origin: _,
+            agent_ids,
+            agent_type,
+            agent_category,
+            agent_position,
+            agent_heading,
+            agent_velocity,
+            agent_valid,
+            agent_predict,
+            agent_observed,
+            polygon_position,
+            polygon_orientation,
+            polygon_type,
+            polygon_is_intersection,
+            polygon_kind,
+            polygon_element,
+            point_position,
+            point_orientation,
+            point_magnitude,
+            point_type,
+            point_side,
+            point_polygon,
+            pl2pl_edges,
+            pl2pl_type,
+        } = self;
+        agent_ids
+            .iter()
+            .map(|id| size_of::<String>() + id.len())
+            .sum::<usize>()
+            + size_of_val(&agent_type[..])
+            + size_of_val(&agent_category[..])
+            + size_of_val(&agent_position[..])
+            + size_of_val(&agent_heading[..])
+            + size_of_val(&agent_velocity[..])
+            + size_of_val(&agent_valid[..])
+            + size_of_val(&agent_predict[..])
+            + size_of_val(&agent_observed[..])
+            + size_of_val(&polygon_position[..])
+            + size_of_val(&polygon_orientation[..])
+            + size_of_val(&polygon_type[..])
+            + size_of_val(&polygon_is_intersection[..])
+            + size_of_val(&polygon_kind[..])
+            + size_of_val(&polygon_element[..])
+            + size_of_val(&point_position[..])
+            + size_of_val(&point_orientation[..])
+            + size_of_val(&point_magnitude[..])
+            + size_of_val(&point_type[..])
+            + size_of_val(&point_side[..])
+            + size_of_val(&point_polygon[..])
+            + size_of_val(&pl2pl_edges[..])
+            + size_of_val(&pl2pl_type[..])
+    }
 }

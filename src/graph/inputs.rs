@@ -23,6 +23,11 @@ impl EdgeSet {
     pub fn is_empty(&self) -> bool {
         self.src.is_empty()
     }
+
+    /// Bytes of its arrays.
+    pub fn heap_bytes(&self) -> usize {
+        size_of_val(&self.src[..]) + size_of_val(&self.dst[..]) + size_of_val(&self.rel[..])
+    }
 }
 
 /// Everything the model consumes for one scene or one collated batch.
@@ -53,4 +58,32 @@ pub struct SceneInputs {
     pub pl2m: EdgeSet,
     /// agent → target at the current step; rel = [distance, angle, heading diff].
     pub a2m: EdgeSet,
+}
+
+impl SceneInputs {
+    /// Bytes of its arrays (what a prepared scene holds while it waits for the model). Every field is
+    /// named, so a new one cannot be forgotten here.
+    pub fn heap_bytes(&self) -> usize {
+        let SceneInputs {
+            features,
+            targets,
+            pt2pl,
+            pl2pl,
+            pl2pl_type,
+            pt2pt,
+            t2t,
+            pl2a,
+            a2a,
+            t2m,
+            pl2m,
+            a2m,
+        } = self;
+        features.heap_bytes()
+            + size_of_val(&targets[..])
+            + size_of_val(&pl2pl_type[..])
+            + [pt2pl, pl2pl, pt2pt, t2t, pl2a, a2a, t2m, pl2m, a2m]
+                .iter()
+                .map(|e| e.heap_bytes())
+                .sum::<usize>()
+    }
 }

@@ -1,7 +1,7 @@
 //! The narrow interface between the service and a forecasting model.
 //!
 //! Two halves, because they run on different threads: [`Prepare`] turns a validated scene into model
-//! input on the tokio blocking pool (graph building is CPU work that must not wait for the model), and
+//! input on the bounded prepare pool (graph building is CPU work that must not wait for the model), and
 //! [`Backend`] runs whole batches on the engine's own OS thread. The service never sees tensors: it
 //! hands over prepared inputs and gets forecasts in the caller's frame back.
 
@@ -48,12 +48,14 @@ pub struct AgentForecast {
     pub modes: Vec<Mode>,
 }
 
-/// Builds model input from a validated scene. Called concurrently from the blocking pool.
+/// Builds model input from a validated scene. Called concurrently from the prepare pool.
 pub trait Prepare: Send + Sync + 'static {
     type Input: Send + 'static;
     /// `targets` are indices into `scene.agents`, each observed at the current step; the backend must
     /// answer them in this order.
     fn prepare(&self, scene: &Scene, targets: &[usize]) -> anyhow::Result<Self::Input>;
+    /// Bytes an input holds (what the queue's byte bound counts for it).
+    fn input_bytes(&self, input: &Self::Input) -> usize;
 }
 
 /// One scene of a batch: its input (handed over, so that collating moves rather than copies) and,

@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use crate::scene::Limits;
 
+use super::admission::AdmissionLimits;
 use super::queue::BatchPolicy;
 
 #[derive(Clone, Debug, clap::Args)]
@@ -28,10 +29,18 @@ pub struct ServeConfig {
     /// still grow while the model is busy).
     #[arg(long, env = "LANET_MAX_WAIT_MS", default_value_t = 1)]
     pub max_wait_ms: u64,
-    /// Scenes the queue holds; a scene arriving at a full queue is refused at once with
-    /// RESOURCE_EXHAUSTED.
+    /// Scenes the server holds at once, arrival to answer (waiting to prepare, preparing, queued, in
+    /// the model); a scene arriving beyond it is refused at once with RESOURCE_EXHAUSTED.
     #[arg(long, env = "LANET_QUEUE_CAPACITY", default_value_t = 256, value_parser = clap::value_parser!(u32).range(1..))]
     pub queue_capacity: u32,
+    /// MiB the held scenes may take (encoded request until prepared, then the prepared input); a
+    /// scene that would pass it is refused with RESOURCE_EXHAUSTED (one scene alone never is).
+    #[arg(long, env = "LANET_QUEUE_MAX_MIB", default_value_t = 1024, value_parser = clap::value_parser!(u32).range(1..))]
+    pub queue_max_mib: u32,
+    /// Scenes decoded and prepared (graph building) at once, on their own threads; the rest wait
+    /// in arrival order. 0: one per CPU core.
+    #[arg(long, env = "LANET_PREPARE_WORKERS", default_value_t = 0)]
+    pub prepare_workers: u32,
     /// Maps kept for `map_id` references (least recently used forgotten first).
     #[arg(long, env = "LANET_MAP_STORE_CAPACITY", default_value_t = 256)]
     pub map_store_capacity: u32,
@@ -49,7 +58,12 @@ pub struct ServeConfig {
     /// Longest unary call, seconds (a shorter grpc-timeout from the client wins).
     #[arg(long, env = "LANET_REQUEST_TIMEOUT_S", default_value_t = 30.0)]
     pub request_timeout_s: f64,
-    /// On SIGTERM / Ctrl-C: seconds to wait for open calls and queued scenes before exiting anyway.
+    /// On SIGTERM: seconds health reports NOT_SERVING while the server still serves as usual, so that
+    /// load balancers stop sending before the listener closes (Ctrl-C skips it).
+    #[arg(long, env = "LANET_DRAIN_GRACE_S", default_value_t = 5.0)]
+    pub drain_grace_s: f64,
+    /// After the grace: seconds to wait for open calls and queued scenes before exiting anyway (the
+    /// server exits as soon as they are done).
     #[arg(long, env = "LANET_DRAIN_TIMEOUT_S", default_value_t = 30.0)]
     pub drain_timeout_s: f64,
     /// Largest accepted request message, MiB.
@@ -76,11 +90,14 @@ impl Default for ServeConfig {
             max_batch_agents: 512,
             max_wait_ms: 1,
             queue_capacity: 256,
+            queue_max_mib: 1024,
+            prepare_workers: 0,
             map_store_capacity: 256,
             map_cache_capacity: 64,
             max_concurrent_requests: 512,
             stream_in_flight: 32,
             request_timeout_s: 30.0,
+            drain_grace_s: 5.0,
             drain_timeout_s: 30.0,
             max_message_mib: 64,
             max_agents: limits.max_agents,
@@ -99,6 +116,18 @@ impl ServeConfig {
         }
     }
 
+    pub fn admission(&self) -> AdmissionLimits {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        AdmissionLimits {
+            max_scenes: self.queue_capacity as usize,
+            max_bytes: (self.queue_max_mib as usize).saturating_mul(1 << 20),
+            prepare_workers: match self.prepare_workers {
+                0 => cores,
+                n => n as usize,
+            },
+        }
+    }
+
     pub fn limits(&self) -> Limits {
         Limits {
             max_agents: self.max_agents,
@@ -110,6 +139,12 @@ impl ServeConfig {
 
     /// Checks what clap's parsers cannot (durations given as seconds).
     pub fn check(&self) -> anyhow::Result<()> {
+        if !(self.drain_grace_s.is_finite() && (0.0..1.0e6).contains(&self.drain_grace_s)) {
+            anyhow::bail!(
+                "--drain-grace-s: {} is not a number of seconds from 0 to 1e6",
+                self.drain_grace_s
+            );
+        }
         for (name, value) in [
             ("--request-timeout-s", self.request_timeout_s),
             ("--drain-timeout-s", self.drain_timeout_s),

@@ -11,6 +11,7 @@ use std::time::Instant;
 
 use tonic::Code;
 
+use super::admission::{Admission, Ticket};
 use super::backend::{Backend, BatchOutput, Work};
 use super::error::ServeError;
 use super::lru::Lru;
@@ -20,6 +21,9 @@ use super::telemetry::Telemetry;
 pub struct Engine<B: Backend> {
     backend: B,
     queue: Arc<Queue<B::Input>>,
+    /// Learns the model's cost from every batch (for admission's estimates), and says how long a
+    /// batch takes (a scene that would miss its deadline by then is not computed).
+    admission: Arc<Admission>,
     policy: BatchPolicy,
     /// Map encodings by map content hash.
     cache: Lru<String, B::MapEncoding>,
@@ -31,6 +35,7 @@ impl<B: Backend> Engine<B> {
     pub fn new(
         backend: B,
         queue: Arc<Queue<B::Input>>,
+        admission: Arc<Admission>,
         policy: BatchPolicy,
         cache_capacity: usize,
         telemetry: Arc<Telemetry>,
@@ -38,6 +43,7 @@ impl<B: Backend> Engine<B> {
         Engine {
             backend,
             queue,
+            admission,
             policy,
             cache: Lru::new(cache_capacity),
             telemetry,
@@ -47,7 +53,10 @@ impl<B: Backend> Engine<B> {
 
     /// Runs until the queue is closed and drained.
     pub fn run(mut self) {
-        while let Some(popped) = self.queue.pop(&self.policy) {
+        while let Some(popped) = self
+            .queue
+            .pop(&self.policy, self.admission.batch_estimate())
+        {
             self.telemetry.queue_depth.set(self.queue.len() as f64);
             let Popped {
                 batch,
@@ -62,7 +71,10 @@ impl<B: Backend> Engine<B> {
                 let waited = entry.enqueued.elapsed().as_secs_f64();
                 let _ = entry.reply.send(Err(ServeError::new(
                     Code::DeadlineExceeded,
-                    format!("the deadline passed after {waited:.3} s in the queue, before compute"),
+                    format!(
+                        "after {waited:.3} s in the queue the deadline had passed, or would pass \
+                         before a batch could finish: not computed"
+                    ),
                 )));
             }
             if !batch.is_empty() {
@@ -94,6 +106,7 @@ impl<B: Backend> Engine<B> {
                 enqueued: e.enqueued,
                 reply: e.reply,
                 cache_hit: cached_map.is_some(),
+                _ticket: e.ticket,
             });
             work.push(Work {
                 input: e.input,
@@ -108,6 +121,7 @@ impl<B: Backend> Engine<B> {
         // A panicking model must fail its batch, not the thread every later request needs.
         let result = catch_unwind(AssertUnwindSafe(|| self.backend.forecast(work)));
         let model_seconds = started.elapsed().as_secs_f64();
+        self.admission.record_batch(scenes, model_seconds);
         self.telemetry.model_seconds.record(model_seconds);
         self.telemetry.batches.increment(1);
         self.telemetry.batch_scenes.record(scenes as f64);
@@ -166,6 +180,8 @@ struct Waiting {
     enqueued: Instant,
     reply: Reply,
     cache_hit: bool,
+    /// Released with the scene's answer.
+    _ticket: Ticket,
 }
 
 /// Answers every scene of a failed batch with the same INTERNAL error (as TEI fans errors out),

@@ -82,6 +82,10 @@ impl Prepare for LanetPrepare {
             targets: mapped,
         })
     }
+
+    fn input_bytes(&self, input: &LanetInput) -> usize {
+        input.inputs.heap_bytes() + size_of_val(&input.targets[..])
+    }
 }
 
 pub struct LanetBackend {

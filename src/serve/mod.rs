@@ -2,21 +2,26 @@
 //! a model behind a narrow interface (the shape of Hugging Face's text-embeddings-inference).
 //!
 //! ```text
-//! gRPC (tower: trace, timeout, load shed, concurrency limit)
-//!   │ decode → Scene::validate → Prepare (tokio blocking pool)        convert, service
+//! gRPC (tower: trace, timeout, call counting, load shed, concurrency limit)   calls
+//!   │ admission: bounded in scenes and bytes, refuses at once what     admission
+//!   │ cannot meet its deadline (measured costs) → RESOURCE_EXHAUSTED
+//!   │ decode → Scene::validate → Prepare (bounded prepare pool)       convert, service
 //!   ▼
-//! bounded Queue (full → RESOURCE_EXHAUSTED)                           queue
+//! Queue                                                               queue
 //!   │ batches from all clients, dead entries dropped before compute
 //!   ▼
 //! Engine thread: map-encoding cache → Backend::forecast → route back  engine, backend
 //! ```
 //! Maps are stored by content hash (`map_id`); [`telemetry`] serves Prometheus text on `/metrics`.
 
+pub mod admission;
 pub mod backend;
+pub mod calls;
 pub mod config;
 pub mod convert;
 pub mod engine;
 pub mod error;
+pub mod health;
 pub mod lanet_backend;
 pub mod lru;
 pub mod pb;

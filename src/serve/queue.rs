@@ -1,8 +1,9 @@
-//! The bounded queue between the request handlers and the engine thread, and the batching policy.
+//! The queue between the request handlers and the engine thread, and the batching policy.
 //!
-//! Handlers push without waiting (a full queue is refused at once: RESOURCE_EXHAUSTED); the engine pops
-//! a batch only when the model is free, so batches grow while the model is busy (as in TEI) and the
-//! optional `max_wait` lets a lone scene wait briefly for company (as Triton's queue delay).
+//! Handlers push without waiting (what the server holds is bounded before the queue, by
+//! [`admission`](super::admission): every entry carries its ticket); the engine pops a batch only when
+//! the model is free, so batches grow while the model is busy (as in TEI) and the optional `max_wait`
+//! lets a lone scene wait briefly for company (as Triton's queue delay).
 
 use std::collections::VecDeque;
 use std::sync::{Condvar, Mutex, MutexGuard, PoisonError};
@@ -10,6 +11,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::oneshot;
 
+use super::admission::Ticket;
 use super::backend::AgentForecast;
 use super::error::ServeError;
 
@@ -46,9 +48,11 @@ pub struct Entry<I> {
     /// Agents in the scene (what `max_agents` counts).
     pub agents: usize,
     pub enqueued: Instant,
-    /// Dropped with DEADLINE_EXCEEDED if its compute cannot start before this.
+    /// Dropped with DEADLINE_EXCEEDED if its compute cannot end before this.
     pub deadline: Option<Instant>,
     pub reply: Reply,
+    /// The scene's share of the admission bounds, released when the entry is dropped.
+    pub ticket: Ticket,
 }
 
 impl<I> Entry<I> {
@@ -57,16 +61,14 @@ impl<I> Entry<I> {
     }
 }
 
-/// Why a push was refused; the entry comes back so that its reply can be answered.
-pub enum PushError<I> {
-    Full(Entry<I>),
-    Closed(Entry<I>),
-}
+/// A push to a closed queue is refused; the entry comes back so that its reply can be answered.
+pub struct Closed<I>(pub Entry<I>);
 
 /// A popped batch and the entries dropped on the way.
 pub struct Popped<I> {
     pub batch: Vec<Entry<I>>,
-    /// Entries whose deadline passed before compute (to be answered DEADLINE_EXCEEDED).
+    /// Entries whose deadline passed, or would pass before a batch could finish (to be answered
+    /// DEADLINE_EXCEEDED).
     pub expired: Vec<Entry<I>>,
     /// Entries whose client went away (nobody to answer).
     pub cancelled: usize,
@@ -77,39 +79,36 @@ struct State<I> {
     closed: bool,
 }
 
-/// A bounded multi-producer queue with one consumer (the engine).
+/// A multi-producer queue with one consumer (the engine).
 pub struct Queue<I> {
     state: Mutex<State<I>>,
     changed: Condvar,
-    capacity: usize,
 }
 
-impl<I> Queue<I> {
-    pub fn new(capacity: usize) -> Self {
+impl<I> Default for Queue<I> {
+    fn default() -> Self {
         Queue {
             state: Mutex::new(State {
                 entries: VecDeque::new(),
                 closed: false,
             }),
             changed: Condvar::new(),
-            capacity,
         }
     }
+}
 
+impl<I> Queue<I> {
     // A panic while holding the lock cannot leave the queue inconsistent (every change is one
     // VecDeque call), so a poisoned lock is used as it is.
     fn lock(&self) -> MutexGuard<'_, State<I>> {
         self.state.lock().unwrap_or_else(PoisonError::into_inner)
     }
 
-    /// Enqueues at once or refuses: never waits.
-    pub fn push(&self, entry: Entry<I>) -> Result<usize, PushError<I>> {
+    /// Enqueues at once (refused only once closed): never waits.
+    pub fn push(&self, entry: Entry<I>) -> Result<usize, Closed<I>> {
         let mut state = self.lock();
         if state.closed {
-            return Err(PushError::Closed(entry));
-        }
-        if state.entries.len() >= self.capacity {
-            return Err(PushError::Full(entry));
+            return Err(Closed(entry));
         }
         state.entries.push_back(entry);
         let depth = state.entries.len();
@@ -132,9 +131,10 @@ impl<I> Queue<I> {
         self.changed.notify_all();
     }
 
-    /// Waits for the next batch. Dead entries (deadline passed, client gone) are removed first and
-    /// reported, never computed. Returns `None` once the queue is closed and empty.
-    pub fn pop(&self, policy: &BatchPolicy) -> Option<Popped<I>> {
+    /// Waits for the next batch. Dead entries (client gone, or a deadline that passes within
+    /// `margin`, the time a batch takes) are removed first and reported, never computed. Returns
+    /// `None` once the queue is closed and empty.
+    pub fn pop(&self, policy: &BatchPolicy, margin: Duration) -> Option<Popped<I>> {
         let mut state = self.lock();
         let mut popped = Popped {
             batch: Vec::new(),
@@ -142,7 +142,7 @@ impl<I> Queue<I> {
             cancelled: 0,
         };
         loop {
-            Self::remove_dead(&mut state, &mut popped);
+            Self::remove_dead(&mut state, &mut popped, margin);
             if let Some(oldest) = state.entries.front() {
                 // Wait for company only while the queue is open and the batch is not full yet.
                 let until = oldest.enqueued + policy.max_wait;
@@ -196,8 +196,8 @@ impl<I> Queue<I> {
         false
     }
 
-    fn remove_dead(state: &mut State<I>, popped: &mut Popped<I>) {
-        let now = Instant::now();
+    fn remove_dead(state: &mut State<I>, popped: &mut Popped<I>, margin: Duration) {
+        let now = Instant::now() + margin;
         let mut kept = VecDeque::with_capacity(state.entries.len());
         for entry in state.entries.drain(..) {
             if entry.reply.is_closed() {
@@ -215,11 +215,21 @@ impl<I> Queue<I> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::serve::admission::{Admission, AdmissionLimits};
 
     type Rx = oneshot::Receiver<Result<Done, ServeError>>;
 
     fn entry(id: u32, agents: usize) -> (Entry<u32>, Rx) {
         let (tx, rx) = oneshot::channel();
+        let admission = Admission::new(
+            AdmissionLimits {
+                max_scenes: 1,
+                max_bytes: 0,
+                prepare_workers: 1,
+            },
+            metrics::Gauge::noop(),
+            metrics::Gauge::noop(),
+        );
         let e = Entry {
             input: id,
             map_id: String::new(),
@@ -227,6 +237,7 @@ mod tests {
             enqueued: Instant::now(),
             deadline: None,
             reply: tx,
+            ticket: admission.admit(0, None).unwrap(),
         };
         (e, rx)
     }
@@ -244,27 +255,25 @@ mod tests {
     }
 
     #[test]
-    fn a_full_queue_refuses_at_once_and_a_closed_one_drains_then_ends() {
-        let q = Queue::new(2);
+    fn a_closed_queue_refuses_pushes_and_drains_then_ends() {
+        let q = Queue::default();
         let mut keep = Vec::new();
         for i in 0..2 {
             let (e, rx) = entry(i, 1);
             assert!(q.push(e).is_ok());
             keep.push(rx);
         }
-        let (e, _rx) = entry(9, 1);
-        assert!(matches!(q.push(e), Err(PushError::Full(e)) if e.input == 9));
         q.close();
         let (e, _rx) = entry(10, 1);
-        assert!(matches!(q.push(e), Err(PushError::Closed(_))));
-        let p = q.pop(&policy(8, 100)).unwrap();
+        assert!(matches!(q.push(e), Err(Closed(e)) if e.input == 10));
+        let p = q.pop(&policy(8, 100), Duration::ZERO).unwrap();
         assert_eq!(ids(&p), vec![0, 1]);
-        assert!(q.pop(&policy(8, 100)).is_none());
+        assert!(q.pop(&policy(8, 100), Duration::ZERO).is_none());
     }
 
     #[test]
     fn batches_respect_max_scenes_and_max_agents_in_arrival_order() {
-        let q = Queue::new(16);
+        let q = Queue::default();
         let mut keep = Vec::new();
         for (i, agents) in [3, 3, 3, 10, 1].into_iter().enumerate() {
             let (e, rx) = entry(i as u32, agents);
@@ -272,16 +281,16 @@ mod tests {
             keep.push(rx);
         }
         let p = policy(2, 7);
-        assert_eq!(ids(&q.pop(&p).unwrap()), vec![0, 1]); // max_scenes
-        assert_eq!(ids(&q.pop(&p).unwrap()), vec![2]); // 3 + 10 > 7
-        assert_eq!(ids(&q.pop(&p).unwrap()), vec![3]); // alone over the limit still runs
-        assert_eq!(ids(&q.pop(&p).unwrap()), vec![4]);
+        assert_eq!(ids(&q.pop(&p, Duration::ZERO).unwrap()), vec![0, 1]); // max_scenes
+        assert_eq!(ids(&q.pop(&p, Duration::ZERO).unwrap()), vec![2]); // 3 + 10 > 7
+        assert_eq!(ids(&q.pop(&p, Duration::ZERO).unwrap()), vec![3]); // alone over the limit still runs
+        assert_eq!(ids(&q.pop(&p, Duration::ZERO).unwrap()), vec![4]);
         assert!(q.is_empty());
     }
 
     #[test]
     fn expired_and_cancelled_entries_are_dropped_before_compute() {
-        let q = Queue::new(16);
+        let q = Queue::default();
         let (mut late, _late_rx) = entry(0, 1);
         late.deadline = Some(Instant::now() - Duration::from_millis(1));
         let (gone, gone_rx) = entry(1, 1);
@@ -290,7 +299,7 @@ mod tests {
         for e in [late, gone, live] {
             assert!(q.push(e).is_ok());
         }
-        let p = q.pop(&policy(8, 100)).unwrap();
+        let p = q.pop(&policy(8, 100), Duration::ZERO).unwrap();
         assert_eq!(ids(&p), vec![2]);
         assert_eq!(
             p.expired.iter().map(|e| e.input).collect::<Vec<_>>(),
@@ -300,8 +309,24 @@ mod tests {
     }
 
     #[test]
+    fn an_entry_whose_deadline_falls_within_a_batch_time_is_not_computed() {
+        let q = Queue::default();
+        let (mut tight, _tight_rx) = entry(0, 1);
+        tight.deadline = Some(Instant::now() + Duration::from_millis(200));
+        let (mut loose, _loose_rx) = entry(1, 1);
+        loose.deadline = Some(Instant::now() + Duration::from_secs(60));
+        for e in [tight, loose] {
+            assert!(q.push(e).is_ok());
+        }
+        let p = q.pop(&policy(8, 100), Duration::from_secs(1)).unwrap();
+        assert_eq!(ids(&p), vec![1]);
+        assert_eq!(p.expired.len(), 1);
+        assert_eq!(p.expired[0].input, 0);
+    }
+
+    #[test]
     fn max_wait_holds_a_lone_scene_for_company_but_not_longer() {
-        let q = std::sync::Arc::new(Queue::new(16));
+        let q = std::sync::Arc::new(Queue::default());
         let p = BatchPolicy {
             max_scenes: 2,
             max_agents: 100,
@@ -319,7 +344,7 @@ mod tests {
             })
         };
         let started = Instant::now();
-        let popped = q.pop(&p).unwrap();
+        let popped = q.pop(&p, Duration::ZERO).unwrap();
         let _rx1 = pusher.join().unwrap();
         // The second scene joined, and the full batch left without waiting out max_wait.
         assert_eq!(ids(&popped), vec![0, 1]);
@@ -332,7 +357,7 @@ mod tests {
         let (e, _rx2) = entry(2, 1);
         assert!(q.push(e).is_ok());
         let started = Instant::now();
-        assert_eq!(ids(&q.pop(&p).unwrap()), vec![2]);
+        assert_eq!(ids(&q.pop(&p, Duration::ZERO).unwrap()), vec![2]);
         assert!(
             started.elapsed() >= Duration::from_millis(250),
             "{:?}",

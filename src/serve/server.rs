@@ -1,23 +1,32 @@
 //! Starting and stopping a server: the engine thread, the gRPC server with its tower layers, health,
 //! reflection, and `/metrics`; graceful shutdown.
+//!
+//! Shutdown (SIGTERM, or [`Server::shutdown`]): health reports NOT_SERVING at once while everything
+//! else serves on for the grace (`--drain-grace-s`), so that load balancers stop sending; then the
+//! drain: the listener closes, new scenes are answered UNAVAILABLE, `Predict` streams answer what they
+//! have read and end UNAVAILABLE, health `Watch` streams end, queued scenes run; the process exits as
+//! soon as that is done (at the latest after `--drain-timeout-s`).
 
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::Context;
 use tokio::net::TcpListener;
-use tokio::sync::oneshot;
+use tokio::sync::{oneshot, watch, Semaphore};
 use tokio::task::JoinHandle;
 use tonic::server::NamedService;
 use tonic::transport::server::TcpIncoming;
-use tonic_health::server::HealthReporter;
+use tonic_health::pb::health_server::HealthServer;
+use tonic_health::server::{HealthReporter, HealthService};
 use tonic_health::ServingStatus;
 
+use super::admission::Admission;
 use super::backend::{Backend, ModelInfo, Prepare};
+use super::calls::CountCallsLayer;
 use super::config::ServeConfig;
 use super::engine::Engine;
+use super::health::DrainingHealth;
 use super::lru::Lru;
 use super::pb;
 use super::queue::Queue;
@@ -35,7 +44,9 @@ pub struct Server {
     addr: SocketAddr,
     metrics_addr: SocketAddr,
     telemetry: Arc<Telemetry>,
-    stop: Option<oneshot::Sender<()>>,
+    /// Sends the grace to serve on for before the drain.
+    stop: Option<oneshot::Sender<Duration>>,
+    grace: Duration,
     done: JoinHandle<anyhow::Result<()>>,
 }
 
@@ -69,8 +80,13 @@ impl Server {
         let addr = listener.local_addr()?;
         let metrics_addr = metrics_listener.local_addr()?;
 
-        let (reporter, health) = tonic_health::server::health_reporter();
+        let reporter = HealthReporter::new();
         set_health(&reporter, ServingStatus::NotServing).await;
+        let (draining, drained) = watch::channel(false);
+        let health = HealthServer::new(DrainingHealth::new(
+            HealthService::from_health_reporter(reporter.clone()),
+            drained,
+        ));
 
         // Everything that can fail comes before the engine thread starts (it runs until the queue
         // closes).
@@ -79,10 +95,17 @@ impl Server {
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
             .build_v1()
             .context("cannot build the reflection service")?;
-        let queue = Arc::new(Queue::new(config.queue_capacity as usize));
+        let queue = Arc::new(Queue::default());
+        let limits = config.admission();
+        let admission = Admission::new(
+            limits,
+            telemetry.held_scenes.clone(),
+            telemetry.held_bytes.clone(),
+        );
         let engine = Engine::new(
             backend,
             queue.clone(),
+            admission.clone(),
             config.policy(),
             config.map_cache_capacity as usize,
             telemetry.clone(),
@@ -95,11 +118,13 @@ impl Server {
         let shared = Arc::new(Shared {
             prepare,
             queue: queue.clone(),
+            admission,
+            prepare_pool: Arc::new(Semaphore::new(limits.prepare_workers)),
             maps: Mutex::new(Lru::new(config.map_store_capacity as usize)),
             limits: config.limits(),
             info: info.clone(),
             telemetry: telemetry.clone(),
-            draining: AtomicBool::new(false),
+            draining,
             stream_in_flight: config.stream_in_flight as usize,
         });
         let max_message = (config.max_message_mib as usize).saturating_mul(1 << 20);
@@ -110,7 +135,9 @@ impl Server {
 
         // Layers are built once and cloned per connection, so the limit is global. Load shedding sits
         // outside the limit: a call over the limit is refused at once (RESOURCE_EXHAUSTED), not queued.
+        // Every call is counted outside both, by the status its client gets.
         let layers = tower::ServiceBuilder::new()
+            .layer(CountCallsLayer::new(telemetry.clone()))
             .load_shed()
             .concurrency_limit(config.max_concurrent_requests as usize);
         let (tonic_stop, tonic_stopped) = oneshot::channel::<()>();
@@ -130,15 +157,21 @@ impl Server {
         set_health(&reporter, ServingStatus::Serving).await;
         tracing::info!(%addr, %metrics_addr, model = %info.model_id, "serving");
 
-        let (stop, stopped) = oneshot::channel::<()>();
+        let (stop, stopped) = oneshot::channel::<Duration>();
         let drain = Duration::from_secs_f64(config.drain_timeout_s);
         let done = tokio::spawn(async move {
-            // Shutdown: report NOT_SERVING, refuse new scenes, stop accepting calls and let open ones
-            // finish (bounded by the drain timeout), then let the engine finish what is queued.
-            let _ = stopped.await;
-            tracing::info!("shutting down: draining");
+            // Shutdown: report NOT_SERVING and serve on for the grace; then refuse new scenes, end
+            // the streams, stop accepting calls and let open ones finish (bounded by the drain
+            // timeout), then let the engine finish what is queued.
+            let grace = stopped.await.unwrap_or(Duration::ZERO);
             set_health(&reporter, ServingStatus::NotServing).await;
-            shared.draining.store(true, Ordering::Release);
+            tracing::info!(
+                ?grace,
+                "shutting down: NOT_SERVING, serving on for the grace"
+            );
+            tokio::time::sleep(grace).await;
+            tracing::info!("draining");
+            shared.draining.send_replace(true);
             let _ = tonic_stop.send(());
             let served = match tokio::time::timeout(drain, &mut grpc).await {
                 Ok(joined) => joined
@@ -167,6 +200,7 @@ impl Server {
             metrics_addr,
             telemetry,
             stop: Some(stop),
+            grace: Duration::from_secs_f64(config.drain_grace_s),
             done,
         })
     }
@@ -187,23 +221,37 @@ impl Server {
         self.telemetry.render()
     }
 
-    /// Graceful shutdown: NOT_SERVING, stop accepting, finish open calls and queued scenes, stop.
-    pub async fn shutdown(mut self) -> anyhow::Result<()> {
+    /// Graceful shutdown (what SIGTERM does): NOT_SERVING for the grace, then drain and stop.
+    pub async fn shutdown(self) -> anyhow::Result<()> {
+        let grace = self.grace;
+        self.stop_after(grace).await
+    }
+
+    async fn stop_after(mut self, grace: Duration) -> anyhow::Result<()> {
         if let Some(stop) = self.stop.take() {
-            let _ = stop.send(());
+            let _ = stop.send(grace);
         }
         self.done.await.context("the shutdown task failed")?
     }
 
-    /// Serves until SIGTERM or Ctrl-C, then shuts down gracefully.
+    /// Serves until SIGTERM or Ctrl-C, then shuts down gracefully (Ctrl-C, someone at a terminal,
+    /// without the grace).
     pub async fn run_until_signal(self) -> anyhow::Result<()> {
-        shutdown_signal().await;
-        self.shutdown().await
+        let grace = match shutdown_signal().await {
+            Signal::Terminate => self.grace,
+            Signal::Interrupt => Duration::ZERO,
+        };
+        self.stop_after(grace).await
     }
 }
 
+enum Signal {
+    Interrupt,
+    Terminate,
+}
+
 /// Resolves on Ctrl-C (SIGINT) or SIGTERM.
-async fn shutdown_signal() {
+async fn shutdown_signal() -> Signal {
     let ctrl_c = async {
         if tokio::signal::ctrl_c().await.is_err() {
             std::future::pending::<()>().await;
@@ -221,7 +269,13 @@ async fn shutdown_signal() {
     #[cfg(not(unix))]
     let term = std::future::pending::<()>();
     tokio::select! {
-        _ = ctrl_c => tracing::info!("Ctrl-C received"),
-        _ = term => tracing::info!("SIGTERM received"),
+        _ = ctrl_c => {
+            tracing::info!("Ctrl-C received");
+            Signal::Interrupt
+        }
+        _ = term => {
+            tracing::info!("SIGTERM received");
+            Signal::Terminate
+        }
     }
 }

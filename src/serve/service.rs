@@ -1,22 +1,24 @@
-//! The `lanet.v1.Predictor` gRPC service: requests in, scenes through decode → validate → prepare (on
-//! the blocking pool) → queue → engine, forecasts out.
+//! The `lanet.v1.Predictor` gRPC service: requests in, scenes through admission → decode → validate →
+//! prepare (on the bounded prepare pool) → queue → engine, forecasts out.
 
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
 use std::time::{Duration, Instant};
 
 use futures_util::stream::{FuturesOrdered, StreamExt};
-use tokio::sync::{mpsc, oneshot};
+use prost::Message;
+use tokio::sync::{mpsc, oneshot, watch, OwnedSemaphorePermit, Semaphore};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Code, Request, Response, Status, Streaming};
 use tracing::Instrument;
 
+use super::admission::{Admission, Refusal};
 use super::backend::{ModelInfo, Prepare};
+use super::calls::CallDeadline;
 use super::convert::{self, MapSource};
 use super::error::ServeError;
 use super::lru::Lru;
 use super::pb;
-use super::queue::{Done, Entry, PushError, Queue};
+use super::queue::{Closed, Done, Entry, Queue};
 use super::telemetry::Telemetry;
 use crate::scene::{Limits, Map};
 
@@ -24,13 +26,19 @@ use crate::scene::{Limits, Map};
 pub struct Shared<P: Prepare> {
     pub prepare: P,
     pub queue: Arc<Queue<P::Input>>,
+    /// Bounds what the server holds and refuses what cannot meet its deadline.
+    pub admission: Arc<Admission>,
+    /// The prepare pool: a permit per scene being decoded and prepared (or map being decoded), so
+    /// that CPU work and the threads doing it stay bounded under any load.
+    pub prepare_pool: Arc<Semaphore>,
     /// Accepted (validated) maps by content hash, for `map_id` references.
     pub maps: Mutex<Lru<String, Arc<Map>>>,
     pub limits: Limits,
     pub info: ModelInfo,
     pub telemetry: Arc<Telemetry>,
-    /// Set when shutdown begins: new scenes are answered UNAVAILABLE, queued ones still run.
-    pub draining: AtomicBool,
+    /// Set when the drain begins (after the grace): new scenes are answered UNAVAILABLE, streams
+    /// answer what they have read and end, queued scenes still run.
+    pub draining: watch::Sender<bool>,
     pub stream_in_flight: usize,
 }
 
@@ -55,7 +63,38 @@ impl<P: Prepare> Shared<P> {
         maps.insert(id, map);
     }
 
-    /// Decode, validate and build model input: CPU work, run on the blocking pool.
+    fn is_draining(&self) -> bool {
+        *self.draining.borrow()
+    }
+
+    /// Waits for a prepare worker, in arrival order; gives up when `deadline` passes first.
+    async fn prepare_worker(
+        &self,
+        deadline: Option<Instant>,
+    ) -> Result<OwnedSemaphorePermit, ServeError> {
+        let acquire = self.prepare_pool.clone().acquire_owned();
+        let permit = match deadline {
+            Some(d) => tokio::time::timeout_at(d.into(), acquire)
+                .await
+                .map_err(|_| {
+                    self.telemetry.dropped_deadline.increment(1);
+                    ServeError::new(
+                        Code::DeadlineExceeded,
+                        "the deadline passed while the scene waited for a prepare worker",
+                    )
+                })?,
+            None => acquire.await,
+        };
+        permit.map_err(|_| ServeError::new(Code::Internal, "the prepare pool is closed"))
+    }
+
+    /// Counts a refusal at admission and passes its error on.
+    fn refused(&self, (why, error): (Refusal, ServeError)) -> ServeError {
+        self.telemetry.refused(why).increment(1);
+        error
+    }
+
+    /// Decode, validate and build model input: CPU work, run on the prepare pool.
     fn prepare_scene(&self, req: &pb::SceneRequest) -> Result<Prepared<P::Input>, ServeError> {
         use pb::scene_request::MapSource as Source;
         let (map, map_id, source, stored) = match &req.map_source {
@@ -123,7 +162,7 @@ async fn forecast_scene<P: Prepare>(
     call_deadline: Option<Instant>,
 ) -> Result<pb::SceneResponse, ServeError> {
     let arrival = Instant::now();
-    if shared.draining.load(Ordering::Acquire) {
+    if shared.is_draining() {
         return Err(ServeError::new(
             Code::Unavailable,
             "the server is shutting down",
@@ -135,14 +174,35 @@ async fn forecast_scene<P: Prepare>(
         (Some(a), Some(b)) => Some(a.min(b)),
         (a, b) => a.or(b),
     };
+    // Refused at once when the server holds its limit or the estimate says the answer would come
+    // too late; the ticket then goes with the scene's data (to the prepare worker, into the queue).
+    let ticket = shared
+        .admission
+        .admit(req.encoded_len(), deadline)
+        .map_err(|r| shared.refused(r))?;
+    let (admitted, estimate) = (ticket.admitted, ticket.estimate);
     let include_scales = req.include_scales;
     let request_id = req.request_id.clone();
+    let permit = shared.prepare_worker(deadline).await?;
     let worker = shared.clone();
-    let prepared = tokio::task::spawn_blocking(move || worker.prepare_scene(&req))
-        .await
-        .map_err(|e| ServeError::new(Code::Internal, format!("scene preparation failed: {e}")))??;
+    let (prepared, mut ticket, seconds) = tokio::task::spawn_blocking(move || {
+        let _permit = permit;
+        let started = Instant::now();
+        let prepared = worker.prepare_scene(&req).map(|p| {
+            let bytes = worker.prepare.input_bytes(&p.input);
+            (p, bytes)
+        });
+        (prepared, ticket, started.elapsed().as_secs_f64())
+    })
+    .await
+    .map_err(|e| ServeError::new(Code::Internal, format!("scene preparation failed: {e}")))?;
+    let (prepared, bytes) = prepared?;
+    shared.telemetry.prepare_seconds.record(seconds);
+    shared
+        .admission
+        .prepared(&mut ticket, bytes, seconds)
+        .map_err(|r| shared.refused(r))?;
     let prepare_seconds = arrival.elapsed().as_secs_f64();
-    shared.telemetry.prepare_seconds.record(prepare_seconds);
     let Prepared {
         input,
         map_id,
@@ -168,19 +228,11 @@ async fn forecast_scene<P: Prepare>(
         enqueued: Instant::now(),
         deadline,
         reply,
+        ticket,
     };
     match shared.queue.push(entry) {
         Ok(depth) => shared.telemetry.queue_depth.set(depth as f64),
-        Err(PushError::Full(_)) => {
-            return Err(ServeError::new(
-                Code::ResourceExhausted,
-                format!(
-                    "the queue is full ({} scenes waiting); retry later",
-                    shared.queue.len()
-                ),
-            ))
-        }
-        Err(PushError::Closed(_)) => {
+        Err(Closed(_)) => {
             return Err(ServeError::new(
                 Code::Unavailable,
                 "the server is shutting down",
@@ -190,6 +242,7 @@ async fn forecast_scene<P: Prepare>(
     let done = answer
         .await
         .map_err(|_| ServeError::new(Code::Internal, "the engine stopped before answering"))??;
+    shared.admission.answered(admitted, estimate);
     response(
         &shared.info,
         request_id,
@@ -308,6 +361,14 @@ pub fn grpc_deadline(metadata: &tonic::metadata::MetadataMap) -> Option<Instant>
     Instant::now().checked_add(timeout)
 }
 
+/// A call's deadline: as the call-counting layer noted it on arrival, else from `grpc-timeout` now.
+fn call_deadline<T>(request: &Request<T>) -> Option<Instant> {
+    match request.extensions().get::<CallDeadline>() {
+        Some(deadline) => deadline.0,
+        None => grpc_deadline(request.metadata()),
+    }
+}
+
 pub struct PredictorService<P: Prepare> {
     shared: Arc<Shared<P>>,
 }
@@ -329,25 +390,12 @@ impl<P: Prepare> pb::predictor_server::Predictor for PredictorService<P> {
         &self,
         request: Request<Streaming<pb::SceneRequest>>,
     ) -> Result<Response<Self::PredictStream>, Status> {
-        let deadline = grpc_deadline(request.metadata());
+        let deadline = call_deadline(&request);
         let shared = self.shared.clone();
         let in_flight = shared.stream_in_flight;
         let (tx, rx) = mpsc::channel(in_flight);
         let span = tracing::info_span!("stream", rpc = "Predict");
-        tokio::spawn(
-            async move {
-                let code = pump(
-                    shared.clone(),
-                    request.into_inner(),
-                    deadline,
-                    tx,
-                    in_flight,
-                )
-                .await;
-                shared.telemetry.requests("Predict", code).increment(1);
-            }
-            .instrument(span),
-        );
+        tokio::spawn(pump(shared, request.into_inner(), deadline, tx, in_flight).instrument(span));
         Ok(Response::new(ReceiverStream::new(rx)))
     }
 
@@ -356,18 +404,13 @@ impl<P: Prepare> pb::predictor_server::Predictor for PredictorService<P> {
         request: Request<pb::SceneRequest>,
     ) -> Result<Response<pb::SceneResponse>, Status> {
         let started = Instant::now();
-        let deadline = grpc_deadline(request.metadata());
+        let deadline = call_deadline(&request);
         let req = request.into_inner();
         let span = tracing::info_span!("scene", rpc = "PredictOne", request_id = %req.request_id);
         let result = forecast_scene(self.shared.clone(), req, deadline)
             .instrument(span)
             .await;
         record_scene(&self.shared, "PredictOne", started, &result);
-        let code = result.as_ref().err().map_or(Code::Ok, |e| e.code);
-        self.shared
-            .telemetry
-            .requests("PredictOne", code)
-            .increment(1);
         result.map(Response::new).map_err(|e| e.to_status())
     }
 
@@ -376,7 +419,12 @@ impl<P: Prepare> pb::predictor_server::Predictor for PredictorService<P> {
         request: Request<pb::PutMapRequest>,
     ) -> Result<Response<pb::PutMapResponse>, Status> {
         let shared = self.shared.clone();
+        let permit = shared
+            .prepare_worker(call_deadline(&request))
+            .await
+            .map_err(|e| e.to_status())?;
         let result = tokio::task::spawn_blocking(move || {
+            let _permit = permit;
             let map = request.into_inner().map.unwrap_or_default();
             let id = convert::map_id(&map);
             let decoded = convert::map_from_proto(&map, "map")?;
@@ -391,8 +439,6 @@ impl<P: Prepare> pb::predictor_server::Predictor for PredictorService<P> {
                 format!("map decoding failed: {e}"),
             ))
         });
-        let code = result.as_ref().err().map_or(Code::Ok, |e| e.code);
-        self.shared.telemetry.requests("PutMap", code).increment(1);
         match result {
             Ok(map_id) => Ok(Response::new(pb::PutMapResponse { map_id })),
             Err(e) => Err(e.to_status()),
@@ -403,10 +449,6 @@ impl<P: Prepare> pb::predictor_server::Predictor for PredictorService<P> {
         &self,
         _request: Request<pb::GetModelInfoRequest>,
     ) -> Result<Response<pb::ModelInfo>, Status> {
-        self.shared
-            .telemetry
-            .requests("GetModelInfo", Code::Ok)
-            .increment(1);
         let info = &self.shared.info;
         let limits = &self.shared.limits;
         let clamp = |n: usize| u32::try_from(n).unwrap_or(u32::MAX);
@@ -429,19 +471,27 @@ impl<P: Prepare> pb::predictor_server::Predictor for PredictorService<P> {
 
 /// Reads a `Predict` stream and answers each scene in order, with at most `in_flight` scenes
 /// outstanding. Ends when the client closes its side and every scene is answered, or when the client
-/// goes away (dropping the outstanding scenes, which the engine then skips). Returns the call's code.
+/// goes away (dropping the outstanding scenes, which the engine then skips). When the server drains,
+/// it reads no further, answers every scene it has read and ends the stream UNAVAILABLE, saying so
+/// (the client resends the scenes it got no answer for elsewhere).
 async fn pump<P: Prepare>(
     shared: Arc<Shared<P>>,
     mut inbound: Streaming<pb::SceneRequest>,
     deadline: Option<Instant>,
     tx: mpsc::Sender<Result<pb::SceneResponse, Status>>,
     in_flight: usize,
-) -> Code {
+) {
     let mut pending = FuturesOrdered::new();
     let mut inbound_open = true;
+    let mut draining = shared.draining.subscribe();
+    let mut drained = false;
+    let mut answered = 0u64;
     loop {
         if !inbound_open && pending.is_empty() {
-            return Code::Ok;
+            if drained {
+                let _ = tx.send(Err(drained_status(answered))).await;
+            }
+            return;
         }
         tokio::select! {
             message = inbound.message(), if inbound_open && pending.len() < in_flight => match message {
@@ -465,15 +515,39 @@ async fn pump<P: Prepare>(
                 Err(status) => {
                     // The client's side broke (reset, bad frame): nobody to answer.
                     tracing::info!(%status, "stream closed by the client");
-                    return status.code();
+                    return;
                 }
             },
             Some(response) = pending.next(), if !pending.is_empty() => {
                 if tx.send(Ok(response)).await.is_err() {
-                    return Code::Cancelled;
+                    return;
                 }
+                answered += 1;
             }
-            _ = tx.closed() => return Code::Cancelled,
+            _ = drain_begins(&mut draining), if inbound_open => {
+                inbound_open = false;
+                drained = true;
+            }
+            _ = tx.closed() => return,
         }
     }
+}
+
+/// Resolves once the drain has begun (or the server is gone).
+async fn drain_begins(draining: &mut watch::Receiver<bool>) {
+    let _ = draining.wait_for(|d| *d).await;
+}
+
+/// How a stream ends when the server drains: UNAVAILABLE (retry elsewhere) and how many of its scenes
+/// were answered, with gRPC's retry pushback (retry at once: another server can take it).
+fn drained_status(answered: u64) -> Status {
+    let mut status = Status::unavailable(format!(
+        "the server is shutting down: this stream's {answered} scenes read so far are answered, \
+         the rest were not read; send them to another server"
+    ));
+    status.metadata_mut().insert(
+        "grpc-retry-pushback-ms",
+        tonic::metadata::MetadataValue::from_static("0"),
+    );
+    status
 }

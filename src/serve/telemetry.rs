@@ -18,6 +18,7 @@ use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream};
 use tonic::Code;
 
+use super::admission::Refusal;
 use super::backend::ModelInfo;
 use super::error::code_label;
 
@@ -50,6 +51,9 @@ pub mod names {
     pub const BATCH_SCENES: &str = "lanet_batch_scenes";
     pub const BATCH_AGENTS: &str = "lanet_batch_agents";
     pub const QUEUE_DEPTH: &str = "lanet_queue_depth";
+    pub const REFUSED: &str = "lanet_admission_refused_total";
+    pub const HELD_SCENES: &str = "lanet_held_scenes";
+    pub const HELD_BYTES: &str = "lanet_held_bytes";
     pub const MAP_CACHE_HITS: &str = "lanet_map_cache_hits_total";
     pub const MAP_CACHE_MISSES: &str = "lanet_map_cache_misses_total";
     pub const CAIP_KEPT: &str = "lanet_caip_edges_kept_total";
@@ -71,6 +75,8 @@ pub struct Telemetry {
     pub batch_scenes: Histogram,
     pub batch_agents: Histogram,
     pub queue_depth: Gauge,
+    pub held_scenes: Gauge,
+    pub held_bytes: Gauge,
     pub map_cache_hits: Counter,
     pub map_cache_misses: Counter,
     pub caip_kept: Counter,
@@ -111,6 +117,8 @@ impl Telemetry {
             batch_scenes: histogram(names::BATCH_SCENES),
             batch_agents: histogram(names::BATCH_AGENTS),
             queue_depth: recorder.register_gauge(&Key::from_static_name(names::QUEUE_DEPTH), &META),
+            held_scenes: recorder.register_gauge(&Key::from_static_name(names::HELD_SCENES), &META),
+            held_bytes: recorder.register_gauge(&Key::from_static_name(names::HELD_BYTES), &META),
             map_cache_hits: counter(names::MAP_CACHE_HITS),
             map_cache_misses: counter(names::MAP_CACHE_MISSES),
             caip_kept: counter(names::CAIP_KEPT),
@@ -126,6 +134,9 @@ impl Telemetry {
         }
         for rpc in ["Predict", "PredictOne"] {
             let _ = telemetry.scenes(rpc, Code::Ok);
+        }
+        for why in Refusal::ALL {
+            let _ = telemetry.refused(why);
         }
         let theta = info
             .caip_theta
@@ -170,6 +181,13 @@ impl Telemetry {
         self.labelled(names::SCENES, rpc, code)
     }
 
+    /// `lanet_admission_refused_total{reason}`: scenes refused on arrival (`scenes` or `bytes`: the
+    /// server held its limit; `deadline`: the answer would have come too late).
+    pub fn refused(&self, why: Refusal) -> Counter {
+        let key = Key::from_parts(names::REFUSED, vec![Label::new("reason", why.label())]);
+        self.recorder.register_counter(&key, &META)
+    }
+
     /// `lanet_request_duration_seconds{rpc}`: arrival to answer of one scene (or one unary call).
     pub fn request_seconds(&self, rpc: &'static str) -> Histogram {
         let key = Key::from_parts(names::REQUEST_SECONDS, vec![Label::new("rpc", rpc)]);
@@ -197,9 +215,13 @@ fn describe(recorder: &PrometheusRecorder) {
     };
     counter(
         names::REQUESTS,
-        "RPC calls by method and final gRPC status (a stream counts once).",
+        "RPC calls by method and the final gRPC status the client got (a stream counts once; a call dropped unanswered counts CANCELLED, or DEADLINE_EXCEEDED past its deadline).",
     );
     counter(names::SCENES, "Scenes answered, by RPC and gRPC status.");
+    counter(
+        names::REFUSED,
+        "Scenes refused on arrival (RESOURCE_EXHAUSTED): the server held its limit of scenes or bytes, or the answer would have come after the deadline.",
+    );
     counter(names::AGENTS, "Agents forecast.");
     counter(
         names::DROPPED,
@@ -257,6 +279,20 @@ fn describe(recorder: &PrometheusRecorder) {
         KeyName::from_const_str(names::QUEUE_DEPTH),
         Some(Unit::Count),
         SharedString::const_str("Scenes waiting in the queue."),
+    );
+    recorder.describe_gauge(
+        KeyName::from_const_str(names::HELD_SCENES),
+        Some(Unit::Count),
+        SharedString::const_str(
+            "Scenes the server holds, admission to answer (waiting to prepare, preparing, queued, in the model).",
+        ),
+    );
+    recorder.describe_gauge(
+        KeyName::from_const_str(names::HELD_BYTES),
+        Some(Unit::Bytes),
+        SharedString::const_str(
+            "Bytes of the held scenes (encoded request until prepared, then the prepared input).",
+        ),
     );
     recorder.describe_gauge(
         KeyName::from_const_str(names::MODEL_INFO),

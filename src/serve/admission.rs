@@ -1,0 +1,462 @@
+//! Admission: what the server holds at once is bounded, and a scene that cannot be answered before its
+//! deadline is refused when it arrives instead of taking prepare and model time that helps nobody
+//! (Triton's and TEI's queue policy).
+//!
+//! A scene is *held* from admission to its answer: waiting for a prepare worker, being prepared,
+//! queued, in the model. Held scenes are bounded in number and in bytes (the request's encoded size
+//! until it is prepared, then the size of its prepared input). The estimate of when a new scene would
+//! be answered comes from measured costs, each a moving average: prepare seconds per scene, model
+//! seconds per scene (batch time over batch size, so batching's saving is in it), model seconds
+//! per batch, and the estimate's own error on the scenes answered (what the model leaves out: thread
+//! scheduling on a busy machine, building and sending the answer).
+
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
+use std::time::{Duration, Instant};
+
+use metrics::Gauge;
+use tonic::Code;
+
+use super::error::ServeError;
+
+/// Weight of the newest sample in each moving average: about the last ten samples count.
+const WEIGHT: f64 = 0.2;
+
+/// What admission bounds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct AdmissionLimits {
+    /// Most scenes held at once.
+    pub max_scenes: usize,
+    /// Most bytes held at once (one scene alone may exceed it: it is never refused for its size).
+    pub max_bytes: usize,
+    /// Scenes prepared at once (the prepare pool's size).
+    pub prepare_workers: usize,
+}
+
+/// An exponentially weighted moving average; `None` before the first sample.
+#[derive(Clone, Copy, Debug, Default)]
+struct Ewma(Option<f64>);
+
+impl Ewma {
+    fn record(&mut self, sample: f64) {
+        if !sample.is_finite() || sample < 0.0 {
+            return;
+        }
+        self.0 = Some(match self.0 {
+            None => sample,
+            Some(mean) => mean + WEIGHT * (sample - mean),
+        });
+    }
+
+    /// The average, or 0 before any sample: until something was measured, nothing is refused for
+    /// time.
+    fn get(self) -> f64 {
+        self.0.unwrap_or(0.0)
+    }
+}
+
+#[derive(Debug, Default)]
+struct State {
+    scenes: usize,
+    bytes: usize,
+    /// Held scenes not prepared yet (waiting for a worker or being prepared).
+    preparing: usize,
+    prepare_seconds: Ewma,
+    scene_seconds: Ewma,
+    batch_seconds: Ewma,
+    /// Answered minus estimated seconds, over the scenes answered.
+    error_seconds: SignedEwma,
+}
+
+/// A moving average of samples of either sign; 0 before the first.
+#[derive(Clone, Copy, Debug, Default)]
+struct SignedEwma(Option<f64>);
+
+impl SignedEwma {
+    fn record(&mut self, sample: f64) {
+        if sample.is_finite() {
+            self.0 = Some(match self.0 {
+                None => sample,
+                Some(mean) => mean + WEIGHT * (sample - mean),
+            });
+        }
+    }
+
+    fn get(self) -> f64 {
+        self.0.unwrap_or(0.0)
+    }
+}
+
+/// Why a scene was refused at admission (the label of `lanet_admission_refused_total`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Refusal {
+    Scenes,
+    Bytes,
+    Deadline,
+}
+
+impl Refusal {
+    pub const ALL: [Refusal; 3] = [Refusal::Scenes, Refusal::Bytes, Refusal::Deadline];
+
+    pub fn label(self) -> &'static str {
+        match self {
+            Refusal::Scenes => "scenes",
+            Refusal::Bytes => "bytes",
+            Refusal::Deadline => "deadline",
+        }
+    }
+}
+
+/// The admission state of one server, shared by the handlers and the engine.
+pub struct Admission {
+    limits: AdmissionLimits,
+    state: Mutex<State>,
+    /// Report the held scenes and bytes at every change.
+    held_scenes: Gauge,
+    held_bytes: Gauge,
+}
+
+/// The lock on the state; reports what is held when it is released.
+struct Locked<'a> {
+    state: MutexGuard<'a, State>,
+    admission: &'a Admission,
+}
+
+impl std::ops::Deref for Locked<'_> {
+    type Target = State;
+    fn deref(&self) -> &State {
+        &self.state
+    }
+}
+
+impl std::ops::DerefMut for Locked<'_> {
+    fn deref_mut(&mut self) -> &mut State {
+        &mut self.state
+    }
+}
+
+impl Drop for Locked<'_> {
+    fn drop(&mut self) {
+        self.admission.held_scenes.set(self.state.scenes as f64);
+        self.admission.held_bytes.set(self.state.bytes as f64);
+    }
+}
+
+/// One held scene. Dropping it releases the scene's share of the bounds, so it travels with the scene
+/// (into the prepare worker, then the queue entry) and is dropped when nothing holds the scene's
+/// data any more.
+pub struct Ticket {
+    admission: Arc<Admission>,
+    bytes: usize,
+    preparing: bool,
+    /// When it was admitted, and when the estimate said it would be answered.
+    pub admitted: Instant,
+    pub estimate: Duration,
+}
+
+impl Drop for Ticket {
+    fn drop(&mut self) {
+        let mut s = self.admission.lock();
+        s.scenes -= 1;
+        s.bytes -= self.bytes;
+        if self.preparing {
+            s.preparing -= 1;
+        }
+    }
+}
+
+impl Admission {
+    /// `held_scenes` and `held_bytes` are set to what is held at every change.
+    pub fn new(limits: AdmissionLimits, held_scenes: Gauge, held_bytes: Gauge) -> Arc<Self> {
+        Arc::new(Admission {
+            limits: AdmissionLimits {
+                prepare_workers: limits.prepare_workers.max(1),
+                ..limits
+            },
+            state: Mutex::new(State::default()),
+            held_scenes,
+            held_bytes,
+        })
+    }
+
+    pub fn limits(&self) -> AdmissionLimits {
+        self.limits
+    }
+
+    // Every change under the lock is a few integer updates that cannot panic half-way, so a
+    // poisoned lock is used as it is.
+    fn lock(&self) -> Locked<'_> {
+        Locked {
+            state: self.state.lock().unwrap_or_else(PoisonError::into_inner),
+            admission: self,
+        }
+    }
+
+    /// Admits one scene whose request is `bytes` long and must be answered by `deadline`, or refuses
+    /// it at once (RESOURCE_EXHAUSTED) when the server holds its limit, or when the estimate says
+    /// the answer would come after the deadline.
+    pub fn admit(
+        self: &Arc<Self>,
+        bytes: usize,
+        deadline: Option<Instant>,
+    ) -> Result<Ticket, (Refusal, ServeError)> {
+        let now = Instant::now();
+        let mut s = self.lock();
+        if s.scenes >= self.limits.max_scenes {
+            return Err((
+                Refusal::Scenes,
+                ServeError::new(
+                    Code::ResourceExhausted,
+                    format!(
+                        "the server holds {} scenes, its limit (--queue-capacity); retry later",
+                        s.scenes
+                    ),
+                ),
+            ));
+        }
+        if s.scenes > 0 && s.bytes.saturating_add(bytes) > self.limits.max_bytes {
+            return Err((
+                Refusal::Bytes,
+                ServeError::new(
+                    Code::ResourceExhausted,
+                    format!(
+                        "the server holds {:.1} MiB of scenes; this one ({:.1} MiB) would pass its \
+                         limit of {:.1} MiB (--queue-max-mib); retry later",
+                        mib(s.bytes),
+                        mib(bytes),
+                        mib(self.limits.max_bytes)
+                    ),
+                ),
+            ));
+        }
+        let estimate = self.estimate(&s);
+        if let Some(deadline) = deadline {
+            let left = deadline.saturating_duration_since(now);
+            if estimate > left {
+                return Err((
+                    Refusal::Deadline,
+                    ServeError::new(
+                        Code::ResourceExhausted,
+                        format!(
+                            "the server is overloaded: an answer would take about {} ms ({} scenes \
+                             ahead), more than the {} ms left to the deadline; retry later or \
+                             with a longer deadline",
+                            estimate.as_millis(),
+                            s.scenes,
+                            left.as_millis()
+                        ),
+                    ),
+                ));
+            }
+        }
+        s.scenes += 1;
+        s.bytes += bytes;
+        s.preparing += 1;
+        Ok(Ticket {
+            admission: self.clone(),
+            bytes,
+            preparing: true,
+            admitted: now,
+            estimate,
+        })
+    }
+
+    /// When a scene admitted now would be answered: its prepare (after those ahead of it in the
+    /// prepare pool) runs while the model works through the scenes ahead of it, then its batch runs.
+    fn estimate(&self, s: &State) -> Duration {
+        let rounds = 1 + s.preparing / self.limits.prepare_workers;
+        let prepared = s.prepare_seconds.get() * rounds as f64;
+        let ahead = s.scene_seconds.get() * s.scenes as f64;
+        let seconds = prepared.max(ahead) + s.batch_seconds.get() + s.error_seconds.get();
+        Duration::try_from_secs_f64(seconds.max(0.0)).unwrap_or(Duration::MAX)
+    }
+
+    /// Records that `ticket`'s scene was prepared in `seconds` and now holds `bytes` (its prepared
+    /// input). Refuses it (RESOURCE_EXHAUSTED) if the larger size does not fit beside the other held
+    /// scenes.
+    pub fn prepared(
+        &self,
+        ticket: &mut Ticket,
+        bytes: usize,
+        seconds: f64,
+    ) -> Result<(), (Refusal, ServeError)> {
+        let mut s = self.lock();
+        s.prepare_seconds.record(seconds);
+        if ticket.preparing {
+            ticket.preparing = false;
+            s.preparing -= 1;
+        }
+        let others = s.bytes - ticket.bytes;
+        if bytes > ticket.bytes
+            && s.scenes > 1
+            && others.saturating_add(bytes) > self.limits.max_bytes
+        {
+            return Err((
+                Refusal::Bytes,
+                ServeError::new(
+                    Code::ResourceExhausted,
+                    format!(
+                        "the prepared scene ({:.1} MiB) does not fit beside the {:.1} MiB the server \
+                         holds (--queue-max-mib {:.1}); retry later",
+                        mib(bytes),
+                        mib(others),
+                        mib(self.limits.max_bytes)
+                    ),
+                ),
+            ));
+        }
+        s.bytes = others + bytes;
+        ticket.bytes = bytes;
+        Ok(())
+    }
+
+    /// Records a model batch of `scenes` that took `seconds`.
+    pub fn record_batch(&self, scenes: usize, seconds: f64) {
+        if scenes == 0 {
+            return;
+        }
+        let mut s = self.lock();
+        s.batch_seconds.record(seconds);
+        s.scene_seconds.record(seconds / scenes as f64);
+    }
+
+    /// Records that a scene admitted at `admitted` with `estimate` was answered now.
+    pub fn answered(&self, admitted: Instant, estimate: Duration) {
+        let error = admitted.elapsed().as_secs_f64() - estimate.as_secs_f64();
+        self.lock().error_seconds.record(error);
+    }
+
+    /// The measured time of one model batch (0 before the first).
+    pub fn batch_estimate(&self) -> Duration {
+        Duration::try_from_secs_f64(self.lock().batch_seconds.get()).unwrap_or(Duration::ZERO)
+    }
+
+    /// Scenes and bytes held now.
+    #[cfg(test)]
+    fn held(&self) -> (usize, usize) {
+        let s = self.lock();
+        (s.scenes, s.bytes)
+    }
+}
+
+fn mib(bytes: usize) -> f64 {
+    bytes as f64 / (1 << 20) as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn admission(max_scenes: usize, max_bytes: usize) -> Arc<Admission> {
+        Admission::new(
+            AdmissionLimits {
+                max_scenes,
+                max_bytes,
+                prepare_workers: 2,
+            },
+            Gauge::noop(),
+            Gauge::noop(),
+        )
+    }
+
+    fn refusal<T>(r: Result<T, (Refusal, ServeError)>) -> (Refusal, ServeError) {
+        match r {
+            Ok(_) => panic!("must be refused"),
+            Err(refused) => refused,
+        }
+    }
+
+    #[test]
+    fn scenes_and_bytes_are_bounded_and_released_with_their_tickets() {
+        let a = admission(2, 100);
+        let t1 = a.admit(60, None).unwrap();
+        // Alone, a scene is never refused for its size.
+        let (why, e) = refusal(a.admit(50, None));
+        assert_eq!((why, e.code), (Refusal::Bytes, Code::ResourceExhausted));
+        assert!(e.problem.contains("--queue-max-mib"), "{e}");
+        let t2 = a.admit(40, None).unwrap();
+        let (why, e) = refusal(a.admit(0, None));
+        assert_eq!((why, e.code), (Refusal::Scenes, Code::ResourceExhausted));
+        assert_eq!(a.held(), (2, 100));
+        drop(t1);
+        assert_eq!(a.held(), (1, 40));
+        drop(t2);
+        assert_eq!(a.held(), (0, 0));
+        let alone = a.admit(1000, None).unwrap();
+        assert_eq!(a.held(), (1, 1000));
+        drop(alone);
+    }
+
+    #[test]
+    fn a_prepared_scene_is_resized_and_refused_if_it_no_longer_fits() {
+        let a = admission(8, 100);
+        let mut t1 = a.admit(10, None).unwrap();
+        a.prepared(&mut t1, 70, 0.01).unwrap();
+        assert_eq!(a.held(), (1, 70));
+        let mut t2 = a.admit(10, None).unwrap();
+        let (why, _) = refusal(a.prepared(&mut t2, 40, 0.01));
+        assert_eq!(why, Refusal::Bytes);
+        drop(t2);
+        assert_eq!(a.held(), (1, 70));
+        drop(t1);
+        assert_eq!(a.held(), (0, 0));
+    }
+
+    #[test]
+    fn a_scene_that_cannot_make_its_deadline_is_refused_from_the_measured_costs() {
+        let a = admission(64, usize::MAX);
+        let soon = Some(Instant::now() + Duration::from_millis(100));
+        // Nothing measured yet: admitted.
+        let first = a.admit(1, soon).unwrap();
+        // Batches of 4 scenes at 0.2 s: 50 ms per scene, 200 ms per batch.
+        for _ in 0..20 {
+            a.record_batch(4, 0.2);
+        }
+        assert_eq!(a.batch_estimate(), Duration::from_millis(200));
+        let (why, e) = refusal(a.admit(1, soon));
+        assert_eq!((why, e.code), (Refusal::Deadline, Code::ResourceExhausted));
+        assert!(e.problem.contains("overloaded"), "{e}");
+        // One scene ahead (50 ms) and a batch (200 ms): 250 ms.
+        let later = Instant::now() + Duration::from_millis(400);
+        let second = a.admit(1, Some(later)).unwrap();
+        // With six ahead: 300 ms + a batch = 500 ms.
+        let held: Vec<Ticket> = (0..4).map(|_| a.admit(1, None).unwrap()).collect();
+        let (why, _) = refusal(a.admit(1, Some(later)));
+        assert_eq!(why, Refusal::Deadline);
+        // Without a deadline only the bounds apply.
+        assert!(a.admit(1, None).is_ok());
+        drop((first, second, held));
+        assert_eq!(a.held(), (0, 0));
+    }
+
+    #[test]
+    fn the_estimate_learns_its_own_error() {
+        let a = admission(64, usize::MAX);
+        a.record_batch(1, 0.01);
+        let t = a.admit(1, None).unwrap();
+        assert_eq!(t.estimate, Duration::from_millis(10));
+        // Answered 50 ms later than estimated.
+        a.answered(
+            Instant::now() - Duration::from_millis(60),
+            Duration::from_millis(10),
+        );
+        drop(t);
+        let t = a.admit(1, None).unwrap();
+        let ms = t.estimate.as_secs_f64() * 1e3;
+        assert!((59.0..70.0).contains(&ms), "{ms} ms");
+    }
+
+    #[test]
+    fn the_prepare_backlog_counts_in_rounds_of_the_pool() {
+        let a = admission(64, usize::MAX);
+        let mut t = a.admit(1, None).unwrap();
+        a.prepared(&mut t, 1, 0.1).unwrap();
+        drop(t);
+        // Three preparing, two workers: this scene's prepare starts in the second round.
+        let held: Vec<Ticket> = (0..3).map(|_| a.admit(1, None).unwrap()).collect();
+        let s = a.lock();
+        let estimate = a.estimate(&s);
+        drop(s);
+        assert!((estimate.as_secs_f64() - 0.2).abs() < 1e-9, "{estimate:?}");
+        drop(held);
+    }
+}
