@@ -7,12 +7,12 @@
 //! completed call). A call dropped before its status was sent counts DEADLINE_EXCEEDED when its
 //! deadline (`grpc-timeout`) had passed, CANCELLED otherwise (the client went away).
 
-use std::future::Future;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::task::{Context, Poll};
 use std::time::Instant;
 
+use futures_util::future::BoxFuture;
 use http_body::{Body, Frame, SizeHint};
 use tonic::{Code, Status};
 use tower::{Layer, Service};
@@ -132,8 +132,7 @@ where
 {
     type Response = http::Response<CountedBody<ResBody>>;
     type Error = S::Error;
-    type Future =
-        Pin<Box<dyn Future<Output = Result<Self::Response, Self::Error>> + Send + 'static>>;
+    type Future = BoxFuture<'static, Result<Self::Response, Self::Error>>;
 
     fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
         self.inner.poll_ready(cx)

@@ -61,8 +61,9 @@ impl<I> Entry<I> {
     }
 }
 
-/// A push to a closed queue is refused; the entry comes back so that its reply can be answered.
-pub struct Closed<I>(pub Entry<I>);
+/// A push to a closed queue is refused (the entry is dropped; the pusher answers its caller).
+#[derive(Debug, PartialEq, Eq)]
+pub struct Closed;
 
 /// A popped batch and the entries dropped on the way.
 pub struct Popped<I> {
@@ -105,10 +106,10 @@ impl<I> Queue<I> {
     }
 
     /// Enqueues at once (refused only once closed): never waits.
-    pub fn push(&self, entry: Entry<I>) -> Result<usize, Closed<I>> {
+    pub fn push(&self, entry: Entry<I>) -> Result<usize, Closed> {
         let mut state = self.lock();
         if state.closed {
-            return Err(Closed(entry));
+            return Err(Closed);
         }
         state.entries.push_back(entry);
         let depth = state.entries.len();
@@ -265,7 +266,7 @@ mod tests {
         }
         q.close();
         let (e, _rx) = entry(10, 1);
-        assert!(matches!(q.push(e), Err(Closed(e)) if e.input == 10));
+        assert_eq!(q.push(e).err(), Some(Closed));
         let p = q.pop(&policy(8, 100), Duration::ZERO).unwrap();
         assert_eq!(ids(&p), vec![0, 1]);
         assert!(q.pop(&policy(8, 100), Duration::ZERO).is_none());

@@ -232,7 +232,7 @@ async fn forecast_scene<P: Prepare>(
     };
     match shared.queue.push(entry) {
         Ok(depth) => shared.telemetry.queue_depth.set(depth as f64),
-        Err(Closed(_)) => {
+        Err(Closed) => {
             return Err(ServeError::new(
                 Code::Unavailable,
                 "the server is shutting down",
