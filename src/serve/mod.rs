@@ -4,23 +4,28 @@
 //! ```text
 //! accept loop (connection limit, idle timeout), TLS                  listener, tls
 //!   ▼
-//! gRPC (tower: trace, timeout, bearer token, load shed, limit)       auth
-//!   │ decode → Scene::validate → Prepare (tokio blocking pool)        convert, service
+//! gRPC (tower: trace, timeout, call counting, bearer token, load shed, limit)   calls, auth
+//!   │ admission: bounded in scenes and bytes, refuses at once what     admission
+//!   │ cannot meet its deadline (measured costs) → RESOURCE_EXHAUSTED
+//!   │ decode → Scene::validate → Prepare (bounded prepare pool)       convert, service
 //!   ▼
-//! bounded Queue (full → RESOURCE_EXHAUSTED)                           queue
+//! Queue                                                               queue
 //!   │ batches from all clients, dead entries dropped before compute
 //!   ▼
 //! Engine thread: map-encoding cache → Backend::forecast → route back  engine, backend
 //! ```
 //! Maps are stored by content hash (`map_id`); [`telemetry`] serves Prometheus text on `/metrics`.
 
+pub mod admission;
 pub mod auth;
 pub mod backend;
+pub mod calls;
 pub mod client;
 pub mod config;
 pub mod convert;
 pub mod engine;
 pub mod error;
+pub mod health;
 pub mod lanet_backend;
 pub mod listener;
 pub mod lru;
