@@ -5,7 +5,7 @@ mod cli;
 use clap::Parser;
 
 // The forward pass allocates and frees many short-lived tensors; mimalloc avoids the page-fault storm of
-// the system allocator (FIELD_NOTES: 1.5–2.5 × faster forward+backward).
+// the system allocator (ARCHITECTURE.md, engineering notes: 1.5–2.5 × faster forward+backward).
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 

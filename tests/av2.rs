@@ -180,7 +180,7 @@ fn the_readme_totals_count_every_track_in_the_files_not_only_the_agents() {
 
 #[test]
 fn the_av2_api_sample_matches_the_qcnet_preprocessing_counts() {
-    // QCNET_SPEC.md §1: A = 38 agents (25 observed at step 49), 71 lanes, 6 crosswalks.
+    // MODEL.md §1: A = 38 agents (25 observed at step 49), 71 lanes, 6 crosswalks.
     let dir = data().join("scenarios/0a1e6f0a-1817-4a98-b02e-db8c9327d151");
     let scene = validated(read_scenario_dir(&dir).unwrap());
     assert_eq!(scene.agents.len(), 38);

@@ -2,7 +2,7 @@
 //! scene-level model tests: gradients reach every parameter, CAIP that keeps everything equals no
 //! CAIP, outputs are finite and probabilities sum to one, a cached map encoding changes nothing.
 //!
-//! The edge sets are built here by brute force straight from QCNET_SPEC §3–§4 (an independent
+//! The edge sets are built here by brute force straight from MODEL.md §3–§4 (an independent
 //! implementation of the reference's radius graphs, O(n²), fine for one scene).
 
 use candle_core::{Device, Tensor};
@@ -72,7 +72,7 @@ fn capped(mut cands: Vec<(f32, usize)>, cap: usize) -> Vec<usize> {
     cands.into_iter().map(|c| c.1).collect()
 }
 
-/// Every edge set of QCNET_SPEC §3–§4 (and LANet pt2pt kNN when `pt2pt_k` is set).
+/// Every edge set of MODEL.md §3–§4 (and LANet pt2pt kNN when `pt2pt_k` is set).
 fn build_inputs(f: SceneFeatures, cfg: &Config) -> SceneInputs {
     let a = f.num_agents();
     let p = f.num_polygons();
@@ -373,7 +373,7 @@ fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
         .unwrap()
 }
 
-/// Every parameter tensor of `cfg` gets a non-zero gradient from the training loss (FIELD_NOTES: a
+/// Every parameter tensor of `cfg` gets a non-zero gradient from the training loss (ARCHITECTURE.md, engineering notes: a
 /// missing backward anywhere silently freezes the modules before it).
 fn check_all_gradients(cfg: &Config) {
     let dev = Device::Cpu;

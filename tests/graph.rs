@@ -1,6 +1,6 @@
 //! `lanet::graph` against the reference: QCNet's own preprocessing of the real AV2 scenario
 //! `0a1e6f0a-…` (`tests/data/qcnet-golden/inputs.safetensors`), the reference's edge counts on that
-//! scene (QCNET_SPEC §9), and the invariances the model relies on (rotation/translation, agent order,
+//! scene (MODEL.md §9), and the invariances the model relies on (rotation/translation, agent order,
 //! batching), plus degenerate scenes.
 
 use std::collections::HashMap;
@@ -866,7 +866,7 @@ fn many_identical_points_do_not_break_the_search() {
 
 // ---- speed (run with `--ignored --nocapture`; timings are printed, not asserted) ----
 
-/// QCNET_SPEC §9's synthetic dense scene: 50 agents (all targets) in a 150 m box, 150 lanes of
+/// MODEL.md §9's synthetic dense scene: 50 agents (all targets) in a 150 m box, 150 lanes of
 /// 16 + 16 + 16 segments (7,200 QCNet points), with boundaries and topology.
 fn dense_scene() -> Scene {
     use rand::{Rng, SeedableRng};

@@ -168,7 +168,7 @@ struct Sleeper {
 impl Backend for Sleeper {
     type Input = LanetInput;
     type MapEncoding = ();
-    fn forecast(&mut self, batch: Vec<Work<LanetInput, ()>>) -> anyhow::Result<BatchOutput<()>> {
+    fn forecast(&mut self, batch: &[Work<LanetInput, ()>]) -> anyhow::Result<BatchOutput<()>> {
         std::thread::sleep(self.delay);
         let scenes = batch
             .iter()
@@ -243,7 +243,7 @@ impl Backend for Gated {
     type MapEncoding = lanet::model::MapEncoding;
     fn forecast(
         &mut self,
-        batch: Vec<Work<LanetInput, Self::MapEncoding>>,
+        batch: &[Work<LanetInput, Self::MapEncoding>],
     ) -> anyhow::Result<BatchOutput<Self::MapEncoding>> {
         let (lock, changed) = &*self.gate.state;
         let mut s = lock.lock().unwrap();

@@ -6,7 +6,7 @@
 //!
 //! It also counts the forward's matmul FLOPs (2·m·n·k of every matmul that goes through
 //! `model::layers::{matmul, linear_forward}`) and sets the achieved rate against this CPU's measured
-//! matmul peak (FIELD_NOTES: ≈ 93 GFLOP/s on 1 thread, ≈ 178 on 2, candle's gemm).
+//! matmul peak (ARCHITECTURE.md, engineering notes: ≈ 93 GFLOP/s on 1 thread, ≈ 178 on 2, candle's gemm).
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -72,7 +72,7 @@ fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
-/// This CPU's measured f32 matmul peak in GFLOP/s for a thread count (FIELD_NOTES), where measured.
+/// This CPU's measured f32 matmul peak in GFLOP/s for a thread count (ARCHITECTURE.md, engineering notes), where measured.
 fn matmul_peak(threads: &str) -> Option<f64> {
     match threads {
         "1" => Some(93.0),

@@ -75,7 +75,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Ok(limit) => tracing::info!(open_files = limit, "open-file limit"),
         Err(e) => tracing::warn!(error = %e, "cannot raise the open-file limit"),
     }
-    // Unset, every matmul re-reads /proc/cpuinfo (FIELD_NOTES); set it before rayon starts.
+    // Unset, every matmul re-reads /proc/cpuinfo (ARCHITECTURE.md, engineering notes); set it before rayon starts.
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         std::env::set_var("RAYON_NUM_THREADS", cores.to_string());

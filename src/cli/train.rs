@@ -68,7 +68,7 @@ pub struct Args {
     #[arg(long)]
     resume: Option<PathBuf>,
     /// Compute threads (default: $RAYON_NUM_THREADS, else all cores). Always set explicitly because
-    /// candle re-reads the CPU count on every matmul otherwise (FIELD_NOTES).
+    /// candle re-reads the CPU count on every matmul otherwise (ARCHITECTURE.md, engineering notes).
     #[arg(long)]
     threads: Option<usize>,
 }

@@ -1,4 +1,4 @@
-//! Argoverse 2 motion-forecasting metrics, as AV2 defines them (`QCNET_SPEC.md` §7, av2-api
+//! Argoverse 2 motion-forecasting metrics, as AV2 defines them (MODEL.md §7, av2-api
 //! `datasets/motion_forecasting/eval/metrics.py`): the best of the K modes is chosen by **endpoint**
 //! error, minADE is the ADE of that endpoint-best mode (not the smallest ADE over modes), a miss is an
 //! endpoint error above 2 m, and brier-minFDE adds (1 − p)² of the endpoint-best mode.

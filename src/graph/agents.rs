@@ -1,4 +1,4 @@
-//! The agent half of QCNet's preprocessing (QCNET_SPEC §1.1) and the choice of the scene origin.
+//! The agent half of QCNet's preprocessing (MODEL.md §1.1) and the choice of the scene origin.
 
 use crate::scene::{AgentCategory, Scene, State, CURRENT_STEP, HISTORY_STEPS, TOTAL_STEPS};
 

@@ -1,5 +1,5 @@
 //! Neighbour search and relative geometry: [`SceneInputs::build`] turns one scene's features into every
-//! edge set the model consumes (QCNET_SPEC §3.1, §3.2, §4; LANET.md §2).
+//! edge set the model consumes (MODEL.md §3.1, §3.2, §4; MODEL.md §11).
 //!
 //! Conventions:
 //! - Every edge set is sorted by (dst, src), so the model never depends on hash or search order.
@@ -98,7 +98,7 @@ impl Targets {
     }
 }
 
-/// Neighbour-search settings (QCNET_SPEC §8 defaults).
+/// Neighbour-search settings (MODEL.md §8 defaults).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct GraphConfig {
     pub pl2pl_radius: f32,

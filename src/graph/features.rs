@@ -1,6 +1,6 @@
-//! Per-scene features before neighbour search: QCNet's preprocessed tensors (`QCNET_SPEC.md` §1) with
-//! LANet's map elements (`LANET.md` §1). Field names follow the reference's `inputs.safetensors`
-//! (`../shared/data/qcnet-golden/`), so the golden fixture loads into this type one to one.
+//! Per-scene features before neighbour search: QCNet's preprocessed tensors (MODEL.md §1) with
+//! LANet's map elements (MODEL.md §10). Field names follow the reference's `inputs.safetensors`
+//! (`tests/data/qcnet-golden/`), so the golden fixture loads into this type one to one.
 //!
 //! Positions (relative to `origin`) and headings are f64; velocities and lengths are f32, as the model
 //! consumes them. Positions and headings stay f64 because every relative feature is a difference of
@@ -98,7 +98,7 @@ pub struct SceneFeatures {
 pub const STEPS: usize = crate::scene::TOTAL_STEPS;
 
 impl SceneFeatures {
-    /// QCNet's preprocessing (QCNET_SPEC §1) of a scene, with the map in `style`, recentred on
+    /// QCNet's preprocessing (MODEL.md §1) of a scene, with the map in `style`, recentred on
     /// [`scene_origin`](super::scene_origin) (every position is f64 relative to it). Never fails and never produces NaN on a validated scene; degenerate
     /// pieces (zero-length segments, single-vertex polylines) are kept with heading 0 and length 0.
     pub fn from_scene(scene: &Scene, style: MapStyle) -> SceneFeatures {

@@ -1,4 +1,4 @@
-//! The geometry helpers of QCNET_SPEC §2.1. Every relative feature of every edge set is built from
+//! The geometry helpers of MODEL.md §2.1. Every relative feature of every edge set is built from
 //! these, so the conventions (wrap range, atan2 argument order, [`Angles`]) live here once.
 //!
 //! Positions and headings are f64 and every feature is computed in f64 and cast to f32 at the end:

@@ -39,12 +39,12 @@ pub struct SceneInputs {
     pub features: SceneFeatures,
     /// Agents that are decoded (QCNet: any predict-mask step; serving: the requested agents).
     pub targets: Vec<u32>,
-    /// point → its polygon; rel = [distance, angle, orientation difference] (QCNET_SPEC §3.1).
+    /// point → its polygon; rel = [distance, angle, orientation difference] (MODEL.md §3.1).
     pub pt2pl: EdgeSet,
     /// polygon → polygon (radius ∪ typed relations); rel as pt2pl; type per edge in `pl2pl_type`.
     pub pl2pl: EdgeSet,
     pub pl2pl_type: Vec<u8>,
-    /// LANet point → point kNN (LANET §2); rel = [distance, angle, orientation difference].
+    /// LANet point → point kNN (MODEL.md §11); rel = [distance, angle, orientation difference].
     pub pt2pt: EdgeSet,
     /// agent-time → agent-time within one agent; rel = [distance, angle, heading diff, time offset].
     pub t2t: EdgeSet,

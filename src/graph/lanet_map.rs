@@ -1,8 +1,8 @@
-//! `MapStyle::Lanet` (LANET.md §1): every map element is a polygon of its own, owning only its own
+//! `MapStyle::Lanet` (MODEL.md §10): every map element is a polygon of its own, owning only its own
 //! segments. Layout `[centerlines | boundaries | road edges | crosswalks forward | crosswalks reversed]`,
 //! each kind in scene element order.
 //!
-//! Decisions beyond the table in LANET.md §1, kept here:
+//! Decisions beyond the table in MODEL.md §10, kept here:
 //! - A boundary's polygon type and is_intersection are those of the first lane (lowest polygon index)
 //!   it bounds; a boundary bounding no lane is VEHICLE / none.
 //! - A boundary's side (on its points): LEFT if it is only ever a left boundary, RIGHT if only a right

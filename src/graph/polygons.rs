@@ -96,7 +96,7 @@ pub fn push_polygon(out: &mut SceneFeatures, info: PolygonInfo, parts: &[Part<'_
     index
 }
 
-/// A crosswalk's two directed polygons as QCNet builds them (QCNET_SPEC §1.2), returned as
+/// A crosswalk's two directed polygons as QCNet builds them (MODEL.md §1.2), returned as
 /// (forward, reversed) so a caller can lay out `[… | forward (C) | reversed (C)]`.
 pub struct Crosswalk {
     pub id: u64,

@@ -1,6 +1,6 @@
 //! `MapStyle::Qcnet`: one polygon per lane (left boundary, right boundary, centerline points) and every
 //! crosswalk twice, laid out `[lanes (L) | crosswalks forward (C) | crosswalks reversed (C)]`
-//! (QCNET_SPEC §1.2). Lanes and crosswalks keep the scene's element order, which for AV2 is the map
+//! (MODEL.md §1.2). Lanes and crosswalks keep the scene's element order, which for AV2 is the map
 //! archive's order — the order the av2 map API, and so the reference, enumerates them in (ascending id
 //! in every archive we have).
 

@@ -1,4 +1,4 @@
-//! Agent encoder (QCNET_SPEC §3.2): agent-time node embeddings from frame-invariant motion features,
+//! Agent encoder (MODEL.md §3.2): agent-time node embeddings from frame-invariant motion features,
 //! then per layer temporal (t2t), map → agent (pl2a) and agent → agent (a2a) attention.
 
 use super::attention::{AttentionLayer, Flavour};
@@ -42,7 +42,7 @@ pub struct AgentEncoder {
     caip: Option<Caip>,
 }
 
-/// ang(c, n) of QCNET_SPEC §2.1: signed angle from c to n. The dot product is summed from +0.0 as
+/// ang(c, n) of MODEL.md §2.1: signed angle from c to n. The dot product is summed from +0.0 as
 /// torch's reduction does: for a zero vector n (a standing agent) the reference gets atan2(±0, +0) = 0,
 /// while a plain `c·n` can be −0 and give ±π.
 pub fn angle_between(c: [f64; 2], n: [f64; 2]) -> f64 {

@@ -1,10 +1,10 @@
-//! The gated graph attention layer of QCNET_SPEC §2.3 (the reference `AttentionLayer`): multi-head
+//! The gated graph attention layer of MODEL.md §2.3 (the reference `AttentionLayer`): multi-head
 //! attention along an edge list with relative-position embeddings r, a gated self-update, pre- and
 //! post-LayerNorms and a feed-forward block.
 //!
 //! Formulation: edge lists (keys and values gathered per edge with `index_select`; logits, segment
 //! softmax and the weighted sum per destination in the fused kernels of `ops`). Padded neighbours
-//! ([N_dst, deg_max, …] + mask, batched matmul, softmax) were the alternative: FIELD_NOTES measured
+//! ([N_dst, deg_max, …] + mask, batched matmul, softmax) were the alternative: ARCHITECTURE.md (engineering notes) measured
 //! both at the same cost for a uniform 32 neighbours, but on a pl2a-like skewed degree distribution
 //! (1,900 nodes, 5–60 neighbours, 32,874 edges; `tests::bench_formulations`, `--ignored`) the edge
 //! list took 34 ms (1 thread) / 52 ms (2 threads, loaded machine) against 96 / 113 ms padded — the
@@ -15,7 +15,7 @@
 //! (node `i·K + k`), while the edge list, the sources and the r embeddings are per agent. Keys and
 //! values (including W_kr ρ and W_vr ρ, the most expensive per-edge work) are computed once per edge
 //! and broadcast over the K modes — the reference repeats r K times, so this is ~K× less edge work
-//! with identical results (QCNET_SPEC §9).
+//! with identical results (MODEL.md §9).
 
 use super::attention_fused::{self, Core, EdgeProjection};
 use super::edges::Edges;
@@ -514,7 +514,7 @@ mod tests {
             .collect()
     }
 
-    /// The layer against a direct transcription of QCNET_SPEC §2.3 (f64, loops over edges), on a
+    /// The layer against a direct transcription of MODEL.md §2.3 (f64, loops over edges), on a
     /// tiny bipartite graph with r, one destination without edges, and K = 2 broadcast modes.
     #[test]
     fn matches_hand_computed_attention() {

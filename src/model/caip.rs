@@ -1,4 +1,4 @@
-//! Context-Aware Interaction Pruning (LANET.md §4): a learned score s per agent–map edge, a learnable
+//! Context-Aware Interaction Pruning (MODEL.md §12): a learned score s per agent–map edge, a learnable
 //! threshold θ and temperature τ, soft weight w = σ((θ − s)/τ).
 //!
 //! * Training: every edge stays and is weighted by w twice: its attention logit gets log(w) (the

@@ -1,10 +1,10 @@
-//! Hyper-parameters of the model (QCNET_SPEC §8) plus the LANet switches (LANET.md), serialised as
+//! Hyper-parameters of the model (MODEL.md §8) plus the LANet switches (MODEL.md §10–§13), serialised as
 //! JSON beside the weights.
 
 use crate::graph::MapStyle;
 use serde::{Deserialize, Serialize};
 
-/// Context-Aware Interaction Pruning (LANET.md §4).
+/// Context-Aware Interaction Pruning (MODEL.md §12).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CaipConfig {
@@ -20,7 +20,7 @@ pub struct CaipConfig {
     pub hidden: usize,
 }
 
-/// LANet point → point kNN attention before pt2pl (LANET.md §2).
+/// LANet point → point kNN attention before pt2pl (MODEL.md §11).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Pt2ptConfig {

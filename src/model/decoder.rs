@@ -1,4 +1,4 @@
-//! Decoder (QCNET_SPEC §4): K learned mode queries per target agent attend to the agent's history
+//! Decoder (MODEL.md §4): K learned mode queries per target agent attend to the agent's history
 //! (t2m), the map (pl2m, optionally pruned by CAIP) and neighbouring agents (a2m), then to each
 //! other (m2m); a recurrent propose stage emits the trajectory in R chunks, a GRU embeds it, and a
 //! refine stage predicts a residual, Laplace scales and the mode logits (plus, with the heading head,
@@ -184,7 +184,7 @@ pub struct Decoder {
     hidden: usize,
 }
 
-/// wrap(a) = a − 2π·floor((a + π) / 2π) ∈ [−π, π) (QCNET_SPEC §2.1).
+/// wrap(a) = a − 2π·floor((a + π) / 2π) ∈ [−π, π) (MODEL.md §2.1).
 pub fn wrap_angle(a: &Tensor) -> Result<Tensor> {
     let turns = ((a + PI)? / (2.0 * PI))?.floor()?;
     a - (turns * (2.0 * PI))?

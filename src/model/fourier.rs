@@ -1,4 +1,4 @@
-//! Fourier embedding (QCNET_SPEC §2.2): continuous features → D through learnable frequencies and one
+//! Fourier embedding (MODEL.md §2.2): continuous features → D through learnable frequencies and one
 //! small MLP per input dimension, plus categorical embeddings, then LayerNorm → ReLU → Linear.
 
 use super::fourier_fused::{self, FusedWeights};
@@ -481,7 +481,7 @@ mod tests {
         }
     }
 
-    /// FE(3) with one categorical embedding against QCNET_SPEC §2.2 written out in f64.
+    /// FE(3) with one categorical embedding against MODEL.md §2.2 written out in f64.
     #[test]
     fn matches_hand_computed_embedding() {
         let dev = Device::Cpu;

@@ -1,4 +1,4 @@
-//! The Fourier embedding's inference kernel: the whole of QCNET_SPEC §2.2 for a block of rows in one
+//! The Fourier embedding's inference kernel: the whole of MODEL.md §2.2 for a block of rows in one
 //! op — features, the per-dimension Linear + LayerNorm + ReLU, the joint second Linear, the
 //! categorical sum, the closing LayerNorm + ReLU + Linear — with every intermediate in a small
 //! per-block buffer that stays in cache.

@@ -1,9 +1,9 @@
 //! Small building blocks shared by every module: Linear / Embedding / LayerNorm built from a
-//! `VarBuilder` with the reference initialisation (QCNET_SPEC §5), the two-layer MLP head (§2.4) and
+//! `VarBuilder` with the reference initialisation (MODEL.md §5), the two-layer MLP head (§2.4) and
 //! dropout that is active only in training.
 //!
 //! LayerNorm is a fused custom op with its own backward: candle's fused `LayerNorm` and
-//! `ops::layer_norm` have *no* backward and fail silently (FIELD_NOTES), and the composed
+//! `ops::layer_norm` have *no* backward and fail silently (ARCHITECTURE.md, engineering notes), and the composed
 //! `ops::layer_norm_slow` costs about 8 tensor ops per call on the hottest path of the model.
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Module, Result, Shape, Tensor, D};

@@ -1,4 +1,4 @@
-//! Training objective (QCNET_SPEC §5): winner-take-all Laplace regression for the propose and refine
+//! Training objective (MODEL.md §5): winner-take-all Laplace regression for the propose and refine
 //! stages, mixture NLL at the final step for the mode logits, von Mises NLL for headings when the
 //! heading head is on, and CAIP's sparsity term λ·mean(w).
 

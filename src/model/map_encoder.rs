@@ -1,4 +1,4 @@
-//! Map encoder (QCNET_SPEC §3.1, LANET.md §2): point and polygon embeddings, LANet's point → point
+//! Map encoder (MODEL.md §3.1, MODEL.md §11): point and polygon embeddings, LANet's point → point
 //! kNN self-attention, point → polygon and polygon → polygon attention. Depends on the map alone, so
 //! its output [`MapEncoding`] can be computed once per map and passed to later forwards.
 

@@ -1,6 +1,6 @@
-//! The LANet model in candle: QCNet's query-centric encoder/decoder (`QCNET_SPEC.md`) with LANet's
-//! map elements, point-to-point attention and CAIP (`LANET.md`). One file per module; weights load
-//! from safetensors under the reference parameter names (§9), so QCNet checkpoints load directly.
+//! The LANet model in candle: QCNet's query-centric encoder/decoder (`MODEL.md`) with LANet's
+//! map elements, point-to-point attention and CAIP (`MODEL.md` §10–§13). One file per module; weights load
+//! from safetensors under the reference parameter names (MODEL.md §9), so QCNet checkpoints load directly.
 
 pub mod agent_encoder;
 pub mod attention;

@@ -147,7 +147,7 @@ pub enum Side {
 }
 
 vocabulary! {
-    /// Typed relations between map elements (`LANET.md` §1), read as "`from` is the … of `to`".
+    /// Typed relations between map elements (MODEL.md §10), read as "`from` is the … of `to`".
     RelationKind {
         Predecessor => "predecessor",
         Successor => "successor",

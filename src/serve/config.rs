@@ -7,8 +7,8 @@ use std::time::Duration;
 
 use crate::scene::Limits;
 
-use super::auth::Token;
 use super::admission::AdmissionLimits;
+use super::auth::Token;
 use super::queue::BatchPolicy;
 
 #[derive(Clone, Debug, clap::Args)]

@@ -34,8 +34,8 @@ pub mod queue;
 pub mod server;
 pub mod service;
 pub mod telemetry;
-pub mod wire;
 pub mod tls;
+pub mod wire;
 
 pub use backend::{
     AgentForecast, Backend, BatchOutput, Mode, ModelInfo, Prepare, SceneOutput, Work,

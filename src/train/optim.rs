@@ -1,4 +1,4 @@
-//! AdamW with QCNet's weight-decay split (QCNET_SPEC §5), a warm-up + cosine learning-rate schedule and
+//! AdamW with QCNet's weight-decay split (MODEL.md §5), a warm-up + cosine learning-rate schedule and
 //! gradient clipping by global norm.
 //!
 //! Written here rather than using `candle_nn::AdamW` because a resumable run needs the moment

@@ -1,4 +1,4 @@
-//! [`LogMap`] ⇄ [`Map`]: the AV2 map archive as LANet map elements (`LANET.md` §1) and back.
+//! [`LogMap`] ⇄ [`Map`]: the AV2 map archive as LANet map elements (MODEL.md §10) and back.
 //!
 //! **Elements**, in this order:
 //! 1. one `LaneCenterline` per lane segment, by lane id; id = the lane id. The centerline is the file's,
