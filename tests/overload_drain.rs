@@ -474,7 +474,19 @@ async fn overload_refuses_at_once_keeps_throughput_and_counts_every_call() {
         calls as f64,
         "{text}"
     );
-    assert_eq!(count("OK"), (peak.count(Code::Ok) + ok) as f64);
+    // A call whose answer crossed its client's deadline is OK on the server and DEADLINE_EXCEEDED at
+    // the client: the server cannot know. So the late ones may be counted either way, no others.
+    let ok_total = (peak.count(Code::Ok) + ok) as f64;
+    let server_ok = count("OK");
+    assert!(
+        server_ok >= ok_total && server_ok <= ok_total + late as f64,
+        "server OK {server_ok}, clients OK {ok_total}, late {late}"
+    );
+    assert_eq!(
+        server_ok + count("DEADLINE_EXCEEDED") + count("CANCELLED"),
+        ok_total + late as f64,
+        "{text}"
+    );
     assert_eq!(count("RESOURCE_EXHAUSTED"), refused as f64);
     assert_eq!(
         metric_sum(&text, &["lanet_admission_refused_total", "deadline"]),
