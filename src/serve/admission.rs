@@ -193,7 +193,8 @@ impl Admission {
 
     /// Admits one scene whose request is `bytes` long and must be answered by `deadline`, or refuses
     /// it at once (RESOURCE_EXHAUSTED) when the server holds its limit, or when the estimate says
-    /// the answer would come after the deadline.
+    /// the answer would come after the deadline (DEADLINE_EXCEEDED instead when nothing is ahead of
+    /// it: the deadline is shorter than one scene takes).
     pub fn admit(
         self: &Arc<Self>,
         bytes: usize,
@@ -231,6 +232,22 @@ impl Admission {
         let estimate = self.estimate(&s);
         if let Some(deadline) = deadline {
             let left = deadline.saturating_duration_since(now);
+            if estimate > left && s.scenes == 0 {
+                // Nothing is ahead of it: the deadline is shorter than this server's own time for a
+                // scene, which is no overload (retrying later would not help).
+                return Err((
+                    Refusal::Deadline,
+                    ServeError::new(
+                        Code::DeadlineExceeded,
+                        format!(
+                            "an answer takes about {} ms here with nothing queued, more than the {} \
+                             ms left to the deadline",
+                            estimate.as_millis(),
+                            left.as_millis()
+                        ),
+                    ),
+                ));
+            }
             if estimate > left {
                 return Err((
                     Refusal::Deadline,
@@ -415,6 +432,11 @@ mod tests {
         let (why, e) = refusal(a.admit(1, soon));
         assert_eq!((why, e.code), (Refusal::Deadline, Code::ResourceExhausted));
         assert!(e.problem.contains("overloaded"), "{e}");
+        // With nothing held, the same deadline is simply too short: DEADLINE_EXCEEDED.
+        drop(first);
+        let (why, e) = refusal(a.admit(1, soon));
+        assert_eq!((why, e.code), (Refusal::Deadline, Code::DeadlineExceeded));
+        let first = a.admit(1, None).unwrap();
         // One scene ahead (50 ms) and a batch (200 ms): 250 ms.
         let later = Instant::now() + Duration::from_millis(400);
         let second = a.admit(1, Some(later)).unwrap();
