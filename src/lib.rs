@@ -1,6 +1,9 @@
+#![deny(unsafe_op_in_unsafe_fn, clippy::undocumented_unsafe_blocks)]
+
 pub mod eval;
 pub mod graph;
 pub mod import;
+pub mod kernels;
 pub mod loadtest;
 pub mod model;
 pub mod render;

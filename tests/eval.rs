@@ -77,7 +77,7 @@ fn every_method_is_scored_on_the_same_agents() {
         .is_some_and(|k| (0.0..=1.0).contains(&k)));
     // A model in training mode is refused (CAIP would not prune, dropout would be on).
     let mut training = model.clone();
-    training.set_train(true);
+    training.set_mode(lanet::model::Mode::Training);
     assert!(evaluate(Some(&training), &scenes).is_err());
 }
 

@@ -382,7 +382,7 @@ fn check_all_gradients(cfg: &Config) {
     let inputs = golden_inputs(cfg);
     let vm = candle_nn::VarMap::new();
     let mut net = model::weights::init(cfg, &vm, &dev, 7).unwrap();
-    net.set_train(true);
+    net.set_mode(model::Mode::Training);
     let out = net.forward(&inputs, None).unwrap();
     let tg = model::loss::Targets::from_inputs(&inputs, &dev).unwrap();
     let loss = model::loss::qcnet_loss(&out, &tg, cfg.caip.as_ref().map(|c| c.lambda)).unwrap();

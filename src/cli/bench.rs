@@ -5,7 +5,7 @@
 //! what it learned to prune.
 //!
 //! It also counts the forward's matmul FLOPs (2·m·n·k of every matmul that goes through
-//! `model::layers::{matmul, linear_forward}`) and sets the achieved rate against this CPU's measured
+//! `kernels::gemm::{matmul, linear_forward}`) and sets the achieved rate against this CPU's measured
 //! matmul peak (ARCHITECTURE.md, engineering notes: ≈ 93 GFLOP/s on 1 thread, ≈ 178 on 2, candle's gemm).
 
 use std::path::PathBuf;
@@ -15,7 +15,8 @@ use anyhow::Context;
 use candle_core::Device;
 use candle_nn::VarMap;
 use lanet::graph::{Batch, SceneFeatures, SceneInputs, Targets};
-use lanet::model::{layers, weights, Config, LaNet};
+use lanet::kernels::gemm;
+use lanet::model::{weights, Config, LaNet};
 use lanet::scene::synth::{self, SynthConfig};
 use lanet::scene::{av2, Limits, Scene};
 use lanet::serve::lanet_backend::graph_config;
@@ -179,7 +180,7 @@ fn time_case(
         let t0 = Instant::now();
         let scenes: Vec<SceneInputs> = (0..batch).map(|_| build(&case.scene, cfg)).collect();
         let inputs = Batch::collate(&scenes).inputs;
-        layers::take_matmul_flops();
+        gemm::take_matmul_flops();
         let t1 = Instant::now();
         let encoding = model.encode_map(&inputs)?;
         let t2 = Instant::now();
@@ -187,7 +188,7 @@ fn time_case(
         // Reading the outputs back forces every lazy op to finish inside the timed region.
         let _ = out.forecasts(&inputs)?;
         let t3 = Instant::now();
-        flops = layers::take_matmul_flops();
+        flops = gemm::take_matmul_flops();
         if run > 0 {
             graph.push(t1 - t0);
             map.push(t2 - t1);

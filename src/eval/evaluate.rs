@@ -289,7 +289,7 @@ where
     let mut methods = vec![Method::ConstantVelocity, Method::LaneFollowing];
     let k = model.map_or(6, |m| m.config().num_modes);
     if let Some(m) = model {
-        if m.is_train() {
+        if m.mode() == crate::model::Mode::Training {
             anyhow::bail!("evaluate: the model is in training mode (CAIP would not prune)");
         }
         methods.insert(0, Method::Model);

@@ -9,6 +9,7 @@ use super::fourier::FourierEmbedding;
 use super::layers::embedding;
 use super::map_encoder::{categories, embed_rel, MapEncoding};
 use super::CaipCounts;
+use super::Mode;
 use crate::graph::features::STEPS;
 use crate::graph::SceneInputs;
 use crate::scene::HISTORY_STEPS;
@@ -143,7 +144,7 @@ impl AgentEncoder {
         inputs: &SceneInputs,
         map: &MapEncoding,
         dev: &Device,
-        train: bool,
+        mode: Mode,
     ) -> Result<AgentEncoding> {
         let f = &inputs.features;
         let a = f.num_agents();
@@ -168,16 +169,16 @@ impl AgentEncoder {
             NUM_AGENT_TYPES,
             dev,
         )?)?;
-        let mut x_a = self.x_a_emb.forward(Some(&feats), &[&type_emb])?;
+        let mut x_a = self.x_a_emb.forward(Some(&feats), &[&type_emb], mode)?;
 
         let (t2t, rel) = upload("t2t", &inputs.t2t, 4, n, n, dev)?;
-        let r_t = embed_rel(&self.r_t_emb, &t2t, &rel, &[])?;
+        let r_t = embed_rel(&self.r_t_emb, &t2t, &rel, &[], mode)?;
         let (pl2a, rel) = upload("pl2a", &inputs.pl2a, 3, p, n, dev)?;
         let (pl2a, rel, caip, caip_mean_weight) =
-            prune_optional(self.caip.as_ref(), "pl2a", pl2a, rel, p, train)?;
-        let r_pl2a = embed_rel(&self.r_pl2a_emb, &pl2a, &rel, &[])?;
+            prune_optional(self.caip.as_ref(), "pl2a", pl2a, rel, p, mode)?;
+        let r_pl2a = embed_rel(&self.r_pl2a_emb, &pl2a, &rel, &[], mode)?;
         let (a2a, rel) = upload("a2a", &inputs.a2a, 3, n, n, dev)?;
-        let r_a2a = embed_rel(&self.r_a2a_emb, &a2a, &rel, &[])?;
+        let r_a2a = embed_rel(&self.r_a2a_emb, &a2a, &rel, &[], mode)?;
 
         for ((t_layer, pl2a_layer), a2a_layer) in self
             .t_attn_layers
@@ -185,10 +186,9 @@ impl AgentEncoder {
             .zip(&self.pl2a_attn_layers)
             .zip(&self.a2a_attn_layers)
         {
-            x_a = t_layer.forward_self(&x_a, r_t.as_ref(), &t2t, train)?;
-            x_a =
-                pl2a_layer.forward_bipartite(&map.x_pl, &x_a, r_pl2a.as_ref(), &pl2a, 1, train)?;
-            x_a = a2a_layer.forward_self(&x_a, r_a2a.as_ref(), &a2a, train)?;
+            x_a = t_layer.forward_self(&x_a, r_t.as_ref(), &t2t, mode)?;
+            x_a = pl2a_layer.forward_bipartite(&map.x_pl, &x_a, r_pl2a.as_ref(), &pl2a, 1, mode)?;
+            x_a = a2a_layer.forward_self(&x_a, r_a2a.as_ref(), &a2a, mode)?;
         }
         Ok(AgentEncoding {
             x_a,

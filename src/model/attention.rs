@@ -3,7 +3,7 @@
 //! post-LayerNorms and a feed-forward block.
 //!
 //! Formulation: edge lists (keys and values gathered per edge with `index_select`; logits, segment
-//! softmax and the weighted sum per destination in the fused kernels of `ops`). Padded neighbours
+//! softmax and the weighted sum per destination in the kernels of `crate::kernels::ops`). Padded neighbours
 //! ([N_dst, deg_max, …] + mask, batched matmul, softmax) were the alternative: ARCHITECTURE.md (engineering notes) measured
 //! both at the same cost for a uniform 32 neighbours, but on a pl2a-like skewed degree distribution
 //! (1,900 nodes, 5–60 neighbours, 32,874 edges; `tests::bench_formulations`, `--ignored`) the edge
@@ -17,10 +17,14 @@
 //! and broadcast over the K modes — the reference repeats r K times, so this is ~K× less edge work
 //! with identical results (MODEL.md §9).
 
-use super::attention_fused::{self, Core, EdgeProjection};
 use super::edges::Edges;
-use super::layers::{dropout, linear, linear_forward, matmul, LayerNorm};
-use super::ops::{EdgeScores, GatherAdd, HeadShape, SegmentAggregate, SegmentSoftmax, Segments};
+use super::layers::{dropout, linear, LayerNorm};
+use super::Mode;
+use crate::kernels::attention::{self as fused, Core, EdgeProjection};
+use crate::kernels::gemm::{linear_forward, matmul};
+use crate::kernels::ops::{
+    EdgeScores, GatherAdd, HeadShape, SegmentAggregate, SegmentSoftmax, Segments,
+};
 use candle_core::{DType, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use std::sync::{Arc, OnceLock};
@@ -54,13 +58,13 @@ pub struct AttentionLayer {
     postnorm: LayerNorm,
     ff_prenorm: LayerNorm,
     ff_postnorm: LayerNorm,
-    /// The joined projections ([`Joined`]), built once for weights that are not training variables.
+    /// The joined projections ([`Joined`]), built once for inference.
     joined: OnceLock<Arc<Joined>>,
 }
 
 /// The layer's projections joined for its fused matmuls: [q | s | W_g,dn] with their biases, W_g,a,
 /// [k | v] with both value biases on the node side, and [k_r | v_r]; for inference weights also
-/// the host copies the fused kernel ([`attention_fused`]) projects edge embeddings with.
+/// the host copies the fused kernel ([`fused`]) projects edge embeddings with.
 #[derive(Debug)]
 struct Joined {
     qsg: Linear,
@@ -196,10 +200,10 @@ impl AttentionLayer {
         })
     }
 
-    /// [`Self::join`], once for inference weights; per call for training variables, so that
-    /// updates are seen and gradients reach the reference-named tensors.
-    fn joined(&self) -> Result<Arc<Joined>> {
-        if self.to_q.weight().is_variable() {
+    /// [`Self::join`], once in inference; per call in training, so that updates are seen and
+    /// gradients reach the reference-named tensors.
+    fn joined(&self, mode: Mode) -> Result<Arc<Joined>> {
+        if mode == Mode::Training {
             return Ok(Arc::new(self.join(false)?));
         }
         if let Some(j) = self.joined.get() {
@@ -215,10 +219,10 @@ impl AttentionLayer {
         x: &Tensor,
         r: Option<&Tensor>,
         edges: &Edges,
-        train: bool,
+        mode: Mode,
     ) -> Result<Tensor> {
         let xn = x.apply(&self.prenorm_src)?;
-        self.attend(x, Sources::Fresh { sn: &xn, r }, &xn, edges, 1, train)
+        self.attend(x, Sources::Fresh { sn: &xn, r }, &xn, edges, 1, mode)
     }
 
     /// Bipartite attention from `x_src` [N_s, D] to `x_dst` [N_d·modes, D].
@@ -229,7 +233,7 @@ impl AttentionLayer {
         r: Option<&Tensor>,
         edges: &Edges,
         modes: usize,
-        train: bool,
+        mode: Mode,
     ) -> Result<Tensor> {
         let sn = x_src.apply(&self.prenorm_src)?;
         let dn = x_dst.apply(self.prenorm_dst()?)?;
@@ -239,7 +243,7 @@ impl AttentionLayer {
             &dn,
             edges,
             modes,
-            train,
+            mode,
         )
     }
 
@@ -258,8 +262,9 @@ impl AttentionLayer {
         x_src: &Tensor,
         r: Option<&Tensor>,
         edges: &Edges,
+        mode: Mode,
     ) -> Result<KeysValues> {
-        let joined = self.joined()?;
+        let joined = self.joined(mode)?;
         if edges.is_empty() {
             // Nothing to attend to (r is absent then): the layer's call gives a_i = 0.
             let w = joined.kv.weight();
@@ -297,7 +302,7 @@ impl AttentionLayer {
         x_dst: &Tensor,
         edges: &Edges,
         modes: usize,
-        train: bool,
+        mode: Mode,
     ) -> Result<Tensor> {
         let expected = if kv.per_edge {
             edges.len()
@@ -318,7 +323,7 @@ impl AttentionLayer {
             );
         }
         let dn = x_dst.apply(self.prenorm_dst()?)?;
-        self.attend(x_dst, Sources::Cached(kv), &dn, edges, modes, train)
+        self.attend(x_dst, Sources::Cached(kv), &dn, edges, modes, mode)
     }
 
     /// Steps 2–8 of §2.3 on normalised sources (or their keys and values) and destinations `dn`;
@@ -331,7 +336,7 @@ impl AttentionLayer {
         dn: &Tensor,
         edges: &Edges,
         modes: usize,
-        train: bool,
+        mode: Mode,
     ) -> Result<Tensor> {
         let (nk, _) = dn.dims2()?;
         let inner = self.heads * self.head_dim;
@@ -341,7 +346,7 @@ impl AttentionLayer {
                 edges.num_dst
             );
         }
-        let joined = self.joined()?;
+        let joined = self.joined(mode)?;
         let qsg = linear_forward(&joined.qsg, dn)?;
         let (q, s, g_dn) = (
             qsg.narrow(1, 0, inner)?,
@@ -352,24 +357,24 @@ impl AttentionLayer {
             // No incoming edge anywhere: a_i = 0 (the gated update below still runs).
             Tensor::zeros((nk, inner), dn.dtype(), dn.device())?
         } else {
-            self.aggregate(&joined, sources, &q, edges, modes, train)?
+            self.aggregate(&joined, sources, &q, edges, modes, mode)?
         };
         let g_agg = matmul(&agg, &joined.g_agg.t()?)?;
-        let u = if !train && self.fusable(&agg) {
-            attention_fused::gated_update(&agg, &g_agg, &qsg)?
+        let u = if self.fused_runs(&agg, mode) {
+            fused::gated_update(&agg, &g_agg, &qsg)?
         } else {
             let g = candle_nn::ops::sigmoid(&(g_agg + g_dn)?)?;
             (&agg + g.mul(&(s - &agg)?)?)?
         };
         let y = (x_dst + linear_forward(&self.to_out, &u)?.apply(&self.postnorm)?)?;
         let h = linear_forward(&self.ff1, &y.apply(&self.ff_prenorm)?)?.relu()?;
-        let h = linear_forward(&self.ff2, &dropout(&h, self.dropout, train)?)?;
+        let h = linear_forward(&self.ff2, &dropout(&h, self.dropout, mode)?)?;
         y + h.apply(&self.ff_postnorm)?
     }
 
     /// a_i = Σ_j α_ij v_ij for every destination row, [N_d·modes, inner], from the queries `q`
-    /// [N_d·modes, inner]: in inference the fused kernel of [`attention_fused`], in training the
-    /// differentiable kernels of `ops`.
+    /// [N_d·modes, inner]: in inference the fused kernel of [`fused`], in training the
+    /// differentiable kernels of [`crate::kernels::ops`].
     fn aggregate(
         &self,
         joined: &Joined,
@@ -377,7 +382,7 @@ impl AttentionLayer {
         q: &Tensor,
         edges: &Edges,
         modes: usize,
-        train: bool,
+        mode: Mode,
     ) -> Result<Tensor> {
         let (h, hd) = (self.heads, self.head_dim);
         let inner = h * hd;
@@ -389,7 +394,7 @@ impl AttentionLayer {
             head_dim: hd,
         };
         let scale = 1.0 / (hd as f32).sqrt();
-        if !train && self.fusable(q) {
+        if self.fused_runs(q, mode) {
             let host = |t: &Option<Tensor>| t.as_ref().map(|t| t.to_vec1::<f32>()).transpose();
             let (bias, gate) = (host(&edges.bias)?, host(&edges.gate)?);
             let gathered = Some(&edges.src_host[..]);
@@ -408,7 +413,7 @@ impl AttentionLayer {
                 }
                 Sources::Cached(c) => (&c.kv, if c.per_edge { None } else { gathered }, None),
             };
-            return attention_fused::attend(&Core {
+            return fused::attend(&Core {
                 q,
                 kv,
                 src,
@@ -454,7 +459,7 @@ impl AttentionLayer {
             None => scores,
         };
         let alpha = scores.apply_op1(SegmentSoftmax { seg: seg.clone() })?;
-        let mut alpha = dropout(&alpha, self.dropout, train)?;
+        let mut alpha = dropout(&alpha, self.dropout, mode)?;
         // CAIP's value gate w_e: Σ α (w v) = Σ (α w) v, applied on the [E, K·H] weights instead of
         // the [E, inner] values.
         if let Some(g) = &edges.gate {
@@ -463,10 +468,10 @@ impl AttentionLayer {
         alpha.apply_op2(&v, SegmentAggregate { seg, shape })
     }
 
-    /// Whether the fused inference kernel applies: f32 on the CPU and weights that are not
-    /// training variables (those need the composed ops' backward).
-    fn fusable(&self, q: &Tensor) -> bool {
-        !self.to_q.weight().is_variable() && q.device().is_cpu() && q.dtype() == DType::F32
+    /// Whether the fused kernels run: in inference, for f32 on the CPU (the only kernels
+    /// written); training needs the composed ops' backward.
+    fn fused_runs(&self, q: &Tensor, mode: Mode) -> bool {
+        mode == Mode::Inference && q.device().is_cpu() && q.dtype() == DType::F32
     }
 }
 
@@ -540,7 +545,7 @@ mod tests {
         let r = Tensor::randn(0f32, 1.0, (src.len(), d), &dev).unwrap();
         let edges = Edges::new("test", &src, &dst, ns, nd, &dev).unwrap();
         let ours = layer
-            .forward_bipartite(&xs, &xd, Some(&r), &edges, modes, false)
+            .forward_bipartite(&xs, &xd, Some(&r), &edges, modes, Mode::Training)
             .unwrap()
             .to_dtype(DType::F64)
             .unwrap()
@@ -642,8 +647,8 @@ mod tests {
         }
     }
 
-    /// The layer twice: with training variables (composed ops) and with the same values as plain
-    /// tensors (the fused inference kernel).
+    /// The layer twice: with training variables (run in [`Mode::Training`]: composed ops) and
+    /// with the same values as plain tensors (run in [`Mode::Inference`]: the fused kernels).
     fn both_paths(
         d: usize,
         heads: usize,
@@ -665,8 +670,6 @@ mod tests {
         }
         let vb = VarBuilder::from_tensors(tensors, DType::F32, &dev);
         let fused = AttentionLayer::new(&vb.pp("l"), d, heads, hd, 0.0, flavour, has_r).unwrap();
-        let probe = Tensor::zeros(1, DType::F32, &dev).unwrap();
-        assert!(!composed.fusable(&probe) && fused.fusable(&probe));
         (composed, fused)
     }
 
@@ -696,7 +699,7 @@ mod tests {
     /// paths.
     #[test]
     fn fused_matches_composed() {
-        use crate::model::layers::tests::{max_abs, max_abs_diff};
+        use crate::kernels::testing::{max_abs, max_abs_diff};
         let dev = Device::Cpu;
         for (d, heads, hd) in [(32, 2, 16), (128, 8, 16)] {
             let (ns, nd) = (45, 30);
@@ -714,26 +717,28 @@ mod tests {
                 let xd = Tensor::randn(0f32, 1.0, (nd * modes, d), &dev).unwrap();
                 let r = Tensor::randn(0f32, 1.0, (e, d), &dev).unwrap();
                 let c = composed
-                    .forward_bipartite(&xs, &xd, Some(&r), &edges, modes, false)
+                    .forward_bipartite(&xs, &xd, Some(&r), &edges, modes, Mode::Training)
                     .unwrap();
                 let f = fused
-                    .forward_bipartite(&xs, &xd, Some(&r), &edges, modes, false)
+                    .forward_bipartite(&xs, &xd, Some(&r), &edges, modes, Mode::Inference)
                     .unwrap();
                 let diff = max_abs_diff(&c, &f);
                 assert!(
                     diff < 1e-4 * max_abs(&c).max(1.0),
                     "hidden {d} modes {modes} caip {caip}: fused differs by {diff}"
                 );
-                for (layer, reference, what) in [(&composed, &c, "composed"), (&fused, &f, "fused")]
-                {
-                    let kv = layer.keys_values(&xs, Some(&r), &edges).unwrap();
+                for (layer, reference, mode) in [
+                    (&composed, &c, Mode::Training),
+                    (&fused, &f, Mode::Inference),
+                ] {
+                    let kv = layer.keys_values(&xs, Some(&r), &edges, mode).unwrap();
                     let y = layer
-                        .forward_bipartite_with(&kv, &xd, &edges, modes, false)
+                        .forward_bipartite_with(&kv, &xd, &edges, modes, mode)
                         .unwrap();
                     let diff = max_abs_diff(&y, reference);
                     assert!(
                         diff < 1e-4 * max_abs(reference).max(1.0),
-                        "hidden {d} modes {modes}: {what} with cached keys differs by {diff}"
+                        "hidden {d} modes {modes}: {mode:?} with cached keys differs by {diff}"
                     );
                 }
             }
@@ -741,8 +746,12 @@ mod tests {
             let (src, dst) = skewed_edges(nd, nd);
             let edges = Edges::new("self", &src, &dst, nd, nd, &dev).unwrap();
             let x = Tensor::randn(0f32, 1.0, (nd, d), &dev).unwrap();
-            let c = composed.forward_self(&x, None, &edges, false).unwrap();
-            let f = fused.forward_self(&x, None, &edges, false).unwrap();
+            let c = composed
+                .forward_self(&x, None, &edges, Mode::Training)
+                .unwrap();
+            let f = fused
+                .forward_self(&x, None, &edges, Mode::Inference)
+                .unwrap();
             let diff = max_abs_diff(&c, &f);
             assert!(
                 diff < 1e-4 * max_abs(&c).max(1.0),
@@ -760,28 +769,29 @@ mod tests {
         let many = Edges::new("many", &[0, 1, 1], &[0, 0, 0], 2, 1, &dev).unwrap();
         let xs = Tensor::randn(0f32, 1.0, (2, 8), &dev).unwrap();
         let r = Tensor::randn(0f32, 1.0, (2, 8), &dev).unwrap();
-        let kv = layer.keys_values(&xs, Some(&r), &few).unwrap();
+        let kv = layer
+            .keys_values(&xs, Some(&r), &few, Mode::Inference)
+            .unwrap();
         let xd = Tensor::randn(0f32, 1.0, (1, 8), &dev).unwrap();
         assert!(layer
-            .forward_bipartite_with(&kv, &xd, &few, 1, false)
+            .forward_bipartite_with(&kv, &xd, &few, 1, Mode::Inference)
             .is_ok());
         assert!(layer
-            .forward_bipartite_with(&kv, &xd, &many, 1, false)
+            .forward_bipartite_with(&kv, &xd, &many, 1, Mode::Inference)
             .is_err());
         // No edges (CAIP pruned them all): no edge embedding either, and the same result as the
         // uncached call.
         let none = Edges::new("none", &[], &[], 2, 1, &dev).unwrap();
-        let kv = layer.keys_values(&xs, None, &none).unwrap();
+        let kv = layer
+            .keys_values(&xs, None, &none, Mode::Inference)
+            .unwrap();
         let cached = layer
-            .forward_bipartite_with(&kv, &xd, &none, 1, false)
+            .forward_bipartite_with(&kv, &xd, &none, 1, Mode::Inference)
             .unwrap();
         let fresh = layer
-            .forward_bipartite(&xs, &xd, None, &none, 1, false)
+            .forward_bipartite(&xs, &xd, None, &none, 1, Mode::Inference)
             .unwrap();
-        assert_eq!(
-            crate::model::layers::tests::max_abs_diff(&cached, &fresh),
-            0.0
-        );
+        assert_eq!(crate::kernels::testing::max_abs_diff(&cached, &fresh), 0.0);
     }
 
     /// Edge list vs padded neighbours on the golden pl2a shape (24,531 edges into 1,900
@@ -881,7 +891,7 @@ mod tests {
             a.matmul(&kp).unwrap().reshape((n, inner)).unwrap()
         };
         let (a, b) = (edge_list(), padded());
-        let diff = crate::model::layers::tests::max_abs_diff(&a, &b);
+        let diff = crate::kernels::testing::max_abs_diff(&a, &b);
         println!(
             "edges {e}: edge list {:.2} ms, padded {:.2} ms (max diff {diff:.1e})",
             time(&edge_list),

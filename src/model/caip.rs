@@ -17,6 +17,7 @@
 
 use super::edges::Edges;
 use super::layers::linear;
+use super::Mode;
 use candle_core::{Device, Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
 
@@ -94,7 +95,7 @@ impl Caip {
         edges: Edges,
         rel: Tensor,
         num_src: usize,
-        train: bool,
+        mode: Mode,
     ) -> Result<Pruned> {
         let total = edges.len();
         if total == 0 {
@@ -114,7 +115,7 @@ impl Caip {
             .filter(|&e| s_host[e as usize] < theta)
             .collect();
         let kept = keep.len();
-        if train {
+        if mode == Mode::Training {
             // Every edge stays; `kept`/`pruned` say what inference would do with these weights
             // (the kept fraction that training logs report).
             let w = log_w.exp()?;
@@ -178,11 +179,11 @@ pub fn prune_optional(
     edges: Edges,
     rel: Tensor,
     num_src: usize,
-    train: bool,
+    mode: Mode,
 ) -> Result<(Edges, Tensor, Option<super::CaipCounts>, Option<Tensor>)> {
     match caip {
         Some(c) => {
-            let pr = c.apply(name, edges, rel, num_src, train)?;
+            let pr = c.apply(name, edges, rel, num_src, mode)?;
             let counts = super::CaipCounts {
                 kept: pr.kept,
                 pruned: pr.pruned,

@@ -16,6 +16,7 @@ use super::gru::Gru;
 use super::layers::MlpHead;
 use super::map_encoder::{embed_rel, MapEncoding};
 use super::CaipCounts;
+use super::Mode;
 use crate::graph::SceneInputs;
 use crate::scene::HISTORY_STEPS;
 use candle_core::{Device, Module, Result, Tensor, D};
@@ -100,12 +101,12 @@ impl Stage {
     }
 
     /// The context layers (one pass), without m2m.
-    fn context(&self, m: Tensor, c: &Context, train: bool) -> Result<Tensor> {
+    fn context(&self, m: Tensor, c: &Context, mode: Mode) -> Result<Tensor> {
         let mut m = m;
         for ((t2m, pl2m), a2m) in self.t2m.iter().zip(&self.pl2m).zip(&self.a2m) {
-            m = t2m.forward_bipartite(c.x_t, &m, c.t2m.1.as_ref(), &c.t2m.0, c.modes, train)?;
-            m = pl2m.forward_bipartite(c.x_pl, &m, c.pl2m.1.as_ref(), &c.pl2m.0, c.modes, train)?;
-            m = a2m.forward_bipartite(c.x_a_now, &m, c.a2m.1.as_ref(), &c.a2m.0, c.modes, train)?;
+            m = t2m.forward_bipartite(c.x_t, &m, c.t2m.1.as_ref(), &c.t2m.0, c.modes, mode)?;
+            m = pl2m.forward_bipartite(c.x_pl, &m, c.pl2m.1.as_ref(), &c.pl2m.0, c.modes, mode)?;
+            m = a2m.forward_bipartite(c.x_a_now, &m, c.a2m.1.as_ref(), &c.a2m.0, c.modes, mode)?;
         }
         Ok(m)
     }
@@ -113,16 +114,16 @@ impl Stage {
     /// Every context layer's keys and values, [t2m, pl2m, a2m] per layer: the context (sources
     /// and edges) is the same for every pass of a stage, so a stage that runs several passes
     /// computes them once.
-    fn keys_values(&self, c: &Context) -> Result<Vec<[KeysValues; 3]>> {
+    fn keys_values(&self, c: &Context, mode: Mode) -> Result<Vec<[KeysValues; 3]>> {
         self.t2m
             .iter()
             .zip(&self.pl2m)
             .zip(&self.a2m)
             .map(|((t2m, pl2m), a2m)| {
                 Ok([
-                    t2m.keys_values(c.x_t, c.t2m.1.as_ref(), &c.t2m.0)?,
-                    pl2m.keys_values(c.x_pl, c.pl2m.1.as_ref(), &c.pl2m.0)?,
-                    a2m.keys_values(c.x_a_now, c.a2m.1.as_ref(), &c.a2m.0)?,
+                    t2m.keys_values(c.x_t, c.t2m.1.as_ref(), &c.t2m.0, mode)?,
+                    pl2m.keys_values(c.x_pl, c.pl2m.1.as_ref(), &c.pl2m.0, mode)?,
+                    a2m.keys_values(c.x_a_now, c.a2m.1.as_ref(), &c.a2m.0, mode)?,
                 ])
             })
             .collect()
@@ -134,21 +135,21 @@ impl Stage {
         m: Tensor,
         c: &Context,
         kv: &[[KeysValues; 3]],
-        train: bool,
+        mode: Mode,
     ) -> Result<Tensor> {
         let mut m = m;
         for (((t2m, pl2m), a2m), [kt, kp, ka]) in
             self.t2m.iter().zip(&self.pl2m).zip(&self.a2m).zip(kv)
         {
-            m = t2m.forward_bipartite_with(kt, &m, &c.t2m.0, c.modes, train)?;
-            m = pl2m.forward_bipartite_with(kp, &m, &c.pl2m.0, c.modes, train)?;
-            m = a2m.forward_bipartite_with(ka, &m, &c.a2m.0, c.modes, train)?;
+            m = t2m.forward_bipartite_with(kt, &m, &c.t2m.0, c.modes, mode)?;
+            m = pl2m.forward_bipartite_with(kp, &m, &c.pl2m.0, c.modes, mode)?;
+            m = a2m.forward_bipartite_with(ka, &m, &c.a2m.0, c.modes, mode)?;
         }
         Ok(m)
     }
 
-    fn modes(&self, m: &Tensor, c: &Context, train: bool) -> Result<Tensor> {
-        self.m2m.forward_self(m, None, &c.m2m, train)
+    fn modes(&self, m: &Tensor, c: &Context, mode: Mode) -> Result<Tensor> {
+        self.m2m.forward_self(m, None, &c.m2m, mode)
     }
 }
 
@@ -274,7 +275,7 @@ impl Decoder {
         map: &MapEncoding,
         x_a: &Tensor,
         dev: &Device,
-        train: bool,
+        mode: Mode,
     ) -> Result<DecoderOutput> {
         let a = inputs.features.num_agents();
         let t = inputs.targets.len();
@@ -290,13 +291,13 @@ impl Decoder {
             .contiguous()?;
 
         let (t2m, rel) = upload("t2m", &inputs.t2m, 4, a * HISTORY_STEPS, t, dev)?;
-        let r_t2m = embed_rel(&self.r_t2m_emb, &t2m, &rel, &[])?;
+        let r_t2m = embed_rel(&self.r_t2m_emb, &t2m, &rel, &[], mode)?;
         let (pl2m, rel) = upload("pl2m", &inputs.pl2m, 3, p, t, dev)?;
         let (pl2m, rel, caip, caip_mean_weight) =
-            prune_optional(self.caip.as_ref(), "pl2m", pl2m, rel, p, train)?;
-        let r_pl2m = embed_rel(&self.r_pl2m_emb, &pl2m, &rel, &[])?;
+            prune_optional(self.caip.as_ref(), "pl2m", pl2m, rel, p, mode)?;
+        let r_pl2m = embed_rel(&self.r_pl2m_emb, &pl2m, &rel, &[], mode)?;
         let (a2m, rel) = upload("a2m", &inputs.a2m, 3, a, t, dev)?;
-        let r_a2m = embed_rel(&self.r_a2m_emb, &a2m, &rel, &[])?;
+        let r_a2m = embed_rel(&self.r_a2m_emb, &a2m, &rel, &[], mode)?;
         // m2m: every mode of a target attends to every mode of the same target, itself included.
         let mut src = Vec::with_capacity(t * k * k);
         let mut dst = Vec::with_capacity(t * k * k);
@@ -330,16 +331,16 @@ impl Decoder {
         let (mut locs, mut scales, mut heads, mut concs) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let propose_kv = if self.recurrent_steps > 1 {
-            Some(self.propose.keys_values(&ctx)?)
+            Some(self.propose.keys_values(&ctx, mode)?)
         } else {
             None
         };
         for _ in 0..self.recurrent_steps {
             m = match &propose_kv {
-                Some(kv) => self.propose.context_with(m, &ctx, kv, train)?,
-                None => self.propose.context(m, &ctx, train)?,
+                Some(kv) => self.propose.context_with(m, &ctx, kv, mode)?,
+                None => self.propose.context(m, &ctx, mode)?,
             };
-            m = self.propose.modes(&m, &ctx, train)?;
+            m = self.propose.modes(&m, &ctx, mode)?;
             locs.push(self.to_loc_propose_pos.forward(&m)?);
             scales.push(self.to_scale_propose_pos.forward(&m)?);
             if let Some(hh) = &self.heading {
@@ -374,12 +375,12 @@ impl Decoder {
         let width = traj.dim(2)?;
         let y = self
             .y_emb
-            .forward(Some(&traj.reshape((t * k * f, width))?), &[])?
+            .forward(Some(&traj.reshape((t * k * f, width))?), &[], mode)?
             .reshape((t * k, f, d))?;
         let h0 = self.traj_emb_h0.broadcast_as((t * k, d))?.contiguous()?;
         let m = self.traj_emb.forward(&y, &h0)?;
-        let m = self.refine.context(m, &ctx, train)?;
-        let m = self.refine.modes(&m, &ctx, train)?;
+        let m = self.refine.context(m, &ctx, mode)?;
+        let m = self.refine.modes(&m, &ctx, mode)?;
         let loc_refine =
             (self.to_loc_refine_pos.forward(&m)?.reshape((t * k, f, 2))? + loc_propose.detach())?;
         let scale_refine = ((self

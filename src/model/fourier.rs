@@ -1,13 +1,12 @@
 //! Fourier embedding (MODEL.md §2.2): continuous features → D through learnable frequencies and one
 //! small MLP per input dimension, plus categorical embeddings, then LayerNorm → ReLU → Linear.
 
-use super::fourier_fused::{self, FusedWeights};
-use super::layers::{
-    avx2_dispatch, layer_norm_relu_cat, linear, matmul, with_bias_column, LayerNorm,
-};
+use super::layers::{layer_norm_relu_cat, linear, with_bias_column, LayerNorm};
+use super::Mode;
+use crate::kernels::fourier::{self as kernel, FusedWeights};
+use crate::kernels::gemm::matmul;
 use candle_core::{Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
-use std::mem::MaybeUninit;
 use std::sync::{Arc, OnceLock};
 
 #[derive(Clone, Debug)]
@@ -21,7 +20,7 @@ pub struct FourierEmbedding {
     out_norm: LayerNorm,
     out: Linear,
     /// Host copies of the weights for the fused inference kernel, made on the first inference call
-    /// (weights that are not training variables never change).
+    /// (in inference the weights do not change, see [`Mode::Inference`]).
     fused: OnceLock<Arc<FusedWeights>>,
 }
 
@@ -64,18 +63,13 @@ impl FourierEmbedding {
         })
     }
 
-    /// Whether the fused inference kernel applies: continuous inputs, f32 on the CPU, and weights
-    /// that are not training variables (those need the composed ops' backward and change per step).
-    fn fusable(&self, u: &Tensor) -> bool {
-        match &self.freqs {
-            Some(f) => {
-                !f.is_variable()
-                    && !self.out.weight().is_variable()
-                    && u.device().is_cpu()
-                    && u.dtype() == candle_core::DType::F32
-            }
-            None => false,
-        }
+    /// Whether the fused kernel runs: in inference, for continuous inputs in f32 on the CPU (the
+    /// only kernel written); training needs the composed ops' backward.
+    fn fused_runs(&self, u: &Tensor, mode: Mode) -> bool {
+        mode == Mode::Inference
+            && self.freqs.is_some()
+            && u.device().is_cpu()
+            && u.dtype() == candle_core::DType::F32
     }
 
     /// [W_1 … W_n Σ b_d]: the second Linears side by side with their summed bias as a last column.
@@ -127,8 +121,14 @@ impl FourierEmbedding {
     }
 
     /// `continuous`: [N, D_in] (required iff D_in > 0); `categorical`: embeddings [N, D] to add.
-    pub fn forward(&self, continuous: Option<&Tensor>, categorical: &[&Tensor]) -> Result<Tensor> {
-        if let Some(u) = continuous.filter(|u| self.fusable(u)) {
+    /// Inference runs the fused kernel, training the composed ops.
+    pub fn forward(
+        &self,
+        continuous: Option<&Tensor>,
+        categorical: &[&Tensor],
+        mode: Mode,
+    ) -> Result<Tensor> {
+        if let Some(u) = continuous.filter(|u| self.fused_runs(u, mode)) {
             let mut cat: Option<Tensor> = None;
             for c in categorical {
                 cat = Some(match cat {
@@ -136,7 +136,7 @@ impl FourierEmbedding {
                     None => (*c).clone(),
                 });
             }
-            return fourier_fused::forward(&self.fused_weights()?, u, cat.as_ref());
+            return kernel::embed(&self.fused_weights()?, u, cat.as_ref());
         }
         self.forward_composed(continuous, categorical)
     }
@@ -157,7 +157,7 @@ impl FourierEmbedding {
             // that each first Linear's bias rides inside its matmul), one batched matmul with the
             // per-dimension weights [W_d | b_d] → [D_in, N, D], then one op for the D_in
             // LayerNorms and ReLUs that writes the [N, D_in·D] input of the joint second Linear.
-            let z = u.contiguous()?.apply_op2(freqs, FourierFeatures)?;
+            let z = kernel::features(u, freqs)?;
             let w1 = self
                 .first
                 .iter()
@@ -185,170 +185,6 @@ impl FourierEmbedding {
         };
         let hn = layer_norm_relu_cat(&h.unsqueeze(0)?, &[&self.out_norm])?;
         matmul(&hn, &with_bias_column(&self.out)?.t()?)
-    }
-}
-
-/// For u [N, D_in] and frequencies Φ [D_in, F]: z [D_in, N, 2F + 2] with
-/// z[d, i] = [cos φ (F), sin φ (F), u_id, 1], φ = (u_id · Φ_d) · 2 · π rounded in f32 step by step
-/// as the reference does. One pass instead of mul/affine/cos/sin/cat per dimension, with cos and
-/// sin from one shared range reduction (libm's scalar f32 cos and sin were the largest single cost
-/// of the edge embeddings), vectorised (AVX2 where available, see `layers::avx2_dispatch`).
-struct FourierFeatures;
-
-/// (cos x, sin x) for an f32 argument: reduction by π/2 in f64 (exact enough for |x| < 10⁶), then
-/// Taylor polynomials on [−π/4, π/4] (error < 1e-9, far below f32 resolution). Branch-free (the
-/// quadrant picks and signs are bit operations), so that loops over it vectorise.
-#[inline(always)]
-fn cos_sin(x: f32) -> (f32, f32) {
-    // Round to nearest by the 1.5·2⁵² trick: `f64::round` is a libm call on baseline x86-64. The
-    // low mantissa bits of t then hold the quadrant k mod 4 (1.5·2⁵² is a multiple of 4).
-    const MAGIC: f64 = 6_755_399_441_055_744.0;
-    let x = x as f64;
-    let t = x * std::f64::consts::FRAC_2_PI + MAGIC;
-    let k = t - MAGIC;
-    let q = t.to_bits();
-    let r = x - k * std::f64::consts::FRAC_PI_2;
-    let r2 = r * r;
-    let s = r
-        * (1.0
-            + r2 * (-1.0 / 6.0
-                + r2 * (1.0 / 120.0
-                    + r2 * (-1.0 / 5040.0 + r2 * (1.0 / 362880.0 - r2 / 39916800.0)))));
-    let c = 1.0
-        + r2 * (-0.5
-            + r2 * (1.0 / 24.0
-                + r2 * (-1.0 / 720.0
-                    + r2 * (1.0 / 40320.0 + r2 * (-1.0 / 3628800.0 + r2 / 479001600.0)))));
-    // Quadrant k: (cos, sin) = (c, s), (−s, c), (−c, −s), (s, −c) for k mod 4 = 0, 1, 2, 3.
-    let (a, b) = if q & 1 == 0 { (c, s) } else { (s, c) };
-    let a = f64::from_bits(a.to_bits() ^ (((q + 1) & 2) << 62));
-    let b = f64::from_bits(b.to_bits() ^ ((q & 2) << 62));
-    (a as f32, b as f32)
-}
-
-#[inline(always)]
-fn phase(u: f32, f: f32) -> f32 {
-    u * f * 2.0 * std::f32::consts::PI
-}
-
-/// One feature row: `row` (2F + 2 slots, all written) = [cos φ, sin φ, x, 1] for the frequencies
-/// `f`.
-#[inline(always)]
-pub(super) fn feature_row(x: f32, f: &[f32], row: &mut [MaybeUninit<f32>]) {
-    let nf = f.len();
-    let (cos, rest) = row.split_at_mut(nf);
-    let (sin, tail) = rest.split_at_mut(nf);
-    for ((c, s), &fk) in cos.iter_mut().zip(sin.iter_mut()).zip(f) {
-        let (cv, sv) = cos_sin(phase(x, fk));
-        c.write(cv);
-        s.write(sv);
-    }
-    tail[0].write(x);
-    tail[1].write(1.0);
-}
-
-avx2_dispatch! {
-    /// Rows `first..` of the features of one input dimension (`u` strided by `du`); writes every
-    /// slot of `out`.
-    fn feature_rows(u: &[f32], du: usize, f: &[f32], first: usize, out: &mut [MaybeUninit<f32>]) {
-        let w = 2 * f.len() + 2;
-        for (i, row) in out.chunks_exact_mut(w).enumerate() {
-            feature_row(u[(first + i) * du], f, row);
-        }
-    }
-}
-
-impl candle_core::CustomOp2 for FourierFeatures {
-    fn name(&self) -> &'static str {
-        "lanet-fourier-features"
-    }
-
-    fn cpu_fwd(
-        &self,
-        su: &candle_core::CpuStorage,
-        lu: &candle_core::Layout,
-        sf: &candle_core::CpuStorage,
-        lf: &candle_core::Layout,
-    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        let u = f32_contiguous(su, lu, "input")?;
-        let f = f32_contiguous(sf, lf, "frequencies")?;
-        let (n, din) = lu.shape().dims2()?;
-        let (fd, nf) = lf.shape().dims2()?;
-        if fd != din {
-            candle_core::bail!("Fourier features: {din} input dimensions, {fd} frequency rows");
-        }
-        let w = 2 * nf + 2;
-        // Rows of the [D_in·N, w] output in parallel blocks; a block may span two dimensions.
-        // SAFETY: the loop covers the whole block (`take` rows at a time, until it is empty), and
-        // `feature_rows` writes every slot of the rows it is given.
-        let z = unsafe {
-            super::layers::uninit_row_blocks(din * n, w, |first, chunk| {
-                let (mut row, mut rest) = (first, chunk);
-                while !rest.is_empty() {
-                    let (d, i) = (row / n, row % n);
-                    let take = (n - i).min(rest.len() / w);
-                    let (head, tail) = rest.split_at_mut(take * w);
-                    feature_rows(&u[d..], din, &f[d * nf..(d + 1) * nf], i, head);
-                    rest = tail;
-                    row += take;
-                }
-            })
-        };
-        Ok((candle_core::CpuStorage::F32(z), (din, n, w).into()))
-    }
-
-    fn bwd(
-        &self,
-        u: &Tensor,
-        f: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (n, din) = u.dims2()?;
-        let nf = f.dim(1)?;
-        let uv = u.flatten_all()?.to_vec1::<f32>()?;
-        let fv = f.flatten_all()?.to_vec1::<f32>()?;
-        let g = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let w = 2 * nf + 2;
-        let tau = 2.0 * std::f32::consts::PI;
-        let mut gu = vec![0f32; uv.len()];
-        let mut gf = vec![0f32; fv.len()];
-        for d in 0..din {
-            let fd = &fv[d * nf..(d + 1) * nf];
-            let gfd = &mut gf[d * nf..(d + 1) * nf];
-            for (i, gr) in g[d * n * w..(d + 1) * n * w].chunks_exact(w).enumerate() {
-                // d/dφ: cos → −sin, sin → cos; dφ/du = 2πΦ, dφ/dΦ = 2πu; the constant column has
-                // no gradient.
-                let x = uv[i * din + d];
-                let mut acc = gr[2 * nf];
-                for (k, &fk) in fd.iter().enumerate() {
-                    let (c, s) = cos_sin(phase(x, fk));
-                    let dphi = -s * gr[k] + c * gr[nf + k];
-                    acc += dphi * tau * fk;
-                    gfd[k] += dphi * tau * x;
-                }
-                gu[i * din + d] = acc;
-            }
-        }
-        Ok((
-            Some(Tensor::from_vec(gu, u.shape(), u.device())?),
-            Some(Tensor::from_vec(gf, f.shape(), f.device())?),
-        ))
-    }
-}
-
-fn f32_contiguous<'a>(
-    s: &'a candle_core::CpuStorage,
-    l: &candle_core::Layout,
-    what: &str,
-) -> Result<&'a [f32]> {
-    let v = match s {
-        candle_core::CpuStorage::F32(v) => v,
-        _ => candle_core::bail!("Fourier features: {what} must be f32"),
-    };
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("Fourier features: {what} must be contiguous"),
     }
 }
 
@@ -387,100 +223,6 @@ mod tests {
             .collect()
     }
 
-    #[test]
-    fn fast_cos_sin_is_accurate() {
-        for i in -20000..20000 {
-            let x = i as f32 * 0.0517;
-            let (c, s) = cos_sin(x);
-            assert!(
-                (c as f64 - (x as f64).cos()).abs() < 2e-7
-                    && (s as f64 - (x as f64).sin()).abs() < 2e-7,
-                "{x}"
-            );
-        }
-    }
-
-    /// The custom op's layout ([D_in, N, 2F + 2]) and its gradients against finite differences of
-    /// its forward, with two input dimensions.
-    #[test]
-    fn fourier_features_backward() {
-        let dev = Device::Cpu;
-        let u = candle_core::Var::new(&[[0.3f32, 2.1], [-1.2, 0.4]], &dev).unwrap();
-        let f = candle_core::Var::new(&[[0.7f32, -0.2, 1.1], [0.5, 0.9, -1.3]], &dev).unwrap();
-        let z = u
-            .as_tensor()
-            .apply_op2(f.as_tensor(), FourierFeatures)
-            .unwrap();
-        assert_eq!(z.dims(), &[2, 2, 8]);
-        let row = z.get(1).unwrap().get(0).unwrap().to_vec1::<f32>().unwrap();
-        let phi = 2.1f64 * 0.9 * 2.0 * std::f64::consts::PI;
-        assert!(
-            (row[1] as f64 - phi.cos()).abs() < 1e-6 && (row[4] as f64 - phi.sin()).abs() < 1e-6
-        );
-        assert_eq!((row[6], row[7]), (2.1, 1.0));
-        let probe = Tensor::randn(0f32, 1.0, (2, 2, 8), &dev).unwrap();
-        let loss = |u: &Tensor, f: &Tensor| {
-            u.apply_op2(f, FourierFeatures)
-                .unwrap()
-                .mul(&probe)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-        };
-        let g = u
-            .as_tensor()
-            .apply_op2(f.as_tensor(), FourierFeatures)
-            .unwrap()
-            .mul(&probe)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        let h = 1e-3f32;
-        for (var, is_u) in [(&u, true), (&f, false)] {
-            let grad = g
-                .get(var.as_tensor())
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap();
-            let base = var
-                .as_tensor()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap();
-            for i in 0..base.len() {
-                let shifted = |d: f32| {
-                    let mut v = base.clone();
-                    v[i] += d;
-                    Tensor::from_vec(v, var.shape(), &dev).unwrap()
-                };
-                let (up, dn) = if is_u {
-                    (
-                        loss(&shifted(h), f.as_tensor()),
-                        loss(&shifted(-h), f.as_tensor()),
-                    )
-                } else {
-                    (
-                        loss(u.as_tensor(), &shifted(h)),
-                        loss(u.as_tensor(), &shifted(-h)),
-                    )
-                };
-                let fd = (up - dn) / (2.0 * h);
-                assert!(
-                    (fd - grad[i]).abs() < 2e-2 * fd.abs().max(1.0),
-                    "{i}: {fd} vs {}",
-                    grad[i]
-                );
-            }
-        }
-    }
-
     /// FE(3) with one categorical embedding against MODEL.md §2.2 written out in f64.
     #[test]
     fn matches_hand_computed_embedding() {
@@ -502,7 +244,7 @@ mod tests {
         let u = Tensor::new(&[[1.5f32, -0.3, 2.0], [0.0, 0.7, -1.2]], &dev).unwrap();
         let cat = Tensor::randn(0f32, 1.0, (2, d), &dev).unwrap();
         let ours = fe
-            .forward(Some(&u), &[&cat])
+            .forward(Some(&u), &[&cat], Mode::Training)
             .unwrap()
             .to_dtype(DType::F64)
             .unwrap()
@@ -563,7 +305,7 @@ mod tests {
     /// that are not multiples of the kernel's block and large enough to run in parallel blocks.
     #[test]
     fn fused_matches_composed() {
-        use crate::model::layers::tests::{max_abs, max_abs_diff};
+        use crate::kernels::testing::{max_abs, max_abs_diff};
         let dev = Device::Cpu;
         for (din, d, nf, n, with_cat) in [
             (1, 16, 4, 5, false),
@@ -583,13 +325,13 @@ mod tests {
             let cat = Tensor::randn(0f32, 1.0, (n, d), &dev).unwrap();
             let cats: Vec<&Tensor> = if with_cat { vec![&cat] } else { vec![] };
             let composed = emb.forward_composed(Some(&u), &cats).unwrap();
-            assert!(
-                !emb.fusable(&u),
-                "training variables must take the composed path"
+            let training = emb.forward(Some(&u), &cats, Mode::Training).unwrap();
+            assert_eq!(
+                max_abs_diff(&composed, &training),
+                0.0,
+                "training runs the composed ops"
             );
-            let fused =
-                fourier_fused::forward(&emb.fused_weights().unwrap(), &u, with_cat.then_some(&cat))
-                    .unwrap();
+            let fused = emb.forward(Some(&u), &cats, Mode::Inference).unwrap();
             let diff = max_abs_diff(&composed, &fused);
             let scale = max_abs(&composed);
             assert!(

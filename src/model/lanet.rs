@@ -5,7 +5,7 @@ use super::agent_encoder::AgentEncoder;
 use super::config::Config;
 use super::decoder::{Decoder, HeadingOutput};
 use super::map_encoder::{MapEncoder, MapEncoding};
-use super::CaipCounts;
+use super::{CaipCounts, Mode};
 use crate::graph::features::STEPS;
 use crate::graph::SceneInputs;
 use crate::scene::CURRENT_STEP;
@@ -19,7 +19,7 @@ pub struct LaNet {
     agent_encoder: AgentEncoder,
     decoder: Decoder,
     device: Device,
-    train: bool,
+    mode: Mode,
 }
 
 /// CAIP counts of one forward, per pruned edge set (`None` where CAIP does not run).
@@ -92,7 +92,7 @@ pub struct Forecast {
 
 impl LaNet {
     /// Builds the model from a `VarBuilder` (safetensors for inference, a `VarMap` for training —
-    /// see [`super::weights`]). Starts in eval mode.
+    /// see [`super::weights`]). Starts in [`Mode::Inference`].
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         cfg.validate()
             .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
@@ -102,7 +102,7 @@ impl LaNet {
             agent_encoder: AgentEncoder::new(&vb.pp("encoder.agent_encoder"), cfg)?,
             decoder: Decoder::new(&vb.pp("decoder"), cfg)?,
             device: vb.device().clone(),
-            train: false,
+            mode: Mode::Inference,
         })
     }
 
@@ -114,18 +114,18 @@ impl LaNet {
         &self.device
     }
 
-    /// Training mode: dropout on, CAIP re-weights instead of pruning.
-    pub fn set_train(&mut self, train: bool) {
-        self.train = train;
+    /// How the next forwards compute ([`Mode`]).
+    pub fn set_mode(&mut self, mode: Mode) {
+        self.mode = mode;
     }
 
-    pub fn is_train(&self) -> bool {
-        self.train
+    pub fn mode(&self) -> Mode {
+        self.mode
     }
 
     /// The agent-independent part; cache it per map and pass it to [`LaNet::forward`].
     pub fn encode_map(&self, inputs: &SceneInputs) -> Result<MapEncoding> {
-        self.map_encoder.forward(inputs, &self.device, self.train)
+        self.map_encoder.forward(inputs, &self.device, self.mode)
     }
 
     /// Full forward. `map`: an encoding of exactly this input's polygon set computed earlier, or
@@ -138,11 +138,11 @@ impl LaNet {
         let t0 = std::time::Instant::now();
         let enc = self
             .agent_encoder
-            .forward(inputs, &map, &self.device, self.train)?;
+            .forward(inputs, &map, &self.device, self.mode)?;
         let t1 = std::time::Instant::now();
         let dec = self
             .decoder
-            .forward(inputs, &map, &enc.x_a, &self.device, self.train)?;
+            .forward(inputs, &map, &enc.x_a, &self.device, self.mode)?;
         let stage_times = StageTimes {
             agent_encoder: t1 - t0,
             decoder: t1.elapsed(),

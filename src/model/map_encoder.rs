@@ -7,6 +7,7 @@ use super::config::Config;
 use super::edges::{upload, Edges};
 use super::fourier::FourierEmbedding;
 use super::layers::embedding;
+use super::Mode;
 use crate::graph::SceneInputs;
 use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::{Embedding, VarBuilder};
@@ -118,7 +119,7 @@ impl MapEncoder {
         })
     }
 
-    pub fn forward(&self, inputs: &SceneInputs, dev: &Device, train: bool) -> Result<MapEncoding> {
+    pub fn forward(&self, inputs: &SceneInputs, dev: &Device, mode: Mode) -> Result<MapEncoding> {
         let f = &inputs.features;
         let (q, p) = (f.num_points(), f.num_polygons());
         for (field, len) in [
@@ -191,19 +192,20 @@ impl MapEncoder {
                     dev,
                 )?)?;
                 (
-                    self.x_pt_emb.forward(Some(&mag), &[&t_pt, &s_pt, &k_pt])?,
-                    self.x_pl_emb.forward(None, &[&t_pl, &i_pl, &k_pl])?,
+                    self.x_pt_emb
+                        .forward(Some(&mag), &[&t_pt, &s_pt, &k_pt], mode)?,
+                    self.x_pl_emb.forward(None, &[&t_pl, &i_pl, &k_pl], mode)?,
                 )
             }
             _ => (
-                self.x_pt_emb.forward(Some(&mag), &[&t_pt, &s_pt])?,
-                self.x_pl_emb.forward(None, &[&t_pl, &i_pl])?,
+                self.x_pt_emb.forward(Some(&mag), &[&t_pt, &s_pt], mode)?,
+                self.x_pl_emb.forward(None, &[&t_pl, &i_pl], mode)?,
             ),
         };
 
         // Edge sets and their relative embeddings (computed once, shared by all layers).
         let (pt2pl, rel) = upload("pt2pl", &inputs.pt2pl, 3, q, p, dev)?;
-        let r_pt2pl = embed_rel(&self.r_pt2pl_emb, &pt2pl, &rel, &[])?;
+        let r_pt2pl = embed_rel(&self.r_pt2pl_emb, &pt2pl, &rel, &[], mode)?;
         let (pl2pl, rel) = upload("pl2pl", &inputs.pl2pl, 3, p, p, dev)?;
         if inputs.pl2pl_type.len() != pl2pl.len() {
             candle_core::bail!(
@@ -221,7 +223,7 @@ impl MapEncoder {
                 self.num_pl2pl_types,
                 dev,
             )?)?;
-            embed_rel(&self.r_pl2pl_emb, &pl2pl, &rel, &[&ty])?
+            embed_rel(&self.r_pl2pl_emb, &pl2pl, &rel, &[&ty], mode)?
         };
         let pt2pt = match &self.r_pt2pt_emb {
             Some(emb) => {
@@ -229,7 +231,7 @@ impl MapEncoder {
                     candle_core::bail!("pt2pt: the model uses point-to-point attention but the inputs have no pt2pt edges");
                 }
                 let (e, rel) = upload("pt2pt", &inputs.pt2pt, 3, q, q, dev)?;
-                let r = embed_rel(emb, &e, &rel, &[])?;
+                let r = embed_rel(emb, &e, &rel, &[], mode)?;
                 Some((e, r))
             }
             None => None,
@@ -239,11 +241,11 @@ impl MapEncoder {
             self.pt2pl_layers.iter().zip(&self.pl2pl_layers).enumerate()
         {
             if let (Some((e, r)), Some(layer)) = (&pt2pt, self.pt2pt_layers.get(i)) {
-                x_pt = layer.forward_self(&x_pt, r.as_ref(), e, train)?;
+                x_pt = layer.forward_self(&x_pt, r.as_ref(), e, mode)?;
             }
             x_pl =
-                pt2pl_layer.forward_bipartite(&x_pt, &x_pl, r_pt2pl.as_ref(), &pt2pl, 1, train)?;
-            x_pl = pl2pl_layer.forward_self(&x_pl, r_pl2pl.as_ref(), &pl2pl, train)?;
+                pt2pl_layer.forward_bipartite(&x_pt, &x_pl, r_pt2pl.as_ref(), &pt2pl, 1, mode)?;
+            x_pl = pl2pl_layer.forward_self(&x_pl, r_pl2pl.as_ref(), &pl2pl, mode)?;
         }
         Ok(MapEncoding { x_pl, x_pt })
     }
@@ -255,10 +257,11 @@ pub(crate) fn embed_rel(
     edges: &Edges,
     rel: &Tensor,
     cat: &[&Tensor],
+    mode: Mode,
 ) -> Result<Option<Tensor>> {
     if edges.is_empty() {
         Ok(None)
     } else {
-        emb.forward(Some(rel), cat).map(Some)
+        emb.forward(Some(rel), cat, mode).map(Some)
     }
 }

@@ -110,7 +110,7 @@ impl Trainer {
         cfg.check()?;
         let varmap = VarMap::new();
         let mut model = weights::init(&cfg.model, &varmap, &Device::Cpu, cfg.init_seed)?;
-        model.set_train(true);
+        model.set_mode(crate::model::Mode::Training);
         let vars = varmap
             .data()
             .lock()

@@ -4,7 +4,7 @@
 //! logit bias and value gate) and the weighted sum — with the per-edge rows in a small buffer that
 //! stays in cache.
 //!
-//! Why: the composed path (`AttentionLayer::aggregate`'s training branch: LayerNorm, Linear,
+//! Why: the composed path (`model::attention::AttentionLayer::aggregate` in training: LayerNorm, Linear,
 //! gather-add, scores, softmax, aggregate, plus a bias add and a gate multiply under CAIP) writes
 //! and reads back [E, D], [E, 2·inner] (twice) and [E, K·H] (three to five times) intermediates per
 //! layer call and dispatches each op to the worker pool separately. Here only q, the node keys and
@@ -14,9 +14,11 @@
 //! arithmetic and its order (edges in list order within a destination) are the composed ops', so
 //! the two paths agree to rounding of the edge projection's matmul (`tests::fused_matches_composed`).
 
-use super::fourier_fused::block_matmul;
-use super::layers::{add_matmul_flops, avx2_dispatch, par_row_blocks_when, row_stats, uninit_rows};
+use super::gemm::{add_matmul_flops, block_matmul};
+use super::layer_norm::row_stats;
 use super::ops::{axpy, check, dot, with_rows, HeadShape, Rows, Segments};
+use super::parallel::{par_row_blocks_when, uninit_rows};
+use super::simd::avx2_dispatch;
 use candle_core::{Result, Tensor};
 
 /// Host copies of a layer's edge-embedding path: `attn_prenorm_r` and [W_kr | W_vr] (no bias: the

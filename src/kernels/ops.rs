@@ -1,4 +1,4 @@
-//! Fused kernels of the edge-list attention (`attention::AttentionLayer::aggregate`), each a candle
+//! Fused kernels of the edge-list attention (`model::attention::AttentionLayer::aggregate`), each a candle
 //! custom op with a hand-written backward (the model is trained through them).
 //!
 //! Why: composed from candle ops, one attention layer gathered q per edge ([E, K·inner], K modes),
@@ -15,7 +15,9 @@
 //! composed version's, so results agree to the last bit or so. k and v may be column slices of one
 //! wider [E, 2·inner] tensor (the fused K/V projection): rows only need a constant stride.
 
-use super::layers::{avx2_dispatch, par_row_blocks, par_rows, uninit_row_blocks, uninit_rows};
+use super::parallel::{par_row_blocks, par_rows, uninit_row_blocks, uninit_rows};
+use super::simd::avx2_dispatch;
+use super::storage::f32_data;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Storage, Tensor};
 use std::mem::MaybeUninit;
 use std::sync::Arc;
@@ -115,9 +117,7 @@ impl Rows<'_> {
 }
 
 fn rows<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<Rows<'a>> {
-    let CpuStorage::F32(v) = s else {
-        candle_core::bail!("attention kernel: {what} must be f32");
-    };
+    let v = f32_data(s, "attention kernel", what)?;
     let &[rows, width] = l.dims() else {
         candle_core::bail!("attention kernel: {what} must be 2-D, got {:?}", l.dims());
     };
@@ -608,7 +608,7 @@ impl CustomOp2 for GatherAdd {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::layers::tests::{max_abs_diff, probe_backward};
+    use crate::kernels::testing::{max_abs_diff, probe_backward};
     use candle_core::{Device, Var, D};
 
     /// The composed candle version the kernels replace (the model's previous code path).

@@ -8,8 +8,13 @@
 //! Anything these ops do not cover (non-f32, a non-CPU device, ranks other than 2 and 3, batch
 //! strides gemm cannot step through) goes to candle's own matmul, so they are drop-in.
 //! Backward passes are candle ops (training is not the latency path).
+//!
+//! Every matmul the model runs is counted here ([`take_matmul_flops`]), for `lanet bench`.
 
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use super::parallel::uninit_rows;
+use super::storage::f32_from_offset;
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, D};
+use std::cell::Cell;
 
 /// candle's own thread count (RAYON_NUM_THREADS), as its matmul uses.
 fn parallelism() -> gemm::Parallelism {
@@ -21,10 +26,7 @@ fn parallelism() -> gemm::Parallelism {
 
 /// The f32 data of a storage, from the layout's start offset.
 fn data<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    match s {
-        CpuStorage::F32(v) => Ok(&v[l.start_offset()..]),
-        _ => candle_core::bail!("gemm: {what} must be f32"),
-    }
+    f32_from_offset(s, l, "gemm", what)
 }
 
 /// A rank-2 operand: rows × cols with row stride `rs` and column stride `cs` (any transposed view).
@@ -61,27 +63,31 @@ unsafe fn gemm_into(
     rhs: *const f32,
     b: Mat,
 ) {
-    gemm::gemm(
-        a.rows,
-        b.cols,
-        a.cols,
-        dst,
-        1,
-        b.cols as isize,
-        read_dst,
-        lhs,
-        a.cs,
-        a.rs,
-        rhs,
-        b.cs,
-        b.rs,
-        1.0f32,
-        1.0f32,
-        false,
-        false,
-        false,
-        parallelism(),
-    )
+    // SAFETY: forwarded to the caller: `dst` holds the m × n output (row stride n, column stride
+    // 1) and the operands cover what their strides address.
+    unsafe {
+        gemm::gemm(
+            a.rows,
+            b.cols,
+            a.cols,
+            dst,
+            1,
+            b.cols as isize,
+            read_dst,
+            lhs,
+            a.cs,
+            a.rs,
+            rhs,
+            b.cs,
+            b.rs,
+            1.0f32,
+            1.0f32,
+            false,
+            false,
+            false,
+            parallelism(),
+        )
+    }
 }
 
 /// `a · b` for rank-2 operands, or rank-3 ones whose batches gemm can step through one by one.
@@ -228,7 +234,7 @@ impl CustomOp3 for Affine {
         // tens of MB, and a one-thread fill cost more than the memset it replaces.
         // SAFETY: every row is written in full.
         let mut out = unsafe {
-            super::layers::uninit_rows(x.rows, wt.cols, |_, row| {
+            uninit_rows(x.rows, wt.cols, |_, row| {
                 for (o, &b) in row.iter_mut().zip(bias) {
                     o.write(b);
                 }
@@ -257,13 +263,50 @@ impl CustomOp3 for Affine {
     }
 }
 
+/// y = x · wᵀ for a block: x [m, k] row-major, w [n, k] row-major, y [m, n] row-major (written),
+/// on the calling thread (the fused kernels call it per block of rows, from their own threads).
+///
+/// # Safety
+/// `y` must be valid for writes of m·n values.
+pub(crate) unsafe fn block_matmul(m: usize, n: usize, k: usize, x: &[f32], w: &[f32], y: *mut f32) {
+    assert!(
+        x.len() >= m * k && w.len() >= n * k,
+        "block_matmul: operands too short"
+    );
+    // SAFETY: x and w hold the m·k and n·k values the strides address (asserted above); the
+    // caller guarantees that `y` has room for m·n.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            y,
+            1,
+            n as isize,
+            false,
+            x.as_ptr(),
+            1,
+            k as isize,
+            w.as_ptr(),
+            k as isize,
+            1,
+            1.0f32,
+            1.0f32,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
+}
+
 fn on_cpu_f32(ts: &[&Tensor]) -> bool {
     ts.iter()
         .all(|t| t.device().is_cpu() && t.dtype() == candle_core::DType::F32)
 }
 
 /// `a · b` (rank 2, or rank 3 with matching batches), falling back to candle's matmul elsewhere.
-pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+fn matmul_uncounted(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     if on_cpu_f32(&[a, b]) && batched(a.layout(), b.layout()).is_some() {
         a.apply_op2(b, MatMul)
     } else {
@@ -272,21 +315,59 @@ pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
 }
 
 /// `x · wᵀ (+ bias)` for a 2-D x, falling back to candle's Linear elsewhere.
-pub fn linear(l: &candle_nn::Linear, x: &Tensor) -> Result<Tensor> {
+fn linear_uncounted(l: &candle_nn::Linear, x: &Tensor) -> Result<Tensor> {
     use candle_core::Module;
     match l.bias() {
         Some(b) if x.rank() == 2 && on_cpu_f32(&[x, l.weight(), b]) => {
             x.apply_op3(l.weight(), b, Affine)
         }
-        None if x.rank() == 2 => matmul(x, &l.weight().t()?),
+        None if x.rank() == 2 => matmul_uncounted(x, &l.weight().t()?),
         _ => l.forward(x),
     }
+}
+
+thread_local! {
+    /// Matmul FLOPs (2·m·n·k) run on this thread through [`matmul`] and [`linear_forward`]:
+    /// `lanet bench` compares them with the CPU's matmul peak. A forward runs its ops on the
+    /// calling thread (candle parallelises inside ops), so a per-thread count is the forward's.
+    static MATMUL_FLOPS: Cell<u64> = const { Cell::new(0) };
+}
+
+fn count_matmul(out: &Tensor, k: usize) {
+    add_matmul_flops(2 * (out.elem_count() * k) as u64);
+}
+
+/// Adds matmul FLOPs done outside [`matmul`] / [`linear_forward`] (kernels that call gemm
+/// themselves) to this thread's count.
+pub fn add_matmul_flops(flops: u64) {
+    MATMUL_FLOPS.with(|c| c.set(c.get() + flops));
+}
+
+/// The matmul FLOPs counted on this thread since the previous call (which resets the count).
+pub fn take_matmul_flops() -> u64 {
+    MATMUL_FLOPS.with(|c| c.replace(0))
+}
+
+/// `a.matmul(b)` without a zero-filled output (this module), counted in [`take_matmul_flops`].
+pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let out = matmul_uncounted(a, b)?;
+    count_matmul(&out, a.dim(D::Minus1)?);
+    Ok(out)
+}
+
+/// `l.forward(x)` with the bias fused into the matmul (this module), counted in
+/// [`take_matmul_flops`]. `x` should be 2-D (rows × features): candle's 3-D Linear runs a slow
+/// batched loop.
+pub fn linear_forward(l: &candle_nn::Linear, x: &Tensor) -> Result<Tensor> {
+    let out = linear_uncounted(l, x)?;
+    count_matmul(&out, x.dim(D::Minus1)?);
+    Ok(out)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::layers::tests::{max_abs_diff, probe_backward};
+    use crate::kernels::testing::{max_abs_diff, probe_backward};
     use candle_core::{Device, Var};
 
     /// Forward and backward against candle's matmul, on contiguous, transposed and batched (one
@@ -346,7 +427,7 @@ mod tests {
         // A transposed view as x too: the strides go straight to gemm.
         let xt = x.t().unwrap().contiguous().unwrap().t().unwrap();
         for input in [x.as_tensor().clone(), xt] {
-            let ours = linear(&l, &input).unwrap();
+            let ours = linear_forward(&l, &input).unwrap();
             let theirs = l.forward(&input).unwrap();
             assert!(max_abs_diff(&ours, &theirs) < 1e-5);
             let probe = Tensor::randn(0f32, 1.0, ours.shape(), &dev).unwrap();
@@ -392,7 +473,7 @@ mod bench {
                 best
             };
             let c = time(&|| l.forward(&x).unwrap());
-            let ours = time(&|| linear(&l, &x).unwrap());
+            let ours = time(&|| linear_forward(&l, &x).unwrap());
             let mm_c = time(&|| x.matmul(&l.weight().t().unwrap()).unwrap());
             let mm = time(&|| matmul(&x, &l.weight().t().unwrap()).unwrap());
             println!("[{n}, {i}] -> {o}: linear candle {c:.3} ms ours {ours:.3} | matmul candle {mm_c:.3} ours {mm:.3}");

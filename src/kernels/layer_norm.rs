@@ -1,0 +1,382 @@
+//! LayerNorm over the last dimension as one custom op with its own backward: candle's fused
+//! `LayerNorm` and `ops::layer_norm` have *no* backward and fail silently (ARCHITECTURE.md,
+//! engineering notes), and the composed `ops::layer_norm_slow` costs about 8 tensor ops per call
+//! on the hottest path of the model. Optionally with the ReLU that follows most LayerNorms, and for
+//! G stacked inputs written side by side (the Fourier embedding's first LayerNorms).
+
+use super::parallel::uninit_row_blocks;
+use super::simd::avx2_dispatch;
+use super::storage::f32_contiguous;
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use std::mem::MaybeUninit;
+
+/// PyTorch's default LayerNorm epsilon, which the reference uses everywhere.
+pub const LN_EPS: f32 = 1e-5;
+
+/// relu?(LayerNorm(x) · w + b) over the last dimension of `x` (any shape [.., D]), differentiable
+/// in all three inputs.
+pub fn forward(x: &Tensor, w: &Tensor, b: &Tensor, relu: bool) -> Result<Tensor> {
+    x.contiguous()?.apply_op3(w, b, LayerNormOp::plain(relu))
+}
+
+/// relu(LayerNorm_g(x[g])) for G stacked inputs `x` [G, N, D], one LayerNorm each (weights and
+/// biases `w`, `b` [G·D], group after group), written side by side and followed by a column of 1s:
+/// [N, G·D + 1]. Differentiable in all three inputs.
+pub fn relu_groups_with_ones(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let (g, _, d) = x.dims3()?;
+    if w.dim(0)? != g * d {
+        candle_core::bail!(
+            "layer norm: norms of width {} for inputs of width {d}",
+            w.dim(0)? / g.max(1)
+        );
+    }
+    x.contiguous()?.apply_op3(
+        w,
+        b,
+        LayerNormOp {
+            relu: true,
+            groups: Some(g),
+        },
+    )
+}
+
+/// The fused op: y = (x − mean) / sqrt(var + eps) · w + b per row of the last dimension, then
+/// optionally ReLU. `groups: None`: any input shape [.., D], kept. `groups: Some(G)`: the input is
+/// [G, N, D], the weight and bias [G·D] (one LayerNorm per group), group g's rows land in columns
+/// g·D.. of a [N, G·D + 1] output whose last column is 1.
+struct LayerNormOp {
+    relu: bool,
+    groups: Option<usize>,
+}
+
+impl LayerNormOp {
+    fn plain(relu: bool) -> Self {
+        Self { relu, groups: None }
+    }
+
+    fn num_groups(&self) -> usize {
+        self.groups.unwrap_or(1)
+    }
+
+    /// Width of an output row: D, or G·D + 1 when grouped.
+    fn out_width(&self, d: usize) -> usize {
+        match self.groups {
+            Some(g) => g * d + 1,
+            None => d,
+        }
+    }
+}
+
+fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    f32_contiguous(s, l, "layer norm", what)
+}
+
+impl CustomOp3 for LayerNormOp {
+    fn name(&self) -> &'static str {
+        "lanet-layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sx: &CpuStorage,
+        lx: &Layout,
+        sw: &CpuStorage,
+        lw: &Layout,
+        sb: &CpuStorage,
+        lb: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(sx, lx, "input")?;
+        let w = f32_slice(sw, lw, "weight")?;
+        let b = f32_slice(sb, lb, "bias")?;
+        let g = self.num_groups();
+        let d = w.len() / g.max(1);
+        let dims = lx.dims();
+        if d == 0
+            || w.len() != g * d
+            || x.len() % d != 0
+            || b.len() != w.len()
+            || dims.last() != Some(&d)
+            || (self.groups.is_some() && (dims.len() != 3 || dims[0] != g))
+        {
+            candle_core::bail!(
+                "layer norm: input {dims:?} does not match {g} group(s) of width {d}"
+            );
+        }
+        let n = x.len() / (g * d);
+        let width = self.out_width(d);
+        let p = LnParams {
+            x,
+            w,
+            b,
+            n,
+            d,
+            relu: self.relu,
+            ones: self.groups.is_some(),
+        };
+        // SAFETY: `ln_block` writes every slot of the rows it is given.
+        let y = unsafe { uninit_row_blocks(n, width, |first, block| ln_block(&p, first, block)) };
+        let shape: Shape = match self.groups {
+            Some(_) => (n, width).into(),
+            None => lx.shape().clone(),
+        };
+        Ok((CpuStorage::F32(y), shape))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let g = self.num_groups();
+        let d = w.dim(0)? / g;
+        let width = self.out_width(d);
+        let xs = x.flatten_all()?.to_vec1::<f32>()?;
+        let ws = w.to_vec1::<f32>()?;
+        let bs = b.to_vec1::<f32>()?;
+        let gs = grad.flatten_all()?.to_vec1::<f32>()?;
+        let n = xs.len() / (g * d);
+        let mut dx = vec![0f32; xs.len()];
+        let mut dw = vec![0f32; g * d];
+        let mut db = vec![0f32; g * d];
+        let mut xhat = vec![0f32; d];
+        let mut gh = vec![0f32; d];
+        let mut gy = vec![0f32; d];
+        for gi in 0..g {
+            let (w, b) = (&ws[gi * d..(gi + 1) * d], &bs[gi * d..(gi + 1) * d]);
+            for row in 0..n {
+                let xr = &xs[(gi * n + row) * d..(gi * n + row + 1) * d];
+                // Output row `row`, group gi's columns (the column of 1s has no gradient).
+                let gr = &gs[row * width + gi * d..row * width + (gi + 1) * d];
+                let dxr = &mut dx[(gi * n + row) * d..(gi * n + row + 1) * d];
+                let (mean, rstd) = row_stats(xr);
+                let (mut m1, mut m2) = (0f32, 0f32);
+                for i in 0..d {
+                    xhat[i] = (xr[i] - mean) * rstd;
+                    // ReLU passes the gradient where its input is ≥ 0, as candle's `relu`.
+                    gy[i] = if self.relu && xhat[i] * w[i] + b[i] < 0.0 {
+                        0.0
+                    } else {
+                        gr[i]
+                    };
+                    gh[i] = gy[i] * w[i];
+                    m1 += gh[i];
+                    m2 += gh[i] * xhat[i];
+                    dw[gi * d + i] += gy[i] * xhat[i];
+                    db[gi * d + i] += gy[i];
+                }
+                m1 /= d as f32;
+                m2 /= d as f32;
+                for i in 0..d {
+                    dxr[i] = rstd * (gh[i] - m1 - xhat[i] * m2);
+                }
+            }
+        }
+        let dev = x.device();
+        Ok((
+            Some(Tensor::from_vec(dx, x.shape(), dev)?),
+            Some(Tensor::from_vec(dw, g * d, dev)?),
+            Some(Tensor::from_vec(db, g * d, dev)?),
+        ))
+    }
+}
+
+/// Inputs of the LayerNorm kernel: `x` [G, N, D] (G = `w.len() / d`), one weight and bias row of
+/// width D per group; `ones` appends a column of 1s to each output row.
+struct LnParams<'a> {
+    x: &'a [f32],
+    w: &'a [f32],
+    b: &'a [f32],
+    n: usize,
+    d: usize,
+    relu: bool,
+    ones: bool,
+}
+
+avx2_dispatch! {
+    /// Output rows `first..` (each G·D (+ 1) wide, all slots written): group g's slice of row r is
+    /// the normalised x[g, r], then the 1.
+    fn ln_block(p: &LnParams, first: usize, block: &mut [MaybeUninit<f32>]) {
+        let (n, d) = (p.n, p.d);
+        let g = p.w.len() / d;
+        for (i, yr) in block.chunks_exact_mut(g * d + usize::from(p.ones)).enumerate() {
+            let row = first + i;
+            if p.ones {
+                yr[g * d].write(1.0);
+            }
+            for (gi, ((yg, w), b)) in yr
+                .chunks_exact_mut(d)
+                .zip(p.w.chunks_exact(d))
+                .zip(p.b.chunks_exact(d))
+                .enumerate()
+            {
+                let xr = &p.x[(gi * n + row) * d..(gi * n + row + 1) * d];
+                let (mean, rstd) = row_stats(xr);
+                for (((o, &xv), &wv), &bv) in yg.iter_mut().zip(xr).zip(w).zip(b) {
+                    let v = (xv - mean) * rstd * wv + bv;
+                    o.write(if p.relu { v.max(0.0) } else { v });
+                }
+            }
+        }
+    }
+}
+
+/// Sum of a row with 8 independent accumulators (lets the compiler vectorise a float reduction,
+/// which it may not reorder on its own).
+#[inline(always)]
+fn sum8(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0f32; 8];
+    let chunks = x.chunks_exact(8);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for i in 0..8 {
+            acc[i] += f(c[i]);
+        }
+    }
+    acc.iter().sum::<f32>() + tail.iter().map(|&v| f(v)).sum::<f32>()
+}
+
+/// Mean and 1/sqrt(biased variance + eps) of one row, two-pass (mean, then centred squares) as
+/// PyTorch's CPU kernel, which keeps parity with the reference at 1e-6.
+#[inline(always)]
+pub(crate) fn row_stats(x: &[f32]) -> (f32, f32) {
+    let n = x.len() as f32;
+    let mean = sum8(x, |v| v) / n;
+    let var = sum8(x, |v| (v - mean) * (v - mean)) / n;
+    (mean, 1.0 / (var + LN_EPS).sqrt())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernels::testing::{max_abs_diff, probe_backward};
+    use candle_core::{Device, Var};
+
+    /// The fused op against candle's composed (differentiable) LayerNorm: same values, same
+    /// gradients for input, weight and bias.
+    #[test]
+    fn layer_norm_forward_and_backward_match_composed_ops() {
+        let dev = Device::Cpu;
+        let x = Var::from_tensor(&(Tensor::randn(0f32, 2.0, (5, 7), &dev).unwrap() + 3.0).unwrap())
+            .unwrap();
+        let w = Var::from_tensor(&Tensor::randn(1f32, 0.3, 7, &dev).unwrap()).unwrap();
+        let b = Var::from_tensor(&Tensor::randn(0f32, 0.3, 7, &dev).unwrap()).unwrap();
+        let probe = Tensor::randn(0f32, 1.0, (5, 7), &dev).unwrap();
+        let ours = forward(x.as_tensor(), w.as_tensor(), b.as_tensor(), false).unwrap();
+        let theirs =
+            candle_nn::ops::layer_norm_slow(x.as_tensor(), w.as_tensor(), b.as_tensor(), LN_EPS)
+                .unwrap();
+        let diff = (&ours - &theirs)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(diff < 1e-5, "forward differs by {diff}");
+        let g1 = probe_backward(&ours, &probe);
+        let g2 = probe_backward(&theirs, &probe);
+        for v in [&x, &w, &b] {
+            let a = g1
+                .get(v.as_tensor())
+                .expect("fused LayerNorm gradient missing");
+            let c = g2.get(v.as_tensor()).unwrap();
+            let d = (a - c)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(d < 1e-4, "gradient differs by {d}");
+        }
+    }
+
+    /// relu(LayerNorm) fused, alone and for stacked groups written side by side (plus the column
+    /// of 1s), against the composed ops: values and gradients of input, weights and biases.
+    #[test]
+    fn layer_norm_relu_and_groups_match_composed_ops() {
+        let dev = Device::Cpu;
+        let (g, n, d) = (3, 4, 6);
+        let x = Var::from_tensor(&Tensor::randn(0.5f32, 1.0, (g, n, d), &dev).unwrap()).unwrap();
+        let norms: Vec<(Var, Var)> = (0..g)
+            .map(|_| {
+                (
+                    Var::from_tensor(&Tensor::randn(1f32, 0.3, d, &dev).unwrap()).unwrap(),
+                    Var::from_tensor(&Tensor::randn(0f32, 0.5, d, &dev).unwrap()).unwrap(),
+                )
+            })
+            .collect();
+        let cat = |pick: fn(&(Var, Var)) -> &Var| {
+            let ts: Vec<&Tensor> = norms.iter().map(|n| pick(n).as_tensor()).collect();
+            Tensor::cat(&ts, 0).unwrap()
+        };
+        let (wcat, bcat) = (cat(|n| &n.0), cat(|n| &n.1));
+        let with_ones = relu_groups_with_ones(x.as_tensor(), &wcat, &bcat).unwrap();
+        let ours = with_ones.narrow(1, 0, g * d).unwrap();
+        let parts: Vec<Tensor> = (0..g)
+            .map(|i| {
+                candle_nn::ops::layer_norm_slow(
+                    &x.as_tensor().get(i).unwrap(),
+                    norms[i].0.as_tensor(),
+                    norms[i].1.as_tensor(),
+                    LN_EPS,
+                )
+                .unwrap()
+                .relu()
+                .unwrap()
+            })
+            .collect();
+        let theirs = Tensor::cat(&parts, 1).unwrap();
+        // Group 1 alone through `forward` with ReLU matches its slice of the grouped output.
+        let (w1, b1) = (norms[1].0.as_tensor(), norms[1].1.as_tensor());
+        let single = forward(&x.as_tensor().get(1).unwrap(), w1, b1, true).unwrap();
+        let max = max_abs_diff;
+        assert_eq!(with_ones.dims(), &[n, g * d + 1]);
+        let ones = with_ones.narrow(1, g * d, 1).unwrap();
+        assert_eq!(max(&ones, &ones.ones_like().unwrap()), 0.0);
+        assert!(max(&ours, &theirs) < 1e-5);
+        assert!(max(&single, &ours.narrow(1, d, d).unwrap()) == 0.0);
+        let probe = Tensor::randn(0f32, 1.0, (n, g * d), &dev).unwrap();
+        let g1 = probe_backward(&ours, &probe);
+        let g2 = probe_backward(&theirs, &probe);
+        let mut vars = vec![&x];
+        for (w, b) in &norms {
+            vars.push(w);
+            vars.push(b);
+        }
+        for v in vars {
+            let a = g1.get(v.as_tensor()).expect("fused gradient missing");
+            let c = g2.get(v.as_tensor()).unwrap();
+            assert!(max(a, c) < 1e-4, "gradient differs by {}", max(a, c));
+        }
+    }
+
+    /// Throughput of the fused LayerNorm (+ReLU) on edge-sized inputs, 1 thread:
+    /// `RAYON_NUM_THREADS=1 cargo test --release --lib bench_layer_norm -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn bench_layer_norm() {
+        let dev = Device::Cpu;
+        for (g, n, d) in [
+            (1usize, 44_000usize, 32usize),
+            (3, 44_000, 32),
+            (1, 24_000, 128),
+        ] {
+            let x = Tensor::randn(0f32, 1.0, (g, n, d), &dev).unwrap();
+            let w = Tensor::randn(1f32, 0.3, g * d, &dev).unwrap();
+            let b = Tensor::randn(0f32, 0.3, g * d, &dev).unwrap();
+            relu_groups_with_ones(&x, &w, &b).unwrap();
+            let t0 = std::time::Instant::now();
+            for _ in 0..20 {
+                relu_groups_with_ones(&x, &w, &b).unwrap();
+            }
+            let ns = t0.elapsed().as_secs_f64() * 1e9 / 20.0 / (g * n * d) as f64;
+            println!("groups {g} rows {n} width {d}: {ns:.2} ns/element");
+        }
+    }
+}
