@@ -1,5 +1,6 @@
 #![deny(unsafe_op_in_unsafe_fn, clippy::undocumented_unsafe_blocks)]
 
+pub mod client;
 pub mod eval;
 pub mod graph;
 pub mod import;

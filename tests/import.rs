@@ -13,7 +13,7 @@ use candle_core::{Device, Tensor};
 use lanet::graph::{Angles, SceneInputs, Targets};
 use lanet::import::qcnet;
 use lanet::model::{self, Config};
-use lanet::serve::lanet_backend::{graph_config, preset_of, LoadedModel};
+use lanet::serve::lanet_backend::LoadedModel;
 use sha2::{Digest, Sha256};
 
 #[global_allocator]
@@ -40,7 +40,7 @@ fn inputs(cfg: &Config) -> SceneInputs {
     let f = model::golden::load_features(&fixture("inputs.safetensors")).unwrap();
     SceneInputs::build_with(
         f,
-        &graph_config(cfg, Targets::PredictMask),
+        &cfg.graph_config(Targets::PredictMask),
         Angles::Reference,
     )
 }
@@ -73,7 +73,7 @@ fn import(ckpt: &Path) -> (tempfile::TempDir, qcnet::Imported, LoadedModel) {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("model");
     let imported = qcnet::import(ckpt, &out, false).unwrap();
-    let preset = preset_of(&imported.config);
+    let preset = imported.config.preset_name();
     let loaded = LoadedModel::load(&out, "imported", preset).unwrap();
     (dir, imported, loaded)
 }

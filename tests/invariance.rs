@@ -2,14 +2,15 @@
 //! a rigidly moved scene gives rigidly moved forecasts, a scene inside a batch equals the scene alone,
 //! and reordering the agents reorders the forecasts and changes nothing else.
 
+mod common;
+
 use std::path::PathBuf;
 
-use candle_core::{Device, IndexOp, Tensor};
-use candle_nn::VarMap;
-use lanet::graph::{Batch, SceneFeatures, SceneInputs, Targets};
-use lanet::model::{weights, Config, LaNet};
-use lanet::scene::{av2, ElementKind, Limits, Scene};
-use lanet::serve::lanet_backend::graph_config;
+use candle_core::{IndexOp, Tensor};
+use common::{current_inputs, moved, random_model};
+use lanet::graph::{Batch, SceneInputs};
+use lanet::model::{Config, LaNet};
+use lanet::scene::{av2, Limits, Scene};
 
 fn fixture(id: &str) -> Scene {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -21,40 +22,11 @@ fn fixture(id: &str) -> Scene {
 }
 
 fn model(cfg: &Config) -> LaNet {
-    let varmap = VarMap::new();
-    weights::init(cfg, &varmap, &Device::Cpu, 11).unwrap();
-    weights::detached(cfg, &varmap, &Device::Cpu).unwrap()
+    random_model(cfg, 11)
 }
 
 fn inputs(scene: &Scene, cfg: &Config) -> SceneInputs {
-    let features = SceneFeatures::from_scene(scene, cfg.map_style);
-    SceneInputs::build(features, &graph_config(cfg, Targets::CurrentObserved))
-}
-
-/// Rotates by `angle` about the origin, then translates by `shift`: every position, heading, velocity
-/// and map point.
-fn moved(scene: &Scene, angle: f64, shift: [f64; 2]) -> Scene {
-    let (c, s) = (angle.cos(), angle.sin());
-    let pt = |x: f64, y: f64| [c * x - s * y + shift[0], s * x + c * y + shift[1]];
-    let mut out = scene.clone();
-    for a in &mut out.agents {
-        let states = a.history.iter_mut().chain(a.future.iter_mut().flatten());
-        for st in states.filter(|st| st.observed) {
-            [st.x, st.y] = pt(st.x, st.y);
-            st.heading += angle;
-            [st.vx, st.vy] = [c * st.vx - s * st.vy, s * st.vx + c * st.vy];
-        }
-    }
-    for e in &mut out.map.elements {
-        let extra = match &mut e.kind {
-            ElementKind::Crosswalk { edge2 } => Some(edge2),
-            _ => None,
-        };
-        for p in e.points.iter_mut().chain(extra.into_iter().flatten()) {
-            [p.x, p.y] = pt(p.x, p.y);
-        }
-    }
-    out
+    current_inputs(scene, cfg)
 }
 
 /// Max distance (m) between the forecasts of `scene` moved rigidly by (`angle`, `shift`) and the

@@ -10,7 +10,7 @@ use lanet::loadtest::{self, workload, Mode, Options, Report, Source, Stop};
 use lanet::model::Config;
 use lanet::scene::synth::{self, SynthConfig};
 use lanet::scene::Scene;
-use lanet::serve::lanet_backend::{preset_of, LoadedModel};
+use lanet::serve::lanet_backend::LoadedModel;
 use lanet::serve::pb;
 use lanet::serve::{ServeConfig, Server};
 
@@ -24,7 +24,7 @@ fn root() -> &'static Path {
 async fn start() -> Server {
     let dir = root().join("models/lanet-small");
     let cfg = Config::load(&dir.join("config.json")).unwrap();
-    let (prepare, backend, info) = LoadedModel::load(&dir, "lanet-small", preset_of(&cfg))
+    let (prepare, backend, info) = LoadedModel::load(&dir, "lanet-small", cfg.preset_name())
         .unwrap()
         .into_parts();
     let config = ServeConfig {
@@ -172,7 +172,7 @@ async fn a_stream_run_at_a_tick_rate_hits_the_map_cache() {
 async fn refused_scenes_are_counted_by_code_in_both_modes() {
     let server = start().await;
     let mut request =
-        lanet::serve::convert::request_from_scene(&small_scene(1, 3), "bad".to_string());
+        lanet::client::encode::request_from_scene(&small_scene(1, 3), "bad".to_string());
     request.agents[0].r#type = pb::AgentType::Unspecified as i32;
     let bad = vec![Source::from_request("bad", request).unwrap()];
     for mode in [Mode::Unary, Mode::Stream] {

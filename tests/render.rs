@@ -531,14 +531,14 @@ fn eval_render_draws_the_worst_focal_agents_worst_first() {
 #[test]
 fn predict_render_draws_each_response_over_its_scene() {
     use lanet::model::Config;
-    use lanet::serve::lanet_backend::{preset_of, LoadedModel};
+    use lanet::serve::lanet_backend::LoadedModel;
     use lanet::serve::{ServeConfig, Server};
 
     let runtime = tokio::runtime::Runtime::new().unwrap();
     let server = runtime.block_on(async {
         let dir = root().join("models/lanet-small");
         let cfg = Config::load(&dir.join("config.json")).unwrap();
-        let (prepare, backend, info) = LoadedModel::load(&dir, "lanet-small", preset_of(&cfg))
+        let (prepare, backend, info) = LoadedModel::load(&dir, "lanet-small", cfg.preset_name())
             .unwrap()
             .into_parts();
         let config = ServeConfig {

@@ -12,7 +12,7 @@ use lanet::serve::client::{Client, ClientSecurity};
 use lanet::serve::lanet_backend::LoadedModel;
 use lanet::serve::pb;
 use lanet::serve::pb::predictor_client::PredictorClient;
-use lanet::serve::{convert, listener, ServeConfig, Server};
+use lanet::serve::{listener, ServeConfig, Server};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 use tonic::Code;
@@ -94,7 +94,7 @@ async fn health(addr: SocketAddr, security: &ClientSecurity) -> Result<(), Code>
 
 fn scene() -> pb::SceneRequest {
     let scene = synth::generate(0, &synth::SynthConfig::default());
-    convert::record_scene(&scene, "synth-0", &Limits::default()).unwrap()
+    lanet::client::encode::record_scene(&scene, "synth-0", &Limits::default()).unwrap()
 }
 
 async fn get_metrics(addr: SocketAddr) -> String {

@@ -13,7 +13,7 @@ use candle_core::Device;
 use lanet::graph::{SceneFeatures, SceneInputs, Targets};
 use lanet::model::{weights, Config};
 use lanet::scene::{av2, synth, Scene};
-use lanet::serve::lanet_backend::{graph_config, LanetBackend, LanetInput, LoadedModel};
+use lanet::serve::lanet_backend::{LanetBackend, LanetInput, LoadedModel};
 use lanet::serve::pb::predictor_client::PredictorClient;
 use lanet::serve::pb::{self, scene_request::MapSource};
 use lanet::serve::{convert, Backend, BatchOutput, ServeConfig, Server, Work};
@@ -67,7 +67,7 @@ const SYNTH_SEEDS: std::ops::Range<u64> = 0..3;
 
 /// The request `lanet record` writes for a scene.
 fn record(name: &str, scene: &Scene) -> pb::SceneRequest {
-    convert::record_scene(scene, name, &lanet::scene::Limits::default()).unwrap()
+    lanet::client::encode::record_scene(scene, name, &lanet::scene::Limits::default()).unwrap()
 }
 
 fn recorded() -> Vec<(String, pb::SceneRequest)> {
@@ -458,7 +458,7 @@ async fn every_recorded_scene_matches_the_offline_model() {
         };
         let inputs = SceneInputs::build(
             SceneFeatures::from_scene(&scene, tiny().map_style),
-            &graph_config(&tiny(), Targets::CurrentObserved),
+            &tiny().graph_config(Targets::CurrentObserved),
         );
         let output = offline.forward(&inputs, None).unwrap();
         let forecasts = output.forecasts(&inputs).unwrap();

@@ -16,10 +16,9 @@ use candle_core::Device;
 use candle_nn::VarMap;
 use lanet::graph::{Batch, SceneFeatures, SceneInputs, Targets};
 use lanet::kernels::gemm;
-use lanet::model::{weights, Config, LaNet};
+use lanet::model::{weights, Config, LaNet, ModelDir, Overrides};
 use lanet::scene::synth::{self, SynthConfig};
 use lanet::scene::{av2, Limits, Scene};
-use lanet::serve::lanet_backend::graph_config;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -136,12 +135,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 let cfg = Config::load(&dir.join("config.json")).with_context(|| {
                     format!("{dir:?} is neither a preset (qcnet, paper, small) nor a model folder")
                 })?;
-                let weights = dir.join("model.safetensors");
-                (cfg, weights.exists().then_some(weights))
+                let trained = dir.join("model.safetensors").exists().then_some(dir);
+                (cfg, trained)
             }
         };
         let model = match trained {
-            Some(path) => weights::load(&cfg, &path, &dev)?,
+            Some(dir) => ModelDir::open(dir, &Overrides::default())?.model,
             None => {
                 let varmap = VarMap::new();
                 weights::init(&cfg, &varmap, &dev, 2023)?;
@@ -159,7 +158,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
 fn build(scene: &Scene, cfg: &Config) -> SceneInputs {
     let features = SceneFeatures::from_scene(scene, cfg.map_style);
-    SceneInputs::build(features, &graph_config(cfg, Targets::CurrentObserved))
+    SceneInputs::build(features, &cfg.graph_config(Targets::CurrentObserved))
 }
 
 fn time_case(

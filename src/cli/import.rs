@@ -55,7 +55,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 a.out.display(),
                 imported.tensors,
                 imported.parameters,
-                lanet::serve::lanet_backend::preset_of(&imported.config)
+                imported.config.preset_name()
             );
             Ok(())
         }

@@ -7,9 +7,9 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
+use lanet::client::encode::record_scene;
 use lanet::scene::{av2, Limits};
 use lanet::serve::client::ClientSecurity;
-use lanet::serve::convert::record_scene;
 use lanet::serve::pb::predictor_client::PredictorClient;
 use lanet::serve::pb::{self, SceneResponse};
 use prost::Message;

@@ -5,9 +5,9 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use lanet::client::encode::record_scene;
 use lanet::scene::synth::{self, SynthConfig};
 use lanet::scene::{av2, Limits};
-use lanet::serve::convert::record_scene;
 use prost::Message;
 
 #[derive(Debug, clap::Args)]

@@ -2,10 +2,10 @@
 
 use std::path::{Path, PathBuf};
 
-use lanet::model::Config;
+use lanet::model::{Config, Overrides};
 use lanet::scene::synth::{self, SynthConfig};
 use lanet::serve::backend::{Backend, Prepare, Work};
-use lanet::serve::lanet_backend::{preset_of, LanetBackend, LanetPrepare, LoadedModel};
+use lanet::serve::lanet_backend::{LanetBackend, LanetPrepare, LoadedModel};
 use lanet::serve::telemetry::{init_tracing, LogFormat};
 use lanet::serve::{ServeConfig, Server};
 
@@ -32,13 +32,7 @@ pub struct Args {
 const DEFAULT_MODEL: &str = "models/lanet-small";
 
 fn load(dir: &Path, caip_theta: Option<f32>) -> anyhow::Result<LoadedModel> {
-    let cfg = Config::load(&dir.join("config.json"))?;
-    let name = dir
-        .canonicalize()
-        .ok()
-        .and_then(|d| d.file_name().map(|n| n.to_string_lossy().into_owned()))
-        .unwrap_or_else(|| "lanet".to_string());
-    LoadedModel::load_with(dir, &name, preset_of(&cfg), caip_theta)
+    LoadedModel::open(dir, &Overrides { caip_theta })
 }
 
 /// One forward on a synthetic scene before the server accepts requests. A process's first forward

@@ -9,10 +9,9 @@ use serde::{Deserialize, Serialize};
 
 use super::baselines::{constant_velocity, lane_following};
 use super::metrics::{Accumulator, Forecast, Summary, Truth};
-use crate::graph::{SceneFeatures, SceneInputs, Targets};
-use crate::model::{CaipCounts, LaNet};
+use crate::graph::{Batch, SceneFeatures, SceneInputs, Targets};
+use crate::model::{CaipCounts, LaNet, ModelDir, Overrides};
 use crate::scene::{AgentCategory, Scene};
-use crate::serve::lanet_backend::graph_config;
 
 /// The forecasters compared.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -125,24 +124,25 @@ pub fn model_forecasts(
         .agents
         .iter()
         .filter(|a| is_scored(a.category) && a.current().is_some())
-        .filter_map(|a| features.agent_ids.iter().position(|id| *id == a.id))
-        .map(|i| i as u32)
+        .filter_map(|a| features.agent_index(&a.id))
         .collect();
     if wanted.is_empty() {
         return Ok((HashMap::new(), None));
     }
     let inputs = SceneInputs::build(
         features,
-        &graph_config(model.config(), Targets::Agents(wanted)),
+        &model.config().graph_config(Targets::Agents(wanted)),
     );
+    let batch = Batch::collate([&inputs]);
     let out = model
-        .forward(&inputs, None)
+        .forward(&batch.inputs, None)
         .with_context(|| format!("scene {}: model forward failed", scene.scenario_id))?;
     let forecasts = out
-        .forecasts(&inputs)
+        .per_scene(&batch)
         .with_context(|| format!("scene {}: cannot read the forecasts", scene.scenario_id))?;
     let map = forecasts
         .into_iter()
+        .flatten()
         .map(|f| {
             let fc = Forecast {
                 trajectories: f.positions,
@@ -320,20 +320,9 @@ pub fn evaluate(model: Option<&LaNet>, scenes: &[Scene]) -> anyhow::Result<Repor
     evaluate_with(model, scenes.iter().cloned().map(Ok), |_, _| Ok(()))
 }
 
-/// Loads a model folder (`config.json` + `model.safetensors`, as `lanet train` writes) in
-/// evaluation mode. `caip_theta` replaces every learned CAIP threshold θ (tensors named `*.theta`)
-/// for threshold sweeps on fixed weights.
+/// Loads a model folder (`config.json` + `model.safetensors`, as `lanet train` writes) for
+/// evaluation ([`ModelDir::open`]); `caip_theta` replaces every learned CAIP threshold θ, for
+/// threshold sweeps on fixed weights (a model without CAIP is refused).
 pub fn load_model(dir: &std::path::Path, caip_theta: Option<f32>) -> anyhow::Result<LaNet> {
-    let cfg = crate::model::Config::load(&dir.join("config.json"))?;
-    let path = dir.join("model.safetensors");
-    let dev = candle_core::Device::Cpu;
-    let mut tensors = candle_core::safetensors::load(&path, &dev)
-        .with_context(|| format!("{}: cannot read the weights", path.display()))?;
-    if let Some(theta) = caip_theta {
-        crate::model::weights::set_caip_theta(&mut tensors, theta)?;
-    }
-    let model =
-        crate::model::weights::from_tensors(&cfg, tensors, &path.display().to_string(), &dev)
-            .with_context(|| format!("{}: cannot load the model", dir.display()))?;
-    Ok(model)
+    Ok(ModelDir::open(dir, &Overrides { caip_theta })?.model)
 }

@@ -58,10 +58,8 @@ impl Targets {
         for id in ids {
             let id = id.as_ref();
             let a = features
-                .agent_ids
-                .iter()
-                .position(|x| x == id)
-                .ok_or_else(|| TargetError::Unknown(id.to_string()))?;
+                .agent_index(id)
+                .ok_or_else(|| TargetError::Unknown(id.to_string()))? as usize;
             if !features.agent_observed[a * TOTAL_STEPS + CURRENT_STEP] {
                 return Err(TargetError::NotCurrent(id.to_string()));
             }

@@ -98,6 +98,15 @@ pub struct SceneFeatures {
 pub const STEPS: usize = crate::scene::TOTAL_STEPS;
 
 impl SceneFeatures {
+    /// The feature row of the agent with track id `id` (features skip agents never observed, so
+    /// rows and scene indices differ).
+    pub fn agent_index(&self, id: &str) -> Option<u32> {
+        self.agent_ids
+            .iter()
+            .position(|a| a == id)
+            .and_then(|i| u32::try_from(i).ok())
+    }
+
     /// QCNet's preprocessing (MODEL.md §1) of a scene, with the map in `style`, recentred on
     /// [`scene_origin`](super::scene_origin) (every position is f64 relative to it). Never fails and never produces NaN on a validated scene; degenerate
     /// pieces (zero-length segments, single-vertex polylines) are kept with heading 0 and length 0.

@@ -11,9 +11,9 @@ use std::sync::Arc;
 use anyhow::Context;
 use prost::Message;
 
+use crate::client::encode::{map_to_proto, request_from_scene};
 use crate::scene::synth::{self, SynthConfig};
 use crate::scene::{av2, Agent, Limits, Map, Scene, State, HISTORY_STEPS, TOTAL_STEPS};
-use crate::serve::convert::{map_to_proto, request_from_scene};
 use crate::serve::pb;
 
 /// One request's agents and the forecasts a correct answer holds.

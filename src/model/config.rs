@@ -1,7 +1,7 @@
 //! Hyper-parameters of the model (MODEL.md §8) plus the LANet switches (MODEL.md §10–§13), serialised as
 //! JSON beside the weights.
 
-use crate::graph::MapStyle;
+use crate::graph::{GraphConfig, MapStyle, Targets};
 use serde::{Deserialize, Serialize};
 
 /// Context-Aware Interaction Pruning (MODEL.md §12).
@@ -276,6 +276,35 @@ impl Config {
         };
         cfg.validate()?;
         Ok(cfg)
+    }
+
+    /// The graph settings the model was trained with (its radii, caps and pt2pt k), decoding
+    /// `targets`: every path from a scene to this model's inputs builds its graph with these.
+    pub fn graph_config(&self, targets: Targets) -> GraphConfig {
+        GraphConfig {
+            pl2pl_radius: self.pl2pl_radius,
+            pl2a_radius: self.pl2a_radius,
+            a2a_radius: self.a2a_radius,
+            pl2m_radius: self.pl2m_radius,
+            a2m_radius: self.a2m_radius,
+            time_span: self.time_span,
+            num_t2m_steps: self.num_t2m_steps,
+            max_neighbours: self.max_neighbors,
+            pt2pt_k: self.pt2pt.as_ref().map(|p| p.k),
+            targets,
+        }
+    }
+
+    /// The name of the preset this configuration equals (`small`, `paper`, `qcnet`), or `custom`.
+    pub fn preset_name(&self) -> &'static str {
+        [
+            ("small", Config::small()),
+            ("paper", Config::paper()),
+            ("qcnet", Config::qcnet()),
+        ]
+        .into_iter()
+        .find(|(_, preset)| preset == self)
+        .map_or("custom", |(name, _)| name)
     }
 
     /// Checks the combinations the model supports.

@@ -7,7 +7,7 @@ use super::decoder::{Decoder, HeadingOutput};
 use super::map_encoder::{MapEncoder, MapEncoding};
 use super::{CaipCounts, Mode};
 use crate::graph::features::STEPS;
-use crate::graph::SceneInputs;
+use crate::graph::{Batch, SceneInputs};
 use crate::scene::CURRENT_STEP;
 use candle_core::{Device, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -76,7 +76,7 @@ pub struct StageTimes {
 /// Global-frame forecast of one target agent.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Forecast {
-    /// Index of the agent in the scene features.
+    /// Index of the agent in the scene features (in [`ModelOutput::per_scene`]: in its own scene's).
     pub agent: u32,
     pub agent_id: String,
     /// [K][F] positions in the global frame (features' origin added back).
@@ -247,6 +247,48 @@ impl ModelOutput {
         }
         Ok(out)
     }
+
+    /// The forecasts of a [`Batch`]'s forward, split per scene (in batch order): each scene's
+    /// origin added back (global frame), agent indices into the scene's own features, modes most
+    /// probable first (a stable sort: equally probable modes keep the model's order). The one way
+    /// from a forward to forecasts for serving and evaluation alike.
+    pub fn per_scene(&self, batch: &Batch) -> Result<Vec<Vec<Forecast>>> {
+        let mut out: Vec<Vec<Forecast>> = batch.scenes.iter().map(|_| Vec::new()).collect();
+        for mut f in self.forecasts(&batch.inputs)? {
+            let agent = f.agent as usize;
+            let Some(i) = batch.scenes.iter().position(|s| s.agents.contains(&agent)) else {
+                candle_core::bail!("forecasts: agent {agent} lies in no scene of the batch");
+            };
+            let span = &batch.scenes[i];
+            for p in f.positions.iter_mut().flatten() {
+                *p = [p[0] + span.origin[0], p[1] + span.origin[1]];
+            }
+            f.agent = (agent - span.agents.start) as u32;
+            out[i].push(sorted_modes(f)?);
+        }
+        Ok(out)
+    }
+}
+
+/// `f` with its modes most probable first (stable).
+fn sorted_modes(f: Forecast) -> Result<Forecast> {
+    let k = f.probabilities.len();
+    if (f.positions.len(), f.headings.len(), f.scales.len()) != (k, k, k) {
+        candle_core::bail!("forecast of agent {}: modes disagree in number", f.agent);
+    }
+    let mut order: Vec<usize> = (0..k).collect();
+    order.sort_by(|&a, &b| f.probabilities[b].total_cmp(&f.probabilities[a]));
+    Ok(Forecast {
+        positions: reorder(&f.positions, &order),
+        headings: reorder(&f.headings, &order),
+        scales: reorder(&f.scales, &order),
+        probabilities: reorder(&f.probabilities, &order),
+        ..f
+    })
+}
+
+fn reorder<T: Clone>(v: &[T], order: &[usize]) -> Vec<T> {
+    order.iter().map(|&i| v[i].clone()).collect()
 }
 
 #[cfg(test)]

@@ -7,6 +7,7 @@ pub mod attention;
 pub mod caip;
 pub mod config;
 pub mod decoder;
+pub mod dir;
 pub mod edges;
 pub mod fourier;
 pub mod golden;
@@ -18,6 +19,7 @@ pub mod map_encoder;
 pub mod weights;
 
 pub use config::{CaipConfig, Config, Pt2ptConfig};
+pub use dir::{ModelDir, Overrides};
 pub use lanet::{Forecast, LaNet, ModelOutput, StageTimes};
 pub use map_encoder::MapEncoding;
 

@@ -5,7 +5,7 @@ use std::collections::HashSet;
 
 use serde::{Deserialize, Serialize};
 
-use super::{ElementKind, Point, Scene, State, FUTURE_STEPS, HISTORY_STEPS};
+use super::{ElementKind, Map, Point, Scene, State, FUTURE_STEPS, HISTORY_STEPS};
 
 /// Size limits a scene must respect (the service exposes them as flags).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -68,14 +68,7 @@ impl Scene {
     /// Checks the scene against `limits` and drops dangling relations. On error the scene is unchanged.
     pub fn validate(&mut self, limits: &Limits) -> Result<ValidationReport, SceneError> {
         self.check(limits)?;
-        let ids: HashSet<u64> = self.map.elements.iter().map(|e| e.id).collect();
-        let before = self.map.relations.len();
-        self.map
-            .relations
-            .retain(|r| ids.contains(&r.from) && ids.contains(&r.to));
-        Ok(ValidationReport {
-            dropped_relations: before - self.map.relations.len(),
-        })
+        Ok(self.map.drop_dangling_relations())
     }
 
     fn check(&self, limits: &Limits) -> Result<(), SceneError> {
@@ -83,14 +76,7 @@ impl Scene {
             return Err(SceneError::new("agents", "the scene has no agents"));
         }
         over_limit("agents", self.agents.len(), limits.max_agents)?;
-        if self.map.elements.is_empty() {
-            return Err(SceneError::new(
-                "map.elements",
-                "the map has no elements (the model forecasts along a road map)",
-            ));
-        }
-        over_limit("map.elements", self.map.elements.len(), limits.max_elements)?;
-        over_limit("map (points)", self.map.num_points(), limits.max_points)?;
+        self.map.check_size(limits)?;
 
         let mut agent_ids = HashSet::new();
         for (i, agent) in self.agents.iter().enumerate() {
@@ -129,8 +115,34 @@ impl Scene {
             }
         }
 
+        self.map.check_elements(limits)
+    }
+}
+
+impl Map {
+    /// Checks a map on its own (a map stored for later scenes) against `limits`, as
+    /// [`Scene::validate`] checks a scene's map, and drops dangling relations. On error the map is
+    /// unchanged.
+    pub fn validate(&mut self, limits: &Limits) -> Result<ValidationReport, SceneError> {
+        self.check_size(limits)?;
+        self.check_elements(limits)?;
+        Ok(self.drop_dangling_relations())
+    }
+
+    fn check_size(&self, limits: &Limits) -> Result<(), SceneError> {
+        if self.elements.is_empty() {
+            return Err(SceneError::new(
+                "map.elements",
+                "the map has no elements (the model forecasts along a road map)",
+            ));
+        }
+        over_limit("map.elements", self.elements.len(), limits.max_elements)?;
+        over_limit("map (points)", self.num_points(), limits.max_points)
+    }
+
+    fn check_elements(&self, limits: &Limits) -> Result<(), SceneError> {
         let mut element_ids = HashSet::new();
-        for (i, element) in self.map.elements.iter().enumerate() {
+        for (i, element) in self.elements.iter().enumerate() {
             let at = |field: &str| format!("map.elements[{i}].{field}");
             if !element_ids.insert(element.id) {
                 return Err(SceneError::new(
@@ -144,6 +156,17 @@ impl Scene {
             }
         }
         Ok(())
+    }
+
+    /// Drops relations whose `from` or `to` is not an element of the map.
+    fn drop_dangling_relations(&mut self) -> ValidationReport {
+        let ids: HashSet<u64> = self.elements.iter().map(|e| e.id).collect();
+        let before = self.relations.len();
+        self.relations
+            .retain(|r| ids.contains(&r.from) && ids.contains(&r.to));
+        ValidationReport {
+            dropped_relations: before - self.relations.len(),
+        }
     }
 }
 

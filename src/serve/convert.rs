@@ -1,24 +1,14 @@
-//! Requests ⇄ scenes: a `SceneRequest` becomes a validated [`Scene`] (decode, then the one gate
-//! [`Scene::validate`]), with every error naming the *proto* field path; and a scene becomes a request
-//! (what `lanet record` and `lanet predict` send).
-
-use prost::Message;
-use sha2::{Digest, Sha256};
+//! Requests → scenes: a `SceneRequest` becomes a validated [`Scene`] (decode, then the one gate
+//! [`Scene::validate`]), with every error naming the *proto* field path. The other way (what
+//! clients send) is [`crate::client::encode`].
 
 use super::error::ServeError;
 use super::pb;
+pub use crate::client::encode::map_id;
 use crate::scene::{
     quoted, Agent, AgentCategory, AgentType, ElementKind, LaneType, Limits, Map, MapElement,
     MarkType, Point, Relation, RelationKind, Scene, SceneError, State, HISTORY_STEPS,
 };
-
-/// The id of a map: SHA-256 (hex) of its protobuf encoding. prost encodes a decoded message
-/// deterministically (fields in number order, unknown fields dropped), so the same content always
-/// gets the same id whoever encoded it first.
-pub fn map_id(map: &pb::Map) -> String {
-    let digest = Sha256::digest(map.encode_to_vec());
-    digest.iter().map(|b| format!("{b:02x}")).collect()
-}
 
 /// A vocabulary value from its proto enum number: 0 is "unspecified", `i` (1-based) is `all[i - 1]`
 /// (the proto enums list the values in the order of the Rust vocabularies).
@@ -40,12 +30,6 @@ fn vocabulary<T: Copy>(
 fn required<T: Copy>(all: &[T], value: i32, field: impl Fn() -> String) -> Result<T, ServeError> {
     vocabulary(all, value, &field)?
         .ok_or_else(|| ServeError::invalid(field(), "is unspecified (set one of the enum values)"))
-}
-
-/// The proto enum number of a vocabulary value (inverse of [`vocabulary`]).
-fn number(index: usize) -> i32 {
-    // Vocabularies have at most 15 values.
-    i32::try_from(index + 1).unwrap_or(i32::MAX)
 }
 
 fn point(p: &pb::Point) -> Point {
@@ -203,30 +187,12 @@ pub fn scene_from_request(
     Ok(Decoded { scene, targets })
 }
 
-/// Validates a map on its own (`PutMap`): the map passes the same gate as a whole scene, as the map of
-/// a scene with one stationary agent (which cannot fail), so its errors name `map.elements[i]…`.
-pub fn validate_map(map: Map, limits: &Limits) -> Result<Map, ServeError> {
-    let current = State {
-        observed: true,
-        ..State::default()
-    };
-    let mut scene = Scene {
-        scenario_id: String::new(),
-        city: String::new(),
-        start_timestamp_ns: 0.0,
-        agents: vec![Agent {
-            id: "map-check".into(),
-            agent_type: AgentType::Static,
-            category: AgentCategory::Unscored,
-            history: vec![current; HISTORY_STEPS],
-            future: None,
-        }],
-        map,
-    };
-    scene
-        .validate(limits)
-        .map_err(|e| proto_field(e, &[0], MapSource::Inline))?;
-    Ok(scene.map)
+/// Validates a map on its own (`PutMap`) with [`Map::validate`], the same checks a scene's map
+/// passes, so its errors name `map.elements[i]…`.
+pub fn validate_map(mut map: Map, limits: &Limits) -> Result<Map, ServeError> {
+    map.validate(limits)
+        .map_err(|e| proto_field(e, &[], MapSource::Inline))?;
+    Ok(map)
 }
 
 /// Rewrites a scene field path into the request's: history indices shift by the agent's padding, a
@@ -304,108 +270,10 @@ fn targets(req: &pb::SceneRequest, scene: &Scene) -> Result<Vec<usize>, ServeErr
     Ok(targets)
 }
 
-fn pb_point(p: &Point) -> pb::Point {
-    pb::Point {
-        x: p.x,
-        y: p.y,
-        z: p.z,
-    }
-}
-
-/// The proto form of a map.
-pub fn map_to_proto(map: &Map) -> pb::Map {
-    use pb::map_element::Kind;
-    let elements = map
-        .elements
-        .iter()
-        .map(|e| pb::MapElement {
-            id: e.id,
-            points: e.points.iter().map(pb_point).collect(),
-            kind: Some(match &e.kind {
-                ElementKind::LaneCenterline {
-                    lane_type,
-                    is_intersection,
-                } => Kind::LaneCenterline(pb::LaneCenterline {
-                    lane_type: number(lane_type.index()),
-                    is_intersection: *is_intersection,
-                }),
-                ElementKind::LaneBoundary { mark_type } => Kind::LaneBoundary(pb::LaneBoundary {
-                    mark_type: number(mark_type.index()),
-                }),
-                ElementKind::RoadEdge { area_id } => {
-                    Kind::RoadEdge(pb::RoadEdge { area_id: *area_id })
-                }
-                ElementKind::Crosswalk { edge2 } => Kind::Crosswalk(pb::Crosswalk {
-                    edge2: edge2.iter().map(pb_point).collect(),
-                }),
-            }),
-        })
-        .collect();
-    let relations = map
-        .relations
-        .iter()
-        .map(|r| pb::Relation {
-            from_id: r.from,
-            to_id: r.to,
-            kind: number(r.kind.index()),
-        })
-        .collect();
-    pb::Map {
-        elements,
-        relations,
-    }
-}
-
-/// What `lanet record` stores for a scene: the validated scene (dangling relations dropped) without
-/// its future, as a request named `request_id`.
-pub fn record_scene(
-    scene: &Scene,
-    request_id: &str,
-    limits: &Limits,
-) -> Result<pb::SceneRequest, SceneError> {
-    let mut scene = scene.clone();
-    scene.validate(limits)?;
-    for agent in &mut scene.agents {
-        agent.future = None;
-    }
-    Ok(request_from_scene(&scene, request_id))
-}
-
-/// A request for `scene` with its map inline: every agent with its 50 history states (unobserved ones
-/// as `missing`), targets left to the server's default.
-pub fn request_from_scene(scene: &Scene, request_id: impl Into<String>) -> pb::SceneRequest {
-    let agents = scene
-        .agents
-        .iter()
-        .map(|a| pb::Agent {
-            id: a.id.clone(),
-            r#type: number(a.agent_type.index()),
-            category: number(a.category.index()),
-            history: a
-                .history
-                .iter()
-                .map(|s| pb::AgentState {
-                    x: s.x,
-                    y: s.y,
-                    heading: s.heading,
-                    vx: s.vx,
-                    vy: s.vy,
-                    missing: !s.observed,
-                })
-                .collect(),
-        })
-        .collect();
-    pb::SceneRequest {
-        request_id: request_id.into(),
-        agents,
-        map_source: Some(pb::scene_request::MapSource::Map(map_to_proto(&scene.map))),
-        ..pb::SceneRequest::default()
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::client::encode::{map_to_proto, number, request_from_scene};
     use crate::scene::CURRENT_STEP;
 
     fn scene() -> Scene {

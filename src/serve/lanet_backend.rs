@@ -3,7 +3,6 @@
 //! cached map encodings are concatenated (a cached map skips the map encoder), and the global-frame
 //! forecasts are split back per scene.
 
-use std::collections::HashMap;
 use std::path::Path;
 
 use anyhow::Context;
@@ -13,26 +12,11 @@ use sha2::{Digest, Sha256};
 use super::backend::{
     AgentForecast, Backend, BatchOutput, Mode, ModelInfo, Prepare, SceneOutput, Work,
 };
-use crate::graph::{Batch, GraphConfig, SceneFeatures, SceneInputs, Targets};
+use crate::graph::{Batch, SceneFeatures, SceneInputs, Targets};
 use crate::import::provenance::Provenance;
-use crate::model::{weights, Config, LaNet, MapEncoding};
+use crate::model::dir::caip_thresholds;
+use crate::model::{weights, Config, Forecast, LaNet, MapEncoding, ModelDir, Overrides};
 use crate::scene::Scene;
-
-/// The graph settings a model was trained with (its radii, caps and pt2pt k), decoding `targets`.
-pub fn graph_config(cfg: &Config, targets: Targets) -> GraphConfig {
-    GraphConfig {
-        pl2pl_radius: cfg.pl2pl_radius,
-        pl2a_radius: cfg.pl2a_radius,
-        a2a_radius: cfg.a2a_radius,
-        pl2m_radius: cfg.pl2m_radius,
-        a2m_radius: cfg.a2m_radius,
-        time_span: cfg.time_span,
-        num_t2m_steps: cfg.num_t2m_steps,
-        max_neighbours: cfg.max_neighbors,
-        pt2pt_k: cfg.pt2pt.as_ref().map(|p| p.k),
-        targets,
-    }
-}
 
 /// A prepared scene: its graph inputs, and for each requested target (in request order) its index in
 /// the features (the features skip agents never observed, and the decoder orders targets by index).
@@ -63,14 +47,12 @@ impl Prepare for LanetPrepare {
         for &t in targets {
             let id = &scene.agents.get(t).context("target out of range")?.id;
             let f = features
-                .agent_ids
-                .iter()
-                .position(|a| a == id)
+                .agent_index(id)
                 .with_context(|| format!("target {} has no features", crate::scene::quoted(id)))?;
-            mapped.push((t, u32::try_from(f)?));
+            mapped.push((t, f));
         }
         let list = mapped.iter().map(|&(_, f)| f).collect();
-        let inputs = SceneInputs::build(features, &graph_config(&self.cfg, Targets::Agents(list)));
+        let inputs = SceneInputs::build(features, &self.cfg.graph_config(Targets::Agents(list)));
         if inputs.targets.len() != mapped.len() {
             anyhow::bail!(
                 "graph building decodes {} agents for {} targets",
@@ -120,37 +102,36 @@ impl LoadedModel {
         preset: &str,
         caip_theta: Option<f32>,
     ) -> anyhow::Result<LoadedModel> {
-        let config_path = dir.join("config.json");
-        let weights_path = dir.join("model.safetensors");
-        let cfg = Config::load(&config_path)?;
-        let bytes = std::fs::read(&weights_path)
-            .with_context(|| format!("{}: cannot read", weights_path.display()))?;
-        let digest: String = Sha256::digest(&bytes)
-            .iter()
-            .take(6)
-            .map(|b| format!("{b:02x}"))
-            .collect();
-        let mut tensors: HashMap<String, Tensor> =
-            candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
-                .with_context(|| format!("{}: not a safetensors file", weights_path.display()))?;
-        let parameters = tensors.values().map(|t| t.elem_count() as u64).sum();
-        let mut model_id = format!("{name}@{digest}");
+        Self::from_dir(
+            ModelDir::open(dir, &Overrides { caip_theta })?,
+            name,
+            preset,
+        )
+    }
+
+    /// A model folder ([`ModelDir::open`]) under the folder's own name and its preset's.
+    pub fn open(dir: &Path, overrides: &Overrides) -> anyhow::Result<LoadedModel> {
+        let opened = ModelDir::open(dir, overrides)?;
+        let (name, preset) = (opened.name.clone(), opened.config.preset_name());
+        Self::from_dir(opened, &name, preset)
+    }
+
+    fn from_dir(opened: ModelDir, name: &str, preset: &str) -> anyhow::Result<LoadedModel> {
+        let caip_theta = opened.overrides.caip_theta;
+        let mut model_id = format!("{name}@{}", opened.digest);
         if let Some(theta) = caip_theta {
-            if weights::set_caip_theta(&mut tensors, theta)? == 0 {
-                anyhow::bail!("--caip-theta {theta}: {} has no CAIP", dir.display());
-            }
             model_id.push_str(&format!("+theta{theta}"));
         }
-        let file = weights_path.display().to_string();
-        let thresholds = caip_thresholds(&tensors)?;
-        let model = weights::from_tensors(&cfg, tensors, &file, &Device::Cpu)?;
-        let mut info = model_info(&cfg, model_id, name, preset, parameters);
-        info.caip_thresholds = thresholds;
-        info.source_sha256 = Provenance::load_from_dir(dir)?.map(|p| p.source.sha256);
+        let mut info = model_info(&opened.config, model_id, name, preset, opened.parameters);
+        info.caip_thresholds = opened.caip_thresholds;
+        info.source_sha256 = Provenance::load_from_dir(&opened.dir)?.map(|p| p.source.sha256);
         if let Some(theta) = caip_theta {
             info.caip_theta = theta.to_string().parse().ok();
         }
-        Ok(LoadedModel { model, info })
+        Ok(LoadedModel {
+            model: opened.model,
+            info,
+        })
     }
 
     /// Randomly initialised weights of `cfg`, for trying the service without trained weights. Not
@@ -198,18 +179,6 @@ impl LoadedModel {
     }
 }
 
-/// The name of the preset `cfg` equals (`small`, `paper`, `qcnet`), or `custom`.
-pub fn preset_of(cfg: &Config) -> &'static str {
-    [
-        ("small", Config::small()),
-        ("paper", Config::paper()),
-        ("qcnet", Config::qcnet()),
-    ]
-    .into_iter()
-    .find(|(_, preset)| preset == cfg)
-    .map_or("custom", |(name, _)| name)
-}
-
 fn model_info(
     cfg: &Config,
     model_id: String,
@@ -235,47 +204,19 @@ fn model_info(
     }
 }
 
-/// The CAIP thresholds held by named weights (`….caip_pl2m.theta` → `pl2m`), sorted by edge set.
-fn caip_thresholds<'a>(
-    tensors: impl IntoIterator<Item = (&'a String, &'a Tensor)>,
-) -> anyhow::Result<Vec<(String, f64)>> {
-    let mut out = Vec::new();
-    for (name, t) in tensors {
-        let Some(stem) = name.strip_suffix(".theta") else {
-            continue;
-        };
-        let set = stem.rsplit('.').next().unwrap_or(stem);
-        let set = set.strip_prefix("caip_").unwrap_or(set).to_string();
-        let theta = t
-            .flatten_all()?
-            .to_vec1::<f32>()?
-            .first()
-            .copied()
-            .with_context(|| format!("{name}: empty threshold"))?;
-        // Shortest decimal form, as `caip_theta`.
-        out.push((set, theta.to_string().parse()?));
-    }
-    out.sort_by(|a, b| a.0.cmp(&b.0));
-    Ok(out)
-}
-/// The global-frame forecasts of one scene's targets, in request order, modes most probable first.
-/// `origin` is added to the positions (a batch's forecasts are relative to each scene's origin).
+/// One scene's forecasts ([`crate::model::ModelOutput::per_scene`]) for its requested targets, in
+/// request order.
 pub fn scene_forecasts(
-    forecasts: &HashMap<u32, &crate::model::Forecast>,
-    feature_offset: u32,
-    origin: [f64; 2],
+    forecasts: &[Forecast],
     targets: &[(usize, u32)],
 ) -> anyhow::Result<Vec<AgentForecast>> {
     let mut out = Vec::with_capacity(targets.len());
     for &(scene_index, feature_index) in targets {
         let f = forecasts
-            .get(&(feature_offset + feature_index))
+            .iter()
+            .find(|f| f.agent == feature_index)
             .with_context(|| format!("no forecast for agent {scene_index}"))?;
-        let k = f.probabilities.len();
-        if (f.positions.len(), f.headings.len(), f.scales.len()) != (k, k, k) {
-            anyhow::bail!("forecast of agent {scene_index}: modes disagree in number");
-        }
-        let mut modes: Vec<Mode> = f
+        let modes = f
             .probabilities
             .iter()
             .zip(&f.positions)
@@ -286,7 +227,7 @@ pub fn scene_forecasts(
                 states: positions
                     .iter()
                     .zip(headings)
-                    .map(|(p, &h)| [p[0] + origin[0], p[1] + origin[1], h])
+                    .map(|(p, &h)| [p[0], p[1], h])
                     .collect(),
                 scales: Some(
                     scales
@@ -296,8 +237,6 @@ pub fn scene_forecasts(
                 ),
             })
             .collect();
-        // Stable: equally probable modes keep the model's order.
-        modes.sort_by(|a, b| b.probability.total_cmp(&a.probability));
         out.push(AgentForecast {
             agent: scene_index,
             modes,
@@ -332,15 +271,11 @@ impl Backend for LanetBackend {
             x_pt: Tensor::cat(&encodings.iter().map(|e| &e.x_pt).collect::<Vec<_>>(), 0)?,
         };
         let output = self.model.forward(&batch.inputs, Some(&map))?;
-        let forecasts = output.forecasts(&batch.inputs)?;
-        let forecasts: HashMap<u32, &crate::model::Forecast> =
-            forecasts.iter().map(|f| (f.agent, f)).collect();
-        let mut scenes = Vec::with_capacity(batch.scenes.len());
-        for ((span, targets), map_encoding) in batch.scenes.iter().zip(&targets).zip(fresh) {
-            let offset = u32::try_from(span.agents.start)?;
-            let agents = scene_forecasts(&forecasts, offset, span.origin, targets)?;
+        let per_scene = output.per_scene(&batch)?;
+        let mut scenes = Vec::with_capacity(per_scene.len());
+        for ((forecasts, targets), map_encoding) in per_scene.iter().zip(&targets).zip(fresh) {
             scenes.push(SceneOutput {
-                agents,
+                agents: scene_forecasts(forecasts, targets)?,
                 map_encoding,
             });
         }

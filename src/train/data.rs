@@ -18,7 +18,6 @@ use crate::graph::{Batch, SceneFeatures, SceneInputs, Targets};
 use crate::model::Config;
 use crate::scene::synth::{self, SynthConfig};
 use crate::scene::{av2, Limits, Scene};
-use crate::serve::lanet_backend::graph_config;
 
 /// Where training scenes come from.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -67,7 +66,7 @@ pub fn scene_inputs(scene: &mut Scene, cfg: &Config) -> anyhow::Result<Option<Sc
         return Ok(None);
     }
     let features = SceneFeatures::from_scene(scene, cfg.map_style);
-    let inputs = SceneInputs::build(features, &graph_config(cfg, Targets::PredictMask));
+    let inputs = SceneInputs::build(features, &cfg.graph_config(Targets::PredictMask));
     Ok((!inputs.targets.is_empty()).then_some(inputs))
 }
 
