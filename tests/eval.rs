@@ -136,17 +136,23 @@ fn submission_round_trips() {
 }
 
 /// The official loader (`av2` 0.3: `ChallengeSubmission.from_parquet`) reads our file to the same
-/// predictions. Skipped, with a note, on a machine without the `av2` Python package.
+/// predictions. The Python is `LANET_PYTHON` (default `python3`). Skipped, with a note, on a
+/// machine without the `av2` package, unless `LANET_REQUIRE_AV2=1` (CI sets it): then that fails.
 #[test]
 fn submission_loads_with_the_official_av2_package() {
-    let probe = std::process::Command::new("python3")
+    let python = std::env::var("LANET_PYTHON").unwrap_or_else(|_| "python3".to_string());
+    let probe = std::process::Command::new(&python)
         .args([
             "-c",
             "import av2.datasets.motion_forecasting.eval.submission",
         ])
         .output();
     if !probe.is_ok_and(|o| o.status.success()) {
-        eprintln!("note: python3 with the av2 package is not installed; skipping the official-loader check");
+        assert!(
+            std::env::var("LANET_REQUIRE_AV2").as_deref() != Ok("1"),
+            "LANET_REQUIRE_AV2=1, but {python} cannot import the av2 package"
+        );
+        eprintln!("note: {python} with the av2 package is not installed; skipping the official-loader check");
         return;
     }
     let dir = tempfile::tempdir().unwrap();
@@ -168,7 +174,7 @@ assert np.allclose(a_tracks["17"][1][:, 1], -k * np.arange(60))
 assert np.allclose(b_tracks["AV"][0][:, 0], 9 + np.arange(60) * 0.5)
 print("ok")
 "#;
-    let out = std::process::Command::new("python3")
+    let out = std::process::Command::new(&python)
         .arg("-c")
         .arg(script)
         .arg(&path)

@@ -5,6 +5,10 @@
 //! The edge sets are built here by brute force straight from MODEL.md §3–§4 (an independent
 //! implementation of the reference's radius graphs, O(n²), fine for one scene).
 
+mod common;
+
+use common::max_abs_diff as max_diff;
+
 use candle_core::{Device, Tensor};
 use lanet::graph::{Angles, EdgeSet, SceneFeatures, SceneInputs};
 use lanet::model::{self, Config};
@@ -358,19 +362,6 @@ fn golden_parity_stage_by_stage() {
         1e-3,
     );
     report("pi", &out.pi, &pick("pred.pi"), 1e-4, 1e-3);
-}
-
-fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
 }
 
 /// Every parameter tensor of `cfg` gets a non-zero gradient from the training loss (ARCHITECTURE.md, engineering notes: a

@@ -2,6 +2,10 @@
 //! holds a loadable model, checkpoints reload to the same outputs, and a resumed run continues
 //! exactly as the uninterrupted one.
 
+mod common;
+
+use common::max_abs_diff;
+
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
@@ -69,19 +73,6 @@ fn train_config(steps: usize, batch_size: usize, checkpoint_every: usize) -> Tra
 
 fn tensors(path: &Path) -> std::collections::HashMap<String, Tensor> {
     candle_core::safetensors::load(path, &Device::Cpu).unwrap()
-}
-
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
 }
 
 #[test]
