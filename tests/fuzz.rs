@@ -424,7 +424,7 @@ fn serve(
         .and_then(|m| convert::scene_from_request(&req, m, convert::MapSource::Inline, limits))
     {
         Ok(d) => d,
-        Err(e) if e.code == Code::InvalidArgument && !e.field.is_empty() => return Ok(false),
+        Err(e) if e.code() == Code::InvalidArgument && !e.field.is_empty() => return Ok(false),
         Err(e) => return Err(format!("refused without naming a field: {e:?}")),
     };
     let input = prepare

@@ -1,4 +1,4 @@
-//! Overload and drain against real servers on loopback: in-process ones with a small randomly
+//! Overload, drain and the engine's workers against real servers on loopback: in-process ones with a small randomly
 //! initialised LANet (held at a gate where a test needs the model busy, or replaced by a stand-in of
 //! known speed where a test measures throughput), and the `lanet` binary itself stopped with SIGTERM. Every wait is bounded; nothing leaves 127.0.0.1.
 
@@ -7,6 +7,7 @@ use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
@@ -170,30 +171,74 @@ impl Backend for Sleeper {
     type MapEncoding = ();
     fn forecast(&mut self, batch: &[Work<LanetInput, ()>]) -> anyhow::Result<BatchOutput<()>> {
         std::thread::sleep(self.delay);
-        let scenes = batch
-            .iter()
-            .map(|w| SceneOutput {
-                agents: w
-                    .input
-                    .targets
-                    .iter()
-                    .map(|&(agent, _)| AgentForecast {
-                        agent,
-                        modes: vec![Mode {
-                            probability: 1.0,
-                            states: vec![[0.0; 3]; 60],
-                            scales: None,
-                        }],
-                    })
-                    .collect(),
-                map_encoding: None,
-            })
-            .collect();
-        Ok(BatchOutput {
-            scenes,
-            caip_kept: 0,
-            caip_pruned: 0,
+        Ok(motionless(batch))
+    }
+}
+
+/// One motionless trajectory per target.
+fn motionless(batch: &[Work<LanetInput, ()>]) -> BatchOutput<()> {
+    let scenes = batch
+        .iter()
+        .map(|w| SceneOutput {
+            agents: w
+                .input
+                .targets
+                .iter()
+                .map(|&(agent, _)| AgentForecast {
+                    agent,
+                    modes: vec![Mode {
+                        probability: 1.0,
+                        states: vec![[0.0; 3]; 60],
+                        scales: None,
+                    }],
+                })
+                .collect(),
+            map_encoding: None,
         })
+        .collect();
+    BatchOutput {
+        scenes,
+        caip_kept: 0,
+        caip_pruned: 0,
+    }
+}
+
+/// A [`Sleeper`] with replicas, one per engine worker, that notes how many of them are inside a
+/// forward at once and the size of the thread pool each forward runs in.
+#[derive(Clone)]
+struct Replicated {
+    delay: Duration,
+    inside: Arc<AtomicUsize>,
+    most_inside: Arc<AtomicUsize>,
+    pool_sizes: Arc<Mutex<Vec<usize>>>,
+}
+
+impl Replicated {
+    fn new(delay: Duration) -> Self {
+        Replicated {
+            delay,
+            inside: Arc::default(),
+            most_inside: Arc::default(),
+            pool_sizes: Arc::default(),
+        }
+    }
+}
+
+impl Backend for Replicated {
+    type Input = LanetInput;
+    type MapEncoding = ();
+    fn forecast(&mut self, batch: &[Work<LanetInput, ()>]) -> anyhow::Result<BatchOutput<()>> {
+        let now = self.inside.fetch_add(1, Ordering::SeqCst) + 1;
+        self.most_inside.fetch_max(now, Ordering::SeqCst);
+        let pool = rayon::current_thread_index().map(|_| rayon::current_num_threads());
+        self.pool_sizes.lock().unwrap().push(pool.unwrap_or(0));
+        std::thread::sleep(self.delay);
+        self.inside.fetch_sub(1, Ordering::SeqCst);
+        Ok(motionless(batch))
+    }
+
+    fn replica(&self) -> Option<Self> {
+        Some(self.clone())
     }
 }
 
@@ -495,6 +540,61 @@ async fn overload_refuses_at_once_keeps_throughput_and_counts_every_call() {
     // Nothing stays held once the clients are answered.
     assert_eq!(metric_sum(&text, &["lanet_held_scenes"]), 0.0);
     bounded(server.shutdown()).await.unwrap();
+}
+
+/// Four workers run four batches side by side: with a stand-in of fixed time per batch (so that the
+/// figure does not depend on free cores), four workers answer far more than one, and every forward
+/// runs inside its worker's own pool of `--threads-per-worker` threads.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn workers_run_batches_side_by_side_each_in_its_own_pool() {
+    let mut throughput = Vec::new();
+    for workers in [1, 4] {
+        let backend = Replicated::new(Duration::from_millis(30));
+        let server = start_with(
+            &ServeConfig {
+                workers,
+                threads_per_worker: 2,
+                max_batch_scenes: 1,
+                ..config()
+            },
+            |_| backend.clone(),
+        )
+        .await;
+        let run = closed_loop(server.addr(), 8, Duration::from_millis(1500)).await;
+        assert_eq!(run.count(Code::Ok), run.calls(), "{:?}", run.codes);
+        let most = backend.most_inside.load(Ordering::SeqCst);
+        assert_eq!(
+            most, workers as usize,
+            "forwards at once with {workers} workers"
+        );
+        let sizes = backend.pool_sizes.lock().unwrap().clone();
+        assert!(sizes.iter().all(|&n| n == 2), "pool sizes {sizes:?}");
+        let text = get_metrics(server.metrics_addr()).await;
+        assert_eq!(
+            metric_sum(&text, &["lanet_engine_workers{"]),
+            workers as f64,
+            "{text}"
+        );
+        for w in 0..workers {
+            let busy = metric_sum(
+                &text,
+                &[
+                    "lanet_engine_worker_busy_seconds",
+                    &format!("worker=\"{w}\""),
+                ],
+            );
+            assert!(busy > 0.0, "worker {w} never busy:\n{text}");
+        }
+        println!("{workers} workers: {:.1} scenes/s", run.ok_per_second());
+        throughput.push(run.ok_per_second());
+        bounded(server.shutdown()).await.unwrap();
+    }
+    assert!(
+        throughput[1] >= 1.6 * throughput[0],
+        "4 workers {:.1} scenes/s against 1 worker {:.1}",
+        throughput[1],
+        throughput[0]
+    );
 }
 
 /// Calls shed before any handler (over the concurrency limit) are counted too.

@@ -1214,3 +1214,68 @@ async fn maps_forgotten_to_make_room_are_not_found() {
     assert!(predict_one(&mut c, by_id).await.is_ok());
     bounded(server.shutdown()).await.unwrap();
 }
+
+/// Several model workers share one model and one map-encoding cache: scenes from many streams,
+/// spread over the workers and batched there, get what they get alone, and a map encoded by one
+/// worker serves another worker's scene like a fresh one.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn several_workers_answer_as_one_alone_and_share_the_map_cache() {
+    const WORKERS: usize = 3;
+    let server = start(&ServeConfig {
+        workers: WORKERS as u32,
+        max_wait_ms: 5,
+        ..config()
+    })
+    .await;
+    let scenes: Vec<pb::SceneRequest> =
+        recorded().iter().take(6).map(|(_, r)| crop(r, 6)).collect();
+    let mut c = client(server.addr()).await;
+    let mut alone = Vec::new();
+    for s in &scenes {
+        alone.push(predict_one(&mut c, s.clone()).await.unwrap());
+    }
+    let mut tasks = Vec::new();
+    for i in 0..12 {
+        let addr = server.addr();
+        let scenes = scenes.clone();
+        tasks.push(tokio::spawn(async move {
+            let mut c = client(addr).await;
+            let requests = (0..4).map(|t| scenes[(i + t) % scenes.len()].clone());
+            stream(&mut c, requests.collect()).await
+        }));
+    }
+    let mut worst = 0.0f64;
+    let mut hits = 0;
+    for (i, task) in tasks.into_iter().enumerate() {
+        let responses = bounded(task).await.unwrap();
+        assert_eq!(responses.len(), 4);
+        for (t, r) in responses.iter().enumerate() {
+            assert!(r.error.is_none(), "{:?}", r.error);
+            worst = worst.max(max_difference(r, &alone[(i + t) % scenes.len()]));
+            hits += usize::from(r.timings.unwrap().map_cache_hit);
+        }
+    }
+    eprintln!("max |several workers − alone| = {worst:.2e}, {hits} of 48 from the map cache");
+    assert!(
+        worst < 1e-3,
+        "a forecast changed on another worker by {worst}"
+    );
+    // Every map was encoded while the scenes ran alone: all later scenes hit the shared cache.
+    assert_eq!(hits, 48);
+    let text = get_metrics(server.metrics_addr()).await;
+    assert_eq!(
+        metric(&text, &["lanet_engine_workers", "threads_per_worker=\"1\""]),
+        WORKERS as f64
+    );
+    for w in 0..WORKERS {
+        let busy = metric(
+            &text,
+            &[
+                "lanet_engine_worker_busy_seconds",
+                &format!("worker=\"{w}\""),
+            ],
+        );
+        assert!(busy > 0.0, "worker {w} ran no batch:\n{text}");
+    }
+    bounded(server.shutdown()).await.unwrap();
+}

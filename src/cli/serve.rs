@@ -75,11 +75,20 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Ok(limit) => tracing::info!(open_files = limit, "open-file limit"),
         Err(e) => tracing::warn!(error = %e, "cannot raise the open-file limit"),
     }
-    // Unset, every matmul re-reads /proc/cpuinfo (ARCHITECTURE.md, engineering notes); set it before rayon starts.
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        std::env::set_var("RAYON_NUM_THREADS", cores.to_string());
+    // candle's ops, its matmul and the model's kernels read their thread count from
+    // RAYON_NUM_THREADS at every op (and candle's shared elementwise pool is sized from it once):
+    // each worker's forward gets `--threads-per-worker` threads. Unset, every matmul would also
+    // re-read /proc/cpuinfo (ARCHITECTURE.md, engineering notes). Set before any thread starts.
+    let threads = args.config.threads_per_worker.to_string();
+    if let Some(given) = std::env::var_os("RAYON_NUM_THREADS").filter(|v| *v != *threads) {
+        tracing::warn!(
+            RAYON_NUM_THREADS = %given.to_string_lossy(),
+            threads_per_worker = %threads,
+            "RAYON_NUM_THREADS is replaced by --threads-per-worker (LANET_THREADS_PER_WORKER) in lanet serve"
+        );
     }
+    std::env::set_var("RAYON_NUM_THREADS", &threads);
+    std::env::remove_var("CANDLE_NUM_THREADS");
     let loaded = match &args.model {
         Some(dir) => load(dir, args.caip_theta)?,
         None if Path::new(DEFAULT_MODEL).join("model.safetensors").exists() => {

@@ -13,10 +13,8 @@
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
-use metrics::Gauge;
-use tonic::Code;
-
 use super::error::ServeError;
+use metrics::Gauge;
 
 /// Weight of the newest sample in each moving average: about the last ten samples count.
 const WEIGHT: f64 = 0.2;
@@ -54,7 +52,7 @@ impl Ewma {
     }
 }
 
-#[derive(Debug, Default)]
+#[derive(Debug)]
 struct State {
     scenes: usize,
     bytes: usize,
@@ -65,6 +63,8 @@ struct State {
     batch_seconds: Ewma,
     /// Answered minus estimated seconds, over the scenes answered.
     error_seconds: SignedEwma,
+    /// Model workers running batches side by side (at least 1).
+    workers: usize,
 }
 
 /// A moving average of samples of either sign; 0 before the first.
@@ -172,7 +172,16 @@ impl Admission {
                 prepare_workers: limits.prepare_workers.max(1),
                 ..limits
             },
-            state: Mutex::new(State::default()),
+            state: Mutex::new(State {
+                scenes: 0,
+                bytes: 0,
+                preparing: 0,
+                prepare_seconds: Ewma::default(),
+                scene_seconds: Ewma::default(),
+                batch_seconds: Ewma::default(),
+                error_seconds: SignedEwma::default(),
+                workers: 1,
+            }),
             held_scenes,
             held_bytes,
         })
@@ -180,6 +189,11 @@ impl Admission {
 
     pub fn limits(&self) -> AdmissionLimits {
         self.limits
+    }
+
+    /// How many model workers run batches side by side (the engine says once it has started them).
+    pub fn set_workers(&self, workers: usize) {
+        self.lock().workers = workers.max(1);
     }
 
     // Every change under the lock is a few integer updates that cannot panic half-way, so a
@@ -205,28 +219,22 @@ impl Admission {
         if s.scenes >= self.limits.max_scenes {
             return Err((
                 Refusal::Scenes,
-                ServeError::new(
-                    Code::ResourceExhausted,
-                    format!(
-                        "the server holds {} scenes, its limit (--queue-capacity); retry later",
-                        s.scenes
-                    ),
-                ),
+                ServeError::overloaded(format!(
+                    "the server holds {} scenes, its limit (--queue-capacity); retry later",
+                    s.scenes
+                )),
             ));
         }
         if s.scenes > 0 && s.bytes.saturating_add(bytes) > self.limits.max_bytes {
             return Err((
                 Refusal::Bytes,
-                ServeError::new(
-                    Code::ResourceExhausted,
-                    format!(
-                        "the server holds {:.1} MiB of scenes; this one ({:.1} MiB) would pass its \
+                ServeError::overloaded(format!(
+                    "the server holds {:.1} MiB of scenes; this one ({:.1} MiB) would pass its \
                          limit of {:.1} MiB (--queue-max-mib); retry later",
-                        mib(s.bytes),
-                        mib(bytes),
-                        mib(self.limits.max_bytes)
-                    ),
-                ),
+                    mib(s.bytes),
+                    mib(bytes),
+                    mib(self.limits.max_bytes)
+                )),
             ));
         }
         let estimate = self.estimate(&s);
@@ -237,31 +245,25 @@ impl Admission {
                 // scene, which is no overload (retrying later would not help).
                 return Err((
                     Refusal::Deadline,
-                    ServeError::new(
-                        Code::DeadlineExceeded,
-                        format!(
-                            "an answer takes about {} ms here with nothing queued, more than the {} \
+                    ServeError::deadline(format!(
+                        "an answer takes about {} ms here with nothing queued, more than the {} \
                              ms left to the deadline",
-                            estimate.as_millis(),
-                            left.as_millis()
-                        ),
-                    ),
+                        estimate.as_millis(),
+                        left.as_millis()
+                    )),
                 ));
             }
             if estimate > left {
                 return Err((
                     Refusal::Deadline,
-                    ServeError::new(
-                        Code::ResourceExhausted,
-                        format!(
-                            "the server is overloaded: an answer would take about {} ms ({} scenes \
+                    ServeError::overloaded(format!(
+                        "the server is overloaded: an answer would take about {} ms ({} scenes \
                              ahead), more than the {} ms left to the deadline; retry later or \
                              with a longer deadline",
-                            estimate.as_millis(),
-                            s.scenes,
-                            left.as_millis()
-                        ),
-                    ),
+                        estimate.as_millis(),
+                        s.scenes,
+                        left.as_millis()
+                    )),
                 ));
             }
         }
@@ -278,11 +280,12 @@ impl Admission {
     }
 
     /// When a scene admitted now would be answered: its prepare (after those ahead of it in the
-    /// prepare pool) runs while the model works through the scenes ahead of it, then its batch runs.
+    /// prepare pool) runs while the workers work through the scenes ahead of it side by side, then
+    /// its batch runs.
     fn estimate(&self, s: &State) -> Duration {
         let rounds = 1 + s.preparing / self.limits.prepare_workers;
         let prepared = s.prepare_seconds.get() * rounds as f64;
-        let ahead = s.scene_seconds.get() * s.scenes as f64;
+        let ahead = s.scene_seconds.get() * s.scenes as f64 / s.workers as f64;
         let seconds = prepared.max(ahead) + s.batch_seconds.get() + s.error_seconds.get();
         Duration::try_from_secs_f64(seconds.max(0.0)).unwrap_or(Duration::MAX)
     }
@@ -309,16 +312,13 @@ impl Admission {
         {
             return Err((
                 Refusal::Bytes,
-                ServeError::new(
-                    Code::ResourceExhausted,
-                    format!(
-                        "the prepared scene ({:.1} MiB) does not fit beside the {:.1} MiB the server \
+                ServeError::overloaded(format!(
+                    "the prepared scene ({:.1} MiB) does not fit beside the {:.1} MiB the server \
                          holds (--queue-max-mib {:.1}); retry later",
-                        mib(bytes),
-                        mib(others),
-                        mib(self.limits.max_bytes)
-                    ),
-                ),
+                    mib(bytes),
+                    mib(others),
+                    mib(self.limits.max_bytes)
+                )),
             ));
         }
         s.bytes = others + bytes;
@@ -362,6 +362,7 @@ fn mib(bytes: usize) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use tonic::Code;
 
     fn admission(max_scenes: usize, max_bytes: usize) -> Arc<Admission> {
         Admission::new(
@@ -388,11 +389,11 @@ mod tests {
         let t1 = a.admit(60, None).unwrap();
         // Alone, a scene is never refused for its size.
         let (why, e) = refusal(a.admit(50, None));
-        assert_eq!((why, e.code), (Refusal::Bytes, Code::ResourceExhausted));
+        assert_eq!((why, e.code()), (Refusal::Bytes, Code::ResourceExhausted));
         assert!(e.problem.contains("--queue-max-mib"), "{e}");
         let t2 = a.admit(40, None).unwrap();
         let (why, e) = refusal(a.admit(0, None));
-        assert_eq!((why, e.code), (Refusal::Scenes, Code::ResourceExhausted));
+        assert_eq!((why, e.code()), (Refusal::Scenes, Code::ResourceExhausted));
         assert_eq!(a.held(), (2, 100));
         drop(t1);
         assert_eq!(a.held(), (1, 40));
@@ -430,12 +431,15 @@ mod tests {
         }
         assert_eq!(a.batch_estimate(), Duration::from_millis(200));
         let (why, e) = refusal(a.admit(1, soon));
-        assert_eq!((why, e.code), (Refusal::Deadline, Code::ResourceExhausted));
+        assert_eq!(
+            (why, e.code()),
+            (Refusal::Deadline, Code::ResourceExhausted)
+        );
         assert!(e.problem.contains("overloaded"), "{e}");
         // With nothing held, the same deadline is simply too short: DEADLINE_EXCEEDED.
         drop(first);
         let (why, e) = refusal(a.admit(1, soon));
-        assert_eq!((why, e.code), (Refusal::Deadline, Code::DeadlineExceeded));
+        assert_eq!((why, e.code()), (Refusal::Deadline, Code::DeadlineExceeded));
         let first = a.admit(1, None).unwrap();
         // One scene ahead (50 ms) and a batch (200 ms): 250 ms.
         let later = Instant::now() + Duration::from_millis(400);
@@ -479,6 +483,21 @@ mod tests {
         let estimate = a.estimate(&s);
         drop(s);
         assert!((estimate.as_secs_f64() - 0.2).abs() < 1e-9, "{estimate:?}");
+        drop(held);
+    }
+
+    #[test]
+    fn the_scenes_ahead_are_shared_by_the_workers() {
+        let a = admission(64, usize::MAX);
+        // 40 ms per scene, batches of one.
+        a.record_batch(1, 0.04);
+        let held: Vec<Ticket> = (0..8).map(|_| a.admit(1, None).unwrap()).collect();
+        let one = a.estimate(&a.lock());
+        a.set_workers(4);
+        let four = a.estimate(&a.lock());
+        // 8 ahead: 320 ms on one worker, 80 ms on four; plus the scene's own batch.
+        assert!((one.as_secs_f64() - 0.36).abs() < 1e-9, "{one:?}");
+        assert!((four.as_secs_f64() - 0.12).abs() < 1e-9, "{four:?}");
         drop(held);
     }
 }

@@ -2,7 +2,7 @@
 //!
 //! Two halves, because they run on different threads: [`Prepare`] turns a validated scene into model
 //! input on the bounded prepare pool (graph building is CPU work that must not wait for the model), and
-//! [`Backend`] runs whole batches on the engine's own OS thread. The service never sees tensors: it
+//! [`Backend`] runs whole batches on the engine's model workers (OS threads of their own). The service never sees tensors: it
 //! hands over prepared inputs and gets forecasts in the caller's frame back.
 
 use crate::scene::Scene;
@@ -85,7 +85,8 @@ pub struct BatchOutput<M> {
     pub caip_pruned: u64,
 }
 
-/// Runs the model on batches of prepared scenes; owned by the engine thread.
+/// Runs the model on batches of prepared scenes; each engine worker owns one (a [`Backend::replica`]
+/// of the first).
 pub trait Backend: Send + 'static {
     type Input: Send + 'static;
     /// The map encoder's output for one scene's map, cached by map content hash: a scene whose map is
@@ -97,4 +98,14 @@ pub trait Backend: Send + 'static {
         &mut self,
         batch: &[Work<Self::Input, Self::MapEncoding>],
     ) -> anyhow::Result<BatchOutput<Self::MapEncoding>>;
+
+    /// Another backend on the same model, for one more engine worker: it shares the weights (one
+    /// copy in memory) and gives the same forecasts. `None` (the default) when the backend cannot be
+    /// replicated; the engine then runs one worker.
+    fn replica(&self) -> Option<Self>
+    where
+        Self: Sized,
+    {
+        None
+    }
 }

@@ -58,6 +58,14 @@ pub struct ServeConfig {
     /// Seconds a connection may stay silent with no call open before it is closed.
     #[arg(long, env = "LANET_IDLE_TIMEOUT_S", default_value_t = 120.0)]
     pub idle_timeout_s: f64,
+    /// Model workers: each runs whole batches on its own threads, all sharing one copy of the
+    /// weights. 0: one per core divided by `--threads-per-worker`.
+    #[arg(long, env = "LANET_WORKERS", default_value_t = 0)]
+    pub workers: u32,
+    /// Threads inside each worker's forward (candle's ops, the matmuls). The shipped model gains
+    /// little from a second thread inside one forward, much from a second worker.
+    #[arg(long, env = "LANET_THREADS_PER_WORKER", default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+    pub threads_per_worker: u32,
     /// Most scenes in one model batch. A batched forward is not linear in its size on CPU: with
     /// `small` weights 2–4 scenes cost less per scene than one alone and 8 twice as much per scene,
     /// hence 4 (re-measure when the model changes: 1 turns cross-client batching off).
@@ -141,6 +149,8 @@ impl Default for ServeConfig {
             auth_exempt_health: true,
             max_connections: 1024,
             idle_timeout_s: 120.0,
+            workers: 0,
+            threads_per_worker: 1,
             max_batch_scenes: 4,
             max_batch_agents: 512,
             max_wait_ms: 1,
@@ -172,13 +182,21 @@ impl ServeConfig {
         }
     }
 
+    /// Model workers: `--workers`, or one per core divided by `--threads-per-worker`.
+    pub fn workers(&self) -> usize {
+        match self.workers {
+            0 => (cores() / self.threads_per_worker.max(1) as usize).max(1),
+            n => n as usize,
+        }
+    }
+
     /// The map store's byte budget.
     pub fn map_store_bytes(&self) -> usize {
         (self.map_store_mib as usize).saturating_mul(1 << 20)
     }
 
     pub fn admission(&self) -> AdmissionLimits {
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let cores = cores();
         AdmissionLimits {
             max_scenes: self.queue_capacity as usize,
             max_bytes: (self.queue_max_mib as usize).saturating_mul(1 << 20),
@@ -234,6 +252,10 @@ impl ServeConfig {
         }
         Ok(tokens)
     }
+}
+
+fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
 #[cfg(test)]

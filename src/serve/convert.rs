@@ -553,7 +553,7 @@ mod tests {
 
         req.agents[0].history[3].y = f64::NAN;
         let e = decode(&req).unwrap_err();
-        assert_eq!(e.code, tonic::Code::InvalidArgument);
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
         assert_eq!(e.field, "agents[0].history[3].y");
 
         let mut req = request_from_scene(&scene(), "r");

@@ -1,34 +1,110 @@
-//! The engine: one dedicated OS thread that pops batches from the queue, runs the backend on them and
-//! routes each result back to its request. The model never runs on a tokio worker.
+//! The engine: model workers, each on its own OS thread, that pop batches from the queue, run the
+//! backend on them and route each result back to its request. The model never runs on a tokio
+//! worker.
 //!
-//! Batching and compute share the thread on purpose: the next batch is formed at the moment the model
+//! The workers share one copy of the weights (each holds a [`Backend::replica`]) and the map-encoding
+//! cache. By default there is one worker per core, each single-threaded: the shipped model's forward
+//! gains almost nothing from a second thread inside its ops, while two scenes on two workers run side
+//! by side. Each worker runs its forwards inside its own rayon pool of `threads_per_worker` threads,
+//! so that ops that use rayon stay on the worker's threads.
+//!
+//! Batching and compute share a worker's thread on purpose: a batch is formed at the moment a worker
 //! becomes free, from everything that queued meanwhile (from all clients), so batches grow exactly
-//! while the model is busy. A batch formed earlier (prefetched) would be frozen smaller.
+//! while the workers are busy; its size is bounded by what batching measurably pays
+//! ([`Batcher`]) and by the free workers sharing the queue.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::Instant;
 
-use tonic::Code;
+use anyhow::Context;
+use metrics::Gauge;
 
 use super::admission::{Admission, Ticket};
 use super::backend::{Backend, BatchOutput, Work};
+use super::batcher::Batcher;
 use super::error::ServeError;
 use super::lru::Lru;
 use super::queue::{BatchPolicy, Done, Entry, Popped, Queue, Reply};
 use super::telemetry::Telemetry;
 
+/// How many workers run the model, and how.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EngineConfig {
+    /// Model workers (at least 1; a backend without replicas gets one).
+    pub workers: usize,
+    /// Threads of each worker's forward (its rayon pool).
+    pub threads_per_worker: usize,
+    pub policy: BatchPolicy,
+    /// Map encodings kept, shared by the workers.
+    pub cache_capacity: usize,
+}
+
 pub struct Engine<B: Backend> {
     backend: B,
+    queue: Arc<Queue<B::Input>>,
+    admission: Arc<Admission>,
+    config: EngineConfig,
+    telemetry: Arc<Telemetry>,
+}
+
+/// What the workers of one engine share.
+struct Shared<B: Backend> {
     queue: Arc<Queue<B::Input>>,
     /// Learns the model's cost from every batch (for admission's estimates), and says how long a
     /// batch takes (a scene that would miss its deadline by then is not computed).
     admission: Arc<Admission>,
     policy: BatchPolicy,
+    batcher: Mutex<Batcher>,
     /// Map encodings by map content hash.
-    cache: Lru<String, B::MapEncoding>,
+    cache: Mutex<Lru<String, B::MapEncoding>>,
     telemetry: Arc<Telemetry>,
-    next_batch: u64,
+    next_batch: AtomicU64,
+    /// Workers running a batch now.
+    busy: AtomicUsize,
+}
+
+// Every change under these locks is one call that leaves the value consistent, so a poisoned lock
+// is used as it is.
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(PoisonError::into_inner)
+}
+
+/// One model worker.
+struct Worker<B: Backend> {
+    id: usize,
+    backend: B,
+    shared: Arc<Shared<B>>,
+    /// Seconds this worker spent running the model (only grows).
+    busy_seconds: Gauge,
+}
+
+/// The running workers of an engine.
+pub struct Running {
+    threads: Vec<std::thread::JoinHandle<()>>,
+}
+
+impl Running {
+    /// How many workers run.
+    pub fn workers(&self) -> usize {
+        self.threads.len()
+    }
+
+    /// Waits for every worker to stop (the queue closed and drained); an error names the workers
+    /// that panicked.
+    pub fn join(self) -> anyhow::Result<()> {
+        let panicked: Vec<usize> = self
+            .threads
+            .into_iter()
+            .enumerate()
+            .filter_map(|(id, t)| t.join().is_err().then_some(id))
+            .collect();
+        if !panicked.is_empty() {
+            anyhow::bail!("model workers {panicked:?} panicked");
+        }
+        Ok(())
+    }
 }
 
 impl<B: Backend> Engine<B> {
@@ -36,72 +112,166 @@ impl<B: Backend> Engine<B> {
         backend: B,
         queue: Arc<Queue<B::Input>>,
         admission: Arc<Admission>,
-        policy: BatchPolicy,
-        cache_capacity: usize,
+        config: EngineConfig,
         telemetry: Arc<Telemetry>,
     ) -> Self {
         Engine {
             backend,
             queue,
             admission,
-            policy,
-            cache: Lru::new(cache_capacity),
+            config,
             telemetry,
-            next_batch: 0,
         }
     }
 
-    /// Runs until the queue is closed and drained.
-    pub fn run(mut self) {
-        while let Some(popped) = self
-            .queue
-            .pop(&self.policy, self.admission.batch_estimate())
-        {
-            self.telemetry.queue_depth.set(self.queue.len() as f64);
+    /// Starts the workers; they run until the queue is closed and drained.
+    pub fn start(self) -> anyhow::Result<Running> {
+        let Engine {
+            backend,
+            queue,
+            admission,
+            config,
+            telemetry,
+        } = self;
+        let mut backends = Vec::with_capacity(config.workers.max(1));
+        for _ in 1..config.workers.max(1) {
+            match backend.replica() {
+                Some(b) => backends.push(b),
+                None => {
+                    tracing::warn!(
+                        workers = config.workers,
+                        "this backend has no replicas: serving with one worker"
+                    );
+                    backends.clear();
+                    break;
+                }
+            }
+        }
+        backends.insert(0, backend);
+        let threads_per_worker = config.threads_per_worker.max(1);
+        telemetry.engine(backends.len(), threads_per_worker);
+        let shared = Arc::new(Shared {
+            queue,
+            admission,
+            policy: config.policy,
+            batcher: Mutex::new(Batcher::new(config.policy.max_scenes)),
+            cache: Mutex::new(Lru::new(config.cache_capacity)),
+            telemetry: telemetry.clone(),
+            next_batch: AtomicU64::new(0),
+            busy: AtomicUsize::new(0),
+        });
+        let mut threads = Vec::with_capacity(backends.len());
+        for (id, backend) in backends.into_iter().enumerate() {
+            let worker = Worker {
+                id,
+                backend,
+                shared: shared.clone(),
+                busy_seconds: telemetry.worker_busy_seconds(id),
+            };
+            let thread = std::thread::Builder::new()
+                .name(format!("lanet-worker-{id}"))
+                .spawn(move || worker.run(threads_per_worker))
+                .with_context(|| format!("cannot start model worker {id}"));
+            match thread {
+                Ok(t) => threads.push(t),
+                Err(e) => {
+                    // The started workers stop once the queue closes, which the caller does on
+                    // this error.
+                    tracing::error!(error = %format!("{e:#}"), "engine start failed");
+                    return Err(e);
+                }
+            }
+        }
+        tracing::info!(
+            workers = threads.len(),
+            threads_per_worker,
+            "engine started"
+        );
+        Ok(Running { threads })
+    }
+}
+
+impl<B: Backend> Worker<B> {
+    /// Runs the worker's loop inside its own rayon pool, of which this thread is one thread.
+    fn run(self, threads: usize) {
+        let id = self.id;
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .use_current_thread()
+            .thread_name(move |j| format!("lanet-worker-{id}.{j}"))
+            .build();
+        match pool {
+            Ok(pool) => pool.install(|| self.serve()),
+            Err(e) => {
+                // Still serve: the ops then use rayon's global pool.
+                tracing::warn!(worker = id, error = %e, "cannot build the worker's thread pool");
+                self.serve()
+            }
+        }
+    }
+
+    /// Pops and runs batches until the queue is closed and drained.
+    fn serve(mut self) {
+        loop {
+            let policy = BatchPolicy {
+                max_scenes: lock(&self.shared.batcher).limit(),
+                ..self.shared.policy
+            };
+            let margin = self.shared.admission.batch_estimate();
+            let Some(popped) = self.shared.queue.pop(&policy, margin) else {
+                break;
+            };
+            self.shared
+                .telemetry
+                .queue_depth
+                .set(self.shared.queue.len() as f64);
             let Popped {
                 batch,
                 expired,
                 cancelled,
             } = popped;
-            self.telemetry.dropped_cancelled.increment(cancelled as u64);
-            self.telemetry
-                .dropped_deadline
-                .increment(expired.len() as u64);
+            let telemetry = &self.shared.telemetry;
+            telemetry.dropped_cancelled.increment(cancelled as u64);
+            telemetry.dropped_deadline.increment(expired.len() as u64);
             for entry in expired {
                 let waited = entry.enqueued.elapsed().as_secs_f64();
-                let _ = entry.reply.send(Err(ServeError::new(
-                    Code::DeadlineExceeded,
-                    format!(
-                        "after {waited:.3} s in the queue the deadline had passed, or would pass \
-                         before a batch could finish: not computed"
-                    ),
-                )));
+                let _ = entry.reply.send(Err(ServeError::deadline(format!(
+                    "after {waited:.3} s in the queue the deadline had passed, or would pass \
+                     before a batch could finish: not computed"
+                ))));
             }
             if !batch.is_empty() {
+                let busy = self.shared.busy.fetch_add(1, Ordering::Relaxed) + 1;
+                telemetry.workers_busy.set(busy as f64);
+                let started = Instant::now();
                 self.run_batch(batch);
+                self.busy_seconds.increment(started.elapsed().as_secs_f64());
+                let busy = self.shared.busy.fetch_sub(1, Ordering::Relaxed) - 1;
+                self.shared.telemetry.workers_busy.set(busy as f64);
             }
         }
-        tracing::info!("engine stopped: queue closed and drained");
+        tracing::info!(worker = self.id, "worker stopped: queue closed and drained");
     }
 
     fn run_batch(&mut self, batch: Vec<Entry<B::Input>>) {
-        let id = self.next_batch;
-        self.next_batch += 1;
+        let id = self.shared.next_batch.fetch_add(1, Ordering::Relaxed);
         let scenes = batch.len();
         let agents: usize = batch.iter().map(|e| e.agents).sum();
-        let span = tracing::info_span!("batch", batch_id = id, scenes, agents);
+        let span = tracing::info_span!("batch", batch_id = id, worker = self.id, scenes, agents);
         let _entered = span.enter();
         let started = Instant::now();
+        let telemetry = self.shared.telemetry.clone();
         for e in &batch {
-            self.telemetry
+            telemetry
                 .queue_seconds
                 .record(started.duration_since(e.enqueued).as_secs_f64());
         }
         let mut work = Vec::with_capacity(scenes);
         let mut waiting = Vec::with_capacity(scenes);
         let scene_agents: Vec<usize> = batch.iter().map(|e| e.agents).collect();
+        let mut cache = lock(&self.shared.cache);
         for e in batch {
-            let cached_map = self.cache.get(&e.map_id).cloned();
+            let cached_map = cache.get(&e.map_id).cloned();
             waiting.push(Waiting {
                 map_id: e.map_id,
                 enqueued: e.enqueued,
@@ -114,11 +284,10 @@ impl<B: Backend> Engine<B> {
                 cached_map,
             });
         }
+        drop(cache);
         let hits = waiting.iter().filter(|w| w.cache_hit).count();
-        self.telemetry.map_cache_hits.increment(hits as u64);
-        self.telemetry
-            .map_cache_misses
-            .increment((scenes - hits) as u64);
+        telemetry.map_cache_hits.increment(hits as u64);
+        telemetry.map_cache_misses.increment((scenes - hits) as u64);
         match self.forward(&work, agents) {
             Ok((output, model_seconds)) => {
                 tracing::debug!(model_seconds, hits, "batch done");
@@ -161,11 +330,13 @@ impl<B: Backend> Engine<B> {
         // A panicking model must fail its batch, not the thread every later request needs.
         let result = catch_unwind(AssertUnwindSafe(|| self.backend.forecast(work)));
         let model_seconds = started.elapsed().as_secs_f64();
-        self.admission.record_batch(scenes, model_seconds);
-        self.telemetry.model_seconds.record(model_seconds);
-        self.telemetry.batches.increment(1);
-        self.telemetry.batch_scenes.record(scenes as f64);
-        self.telemetry.batch_agents.record(agents as f64);
+        let shared = &self.shared;
+        shared.admission.record_batch(scenes, model_seconds);
+        lock(&shared.batcher).record(scenes, started.elapsed());
+        shared.telemetry.model_seconds.record(model_seconds);
+        shared.telemetry.batches.increment(1);
+        shared.telemetry.batch_scenes.record(scenes as f64);
+        shared.telemetry.batch_agents.record(agents as f64);
         match result {
             Ok(Ok(output)) if output.scenes.len() == scenes => Ok((output, model_seconds)),
             Ok(Ok(output)) => Err(Failure {
@@ -207,11 +378,12 @@ impl<B: Backend> Engine<B> {
             caip_kept,
             caip_pruned,
         } = output;
-        self.telemetry.caip_kept.increment(caip_kept);
-        self.telemetry.caip_pruned.increment(caip_pruned);
+        let telemetry = &self.shared.telemetry;
+        telemetry.caip_kept.increment(caip_kept);
+        telemetry.caip_pruned.increment(caip_pruned);
         for (w, out) in waiting.into_iter().zip(outputs) {
             if let Some(encoding) = out.map_encoding {
-                self.cache.insert(w.map_id, encoding);
+                lock(&self.shared.cache).insert(w.map_id, encoding);
             }
             let done = Done {
                 agents: out.agents,
@@ -258,7 +430,7 @@ fn fail(batch: Vec<Waiting>, problem: String, detail: Option<&str>) {
         Some(detail) => tracing::error!(%problem, detail, scenes = batch.len(), "batch failed"),
         None => tracing::error!(%problem, scenes = batch.len(), "batch failed"),
     }
-    let error = ServeError::new(Code::Internal, problem);
+    let error = ServeError::internal(problem);
     for w in batch {
         let _ = w.reply.send(Err(error.clone()));
     }

@@ -5,6 +5,7 @@
 
 use std::collections::HashMap;
 use std::path::Path;
+use std::sync::Arc;
 
 use anyhow::Context;
 use candle_core::{Device, Tensor};
@@ -89,13 +90,16 @@ impl Prepare for LanetPrepare {
     }
 }
 
+/// The model behind an `Arc`: the engine's workers share one copy of the weights.
 pub struct LanetBackend {
-    model: LaNet,
+    model: Arc<LaNet>,
 }
 
 impl LanetBackend {
     pub fn new(model: LaNet) -> Self {
-        LanetBackend { model }
+        LanetBackend {
+            model: Arc::new(model),
+        }
     }
 }
 
@@ -353,6 +357,12 @@ impl Backend for LanetBackend {
             scenes,
             caip_kept: kept,
             caip_pruned: pruned,
+        })
+    }
+
+    fn replica(&self) -> Option<Self> {
+        Some(LanetBackend {
+            model: self.model.clone(),
         })
     }
 }

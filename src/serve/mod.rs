@@ -10,15 +10,18 @@
 //!   │ decode → Scene::validate → Prepare (bounded prepare pool)       convert, service
 //!   ▼
 //! Queue                                                               queue
-//!   │ batches from all clients, dead entries dropped before compute
+//!   │ batches from all clients (size by measured cost), dead entries  batcher
+//!   │ dropped before compute
 //!   ▼
-//! Engine thread: map-encoding cache → Backend::forecast → route back  engine, backend
+//! Engine workers (one per core, sharing the weights):                 engine, backend
+//!   map-encoding cache → Backend::forecast → route back
 //! ```
 //! Maps are stored by content hash (`map_id`); [`telemetry`] serves Prometheus text on `/metrics`.
 
 pub mod admission;
 pub mod auth;
 pub mod backend;
+pub mod batcher;
 pub mod calls;
 pub mod client;
 pub mod config;

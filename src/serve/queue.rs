@@ -1,9 +1,10 @@
-//! The queue between the request handlers and the engine thread, and the batching policy.
+//! The queue between the request handlers and the engine's workers, and the batching policy.
 //!
 //! Handlers push without waiting (what the server holds is bounded before the queue, by
-//! [`admission`](super::admission): every entry carries its ticket); the engine pops a batch only when
-//! the model is free, so batches grow while the model is busy (as in TEI) and the optional `max_wait`
-//! lets a lone scene wait briefly for company (as Triton's queue delay).
+//! [`admission`](super::admission): every entry carries its ticket); a worker pops a batch only when
+//! it is free, so batches grow while the workers are busy (as in TEI) and the optional `max_wait`
+//! lets a lone scene wait briefly for company (as Triton's queue delay). With several workers, the
+//! queued scenes are shared among the free ones rather than batched onto one of them.
 
 use std::collections::VecDeque;
 use std::sync::{Condvar, Mutex, MutexGuard, PoisonError};
@@ -78,9 +79,11 @@ pub struct Popped<I> {
 struct State<I> {
     entries: VecDeque<Entry<I>>,
     closed: bool,
+    /// Consumers waiting in [`Queue::pop`] (free workers).
+    waiting: usize,
 }
 
-/// A multi-producer queue with one consumer (the engine).
+/// A multi-producer, multi-consumer queue (the engine's workers consume).
 pub struct Queue<I> {
     state: Mutex<State<I>>,
     changed: Condvar,
@@ -92,6 +95,7 @@ impl<I> Default for Queue<I> {
             state: Mutex::new(State {
                 entries: VecDeque::new(),
                 closed: false,
+                waiting: 0,
             }),
             changed: Condvar::new(),
         }
@@ -151,11 +155,13 @@ impl<I> Queue<I> {
                 if state.closed || now >= until || Self::full(&state.entries, policy) {
                     break;
                 }
+                state.waiting += 1;
                 state = self
                     .changed
                     .wait_timeout(state, until - now)
                     .unwrap_or_else(PoisonError::into_inner)
                     .0;
+                state.waiting -= 1;
                 continue;
             }
             if state.closed {
@@ -165,16 +171,21 @@ impl<I> Queue<I> {
                 // Report the drops now rather than holding them until the next scene arrives.
                 return Some(popped);
             }
+            state.waiting += 1;
             state = self
                 .changed
                 .wait(state)
                 .unwrap_or_else(PoisonError::into_inner);
+            state.waiting -= 1;
         }
+        // Free workers share what is queued: a batch on one worker while another idles would run
+        // its scenes one after the other instead of side by side.
+        let share = state.entries.len().div_ceil(1 + state.waiting);
+        let max_scenes = policy.max_scenes.min(share).max(1);
         let mut agents = 0;
         while let Some(next) = state.entries.front() {
             let fits = popped.batch.is_empty()
-                || (popped.batch.len() < policy.max_scenes
-                    && agents + next.agents <= policy.max_agents);
+                || (popped.batch.len() < max_scenes && agents + next.agents <= policy.max_agents);
             if !fits {
                 break;
             }
@@ -182,6 +193,12 @@ impl<I> Queue<I> {
             if let Some(entry) = state.entries.pop_front() {
                 popped.batch.push(entry);
             }
+        }
+        let more = !state.entries.is_empty();
+        drop(state);
+        if more {
+            // What is left is another free worker's.
+            self.changed.notify_one();
         }
         Some(popped)
     }
@@ -364,5 +381,47 @@ mod tests {
             "{:?}",
             started.elapsed()
         );
+    }
+
+    #[test]
+    fn free_workers_share_the_queue_instead_of_batching_it_onto_one() {
+        let q = std::sync::Arc::new(Queue::default());
+        let p = policy(4, 100);
+        // Two free consumers wait for work when four scenes arrive at once.
+        let consumers: Vec<_> = (0..2)
+            .map(|_| {
+                let q = q.clone();
+                std::thread::spawn(move || ids(&q.pop(&p, Duration::ZERO).unwrap()))
+            })
+            .collect();
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while q.lock().waiting < 2 {
+            assert!(Instant::now() < deadline, "the consumers never waited");
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        let mut keep = Vec::new();
+        {
+            let mut state = q.lock();
+            for i in 0..4 {
+                let (e, rx) = entry(i, 1);
+                state.entries.push_back(e);
+                keep.push(rx);
+            }
+        }
+        q.changed.notify_all();
+        let got: Vec<Vec<u32>> = consumers.into_iter().map(|c| c.join().unwrap()).collect();
+        // The first to wake took its half (the other was free), the other took the rest.
+        assert_eq!(
+            got.iter().map(Vec::len).collect::<Vec<_>>(),
+            [2, 2],
+            "{got:?}"
+        );
+        // Alone, a consumer batches up to the policy's size.
+        for i in 4..9 {
+            let (e, rx) = entry(i, 1);
+            assert!(q.push(e).is_ok());
+            keep.push(rx);
+        }
+        assert_eq!(ids(&q.pop(&p, Duration::ZERO).unwrap()), vec![4, 5, 6, 7]);
     }
 }

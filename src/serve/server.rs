@@ -1,4 +1,4 @@
-//! Starting and stopping a server: the engine thread, the gRPC server with its listener, TLS and
+//! Starting and stopping a server: the engine's model workers, the gRPC server with its listener, TLS and
 //! tower layers, health, reflection, `/metrics` and the optional plaintext health listener; graceful
 //! shutdown.
 //!
@@ -26,7 +26,7 @@ use super::auth::{self, AuthLayer};
 use super::backend::{Backend, ModelInfo, Prepare};
 use super::calls::CountCallsLayer;
 use super::config::ServeConfig;
-use super::engine::Engine;
+use super::engine::{Engine, EngineConfig};
 use super::health::DrainingHealth;
 use super::listener::{self, CallsLayer, ConnLimits};
 use super::lru::Lru;
@@ -67,7 +67,7 @@ async fn set_health(reporter: &HealthReporter, status: ServingStatus) {
 }
 
 impl Server {
-    /// Binds both listeners, starts the engine thread with `backend` and serves until
+    /// Binds both listeners, starts the engine's workers with `backend` and serves until
     /// [`Server::shutdown`]. Health is NOT_SERVING until the engine runs, then SERVING.
     pub async fn start<P, B>(
         config: &ServeConfig,
@@ -116,8 +116,8 @@ impl Server {
             drained,
         ));
 
-        // Everything that can fail comes before the engine thread starts (it runs until the queue
-        // closes).
+        // Everything that can fail comes before the engine's workers start (they run until the
+        // queue closes).
         // Both reflection versions: grpcurl speaks v1, while Python's grpcio-reflection and several
         // GUI clients speak only v1alpha.
         let reflection = || {
@@ -142,14 +142,23 @@ impl Server {
             backend,
             queue.clone(),
             admission.clone(),
-            config.policy(),
-            config.map_cache_capacity as usize,
+            EngineConfig {
+                workers: config.workers(),
+                threads_per_worker: config.threads_per_worker as usize,
+                policy: config.policy(),
+                cache_capacity: config.map_cache_capacity as usize,
+            },
             telemetry.clone(),
         );
-        let engine = std::thread::Builder::new()
-            .name("lanet-engine".into())
-            .spawn(move || engine.run())
-            .context("cannot start the engine thread")?;
+        let engine = match engine.start() {
+            Ok(engine) => engine,
+            Err(e) => {
+                // Stops the workers that did start.
+                queue.close();
+                return Err(e);
+            }
+        };
+        admission.set_workers(engine.workers());
 
         let shared = Arc::new(Shared {
             prepare,
@@ -253,8 +262,7 @@ impl Server {
             queue.close();
             tokio::task::spawn_blocking(move || engine.join())
                 .await
-                .context("cannot join the engine thread")?
-                .map_err(|_| anyhow::anyhow!("the engine thread panicked"))?;
+                .context("cannot join the engine's workers")??;
             metrics.abort();
             if let Some(probe) = probe {
                 probe.abort();

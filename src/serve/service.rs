@@ -15,7 +15,7 @@ use super::admission::{Admission, Refusal};
 use super::backend::{ModelInfo, Prepare};
 use super::calls::CallDeadline;
 use super::convert::{self, MapSource};
-use super::error::ServeError;
+use super::error::{ErrorKind, ServeError};
 use super::lru::Lru;
 use super::pb;
 use super::queue::{Closed, Done, Entry, Queue};
@@ -84,14 +84,13 @@ impl<P: Prepare> Shared<P> {
                 .await
                 .map_err(|_| {
                     self.telemetry.dropped_deadline.increment(1);
-                    ServeError::new(
-                        Code::DeadlineExceeded,
+                    ServeError::deadline(
                         "the deadline passed while the scene waited for a prepare worker",
                     )
                 })?,
             None => acquire.await,
         };
-        permit.map_err(|_| ServeError::new(Code::Internal, "the prepare pool is closed"))
+        permit.map_err(|_| ServeError::internal("the prepare pool is closed"))
     }
 
     /// Counts a refusal at admission and passes its error on.
@@ -135,14 +134,14 @@ impl<P: Prepare> Shared<P> {
             Some(Source::MapId(id)) => match self.stored_map(id) {
                 Some(stored) => ((*stored).clone(), id.clone(), MapSource::Reference, true),
                 None => {
-                    return Err(ServeError {
-                        code: Code::NotFound,
-                        field: "map_id".into(),
-                        problem: format!(
-                        "no map with id {id} is stored (never sent, or forgotten to make room): \
-                             send the map inline or with PutMap"
-                    ),
-                    })
+                    return Err(ServeError::at(
+                        ErrorKind::NotFound,
+                        "map_id",
+                        format!(
+                            "no map with id {id} is stored (never sent, or forgotten to make \
+                             room): send the map inline or with PutMap"
+                        ),
+                    ))
                 }
             },
         };
@@ -154,9 +153,7 @@ impl<P: Prepare> Shared<P> {
         let input = self
             .prepare
             .prepare(&decoded.scene, &decoded.targets)
-            .map_err(|e| {
-                ServeError::new(Code::Internal, format!("graph building failed: {e:#}"))
-            })?;
+            .map_err(|e| ServeError::internal(format!("graph building failed: {e:#}")))?;
         Ok(Prepared {
             input,
             map_id,
@@ -204,10 +201,7 @@ async fn forecast_scene<P: Prepare>(
 ) -> Result<pb::SceneResponse, ServeError> {
     let arrival = Instant::now();
     if shared.is_draining() {
-        return Err(ServeError::new(
-            Code::Unavailable,
-            "the server is shutting down",
-        ));
+        return Err(ServeError::unavailable("the server is shutting down"));
     }
     let own =
         (req.timeout_ms > 0).then(|| arrival + Duration::from_millis(u64::from(req.timeout_ms)));
@@ -236,7 +230,7 @@ async fn forecast_scene<P: Prepare>(
         (prepared, ticket, started.elapsed().as_secs_f64())
     })
     .await
-    .map_err(|e| ServeError::new(Code::Internal, format!("scene preparation failed: {e}")))?;
+    .map_err(|e| ServeError::internal(format!("scene preparation failed: {e}")))?;
     let (prepared, bytes) = prepared?;
     shared.telemetry.prepare_seconds.record(seconds);
     shared
@@ -253,12 +247,9 @@ async fn forecast_scene<P: Prepare>(
     } = prepared;
     if deadline.is_some_and(|d| d <= Instant::now()) {
         shared.telemetry.dropped_deadline.increment(1);
-        return Err(ServeError::new(
-            Code::DeadlineExceeded,
-            format!(
-                "the deadline passed during preparation ({prepare_seconds:.3} s), before compute"
-            ),
-        ));
+        return Err(ServeError::deadline(format!(
+            "the deadline passed during preparation ({prepare_seconds:.3} s), before compute"
+        )));
     }
 
     let (reply, answer) = oneshot::channel();
@@ -273,16 +264,11 @@ async fn forecast_scene<P: Prepare>(
     };
     match shared.queue.push(entry) {
         Ok(depth) => shared.telemetry.queue_depth.set(depth as f64),
-        Err(Closed) => {
-            return Err(ServeError::new(
-                Code::Unavailable,
-                "the server is shutting down",
-            ))
-        }
+        Err(Closed) => return Err(ServeError::unavailable("the server is shutting down")),
     }
     let done = answer
         .await
-        .map_err(|_| ServeError::new(Code::Internal, "the engine stopped before answering"))??;
+        .map_err(|_| ServeError::internal("the engine stopped before answering"))??;
     shared.admission.answered(admitted, estimate);
     response(
         &shared.info,
@@ -311,10 +297,9 @@ fn response(
 ) -> Result<pb::SceneResponse, ServeError> {
     let answered: Vec<usize> = done.agents.iter().map(|a| a.agent).collect();
     if answered != targets {
-        return Err(ServeError::new(
-            Code::Internal,
-            format!("the model answered agents {answered:?} for targets {targets:?}"),
-        ));
+        return Err(ServeError::internal(format!(
+            "the model answered agents {answered:?} for targets {targets:?}"
+        )));
     }
     let agents = done
         .agents
@@ -374,8 +359,8 @@ fn record_scene<P: Prepare>(
             Code::Ok
         }
         Err(e) => {
-            tracing::info!(code = ?e.code, error = %e, "scene refused");
-            e.code
+            tracing::info!(code = ?e.code(), error = %e, "scene refused");
+            e.code()
         }
     };
     shared.telemetry.scenes(rpc, code).increment(1);
@@ -475,24 +460,19 @@ impl<P: Prepare> pb::predictor_server::Predictor for PredictorService<P> {
             let valid = convert::validate_map(decoded, &shared.limits)?;
             let bytes = map_bytes(&valid);
             if !shared.store_map(id.clone(), Arc::new(valid)) {
-                return Err(ServeError {
-                    code: Code::ResourceExhausted,
-                    field: "map".into(),
-                    problem: format!(
+                return Err(ServeError::at(
+                    ErrorKind::TooLarge,
+                    "map",
+                    format!(
                         "the map holds {bytes} bytes, more than the whole map store \
                          (--map-store-mib)"
                     ),
-                });
+                ));
             }
             Ok::<_, ServeError>(id)
         })
         .await
-        .unwrap_or_else(|e| {
-            Err(ServeError::new(
-                Code::Internal,
-                format!("map decoding failed: {e}"),
-            ))
-        });
+        .unwrap_or_else(|e| Err(ServeError::internal(format!("map decoding failed: {e}"))));
         match result {
             Ok(map_id) => Ok(Response::new(pb::PutMapResponse { map_id })),
             Err(e) => Err(e.to_status()),

@@ -66,6 +66,9 @@ pub mod names {
     pub const CONNECTIONS_IDLE_CLOSED: &str = "lanet_connections_idle_closed_total";
     pub const ACCEPT_ERRORS: &str = "lanet_accept_errors_total";
     pub const UNAUTHENTICATED: &str = "lanet_unauthenticated_total";
+    pub const WORKERS: &str = "lanet_engine_workers";
+    pub const WORKERS_BUSY: &str = "lanet_engine_workers_busy";
+    pub const WORKER_BUSY_SECONDS: &str = "lanet_engine_worker_busy_seconds";
 }
 
 /// The metrics of one server.
@@ -95,6 +98,7 @@ pub struct Telemetry {
     pub connections_idle_closed: Counter,
     pub accept_errors: Counter,
     pub unauthenticated: Counter,
+    pub workers_busy: Gauge,
 }
 
 impl Telemetry {
@@ -147,6 +151,8 @@ impl Telemetry {
             connections_idle_closed: counter(names::CONNECTIONS_IDLE_CLOSED),
             accept_errors: counter(names::ACCEPT_ERRORS),
             unauthenticated: counter(names::UNAUTHENTICATED),
+            workers_busy: recorder
+                .register_gauge(&Key::from_static_name(names::WORKERS_BUSY), &META),
             recorder,
             handle,
         };
@@ -216,6 +222,27 @@ impl Telemetry {
     pub fn request_seconds(&self, rpc: &'static str) -> Histogram {
         let key = Key::from_parts(names::REQUEST_SECONDS, vec![Label::new("rpc", rpc)]);
         self.recorder.register_histogram(&key, &META)
+    }
+
+    /// Sets `lanet_engine_workers{threads_per_worker}` to the engine's model workers.
+    pub fn engine(&self, workers: usize, threads_per_worker: usize) {
+        let labels = vec![Label::new(
+            "threads_per_worker",
+            threads_per_worker.to_string(),
+        )];
+        self.recorder
+            .register_gauge(&Key::from_parts(names::WORKERS, labels), &META)
+            .set(workers as f64);
+    }
+
+    /// `lanet_engine_worker_busy_seconds{worker}`: seconds model worker `worker` has spent on
+    /// batches (only grows: its rate is the worker's utilisation).
+    pub fn worker_busy_seconds(&self, worker: usize) -> Gauge {
+        let key = Key::from_parts(
+            names::WORKER_BUSY_SECONDS,
+            vec![Label::new("worker", worker.to_string())],
+        );
+        self.recorder.register_gauge(&key, &META)
     }
 
     /// The Prometheus text exposition of every metric.
@@ -347,6 +374,23 @@ fn describe(recorder: &PrometheusRecorder) {
         Some(Unit::Bytes),
         SharedString::const_str(
             "Bytes of the held scenes (encoded request until prepared, then the prepared input).",
+        ),
+    );
+    recorder.describe_gauge(
+        KeyName::from_const_str(names::WORKERS),
+        Some(Unit::Count),
+        SharedString::const_str("Model workers of the engine (label: threads of each)."),
+    );
+    recorder.describe_gauge(
+        KeyName::from_const_str(names::WORKERS_BUSY),
+        Some(Unit::Count),
+        SharedString::const_str("Model workers running a batch now."),
+    );
+    recorder.describe_gauge(
+        KeyName::from_const_str(names::WORKER_BUSY_SECONDS),
+        Some(Unit::Seconds),
+        SharedString::const_str(
+            "Seconds each model worker has spent running batches since start (only grows; its rate is the worker's utilisation).",
         ),
     );
     recorder.describe_gauge(
