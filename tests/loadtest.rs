@@ -81,6 +81,7 @@ fn options(server: &Server, mode: Mode, stop: Stop) -> Options {
         warmup: Duration::ZERO,
         timeout: Duration::from_secs(60),
         connect_timeout: Duration::from_secs(5),
+        backoff: lanet::loadtest::Backoff::default(),
         progress: false,
         security: Default::default(),
     }
@@ -209,6 +210,7 @@ async fn an_address_nobody_answers_on_is_an_error_not_a_hang() {
             warmup: Duration::ZERO,
             timeout: Duration::from_secs(1),
             connect_timeout: Duration::from_secs(1),
+            backoff: lanet::loadtest::Backoff::default(),
             progress: false,
             security: Default::default(),
         };

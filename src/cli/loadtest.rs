@@ -51,6 +51,14 @@ pub struct Args {
     /// Deadline of each request.
     #[arg(long, value_parser = parse_duration, default_value = "30s")]
     timeout: Duration,
+    /// Closed loop: after RESOURCE_EXHAUSTED (the server is overloaded) wait a random time up to
+    /// this before the next request, doubling the ceiling with every refusal in a row up to
+    /// `--max-backoff` (gRPC's retry backoff, full jitter); `0s`: retry at once.
+    #[arg(long, value_parser = parse_duration, default_value = "100ms")]
+    backoff: Duration,
+    /// The most a refused client waits (see `--backoff`).
+    #[arg(long, value_parser = parse_duration, default_value = "5s")]
+    max_backoff: Duration,
     /// How long to wait for each connection.
     #[arg(long, value_parser = parse_duration, default_value = "5s")]
     connect_timeout: Duration,
@@ -134,6 +142,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         connect_timeout: args.connect_timeout,
         progress: true,
         security: args.security,
+        backoff: loadtest::Backoff {
+            initial: args.backoff,
+            max: args.max_backoff,
+        },
     };
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()

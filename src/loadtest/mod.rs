@@ -89,6 +89,44 @@ pub struct Options {
     pub progress: bool,
     /// TLS and the bearer token.
     pub security: ClientSecurity,
+    /// How a closed-loop client waits after RESOURCE_EXHAUSTED before its next request.
+    pub backoff: Backoff,
+}
+
+/// Exponential backoff with full jitter after RESOURCE_EXHAUSTED, as gRPC's retry policy does it:
+/// the n-th consecutive refusal is followed by a pause drawn uniformly from
+/// `[0, min(initial · 2ⁿ⁻¹, max)]`; an answer of any other kind resets n. A refused client that
+/// retried at once would spend the server's cores on refusals (and its own); spreading the retries
+/// at random keeps clients from retrying in step. `initial` zero: retry at once.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Backoff {
+    pub initial: Duration,
+    pub max: Duration,
+}
+
+impl Default for Backoff {
+    /// gRPC's usual policy values (`initialBackoff` 0.1 s, multiplier 2) with a 5 s ceiling.
+    fn default() -> Self {
+        Backoff {
+            initial: Duration::from_millis(100),
+            max: Duration::from_secs(5),
+        }
+    }
+}
+
+impl Backoff {
+    /// The ceiling of the pause after `refusals` consecutive refusals (at least 1).
+    pub fn ceiling(&self, refusals: u32) -> Duration {
+        let doubled = self
+            .initial
+            .saturating_mul(1u32 << refusals.saturating_sub(1).min(20));
+        doubled.min(self.max.max(self.initial))
+    }
+
+    /// A pause drawn for `refusals` consecutive refusals.
+    fn pause(&self, refusals: u32) -> Duration {
+        self.ceiling(refusals).mul_f64(rand::random::<f64>())
+    }
 }
 
 /// `http://host:port` for a bare `host:port`: the server speaks plaintext HTTP/2.
@@ -437,6 +475,7 @@ async fn client(c: usize, channel: AuthChannel, shared: Arc<Shared>) {
     let o = &shared.options;
     let mut client = PredictorClient::new(channel).max_decoding_message_size(MAX_MESSAGE);
     let mut stream: Option<Open> = None;
+    let mut refusals = 0u32;
     for k in 0u64.. {
         // Request `k` of client `c` is number `k·C + c` of the whole schedule.
         let seq = k * o.concurrency as u64 + c as u64;
@@ -498,9 +537,16 @@ async fn client(c: usize, channel: AuthChannel, shared: Arc<Shared>) {
             }
         };
         let unavailable = matches!(&outcome, Err(f) if f.category == code_label(Code::Unavailable));
+        let refused =
+            matches!(&outcome, Err(f) if f.category == code_label(Code::ResourceExhausted));
         shared.record(measured, from, outcome);
-        if unavailable && o.rate.is_none() {
-            tokio::time::sleep(UNAVAILABLE_PAUSE).await;
+        refusals = if refused { refusals + 1 } else { 0 };
+        if o.rate.is_none() {
+            if unavailable {
+                tokio::time::sleep(UNAVAILABLE_PAUSE).await;
+            } else if refused && !o.backoff.initial.is_zero() {
+                tokio::time::sleep(o.backoff.pause(refusals)).await;
+            }
         }
     }
 }
@@ -652,6 +698,19 @@ async fn progress(shared: Arc<Shared>, bar: ProgressBar) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn backoff_doubles_up_to_its_ceiling_and_draws_below_it() {
+        let b = Backoff::default();
+        let ms = |n| b.ceiling(n).as_millis();
+        assert_eq!(
+            [ms(1), ms(2), ms(3), ms(6), ms(7), ms(100)],
+            [100, 200, 400, 3200, 5000, 5000]
+        );
+        for n in 1..10 {
+            assert!(b.pause(n) <= b.ceiling(n));
+        }
+    }
 
     #[test]
     fn addresses_get_a_scheme_and_the_metrics_url_the_same_host() {

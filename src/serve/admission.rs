@@ -216,8 +216,45 @@ impl Admission {
     ) -> Result<Ticket, (Refusal, ServeError)> {
         let now = Instant::now();
         let mut s = self.lock();
+        if let Some(refused) = self.refusal(&s, bytes, deadline, now) {
+            return Err(refused);
+        }
+        let estimate = self.estimate(&s);
+        s.scenes += 1;
+        s.bytes += bytes;
+        s.preparing += 1;
+        Ok(Ticket {
+            admission: self.clone(),
+            bytes,
+            preparing: true,
+            admitted: now,
+            estimate,
+        })
+    }
+
+    /// Refuses a call before its message is read (so before its size is known) when a scene
+    /// arriving now would be refused: the server holds its limit of scenes, or the estimate passes
+    /// the call's deadline. The same checks as [`Admission::admit`] with the same errors, at the
+    /// cost of one lock: under overload most calls are refused, and a refusal must cost next to
+    /// nothing so that the cores stay with the model.
+    pub fn precheck(&self, deadline: Option<Instant>) -> Result<(), (Refusal, ServeError)> {
+        let s = self.lock();
+        match self.refusal(&s, 0, deadline, Instant::now()) {
+            Some(refused) => Err(refused),
+            None => Ok(()),
+        }
+    }
+
+    /// Why a scene of `bytes` due by `deadline` is refused now, if it is.
+    fn refusal(
+        &self,
+        s: &State,
+        bytes: usize,
+        deadline: Option<Instant>,
+        now: Instant,
+    ) -> Option<(Refusal, ServeError)> {
         if s.scenes >= self.limits.max_scenes {
-            return Err((
+            return Some((
                 Refusal::Scenes,
                 ServeError::overloaded(format!(
                     "the server holds {} scenes, its limit (--queue-capacity); retry later",
@@ -226,7 +263,7 @@ impl Admission {
             ));
         }
         if s.scenes > 0 && s.bytes.saturating_add(bytes) > self.limits.max_bytes {
-            return Err((
+            return Some((
                 Refusal::Bytes,
                 ServeError::overloaded(format!(
                     "the server holds {:.1} MiB of scenes; this one ({:.1} MiB) would pass its \
@@ -237,13 +274,13 @@ impl Admission {
                 )),
             ));
         }
-        let estimate = self.estimate(&s);
+        let estimate = self.estimate(s);
         if let Some(deadline) = deadline {
             let left = deadline.saturating_duration_since(now);
             if estimate > left && s.scenes == 0 {
                 // Nothing is ahead of it: the deadline is shorter than this server's own time for a
                 // scene, which is no overload (retrying later would not help).
-                return Err((
+                return Some((
                     Refusal::Deadline,
                     ServeError::deadline(format!(
                         "an answer takes about {} ms here with nothing queued, more than the {} \
@@ -254,7 +291,7 @@ impl Admission {
                 ));
             }
             if estimate > left {
-                return Err((
+                return Some((
                     Refusal::Deadline,
                     ServeError::overloaded(format!(
                         "the server is overloaded: an answer would take about {} ms ({} scenes \
@@ -267,16 +304,7 @@ impl Admission {
                 ));
             }
         }
-        s.scenes += 1;
-        s.bytes += bytes;
-        s.preparing += 1;
-        Ok(Ticket {
-            admission: self.clone(),
-            bytes,
-            preparing: true,
-            admitted: now,
-            estimate,
-        })
+        None
     }
 
     /// When a scene admitted now would be answered: its prepare (after those ahead of it in the

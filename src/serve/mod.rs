@@ -4,7 +4,8 @@
 //! ```text
 //! accept loop (connection limit, idle timeout), TLS                  listener, tls
 //!   ▼
-//! gRPC (tower: trace, timeout, call counting, bearer token, load shed, limit)   calls, auth
+//! gRPC (tower: trace, timeout, call counting, bearer token, early      calls, auth, refuse
+//!   refusal under overload, load shed, limit)
 //!   │ admission: bounded in scenes and bytes, refuses at once what     admission
 //!   │ cannot meet its deadline (measured costs) → RESOURCE_EXHAUSTED
 //!   │ decode → Scene::validate → Prepare (bounded prepare pool)       convert, service
@@ -34,6 +35,7 @@ pub mod listener;
 pub mod lru;
 pub mod pb;
 pub mod queue;
+pub mod refuse;
 pub mod server;
 pub mod service;
 pub mod telemetry;

@@ -32,6 +32,7 @@ use super::listener::{self, CallsLayer, ConnLimits};
 use super::lru::Lru;
 use super::pb;
 use super::queue::Queue;
+use super::refuse::RefuseLayer;
 use super::service::{PredictorService, Shared};
 use super::telemetry::{serve_metrics, Telemetry};
 use super::tls;
@@ -189,6 +190,11 @@ impl Server {
             .layer(CountCallsLayer::new(telemetry.clone()))
             .layer(CallsLayer)
             .layer(auth)
+            // Overload: refused before the message is read, so that refusals cost next to nothing.
+            .layer(RefuseLayer::new(
+                shared.admission.clone(),
+                telemetry.clone(),
+            ))
             .load_shed()
             .concurrency_limit(config.max_concurrent_requests as usize)
             // Undecodable or over-size request messages: the client's fault, said so.
