@@ -7,7 +7,9 @@
 #   cargo build --release && benches/serving.sh              # about 12 minutes with the defaults
 #   MODEL=models/lanet-small DURATION=10s WARMUP=3s benches/serving.sh
 #
-# Server and client share the machine: RAYON_NUM_THREADS (default 2) is the server's compute threads.
+# Server and client share the machine. The server runs its default engine (one single-threaded model
+# worker per core) unless a row says otherwise; §2 and §3 compare it with one worker of two threads
+# (the engine before model workers) and with batching off, interleaved per concurrency or rate.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -17,9 +19,10 @@ SCENES=${SCENES:-tests/data/recorded}
 DURATION=${DURATION:-10s}
 WARMUP=${WARMUP:-3s}
 OUT=${OUT:-target/bench-serving}
-CONCURRENCY=${CONCURRENCY:-"1 2 4 8 16 32 64"}
-RATES=${RATES:-"1 2 4 6 8 12"}
+CONCURRENCY=${CONCURRENCY:-"1 8 32 64"}
+RATES=${RATES:-"10 20"}
 THETAS=${THETAS:-"0.5 0.6 0.7 0.8"}
+# What `lanet bench` and the tests use; `lanet serve` sets its own from --threads-per-worker.
 export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
 ADDR=127.0.0.1:50071
 METRICS=127.0.0.1:9171
@@ -90,36 +93,55 @@ print("| " + " | ".join([label] + [vals[k] for k in fields]) + " |")
 EOF
 }
 
-echo "# lanet serving benchmarks — $(date -u +%FT%TZ), model $MODEL, RAYON_NUM_THREADS=$RAYON_NUM_THREADS, $(nproc) cores, load $(cut -d' ' -f1-3 /proc/loadavg)"
+echo "# lanet serving benchmarks — $(date -u +%FT%TZ), model $MODEL, $(nproc) cores, load $(cut -d' ' -f1-3 /proc/loadavg)"
 echo "# loadtest: $DURATION measured after $WARMUP warm-up, scenes from $SCENES"
 
-echo
-echo "## 2. Batching: closed loop, throughput and latency vs concurrency"
-echo "| batching | clients | scenes/s | agents/s | p50 ms | p99 ms | mean batch | queue ms | errors |"
-echo "|---|---|---|---|---|---|---|---|---|"
-start_server batch-on
-idle_rss=$(rss_kib "$server_pid" VmRSS)
-for c in $CONCURRENCY; do
-  load "batch-on-c$c" -c "$c"
-  row "$OUT/batch-on-c$c.json" "on (max 4) | $c" rate agents p50 p99 batch queue errors
-done
-heavy_hwm=$(rss_kib "$server_pid" VmHWM)
-start_server batch-off --max-batch-scenes 1
-for c in $CONCURRENCY; do
-  load "batch-off-c$c" -c "$c"
-  row "$OUT/batch-off-c$c.json" "off (max 1) | $c" rate agents p50 p99 batch queue errors
-done
-off_hwm=$(rss_kib "$server_pid" VmHWM)
+# The engines compared in §2 and §3: name, then `lanet serve` flags.
+engine_flags() {
+  case $1 in
+    workers) echo "" ;;                                            # default: a worker per core, 1 thread
+    one-worker) echo "--workers 1 --threads-per-worker 2" ;;
+    unbatched) echo "--max-batch-scenes 1" ;;
+  esac
+}
+engine_label() {
+  case $1 in
+    workers) echo "$(nproc) workers × 1 thread (default)" ;;
+    one-worker) echo "1 worker × 2 threads" ;;
+    unbatched) echo "$(nproc) workers, batching off (max 1)" ;;
+  esac
+}
 
 echo
-echo "## 3. Latency under load: open loop (64 clients) at fixed rates, batching on"
-echo "| target scenes/s | achieved | p50 ms | p90 ms | p99 ms | max ms | not sent in time | mean batch | errors |"
-echo "|---|---|---|---|---|---|---|---|---|"
-start_server rate
-for r in $RATES; do
-  load "rate-$r" -c 64 --rate "$r"
-  row "$OUT/rate-$r.json" "$r" rate p50 p90 p99 max behind batch errors
+echo "## 2. Workers and batching: closed loop, throughput and latency vs concurrency (interleaved)"
+echo "| engine | clients | scenes/s | agents/s | p50 ms | p99 ms | mean batch | queue ms | forward ms | errors | load |"
+echo "|---|---|---|---|---|---|---|---|---|---|---|"
+heavy_hwm=0
+for c in $CONCURRENCY; do
+  for e in workers one-worker unbatched; do
+    # shellcheck disable=SC2046
+    start_server "$e-c$c" $(engine_flags "$e")
+    [ -n "${idle_rss:-}" ] || idle_rss=$(rss_kib "$server_pid" VmRSS)
+    load "$e-c$c" -c "$c"
+    hwm=$(rss_kib "$server_pid" VmHWM)
+    [ "$e" != workers ] || [ "$hwm" -le "$heavy_hwm" ] || heavy_hwm=$hwm
+    row "$OUT/$e-c$c.json" "$(engine_label "$e") | $c" rate agents p50 p99 batch queue model errors | sed "s/ |\$/ | $(cut -d' ' -f1 /proc/loadavg) |/"
+  done
 done
+
+echo
+echo "## 3. Latency under load: open loop (64 clients) at fixed rates (interleaved)"
+echo "| engine | target scenes/s | achieved | p50 ms | p90 ms | p99 ms | max ms | not sent in time | mean batch | errors |"
+echo "|---|---|---|---|---|---|---|---|---|---|"
+for r in $RATES; do
+  for e in workers one-worker; do
+    # shellcheck disable=SC2046
+    start_server "$e-rate-$r" $(engine_flags "$e")
+    load "$e-rate-$r" -c 64 --rate "$r"
+    row "$OUT/$e-rate-$r.json" "$(engine_label "$e") | $r" rate p50 p90 p99 max behind batch errors
+  done
+done
+start_server overhead
 
 echo
 echo "## 4. Serving overhead at low load: one client, closed loop"
@@ -155,5 +177,4 @@ echo "## 7. Memory (server RSS, KiB)"
 echo "| state | KiB |"
 echo "|---|---|"
 echo "| idle, after start-up | $idle_rss |"
-echo "| peak after the batching-on sweep (up to ${CONCURRENCY##* } clients) | $heavy_hwm |"
-echo "| peak after the batching-off sweep | $off_hwm |"
+echo "| peak of the default engine over §2 (up to ${CONCURRENCY##* } clients) | $heavy_hwm |"

@@ -16,7 +16,8 @@ services:
       LANET_MAX_BATCH_SCENES: "4"
       LANET_QUEUE_CAPACITY: "256"
       LANET_DRAIN_TIMEOUT_S: "30"
-      RAYON_NUM_THREADS: "4"
+      LANET_WORKERS: "4"
+      LANET_THREADS_PER_WORKER: "1"
     ports:
       - "127.0.0.1:50051:50051"
       - "127.0.0.1:9090:9090"

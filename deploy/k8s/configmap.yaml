@@ -32,5 +32,7 @@ data:
   LANET_DRAIN_GRACE_S: "0"
   LANET_LOG_FORMAT: "json"
   RUST_LOG: "info"
-  # Compute threads = the CPU the pod gets (resources in deployment.yaml).
-  RAYON_NUM_THREADS: "2"
+  # Model workers × threads per worker = the CPU the pod gets (resources in deployment.yaml): one
+  # single-threaded worker per core.
+  LANET_WORKERS: "2"
+  LANET_THREADS_PER_WORKER: "1"

@@ -55,7 +55,7 @@ spec:
               containerPort: 50052
               protocol: TCP
           # Requests = limits (Guaranteed QoS): the forward pass is CPU-bound and latency suffers from
-          # throttling; RAYON_NUM_THREADS in the ConfigMap matches the CPU count.
+          # throttling; LANET_WORKERS in the ConfigMap matches the CPU count.
           resources:
             requests:
               cpu: "2"
