@@ -4,21 +4,25 @@
 //! ```text
 //! accept loop (connection limit, idle timeout), TLS                  listener, tls
 //!   ▼
-//! gRPC (tower: trace, timeout, call counting, bearer token, load shed, limit)   calls, auth
+//! gRPC (tower: trace, timeout, call counting, bearer token, early      calls, auth, refuse
+//!   refusal under overload, load shed, limit)
 //!   │ admission: bounded in scenes and bytes, refuses at once what     admission
 //!   │ cannot meet its deadline (measured costs) → RESOURCE_EXHAUSTED
 //!   │ decode → Scene::validate → Prepare (bounded prepare pool)       convert, service
 //!   ▼
 //! Queue                                                               queue
-//!   │ batches from all clients, dead entries dropped before compute
+//!   │ batches from all clients (size by measured cost), dead entries  batcher
+//!   │ dropped before compute
 //!   ▼
-//! Engine thread: map-encoding cache → Backend::forecast → route back  engine, backend
+//! Engine workers (one per core, sharing the weights):                 engine, backend
+//!   map-encoding cache → Backend::forecast → route back
 //! ```
 //! Maps are stored by content hash (`map_id`); [`telemetry`] serves Prometheus text on `/metrics`.
 
 pub mod admission;
 pub mod auth;
 pub mod backend;
+pub mod batcher;
 pub mod calls;
 pub mod client;
 pub mod config;
@@ -31,6 +35,7 @@ pub mod listener;
 pub mod lru;
 pub mod pb;
 pub mod queue;
+pub mod refuse;
 pub mod server;
 pub mod service;
 pub mod telemetry;
