@@ -883,3 +883,103 @@ fn a_scenario_folder_prefers_the_files_named_after_it() {
         "{e}"
     );
 }
+
+/// The 12 extra scenarios (`tests/data/av2/extra`, the training split of MODEL_CARD.md) read,
+/// validate and round-trip as the fixtures do, with their README's city and track counts.
+#[test]
+fn the_extra_scenarios_read_validate_and_round_trip_with_their_readme_counts() {
+    let readme = std::fs::read_to_string(data().join("extra/README.md")).unwrap();
+    assert!(readme.contains("CC BY-NC-SA 4.0 by Argo AI"));
+    let table: Vec<(String, String, usize)> = readme
+        .lines()
+        .filter_map(|l| {
+            let cells: Vec<&str> = l.split('|').map(str::trim).collect();
+            let tracks = cells.get(3)?.parse().ok()?;
+            Some((cells[1].to_string(), cells[2].to_string(), tracks))
+        })
+        .collect();
+    let extra = Dataset::open(&data(), "extra").unwrap();
+    assert_eq!(extra.len(), 12);
+    assert_eq!(table.len(), 12);
+    let out = tempfile::tempdir().unwrap();
+    for (dir, (id, city, tracks)) in extra.dirs().iter().zip(&table) {
+        assert!(dir.ends_with(id), "{dir:?}");
+        let (parquet, _) = scenario_files(dir).unwrap();
+        let file = read_tracks(&parquet).unwrap();
+        assert_eq!((&file.scenario_id, &file.city), (id, city));
+        assert_eq!(file.tracks.len(), *tracks, "{id}: tracks in the file");
+        assert!(file.has_future, "{id}");
+        let scene = read_scenario_dir(dir).unwrap();
+        let written = out.path().join(id);
+        write_scenario(&scene, &written).unwrap();
+        assert_eq!(read_scenario_dir(&written).unwrap(), scene, "{id}");
+        let scene = validated(scene);
+        let focal = scene.focal().expect("a focal agent");
+        assert_eq!(focal.id, file.focal_track_id);
+        // AV2 focal tracks cover all 110 steps (what the time-shifted training windows rely on).
+        assert!(focal
+            .history
+            .iter()
+            .chain(focal.future.iter().flatten())
+            .all(|s| s.observed));
+    }
+}
+
+/// `lanet inspect --stats` numbers on the fixture whose focal agent reports heading 0 for its whole
+/// track while driving south-west: its wrong headings show, AV2 tracks have no gaps, and the focal
+/// agent's right turn is seen from its positions.
+#[test]
+fn realism_stats_see_the_wrong_headings_of_a_real_fixture() {
+    use lanet::scene::stats::RealismStats;
+    let scene = validated(
+        read_scenario_dir(&data().join("scenarios/01844147-17ff-4335-8186-c10c2b989260")).unwrap(),
+    );
+    let s = RealismStats::of([&scene]);
+    assert_eq!(s.scenes, 1);
+    assert_eq!(s.agents_per_scene.p50, scene.agents.len() as f64);
+    assert_eq!(s.agents_by_category[&AgentCategory::Focal], 1);
+    assert_eq!(s.agents_by_type[&AgentType::Vehicle], 21);
+    // 18.5 % of the scene's moving states: the focal track's and a few others.
+    assert!(
+        (0.18..0.19).contains(&s.wrong_heading_share),
+        "{}",
+        s.wrong_heading_share
+    );
+    assert_eq!(s.scenes_with_wrong_headings, 1);
+    assert_eq!((s.gap_length.n, s.tracks_with_gaps_share), (0, 0.0));
+    assert_eq!(s.track_length.n, scene.agents.len());
+    assert_eq!(s.focal.agents, 1);
+    assert_eq!(
+        (s.focal.turns_left, s.focal.turns_right, s.focal.stops),
+        (0, 1, 0)
+    );
+    assert_eq!(s.crosswalks_per_scene.p50, 4.0);
+    let lanes = scene
+        .map
+        .elements
+        .iter()
+        .filter(|e| e.kind.class() == ElementClass::LaneCenterline)
+        .count();
+    assert_eq!(s.lane_segments_per_scene.p50, lanes as f64);
+    // Lane widths of a real city map: 2.8–3.9 m at p10…max.
+    assert!(
+        s.lane_width.p10 > 2.5 && s.lane_width.max < 4.0,
+        "{:?}",
+        s.lane_width
+    );
+    // Over all 19 real scenes the wrong headings are rarer: most trackers get headings right.
+    let all: Vec<Scene> = ["scenarios", "extra"]
+        .iter()
+        .flat_map(|split| {
+            let ds = Dataset::open(&data(), split).unwrap();
+            ds.iter().map(|s| validated(s.unwrap())).collect::<Vec<_>>()
+        })
+        .collect();
+    let s = RealismStats::of(&all);
+    assert_eq!((s.scenes, s.focal.agents), (19, 17));
+    assert!(
+        (0.02..0.05).contains(&s.wrong_heading_share),
+        "{}",
+        s.wrong_heading_share
+    );
+}

@@ -1,35 +1,94 @@
-//! `lanet inspect PATH`: what is in a scenario, a map archive or a whole dataset split.
+//! `lanet inspect PATH…`: what is in a scenario, a map archive or a whole dataset split; with
+//! `--stats`, the realism statistics of all the scenes given (`scene::stats`).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use lanet::scene::av2;
+use lanet::scene::stats::StatsBuilder;
 use lanet::scene::summary::SceneSummary;
 use lanet::scene::{ElementClass, Limits, Scene};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// A scenario folder, a `scenario_<id>.parquet` file (its map is looked up beside it), a
-    /// `log_map_archive_*.json` map, or a folder of scenario folders (a dataset split).
-    path: PathBuf,
+    /// Scenario folders, `scenario_<id>.parquet` files (the map is looked up beside them),
+    /// `log_map_archive_*.json` maps, or folders of scenario folders (dataset splits).
+    #[arg(required = true)]
+    paths: Vec<PathBuf>,
     /// Print each summary as one JSON object per line instead of text.
     #[arg(long)]
     json: bool,
+    /// Distributions over all the scenes of the paths (scenario folders or splits) instead of one
+    /// summary per scene: motion, heading disagreement, map geometry, track gaps, focal behaviour.
+    #[arg(long)]
+    stats: bool,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let path = args.path.as_path();
+    if args.stats {
+        return print_stats(&args.paths, args.json);
+    }
+    for path in &args.paths {
+        inspect(path, args.json)?;
+    }
+    Ok(())
+}
+
+/// The scenario folders under `path`: itself, or the scenario folders of a split.
+fn scenario_dirs(path: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    if !path.is_dir() {
+        anyhow::bail!(
+            "{}: not a folder (--stats reads scenario folders or splits)",
+            path.display()
+        );
+    }
+    if av2::scenario_files(path).is_ok() {
+        return Ok(vec![path.to_path_buf()]);
+    }
+    let (root, split) = match (path.parent(), path.file_name().and_then(|n| n.to_str())) {
+        (Some(root), Some(split)) => (root, split),
+        _ => (path, ""),
+    };
+    let dirs = av2::Dataset::open(root, split)?.dirs().to_vec();
+    if dirs.is_empty() {
+        anyhow::bail!("{}: holds no scenario folders", path.display());
+    }
+    Ok(dirs)
+}
+
+fn print_stats(paths: &[PathBuf], json: bool) -> anyhow::Result<()> {
+    let mut builder = StatsBuilder::new();
+    for path in paths {
+        for dir in scenario_dirs(path)? {
+            let mut scene = av2::read_scenario_dir(&dir)?;
+            scene
+                .validate(&Limits::default())
+                .with_context(|| format!("{}: invalid scene", dir.display()))?;
+            builder.add(&scene);
+        }
+    }
+    let stats = builder.finish();
+    let mut out = std::io::stdout().lock();
+    if json {
+        writeln!(out, "{}", serde_json::to_string_pretty(&stats)?)?;
+    } else {
+        writeln!(out, "{stats}")?;
+    }
+    Ok(())
+}
+
+fn inspect(path: &Path, json: bool) -> anyhow::Result<()> {
     if !path.exists() {
         anyhow::bail!("{}: no such file or directory", path.display());
     }
     if path.is_file() {
         return match path.extension().and_then(|e| e.to_str()) {
-            Some("json") => inspect_map(path, args.json),
+            Some("json") => inspect_map(path, json),
             Some("parquet") => {
                 let dir = path.parent().unwrap_or(Path::new("."));
                 let (_, map) = av2::scenario_files(dir)?;
-                print_scene(av2::read_scenario(path, &map)?, dir, args.json)
+                print_scene(av2::read_scenario(path, &map)?, dir, json)
             }
             _ => anyhow::bail!(
                 "{}: expected a scenario_<id>.parquet, a log_map_archive_<id>.json or a folder",
@@ -38,7 +97,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         };
     }
     if av2::scenario_files(path).is_ok() {
-        return print_scene(av2::read_scenario_dir(path)?, path, args.json);
+        return print_scene(av2::read_scenario_dir(path)?, path, json);
     }
     // A folder of scenario folders: a dataset split (`<root>/<split>`).
     let (root, split) = match (path.parent(), path.file_name().and_then(|n| n.to_str())) {
@@ -53,8 +112,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     for (dir, scene) in dataset.dirs().iter().zip(dataset.iter()) {
-        print_scene(scene?, dir, args.json)?;
-        if !args.json {
+        print_scene(scene?, dir, json)?;
+        if !json {
             writeln!(std::io::stdout())?;
         }
     }

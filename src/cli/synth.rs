@@ -18,6 +18,10 @@ pub struct Args {
     /// Seed of the first scene; scene i uses seed + i, so any range of a run can be regenerated alone.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Report the tracks through the faulty tracker that training uses (wrong, stale or zero
+    /// headings, noisy velocities, gaps) instead of the world's own tracker.
+    #[arg(long)]
+    tracker_faults: bool,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -29,6 +33,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     for i in 0..args.count {
         let seed = args.seed.wrapping_add(i);
         let mut scene = synth::generate(seed, &config);
+        if args.tracker_faults {
+            synth::faults::apply(&mut scene, seed, &synth::faults::TrackerFaults::default());
+        }
         // The generator must only ever produce valid scenes; a failure here is a bug worth reporting.
         scene
             .validate(&limits)

@@ -25,9 +25,22 @@ pub struct Args {
     /// candle's CPU dropout cannot be seeded, so any dropout makes the run non-reproducible.
     #[arg(long, default_value_t = 0.0)]
     dropout: f32,
-    /// `synthetic`, `synthetic:SEED` (training seeds SEED + step·batch …) or `av2:<root>/<split>`.
+    /// Training data, repeatable: `synthetic`, `synthetic:SEED` (training seeds SEED + step·batch …)
+    /// or `av2:<root>/<split>`, each optionally `@WEIGHT` (its share of the scenes when several are
+    /// given). Synthetic scenes go through a faulty tracker (wrong, stale or zero headings, noisy
+    /// velocities, gaps) and AV2 scenarios are cut into time-shifted windows, unless --plain-data.
     #[arg(long, default_value = "synthetic:0")]
-    data: String,
+    data: Vec<String>,
+    /// Synthetic scenes as the world's own tracker reports them and AV2 scenarios as recorded.
+    #[arg(long)]
+    plain_data: bool,
+    /// Start from the weights of this model folder (fine-tuning); its config.json is the model
+    /// configuration unless --model-config is given (which must then be the same).
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Also validate on the scenarios with a future of this AV2 split folder.
+    #[arg(long)]
+    val_av2: Option<PathBuf>,
     /// Optimisation steps.
     #[arg(long, default_value_t = 1000)]
     steps: usize,
@@ -95,9 +108,10 @@ pub fn set_threads(threads: Option<usize>) -> anyhow::Result<usize> {
 }
 
 fn model_config(args: &Args) -> anyhow::Result<Config> {
-    let mut cfg = match &args.model_config {
-        Some(p) => Config::load(p)?,
-        None => match args.preset.as_str() {
+    let mut cfg = match (&args.model_config, &args.init) {
+        (Some(p), _) => Config::load(p)?,
+        (None, Some(dir)) => Config::load(&dir.join("config.json"))?,
+        (None, None) => match args.preset.as_str() {
             "small" => Config::small(),
             "paper" => Config::paper(),
             "qcnet" => Config::qcnet(),
@@ -145,11 +159,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 },
                 batch_size: args.batch_size,
                 init_seed: args.seed,
-                data: DataSource::parse(&args.data)?,
+                data: DataSource::from_args(&args.data, args.plain_data)?,
                 val_seed: args.val_seed,
                 val_count: args.val_count,
                 val_every: args.val_every,
                 checkpoint_every: args.checkpoint_every,
+                init_from: args.init.clone(),
+                val_av2: args.val_av2.clone(),
             };
             Trainer::new(cfg)?
         }
@@ -202,7 +218,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 bar.set_message(msg);
             }
         }
-        Event::Validation { step, report } => {
+        Event::Validation { step, real, report } => {
             let line = |scope| {
                 report
                     .row(lanet::eval::evaluate::Method::Model, scope)
@@ -223,7 +239,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 .map(|k| format!(" CAIP kept {:.3}", k))
                 .unwrap_or_default();
             let text = format!(
-                "validation @ {step} ({} scenes): focal {} | scored {}{kept}",
+                "validation{} @ {step} ({} scenes): focal {} | scored {}{kept}",
+                if real { " (AV2)" } else { "" },
                 report.scenes,
                 line(lanet::eval::evaluate::Scope::Focal),
                 line(lanet::eval::evaluate::Scope::Scored)

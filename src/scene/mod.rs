@@ -5,6 +5,7 @@
 //! the service); [`Scene::validate`] is the single gate for bad input.
 
 pub mod av2;
+pub mod stats;
 pub mod summary;
 pub mod synth;
 mod types;

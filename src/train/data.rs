@@ -11,13 +11,14 @@ use std::thread::JoinHandle;
 
 use anyhow::Context;
 use rand::seq::SliceRandom;
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::graph::{Batch, SceneFeatures, SceneInputs, Targets};
 use crate::model::Config;
 use crate::scene::synth::{self, SynthConfig};
-use crate::scene::{av2, Limits, Scene};
+use crate::scene::{av2, Limits, Scene, State, HISTORY_STEPS, TOTAL_STEPS};
 use crate::serve::lanet_backend::graph_config;
 
 /// Where training scenes come from.
@@ -25,35 +26,157 @@ use crate::serve::lanet_backend::graph_config;
 #[serde(rename_all = "snake_case")]
 pub enum DataSource {
     /// The synthetic world; step `s` uses seeds `seed + s·B .. seed + (s+1)·B`.
-    Synthetic { seed: u64 },
+    Synthetic {
+        seed: u64,
+        /// Seen through a faulty tracker ([`synth::faults`]): wrong, stale or zero headings, noisy
+        /// velocities, gaps. Off in run folders written before the option existed.
+        #[serde(default)]
+        tracker_faults: bool,
+    },
     /// The scenario folders of one AV2 split (`<root>/<split>`).
-    Av2 { split_dir: PathBuf },
+    Av2 {
+        split_dir: PathBuf,
+        /// Each sample is a time-shifted window of its 110-step scenario ([`shifted_window`]) rather
+        /// than the scenario as recorded.
+        #[serde(default)]
+        windows: bool,
+    },
+    /// Several sources; each scene of a batch comes from one of them, drawn with these weights.
+    Mix(Vec<Weighted>),
 }
 
+/// One source of a [`DataSource::Mix`] and its relative weight (> 0).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Weighted {
+    pub source: DataSource,
+    pub weight: f64,
+}
+
+/// The earliest and latest shift of a time-shifted window: the current step moves from
+/// `CURRENT_STEP − 20` (20 fewer history steps, padded as unobserved) to `CURRENT_STEP + 40` (the last
+/// 40 future steps run past the scenario and are masked; 20 remain to regress on).
+pub const WINDOW_SHIFTS: std::ops::RangeInclusive<i64> = -20..=40;
+
 impl DataSource {
-    /// Parses `synthetic`, `synthetic:SEED` or `av2:<root>/<split>`.
-    pub fn parse(text: &str) -> anyhow::Result<DataSource> {
-        if text == "synthetic" {
-            return Ok(DataSource::Synthetic { seed: 0 });
+    /// Parses one `--data` value: `synthetic`, `synthetic:SEED` or `av2:<root>/<split>`, each
+    /// optionally followed by `@WEIGHT` (the source's share in a mix). Synthetic scenes go through
+    /// the faulty tracker and AV2 scenes are cut into time-shifted windows unless `plain` is set.
+    /// Returns the source and its weight (1 without `@`).
+    pub fn parse_weighted(text: &str, plain: bool) -> anyhow::Result<(DataSource, f64)> {
+        let (body, weight) = match text.rsplit_once('@') {
+            Some((body, w)) => {
+                let weight: f64 = w.parse().with_context(|| {
+                    format!("--data {text:?}: the weight after @ must be a number")
+                })?;
+                if !(weight.is_finite() && weight > 0.0) {
+                    anyhow::bail!("--data {text:?}: the weight must be positive");
+                }
+                (body, weight)
+            }
+            None => (text, 1.0),
+        };
+        let synthetic = |seed| DataSource::Synthetic {
+            seed,
+            tracker_faults: !plain,
+        };
+        if body == "synthetic" {
+            return Ok((synthetic(0), weight));
         }
-        if let Some(seed) = text.strip_prefix("synthetic:") {
+        if let Some(seed) = body.strip_prefix("synthetic:") {
             let seed = seed
                 .parse()
                 .with_context(|| format!("--data {text:?}: the seed must be an integer"))?;
-            return Ok(DataSource::Synthetic { seed });
+            return Ok((synthetic(seed), weight));
         }
-        if let Some(dir) = text.strip_prefix("av2:") {
+        if let Some(dir) = body.strip_prefix("av2:") {
             if dir.is_empty() {
                 anyhow::bail!("--data {text:?}: give the split folder, e.g. av2:/data/av2/train");
             }
-            return Ok(DataSource::Av2 {
-                split_dir: PathBuf::from(dir),
-            });
+            return Ok((
+                DataSource::Av2 {
+                    split_dir: PathBuf::from(dir),
+                    windows: !plain,
+                },
+                weight,
+            ));
         }
         anyhow::bail!(
-            "--data {text:?}: expected `synthetic`, `synthetic:SEED` or `av2:<root>/<split>`"
+            "--data {text:?}: expected `synthetic`, `synthetic:SEED` or `av2:<root>/<split>`, \
+             optionally followed by @WEIGHT"
         )
     }
+
+    /// Parses one `--data` value without a weight, as recorded scenes: the clean synthetic world,
+    /// AV2 scenarios as recorded.
+    pub fn parse(text: &str) -> anyhow::Result<DataSource> {
+        let (source, weight) = Self::parse_weighted(text, true)?;
+        if text.contains('@') && weight != 1.0 {
+            anyhow::bail!("--data {text:?}: a weight only means something in a mix");
+        }
+        Ok(source)
+    }
+
+    /// The source of several `--data` values: the one source itself, or a mix.
+    pub fn from_args(values: &[String], plain: bool) -> anyhow::Result<DataSource> {
+        let mut parts = values
+            .iter()
+            .map(|v| {
+                DataSource::parse_weighted(v, plain)
+                    .map(|(source, weight)| Weighted { source, weight })
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        match parts.len() {
+            0 => anyhow::bail!("give at least one --data source"),
+            1 => Ok(parts.remove(0).source),
+            _ => Ok(DataSource::Mix(parts)),
+        }
+    }
+
+    /// The synthetic seed ranges `start .. start + count` used by `count` scenes (for the check that
+    /// training and validation seeds are disjoint).
+    pub fn synthetic_seeds(&self) -> Vec<u64> {
+        match self {
+            DataSource::Synthetic { seed, .. } => vec![*seed],
+            DataSource::Av2 { .. } => vec![],
+            DataSource::Mix(parts) => parts
+                .iter()
+                .flat_map(|p| p.source.synthetic_seeds())
+                .collect(),
+        }
+    }
+}
+
+/// A time-shifted window of a recorded scenario: step `t` of the new scene is step `t + shift` of
+/// `scene`; steps before the scenario's start (histories) and past its end (futures) are unobserved,
+/// so those futures carry no regression target. Agents left with no observed history are dropped,
+/// as readers drop tracks seen only in the future. `shift = 0` returns the scene as it is.
+pub fn shifted_window(scene: &Scene, shift: i64) -> Scene {
+    let mut out = scene.clone();
+    if shift == 0 {
+        return out;
+    }
+    out.agents.retain_mut(|agent| {
+        let all: Vec<State> = agent
+            .history
+            .iter()
+            .chain(agent.future.iter().flatten())
+            .copied()
+            .collect();
+        let at = |t: usize| {
+            let k = t as i64 + shift;
+            if (0..all.len() as i64).contains(&k) {
+                all[k as usize]
+            } else {
+                State::default()
+            }
+        };
+        agent.history = (0..HISTORY_STEPS).map(at).collect();
+        if agent.future.is_some() {
+            agent.future = Some((HISTORY_STEPS..TOTAL_STEPS).map(at).collect());
+        }
+        agent.history.iter().any(|s| s.observed)
+    });
+    out
 }
 
 /// Validates a scene and builds its model inputs (every agent with a predict-mask step is a target,
@@ -76,21 +199,53 @@ pub fn synthetic_set(seed: u64, count: usize) -> Vec<Scene> {
     synth::generate_batch(seed, count, &SynthConfig::default()).collect()
 }
 
+/// The scenes of an AV2 split that carry a future (what validation can score), in folder order.
+pub fn av2_set(split_dir: &Path) -> anyhow::Result<Vec<Scene>> {
+    let (root, split) = split_parts(split_dir)?;
+    let mut out = Vec::new();
+    for scene in av2::Dataset::open(root, split)?.iter() {
+        let scene = scene?;
+        if scene.has_future() {
+            out.push(scene);
+        }
+    }
+    if out.is_empty() {
+        anyhow::bail!(
+            "{}: no scenario with a future to validate on",
+            split_dir.display()
+        );
+    }
+    Ok(out)
+}
+
 /// One training batch.
 pub struct TrainBatch {
     pub step: usize,
     pub batch: Batch,
     /// Scenes skipped while building it (unreadable or invalid AV2 scenes, nothing to predict).
     pub skipped: usize,
+    /// Scenes of the batch that are recorded (AV2) rather than synthetic.
+    pub real: usize,
 }
+
+/// One source as the batch maker uses it.
+struct Part {
+    source: DataSource,
+    weight: f64,
+    /// AV2 scenario folders (empty for synthetic data).
+    dirs: Vec<PathBuf>,
+}
+
+/// Salts of the per-scene random draws, so that the mix draw and the window shift are independent.
+const MIX_SALT: u64 = 0x6d69_785f_6472_6177;
+const SHIFT_SALT: u64 = 0x7368_6966_745f_7374;
 
 /// Builds the batch of any step.
 pub struct BatchMaker {
-    source: DataSource,
+    parts: Vec<Part>,
+    mixed: bool,
     cfg: Config,
     batch_size: usize,
-    /// AV2 scenario folders (empty for synthetic data).
-    dirs: Vec<PathBuf>,
 }
 
 impl BatchMaker {
@@ -98,42 +253,110 @@ impl BatchMaker {
         if batch_size == 0 {
             anyhow::bail!("batch size must be positive");
         }
-        let dirs = match source {
-            DataSource::Synthetic { .. } => Vec::new(),
-            DataSource::Av2 { split_dir } => {
-                let (root, split) = split_parts(split_dir)?;
-                let ds = av2::Dataset::open(root, split)?;
-                if ds.is_empty() {
-                    anyhow::bail!("{}: no scenario folders", split_dir.display());
+        let (sources, mixed) = match source {
+            DataSource::Mix(parts) => {
+                if parts.is_empty() {
+                    anyhow::bail!("a data mix needs at least one source");
                 }
-                ds.dirs().to_vec()
+                (parts.clone(), true)
             }
+            one => (
+                vec![Weighted {
+                    source: one.clone(),
+                    weight: 1.0,
+                }],
+                false,
+            ),
         };
+        let mut parts = Vec::with_capacity(sources.len());
+        for Weighted { source, weight } in sources {
+            if !(weight.is_finite() && weight > 0.0) {
+                anyhow::bail!("data mix: every weight must be positive (got {weight})");
+            }
+            let dirs = match &source {
+                DataSource::Synthetic { .. } => Vec::new(),
+                DataSource::Av2 { split_dir, .. } => {
+                    let (root, split) = split_parts(split_dir)?;
+                    let ds = av2::Dataset::open(root, split)?;
+                    if ds.is_empty() {
+                        anyhow::bail!("{}: no scenario folders", split_dir.display());
+                    }
+                    ds.dirs().to_vec()
+                }
+                DataSource::Mix(_) => anyhow::bail!("a data mix cannot hold another mix"),
+            };
+            parts.push(Part {
+                source,
+                weight,
+                dirs,
+            });
+        }
         Ok(Self {
-            source: source.clone(),
+            parts,
+            mixed,
             cfg: cfg.clone(),
             batch_size,
-            dirs,
         })
     }
 
-    /// The `j`-th scene of step `step` (AV2: epoch-wise permutation seeded by `seed + epoch`).
-    fn scene(&self, step: usize, j: usize) -> anyhow::Result<Scene> {
+    /// The `j`-th scene of step `step`, and which part it came from. Everything is a function of the
+    /// global scene index `g`: the part (mix: a draw by weight), the synthetic seed (`seed + g`), the
+    /// AV2 scenario (one source: an epoch-wise permutation seeded by the epoch; mix: a draw) and
+    /// the window shift.
+    fn scene(&self, step: usize, j: usize) -> anyhow::Result<(Scene, &Part)> {
         let g = step as u64 * self.batch_size as u64 + j as u64;
-        match &self.source {
-            DataSource::Synthetic { seed } => Ok(synth::generate(
-                seed.wrapping_add(g),
-                &SynthConfig::default(),
-            )),
-            DataSource::Av2 { .. } => {
-                let n = self.dirs.len() as u64;
-                let (epoch, pos) = (g / n, (g % n) as usize);
-                let mut order: Vec<usize> = (0..self.dirs.len()).collect();
-                order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(epoch));
-                let dir = &self.dirs[order[pos]];
-                Ok(av2::read_scenario_dir(dir)?)
+        let part = if self.mixed {
+            let total: f64 = self.parts.iter().map(|p| p.weight).sum();
+            let mut u = ChaCha8Rng::seed_from_u64(g ^ MIX_SALT).random_range(0.0..total);
+            let mut pick = &self.parts[self.parts.len() - 1];
+            for p in &self.parts {
+                if u < p.weight {
+                    pick = p;
+                    break;
+                }
+                u -= p.weight;
             }
-        }
+            pick
+        } else {
+            &self.parts[0]
+        };
+        let scene = match &part.source {
+            DataSource::Synthetic {
+                seed,
+                tracker_faults,
+            } => {
+                let seed = seed.wrapping_add(g);
+                let mut scene = synth::generate(seed, &SynthConfig::default());
+                if *tracker_faults {
+                    synth::faults::apply(
+                        &mut scene,
+                        seed,
+                        &synth::faults::TrackerFaults::default(),
+                    );
+                }
+                scene
+            }
+            DataSource::Av2 { windows, .. } => {
+                let n = part.dirs.len() as u64;
+                let mut rng = ChaCha8Rng::seed_from_u64(g ^ SHIFT_SALT);
+                let pos = if self.mixed {
+                    rng.random_range(0..part.dirs.len())
+                } else {
+                    let (epoch, pos) = (g / n, (g % n) as usize);
+                    let mut order: Vec<usize> = (0..part.dirs.len()).collect();
+                    order.shuffle(&mut ChaCha8Rng::seed_from_u64(epoch));
+                    order[pos]
+                };
+                let scene = av2::read_scenario_dir(&part.dirs[pos])?;
+                if *windows && scene.has_future() {
+                    shifted_window(&scene, rng.random_range(WINDOW_SHIFTS))
+                } else {
+                    scene
+                }
+            }
+            DataSource::Mix(_) => anyhow::bail!("a data mix cannot hold another mix"),
+        };
+        Ok((scene, part))
     }
 
     /// The batch of `step`. Bad AV2 scenes are skipped and counted (a long run should not die on one
@@ -141,18 +364,27 @@ impl BatchMaker {
     pub fn make(&self, step: usize) -> anyhow::Result<TrainBatch> {
         let mut scenes = Vec::with_capacity(self.batch_size);
         let mut skipped = 0;
+        let mut real = 0;
         for j in 0..self.batch_size {
-            let built = self
-                .scene(step, j)
-                .and_then(|mut s| scene_inputs(&mut s, &self.cfg));
-            match (built, &self.source) {
-                (Ok(Some(inputs)), _) => scenes.push(inputs),
-                (Ok(None), _) => skipped += 1,
-                (Err(e), DataSource::Av2 { .. }) => {
+            let (built, synthetic) = match self.scene(step, j) {
+                Ok((mut s, part)) => (
+                    scene_inputs(&mut s, &self.cfg),
+                    matches!(part.source, DataSource::Synthetic { .. }),
+                ),
+                // Only AV2 reading can fail here.
+                Err(e) => (Err(e), false),
+            };
+            match built {
+                Ok(Some(inputs)) => {
+                    real += usize::from(!synthetic);
+                    scenes.push(inputs)
+                }
+                Ok(None) => skipped += 1,
+                Err(e) if !synthetic => {
                     eprintln!("warning: skipping a training scene: {e:#}");
                     skipped += 1;
                 }
-                (Err(e), DataSource::Synthetic { .. }) => return Err(e),
+                Err(e) => return Err(e),
             }
         }
         if scenes.is_empty() {
@@ -162,6 +394,7 @@ impl BatchMaker {
             step,
             batch: Batch::collate(&scenes),
             skipped,
+            real,
         })
     }
 }

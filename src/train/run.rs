@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use serde::Serialize;
 
-use super::data::{synthetic_set, BatchMaker, Prefetch};
+use super::data::{av2_set, synthetic_set, BatchMaker, Prefetch};
 use super::trainer::{StepStats, Trainer};
 use crate::eval::evaluate::{model_forecasts, Evaluator, Method, Report};
 use crate::scene::Scene;
@@ -22,7 +22,12 @@ const PREFETCH: usize = 2;
 /// What the run reports while it goes.
 pub enum Event<'a> {
     Step(&'a StepStats),
-    Validation { step: usize, report: &'a Report },
+    /// `real`: on the AV2 validation split (else the synthetic held-out set).
+    Validation {
+        step: usize,
+        real: bool,
+        report: &'a Report,
+    },
     Checkpoint(&'a Path),
 }
 
@@ -30,7 +35,15 @@ pub enum Event<'a> {
 #[serde(tag = "kind", rename_all = "snake_case")]
 enum LogLine<'a> {
     Step(&'a StepStats),
-    Validation { step: usize, report: &'a Report },
+    Validation {
+        step: usize,
+        report: &'a Report,
+    },
+    /// On the AV2 validation split (`val_av2`).
+    ValidationAv2 {
+        step: usize,
+        report: &'a Report,
+    },
 }
 
 /// Scores the model alone on held-out scenes (evaluation mode: CAIP prunes).
@@ -102,6 +115,7 @@ pub fn run(
     };
 
     let val_scenes = synthetic_set(cfg.val_seed, cfg.val_count);
+    let val_real = cfg.val_av2.as_deref().map(av2_set).transpose()?;
     let total = cfg.optim.total_steps;
     let start = trainer.step_count();
     let maker = BatchMaker::new(&cfg.data, &cfg.model, cfg.batch_size)?;
@@ -123,9 +137,23 @@ pub fn run(
             })?;
             on_event(Event::Validation {
                 step: done,
+                real: false,
                 report: &report,
             });
             last_report = Some(report);
+        }
+        let validate_real = (cfg.val_every > 0 && done % cfg.val_every == 0) || last;
+        if let (Some(real), true) = (&val_real, validate_real) {
+            let report = validate(trainer, real)?;
+            write_log(&LogLine::ValidationAv2 {
+                step: done,
+                report: &report,
+            })?;
+            on_event(Event::Validation {
+                step: done,
+                real: true,
+                report: &report,
+            });
         }
         if (cfg.checkpoint_every > 0 && done % cfg.checkpoint_every == 0) || last {
             let dir = checkpoint_dir(run_dir, done);

@@ -2,7 +2,7 @@
 //! QCNet loss + CAIP sparsity, backward, clipped AdamW update) and resumable checkpoints.
 
 use std::collections::HashMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use candle_core::{DType, Device, Tensor};
@@ -33,6 +33,13 @@ pub struct TrainConfig {
     pub val_every: usize,
     /// Checkpoint every this many steps (and at the end); 0 = only at the end.
     pub checkpoint_every: usize,
+    /// Start from the weights of this model folder (`config.json` must match `model`) instead of
+    /// a seeded initialisation: fine-tuning.
+    #[serde(default)]
+    pub init_from: Option<PathBuf>,
+    /// Also validate on the scenes with a future of this AV2 split folder.
+    #[serde(default)]
+    pub val_av2: Option<PathBuf>,
 }
 
 impl TrainConfig {
@@ -46,7 +53,7 @@ impl TrainConfig {
         if !lr.is_finite() || lr <= 0.0 || min_lr.is_nan() || min_lr < 0.0 || min_lr > lr {
             anyhow::bail!("learning rates must satisfy 0 ≤ min_lr ≤ lr, lr > 0");
         }
-        if let DataSource::Synthetic { seed } = self.data {
+        for seed in self.data.synthetic_seeds() {
             let train =
                 seed as u128..seed as u128 + (self.optim.total_steps * self.batch_size) as u128;
             let val = self.val_seed as u128..self.val_seed as u128 + self.val_count as u128;
@@ -105,8 +112,32 @@ fn scalar(t: &Tensor) -> candle_core::Result<f64> {
 }
 
 impl Trainer {
-    /// A freshly initialised model (seeded by `cfg.init_seed`).
+    /// A freshly initialised model (seeded by `cfg.init_seed`), or the weights of `cfg.init_from`.
     pub fn new(cfg: TrainConfig) -> anyhow::Result<Self> {
+        let mut trainer = Self::initialised(cfg)?;
+        if let Some(dir) = trainer.cfg.init_from.clone() {
+            let saved = Config::load(&dir.join("config.json"))?;
+            let ours = Config {
+                dropout: saved.dropout,
+                ..trainer.cfg.model.clone()
+            };
+            if saved != ours {
+                anyhow::bail!(
+                    "{}: its config.json is not the model being trained (give the same --model-config)",
+                    dir.display()
+                );
+            }
+            let path = dir.join("model.safetensors");
+            trainer
+                .varmap
+                .load(&path)
+                .with_context(|| format!("{}: cannot start from these weights", path.display()))?;
+        }
+        Ok(trainer)
+    }
+
+    /// The seeded initialisation alone.
+    fn initialised(cfg: TrainConfig) -> anyhow::Result<Self> {
         cfg.check()?;
         let varmap = VarMap::new();
         let mut model = weights::init(&cfg.model, &varmap, &Device::Cpu, cfg.init_seed)?;
@@ -241,7 +272,8 @@ impl Trainer {
             .with_context(|| format!("{}: cannot read", path.display()))?;
         let meta: CheckpointMeta = serde_json::from_str(&text)
             .with_context(|| format!("{}: not a checkpoint", path.display()))?;
-        let trainer = Self::new(meta.train)?;
+        // The checkpoint holds every weight: no need for the folder the run started from.
+        let trainer = Self::initialised(meta.train)?;
         let path = dir.join("state.safetensors");
         let state = candle_core::safetensors::load(&path, &Device::Cpu)
             .with_context(|| format!("{}: cannot read", path.display()))?;

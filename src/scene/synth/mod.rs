@@ -9,6 +9,7 @@
 //! [`Scene::validate`]. Same seed → identical scene. The world keeps the rules that
 //! [`rules::RuleChecker`] checks; the tests hold it to them over thousands of scenes.
 
+pub mod faults;
 mod geom;
 mod network;
 pub mod rules;
