@@ -30,7 +30,7 @@ for row in $ROWS; do
   [ -f "$cfg" ] || { echo "ablations: no recipe $cfg for row $row" >&2; exit 2; }
   if [ ! -f "$dir/model.safetensors" ]; then
     rm -rf "$dir"
-    "$LANET" train --out "$dir" --model-config "$cfg" --data synthetic:0 \
+    "$LANET" train --out "$dir" --model-config "$cfg" --data synthetic:0 --plain-data \
       --steps "$STEPS" --batch-size 4 --lr 1.5e-3 --min-lr 1e-5 --warmup 20 --clip 5 --seed 2023 \
       --val-count 16 --val-every "$STEPS" --checkpoint-every "$STEPS" --threads 1 \
       > "$dir.train.log" 2>&1

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use lanet::eval::evaluate::{evaluate_with, load_model, SceneForecasts};
+use lanet::eval::evaluate::{evaluate_with, load_model, Method, SceneForecasts, Scope};
 use lanet::eval::metrics::{agent_metrics, Forecast, Truth};
 use lanet::eval::submission::{self, Prediction};
 use lanet::scene::synth::{self, SynthConfig};
@@ -190,6 +190,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     })?;
     print!("{}", report.table());
     println!("scenes {}", report.scenes);
+    for scope in [Scope::Focal, Scope::Scored] {
+        if let Some(r) = report.row(Method::Model, scope) {
+            println!(
+                "model {}: the most probable mode is the best of {} for {:.1} % of agents; mean probability of the best mode {:.3}",
+                if scope == Scope::Focal { "focal" } else { "scored" },
+                r.k6.k,
+                100.0 * r.k6.top_is_best,
+                r.k6.mean_p_best
+            );
+        }
+    }
     if let Some(k) = report.caip_kept_fraction {
         println!("CAIP kept fraction (pl2m) {k:.3}");
     }

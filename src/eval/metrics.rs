@@ -34,6 +34,10 @@ pub struct AgentMetrics {
     pub fde: f64,
     pub missed: bool,
     pub brier_fde: f64,
+    /// The probability of the endpoint-best mode (renormalised over the top k).
+    pub p_best: f64,
+    /// Whether the most probable mode is the endpoint-best one (how well the probabilities rank).
+    pub top_is_best: bool,
 }
 
 fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
@@ -81,11 +85,21 @@ pub fn agent_metrics(forecast: &Forecast, truth: &Truth, k: usize) -> Option<Age
         // All-zero probabilities carry no information: treat the modes as equally likely.
         1.0 / order.len() as f64
     };
+    // The first of the most probable modes, as the K = 1 selection takes it.
+    let top = order.iter().copied().fold(order[0], |t, m| {
+        if forecast.probabilities[m] > forecast.probabilities[t] {
+            m
+        } else {
+            t
+        }
+    });
     Some(AgentMetrics {
         ade: sum / n as f64,
         fde,
         missed: fde > MISS_THRESHOLD_M,
         brier_fde: fde + (1.0 - p).powi(2),
+        p_best: p,
+        top_is_best: top == m,
     })
 }
 
@@ -99,6 +113,13 @@ pub struct Summary {
     pub min_fde: f64,
     pub miss_rate: f64,
     pub brier_min_fde: f64,
+    /// Mean probability of the endpoint-best mode: with calibrated probabilities it matches
+    /// `top_is_best` when the top mode is usually the best one.
+    #[serde(default)]
+    pub mean_p_best: f64,
+    /// Share of agents whose most probable mode is the endpoint-best of the k.
+    #[serde(default)]
+    pub top_is_best: f64,
 }
 
 /// Accumulates [`AgentMetrics`] over agents and scenes.
@@ -110,6 +131,8 @@ pub struct Accumulator {
     fde: f64,
     missed: usize,
     brier_fde: f64,
+    p_best: f64,
+    top_is_best: usize,
 }
 
 impl Accumulator {
@@ -121,6 +144,8 @@ impl Accumulator {
             fde: 0.0,
             missed: 0,
             brier_fde: 0.0,
+            p_best: 0.0,
+            top_is_best: 0,
         }
     }
 
@@ -132,6 +157,8 @@ impl Accumulator {
             self.fde += m.fde;
             self.missed += usize::from(m.missed);
             self.brier_fde += m.brier_fde;
+            self.p_best += m.p_best;
+            self.top_is_best += usize::from(m.top_is_best);
         }
     }
 
@@ -144,6 +171,8 @@ impl Accumulator {
             min_fde: self.fde / n,
             miss_rate: self.missed as f64 / n,
             brier_min_fde: self.brier_fde / n,
+            mean_p_best: self.p_best / n,
+            top_is_best: self.top_is_best as f64 / n,
         }
     }
 }
@@ -273,5 +302,19 @@ mod tests {
         assert_eq!(s.agents, 2);
         assert!((s.min_fde - 2.0).abs() < 1e-12);
         assert!((s.miss_rate - 0.5).abs() < 1e-12);
+        assert_eq!((s.top_is_best, s.mean_p_best), (1.0, 1.0));
+    }
+
+    #[test]
+    fn ranking_counts_whether_the_most_probable_mode_is_the_best() {
+        // Mode 1 ends on the truth but mode 0 is the most probable: minFDE6 is 0, the ranking wrong.
+        let f = Forecast {
+            trajectories: vec![line(1.0, 3.0), line(1.0, 0.0)],
+            probabilities: vec![0.75, 0.25],
+        };
+        let m = agent_metrics(&f, &truth(), 6).unwrap();
+        assert_eq!((m.fde, m.top_is_best, m.p_best), (0.0, false, 0.25));
+        let m = agent_metrics(&f, &truth(), 1).unwrap();
+        assert!(m.top_is_best && m.p_best == 1.0 && m.fde > 2.9);
     }
 }
