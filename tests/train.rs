@@ -62,6 +62,7 @@ fn train_config(steps: usize, batch_size: usize, checkpoint_every: usize) -> Tra
         data: DataSource::Synthetic {
             seed: 500,
             tracker_faults: false,
+            fault_scale: 1.0,
         },
         val_seed: 1_000_000_000,
         val_count: 2,
@@ -98,6 +99,7 @@ fn loss_falls_and_the_run_folder_holds_a_model() {
         &DataSource::Synthetic {
             seed: 40_000,
             tracker_faults: false,
+            fault_scale: 1.0,
         },
         &cfg.model,
         3,
@@ -211,6 +213,7 @@ fn batches_are_a_function_of_the_step() {
         &DataSource::Synthetic {
             seed: 900,
             tracker_faults: false,
+            fault_scale: 1.0,
         },
         &cfg,
         2,
@@ -241,6 +244,7 @@ fn validation_seeds_must_not_overlap_training_seeds() {
     cfg.data = DataSource::Synthetic {
         seed: 999_999_990,
         tracker_faults: false,
+        fault_scale: 1.0,
     };
     let err = Trainer::new(cfg).err().unwrap().to_string();
     assert!(err.contains("overlap"), "{err}");
@@ -251,6 +255,7 @@ fn validation_seeds_must_not_overlap_training_seeds() {
         DataSource::Synthetic {
             seed: 5,
             tracker_faults: false,
+            fault_scale: 1.0,
         }
     );
 }
@@ -299,7 +304,8 @@ fn data_values_parse_with_weights_and_several_make_a_mix() {
         (
             DataSource::Synthetic {
                 seed: 7,
-                tracker_faults: true
+                tracker_faults: true,
+                fault_scale: 1.0,
             },
             0.25
         )
@@ -341,9 +347,18 @@ fn data_values_parse_with_weights_and_several_make_a_mix() {
         old,
         DataSource::Synthetic {
             seed: 0,
-            tracker_faults: false
+            tracker_faults: false,
+            fault_scale: 1.0,
         }
     );
+    // --fault-scale reaches every synthetic part of a mix.
+    let DataSource::Mix(scaled) = mix.clone().with_fault_scale(3.0) else {
+        panic!()
+    };
+    assert!(matches!(
+        scaled[0].source,
+        DataSource::Synthetic { fault_scale, .. } if fault_scale == 3.0
+    ));
     let back: DataSource = serde_json::from_str(&serde_json::to_string(&mix).unwrap()).unwrap();
     assert_eq!(back, mix);
 }

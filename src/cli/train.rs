@@ -34,6 +34,10 @@ pub struct Args {
     /// Synthetic scenes as the world's own tracker reports them and AV2 scenarios as recorded.
     #[arg(long)]
     plain_data: bool,
+    /// Multiplies the share of synthetic tracks that get each tracker fault (1: shaped after real
+    /// AV2 scenes; more teaches harder not to trust a reported heading).
+    #[arg(long, default_value_t = 1.0)]
+    fault_scale: f64,
     /// Start from the weights of this model folder (fine-tuning); its config.json is the model
     /// configuration unless --model-config is given (which must then be the same).
     #[arg(long)]
@@ -159,7 +163,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 },
                 batch_size: args.batch_size,
                 init_seed: args.seed,
-                data: DataSource::from_args(&args.data, args.plain_data)?,
+                data: DataSource::from_args(&args.data, args.plain_data)?
+                    .with_fault_scale(args.fault_scale),
                 val_seed: args.val_seed,
                 val_count: args.val_count,
                 val_every: args.val_every,

@@ -32,6 +32,9 @@ pub enum DataSource {
         /// velocities, gaps. Off in run folders written before the option existed.
         #[serde(default)]
         tracker_faults: bool,
+        /// Multiplies every fault's share of the tracks ([`synth::faults::TrackerFaults::scaled`]).
+        #[serde(default = "unit")]
+        fault_scale: f64,
     },
     /// The scenario folders of one AV2 split (`<root>/<split>`).
     Av2 {
@@ -43,6 +46,10 @@ pub enum DataSource {
     },
     /// Several sources; each scene of a batch comes from one of them, drawn with these weights.
     Mix(Vec<Weighted>),
+}
+
+fn unit() -> f64 {
+    1.0
 }
 
 /// One source of a [`DataSource::Mix`] and its relative weight (> 0).
@@ -78,6 +85,7 @@ impl DataSource {
         let synthetic = |seed| DataSource::Synthetic {
             seed,
             tracker_faults: !plain,
+            fault_scale: 1.0,
         };
         if body == "synthetic" {
             return Ok((synthetic(0), weight));
@@ -114,6 +122,31 @@ impl DataSource {
             anyhow::bail!("--data {text:?}: a weight only means something in a mix");
         }
         Ok(source)
+    }
+
+    /// Sets the fault scale of every synthetic source (one or in a mix).
+    pub fn with_fault_scale(self, scale: f64) -> DataSource {
+        match self {
+            DataSource::Synthetic {
+                seed,
+                tracker_faults,
+                ..
+            } => DataSource::Synthetic {
+                seed,
+                tracker_faults,
+                fault_scale: scale,
+            },
+            DataSource::Mix(parts) => DataSource::Mix(
+                parts
+                    .into_iter()
+                    .map(|p| Weighted {
+                        source: p.source.with_fault_scale(scale),
+                        weight: p.weight,
+                    })
+                    .collect(),
+            ),
+            other => other,
+        }
     }
 
     /// The source of several `--data` values: the one source itself, or a mix.
@@ -324,15 +357,13 @@ impl BatchMaker {
             DataSource::Synthetic {
                 seed,
                 tracker_faults,
+                fault_scale,
             } => {
                 let seed = seed.wrapping_add(g);
                 let mut scene = synth::generate(seed, &SynthConfig::default());
                 if *tracker_faults {
-                    synth::faults::apply(
-                        &mut scene,
-                        seed,
-                        &synth::faults::TrackerFaults::default(),
-                    );
+                    let faults = synth::faults::TrackerFaults::default().scaled(*fault_scale);
+                    synth::faults::apply(&mut scene, seed, &faults);
                 }
                 scene
             }

@@ -64,6 +64,27 @@ impl Default for TrackerFaults {
     }
 }
 
+impl TrackerFaults {
+    /// Every share multiplied by `k` (each capped at 1; the heading shares together at 1), the sizes
+    /// unchanged: more faulty tracks of the same kinds.
+    pub fn scaled(&self, k: f64) -> TrackerFaults {
+        let k = if k.is_finite() { k.max(0.0) } else { 1.0 };
+        let heading =
+            self.zero_heading + self.stale_heading + self.flipped_heading + self.noisy_heading;
+        let h = if heading * k > 1.0 { 1.0 / heading } else { k };
+        TrackerFaults {
+            zero_heading: self.zero_heading * h,
+            stale_heading: self.stale_heading * h,
+            flipped_heading: self.flipped_heading * h,
+            noisy_heading: self.noisy_heading * h,
+            noisy_velocity: (self.noisy_velocity * k).min(1.0),
+            gap: (self.gap * k).min(1.0),
+            focal_heading_fault: (self.focal_heading_fault * k).min(1.0),
+            ..self.clone()
+        }
+    }
+}
+
 /// The heading fault of one track.
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Heading {
@@ -259,5 +280,19 @@ mod tests {
         let mut again = clean[0].clone();
         apply(&mut again, 300, &faults);
         assert_eq!(again, faulty[0]);
+    }
+
+    #[test]
+    fn scaling_multiplies_the_shares_and_keeps_the_heading_shares_a_distribution() {
+        let base = TrackerFaults::default();
+        let two = base.scaled(2.0);
+        assert_eq!(two.zero_heading, 2.0 * base.zero_heading);
+        assert_eq!(two.focal_heading_fault, 2.0 * base.focal_heading_fault);
+        assert_eq!(two.heading_sigma, base.heading_sigma);
+        let all = base.scaled(1e6);
+        let sum = all.zero_heading + all.stale_heading + all.flipped_heading + all.noisy_heading;
+        assert!((sum - 1.0).abs() < 1e-9, "{sum}");
+        assert_eq!(all.focal_heading_fault, 1.0);
+        assert_eq!(base.scaled(0.0).zero_heading, 0.0);
     }
 }
