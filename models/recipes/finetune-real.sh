@@ -1,29 +1,35 @@
 #!/usr/bin/env bash
 # The second training stage of the shipped `models/lanet-small` (MODEL_CARD.md, "Real roads"):
 # fine-tuning the synthetic-only model on real AV2 scenes and the synthetic world seen through the
-# faulty tracker, half and half.
+# faulty tracker, half and half, in two stretches (the second with three times the faulty tracks).
 #
 # Split of the 17 real scenarios with futures (folders, so that nothing else needs to list them):
 #   training   tests/data/av2/extra      (12 scenarios; time-shifted windows, every agent a target)
 #   validation tests/data/av2/scenarios  (the 5 with futures; the 2 test-split scenes are not scored)
 #
 # INIT is the synthetic-only model this stage starts from: models/lanet-small as of commit 97a9925
-# (its own recipe: README, "Train and evaluate").
+# (its own recipe: README, "Train and evaluate"). The shipped run deviated from stretch 1 below: it
+# was started with --steps 1000 and rescheduled to 320 steps at step 100 (MODEL_CARD.md).
 #
 #   git worktree add /tmp/lanet-synthetic 97a9925
 #   INIT=/tmp/lanet-synthetic/models/lanet-small models/recipes/finetune-real.sh   # after cargo build --release
-#   ./target/release/lanet train --out "$OUT" --resume "$OUT" --threads 1   # to continue a stopped run
+#   ./target/release/lanet train --out "$OUT" --resume "$OUT" --threads 1          # continues a stopped stretch
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 
 LANET=${LANET:-./target/release/lanet}
 OUT=${OUT:-models/runs/finetune-real}
-STEPS=${STEPS:-320}
 INIT=${INIT:?set INIT to the synthetic-only model folder (see above)}
 export RAYON_NUM_THREADS=1
 
 "$LANET" train --out "$OUT" --init "$INIT" \
   --data synthetic:10000000@1 --data av2:tests/data/av2/extra@1 \
   --val-av2 tests/data/av2/scenarios \
-  --steps "$STEPS" --batch-size 4 --lr 5e-4 --min-lr 1e-5 --warmup 20 --clip 5 \
+  --steps 320 --batch-size 4 --lr 5e-4 --min-lr 1e-5 --warmup 20 --clip 5 \
+  --val-count 32 --val-seed 1000000000 --val-every 100 --checkpoint-every 50 --threads 1
+
+"$LANET" train --out "$OUT-2" --init "$OUT" \
+  --data synthetic:20000000@1 --data av2:tests/data/av2/extra@1 --fault-scale 3 \
+  --val-av2 tests/data/av2/scenarios \
+  --steps 300 --batch-size 4 --lr 3e-4 --min-lr 1e-5 --warmup 10 --clip 5 \
   --val-count 32 --val-seed 1000000000 --val-every 100 --checkpoint-every 50 --threads 1
