@@ -257,8 +257,9 @@ fn shipped_model_matches_its_model_card() {
 /// The fixture whose focal vehicle reports heading ≈ 0 for its whole track while it drives south and
 /// turns west: a model that trusts the heading forecasts it driving east (the synthetic-only model
 /// did: focal minFDE6 62 m). This scene is in the real validation split (MODEL_CARD.md), never
-/// trained on. The shipped model is better (38.7 m) but not yet right — constant velocity is 28.7 m
-/// off — so the bound guards the gain, and MODEL_CARD.md lists the case as open.
+/// trained on. The shipped model is better (38.7 m) but not yet right — its modes still point along
+/// the heading, shorter, and constant velocity is 28.7 m off — so the bound guards the gain, and
+/// MODEL_CARD.md lists the case as open.
 #[test]
 fn a_wrong_heading_misleads_the_shipped_model_less_than_the_synthetic_only_one() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
