@@ -64,7 +64,7 @@ load() {
   shift
   "$LANET" loadtest --addr "http://$ADDR" --metrics-url "http://$METRICS/metrics" \
     --scenes "$SCENES" --duration "$DURATION" --warmup "$WARMUP" --json "$OUT/$name.json" "$@" \
-    > "$OUT/$name.txt" 2> /dev/null
+    > "$OUT/$name.txt" 2> /dev/null || true  # a run whose every request failed still has its report
 }
 
 # row FILE LABEL FIELDS…: prints `| LABEL | a | b | … |` from a report (python3, standard library).
