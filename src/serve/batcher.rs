@@ -4,14 +4,20 @@
 //! batch of 4 can cost less than four single forwards (fixed per-forward costs shared) or more (a
 //! larger working set out of cache). The batcher keeps a moving average of the forward time of
 //! each batch size it has run and lets the engine form the size with the lowest cost per scene, so
-//! a batch is formed only where it pays and the steady state is never worse than unbatched. Larger
-//! sizes not measured yet are allowed (so that they get measured), and every [`EXPLORE`]-th batch tries the sizes
-//! in turn, so that a size that stopped or started paying (load, scene mix) is noticed.
+//! a batch is formed only where it pays (measurably cheaper per scene than a single forward) and the
+//! steady state is never worse than unbatched. Larger sizes not measured yet are allowed (so that
+//! they get measured), and every [`EXPLORE`]-th batch tries the sizes
+//! in turn, so that a size that stopped or started paying (load, scene mix) is noticed; while a size
+//! is unmeasured, every fourth batch tries the smallest such size (under steady load the queue never
+//! runs short enough to measure it otherwise).
 
 use std::time::Duration;
 
 /// Every this many batches, one batch tries the next size in turn instead of the best one.
 pub const EXPLORE: u64 = 16;
+
+/// A batch pays when its cost per scene is below this share of a single forward's.
+pub const PAYS: f64 = 0.9;
 
 /// Weight of the newest forward time of a size: about the last ten count.
 const WEIGHT: f64 = 0.2;
@@ -38,30 +44,43 @@ impl Batcher {
     pub fn limit(&mut self) -> usize {
         self.asked += 1;
         let max = self.costs.len();
+        // Under steady load the queue is always longer than the limit, so a smaller size is
+        // measured only when it is asked for: while one is unmeasured, every fourth batch is.
+        if self.asked % 4 == 0 {
+            if let Some(size) = (1..=max).find(|&size| self.costs[size - 1].is_none()) {
+                return size;
+            }
+        }
         if max > 1 && self.asked % EXPLORE == 0 {
             return 1 + ((self.asked / EXPLORE) as usize % max);
         }
         self.best()
     }
 
-    /// The size of least measured cost per scene, unless a larger size is not measured yet: the
-    /// largest such size may pay better, and is allowed so that it gets measured (optimism until
-    /// measured; a queue shorter than the limit measures the smaller sizes on the way).
+    /// The size to form now: among the measured sizes, the one of least cost per scene, where a
+    /// batch counts only when it measured at least [`PAYS`] cheaper per scene than a single forward
+    /// (the moving averages are noisy on a busy machine); but a larger size not measured yet is
+    /// allowed (the largest such: optimism until measured).
     pub fn best(&self) -> usize {
         let per_scene = |size: usize| self.costs[size - 1].map(|c| c / size as f64);
-        let mut best: Option<(usize, f64)> = None;
-        for size in 1..=self.costs.len() {
-            if let Some(cost) = per_scene(size) {
-                if best.is_none_or(|(_, b)| cost < b) {
-                    best = Some((size, cost));
-                }
+        let max = self.costs.len();
+        let single = per_scene(1);
+        let mut best: Option<(usize, f64)> = single.map(|c| (1, c));
+        for size in 2..=max {
+            let Some(cost) = per_scene(size) else {
+                continue;
+            };
+            let pays = single.is_none_or(|s| cost < PAYS * s);
+            if pays && best.is_none_or(|(_, b)| cost < b) {
+                best = Some((size, cost));
             }
         }
         let measured = best.map_or(0, |(size, _)| size);
-        (measured + 1..=self.costs.len())
+        (measured + 1..=max)
             .rev()
             .find(|&size| self.costs[size - 1].is_none())
             .unwrap_or(measured)
+            .max(1)
     }
 
     /// Records a forward of `scenes` that took `elapsed`.
@@ -110,7 +129,7 @@ mod tests {
             b.record(size, ms(cost));
         }
         assert_eq!(b.best(), 1);
-        // Only up to 2 pays.
+        // Only 2 pays.
         let mut b = Batcher::new(4);
         for (size, cost) in [(1, 40), (2, 50), (3, 130), (4, 170)] {
             b.record(size, ms(cost));
@@ -119,21 +138,40 @@ mod tests {
     }
 
     #[test]
-    fn larger_sizes_are_tried_until_measured_and_costs_follow_the_machine() {
+    fn a_measured_batch_must_pay_by_a_margin() {
         let mut b = Batcher::new(4);
+        // Before singles: the largest size not measured yet above the best measured one.
+        b.record(2, ms(100));
+        assert_eq!(b.best(), 4);
         b.record(1, ms(40));
+        // 2 at 50 ms a scene does not pay against 40 alone; 4 is not measured yet: tried.
         assert_eq!(b.best(), 4);
         b.record(4, ms(200));
-        assert_eq!(b.best(), 3);
         b.record(3, ms(150));
-        assert_eq!(b.best(), 2);
-        b.record(2, ms(100));
+        // Neither pays: alone.
         assert_eq!(b.best(), 1);
-        // Batches of two got cheap (the moving average follows).
+        let mut close = Batcher::new(2);
+        close.record(1, ms(40));
+        // 38 ms a scene in pairs is cheaper, but not by 10 %: still alone.
+        close.record(2, ms(76));
+        assert_eq!(close.best(), 1);
+        // Batches of two got cheap (the moving average follows): they pay.
         for _ in 0..30 {
             b.record(2, ms(50));
         }
         assert_eq!(b.best(), 2);
+    }
+
+    #[test]
+    fn unmeasured_smaller_sizes_are_asked_for_every_fourth_batch() {
+        let mut b = Batcher::new(4);
+        let limits: Vec<usize> = (0..8).map(|_| b.limit()).collect();
+        // Nothing measured: the largest size, and every fourth the smallest unmeasured one.
+        assert_eq!(limits, [4, 4, 4, 1, 4, 4, 4, 1]);
+        b.record(1, ms(40));
+        b.record(4, ms(200));
+        let limits: Vec<usize> = (0..4).map(|_| b.limit()).collect();
+        assert_eq!(limits, [3, 3, 3, 2]);
     }
 
     #[test]

@@ -77,7 +77,12 @@ where
         if is_predict_one(request.uri().path()) {
             let deadline = request.extensions().get::<CallDeadline>().and_then(|d| d.0);
             if let Err((why, error)) = self.layer.admission.precheck(deadline) {
-                self.layer.telemetry.refused(why).increment(1);
+                // Counted as the handler counts a scene it answers (the call itself is counted
+                // by the call-counting layer outside).
+                let telemetry = &self.layer.telemetry;
+                telemetry.refused(why).increment(1);
+                telemetry.scenes("PredictOne", error.code()).increment(1);
+                telemetry.request_seconds("PredictOne").record(0.0);
                 return Either::Right(future::ready(Ok(error.to_status().into_http())));
             }
         }
@@ -152,7 +157,10 @@ mod tests {
         );
         let text = telemetry.render();
         assert!(
-            text.contains("lanet_admission_refused_total{reason=\"scenes\"} 1"),
+            text.contains("lanet_admission_refused_total{reason=\"scenes\"} 1")
+                && text.contains(
+                    "lanet_scenes_total{rpc=\"PredictOne\",code=\"RESOURCE_EXHAUSTED\"} 1"
+                ),
             "{text}"
         );
         // Streams are admitted scene by scene, further in.
