@@ -1,4 +1,4 @@
-//! Row-parallel loops on candle's worker pool, and output buffers filled without a zero-fill first.
+//! Row-parallel loops on rayon's current pool, and output buffers filled without a zero-fill first.
 
 use std::mem::MaybeUninit;
 
@@ -15,9 +15,8 @@ pub fn par_rows<T: Send>(out: &mut [T], width: usize, f: impl Fn(usize, &mut [T]
 }
 
 /// As [`par_rows`], but `f(first_row, block)` gets blocks of consecutive rows (for kernels that
-/// vectorise across rows or set up per-block state). Runs on candle's persistent worker pool, the
-/// one its own elementwise ops use: spawning threads per call cost tens of µs, and an op runs
-/// hundreds of times per forward.
+/// vectorise across rows or set up per-block state). Runs on rayon's persistent pool: spawning
+/// threads per call cost tens of µs, and an op runs hundreds of times per forward.
 pub fn par_row_blocks<T: Send>(out: &mut [T], width: usize, f: impl Fn(usize, &mut [T]) + Sync) {
     let big = out.len() >= 1 << 16;
     par_row_blocks_when(out, width, big, f)
@@ -31,25 +30,23 @@ pub fn par_row_blocks_when<T: Send>(
     big: bool,
     f: impl Fn(usize, &mut [T]) + Sync,
 ) {
+    use rayon::prelude::*;
     let width = width.max(1);
     let rows = out.len() / width;
-    if candle_core::utils::get_num_threads() == 1 || !big || rows < 2 {
+    let threads = rayon::current_num_threads();
+    if threads == 1 || !big || rows < 2 {
         f(0, out);
         return;
     }
-    let base = out.as_mut_ptr() as usize;
-    candle_core::utils::barrier_pool().execute_chunked(rows, |range| {
-        // SAFETY: `execute_chunked` hands out disjoint row ranges within 0..rows, each exactly once,
-        // and returns only when all are done, so these slices never overlap and `out` (borrowed
-        // mutably for the whole call) outlives them.
-        let block = unsafe {
-            std::slice::from_raw_parts_mut(
-                (base as *mut T).add(range.start * width),
-                range.len() * width,
-            )
-        };
-        f(range.start, block);
-    });
+    // On rayon's current pool (a serving worker's own pool, else the global one sized by
+    // RAYON_NUM_THREADS), not candle's barrier pool: with two forwards running at once (model
+    // workers sharing one model, or tests in parallel threads) the barrier pool gave batched
+    // forecasts metres away from the same scene alone in about one run of five
+    // (`tests/properties.rs`), never on rayon. ~8 blocks per thread keep the tail balanced.
+    let block_rows = rows.div_ceil(threads * 8).max(1);
+    out.par_chunks_mut(block_rows * width)
+        .enumerate()
+        .for_each(|(i, block)| f(i * block_rows, block));
 }
 
 /// `rows × width` values whose row `i` is written by `f(i, slots)` (in parallel, as
