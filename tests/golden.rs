@@ -376,7 +376,8 @@ fn check_all_gradients(cfg: &Config) {
     net.set_mode(model::Mode::Training);
     let out = net.forward(&inputs, None).unwrap();
     let tg = model::loss::Targets::from_inputs(&inputs, &dev).unwrap();
-    let loss = model::loss::qcnet_loss(&out, &tg, cfg.caip.as_ref().map(|c| c.lambda)).unwrap();
+    let lambda = cfg.caip.as_ref().map(|c| c.lambda);
+    let loss = model::loss::qcnet_loss(&out, &tg, lambda, Default::default()).unwrap();
     assert!(loss.total.to_scalar::<f32>().unwrap().is_finite());
     let grads = loss.total.backward().unwrap();
     let data = vm.data().lock().unwrap();

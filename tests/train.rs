@@ -74,6 +74,7 @@ fn train_config(steps: usize, batch_size: usize, checkpoint_every: usize) -> Tra
         checkpoint_every,
         init_from: None,
         val_av2: None,
+        cls_at: Default::default(),
     }
 }
 

@@ -6,6 +6,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
+use lanet::model::loss::ClsStep;
 use lanet::model::Config;
 use lanet::train::run::{self, Event};
 use lanet::train::{DataSource, OptimConfig, TrainConfig, Trainer};
@@ -45,6 +46,10 @@ pub struct Args {
     /// Also validate on the scenarios with a future of this AV2 split folder.
     #[arg(long)]
     val_av2: Option<PathBuf>,
+    /// Where the mode probabilities are trained: `last` (QCNet: the last future step, no signal from
+    /// an agent not observed there) or `last-observed` (each agent's last observed future step).
+    #[arg(long, default_value = "last", value_parser = parse_cls_at)]
+    cls_at: ClsStep,
     /// Optimisation steps.
     #[arg(long, default_value_t = 1000)]
     steps: usize,
@@ -127,6 +132,14 @@ fn model_config(args: &Args) -> anyhow::Result<Config> {
     Ok(cfg)
 }
 
+fn parse_cls_at(s: &str) -> Result<ClsStep, String> {
+    match s {
+        "last" => Ok(ClsStep::Last),
+        "last-observed" => Ok(ClsStep::LastObserved),
+        other => Err(format!("{other:?}: expected `last` or `last-observed`")),
+    }
+}
+
 fn resume_dir(path: &Path) -> anyhow::Result<PathBuf> {
     if path.join("state.json").is_file() {
         return Ok(path.to_path_buf());
@@ -171,6 +184,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 checkpoint_every: args.checkpoint_every,
                 init_from: args.init.clone(),
                 val_av2: args.val_av2.clone(),
+                cls_at: args.cls_at,
             };
             Trainer::new(cfg)?
         }

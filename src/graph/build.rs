@@ -21,6 +21,7 @@
 //!   writes) it is the same, to f32 rounding, wherever the scene lies.
 //! - The features must have the lengths [`SceneFeatures`] documents (as `from_scene` makes them).
 
+use super::agents::HeadingRepair;
 use super::geometry::{relative, Angles, Pose};
 use super::spatial::{Grid, Hit};
 use super::{EdgeSet, SceneFeatures, SceneInputs};
@@ -112,6 +113,9 @@ pub struct GraphConfig {
     pub max_neighbours: usize,
     /// LANet's point → point kNN (`None`: no pt2pt edges, the QCNet configuration).
     pub pt2pt_k: Option<usize>,
+    /// Headings replaced by the direction of motion where they disagree with it (`None`: the
+    /// reported headings, as QCNet uses them).
+    pub heading_repair: Option<HeadingRepair>,
     pub targets: Targets,
 }
 
@@ -128,6 +132,7 @@ impl GraphConfig {
             num_t2m_steps: 30,
             max_neighbours: 300,
             pt2pt_k: None,
+            heading_repair: None,
             targets: Targets::PredictMask,
         }
     }
@@ -203,7 +208,14 @@ impl SceneInputs {
 
     /// [`build`](Self::build) with a choice of angle convention ([`Angles::Reference`]: the
     /// reference's values bit for bit).
-    pub fn build_with(features: SceneFeatures, cfg: &GraphConfig, angles: Angles) -> SceneInputs {
+    pub fn build_with(
+        mut features: SceneFeatures,
+        cfg: &GraphConfig,
+        angles: Angles,
+    ) -> SceneInputs {
+        if let Some(repair) = &cfg.heading_repair {
+            repair.apply(&mut features);
+        }
         let f = &features;
         let agents = f.num_agents();
         let polygons = f.num_polygons();

@@ -35,7 +35,7 @@ mod polyline;
 mod qcnet_map;
 mod spatial;
 
-pub use agents::scene_origin;
+pub use agents::{scene_origin, HeadingRepair};
 pub use batch::{Batch, SceneSpan};
 pub use build::{GraphConfig, TargetError, Targets};
 pub use features::{MapStyle, SceneFeatures};

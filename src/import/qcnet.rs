@@ -178,6 +178,8 @@ pub fn config_from_hyper_parameters(
         pt2pt: None,
         caip: None,
         output_head,
+        // QCNet trusts the reported headings; an imported model computes exactly what it computes.
+        heading_repair: None,
     };
     cfg.validate()?;
     let architecture = [

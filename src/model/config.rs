@@ -1,7 +1,7 @@
 //! Hyper-parameters of the model (MODEL.md §8) plus the LANet switches (MODEL.md §10–§13), serialised as
 //! JSON beside the weights.
 
-use crate::graph::{GraphConfig, MapStyle, Targets};
+use crate::graph::{GraphConfig, HeadingRepair, MapStyle, Targets};
 use serde::{Deserialize, Serialize};
 
 /// Context-Aware Interaction Pruning (MODEL.md §12).
@@ -63,6 +63,10 @@ pub struct Config {
     pub caip: Option<CaipConfig>,
     /// Heading head (per-step heading + von Mises concentration).
     pub output_head: bool,
+    /// Headings that disagree with the agent's motion replaced by its direction before any feature
+    /// is computed (MODEL.md §1.3); `None` = the reported headings (QCNet).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub heading_repair: Option<HeadingRepair>,
 }
 
 /// The reference constructor arguments as saved in `qcnet-golden/config.json`.
@@ -148,6 +152,7 @@ impl Config {
             pt2pt: None,
             caip: None,
             output_head: false,
+            heading_repair: None,
         }
     }
 
@@ -165,6 +170,7 @@ impl Config {
                 hidden: 64,
             }),
             output_head: true,
+            heading_repair: Some(HeadingRepair::default()),
             ..Self::qcnet()
         }
     }
@@ -273,6 +279,7 @@ impl Config {
             pt2pt: None,
             caip: None,
             output_head: a.output_head,
+            heading_repair: None,
         };
         cfg.validate()?;
         Ok(cfg)
@@ -291,6 +298,7 @@ impl Config {
             num_t2m_steps: self.num_t2m_steps,
             max_neighbours: self.max_neighbors,
             pt2pt_k: self.pt2pt.as_ref().map(|p| p.k),
+            heading_repair: self.heading_repair.clone(),
             targets,
         }
     }
@@ -367,6 +375,16 @@ impl Config {
         if let Some(p) = &self.pt2pt {
             if p.k == 0 {
                 return Err(invalid("pt2pt.k", "must be positive"));
+            }
+        }
+        if let Some(r) = &self.heading_repair {
+            let speed_ok = r.min_speed.is_finite() && r.min_speed >= 0.0;
+            let angle_ok = r.max_angle_deg.is_finite() && (0.0..180.0).contains(&r.max_angle_deg);
+            if !speed_ok || !angle_ok {
+                return Err(invalid(
+                    "heading_repair",
+                    "needs min_speed ≥ 0 (m/s) and max_angle_deg in [0, 180)",
+                ));
             }
         }
         Ok(())

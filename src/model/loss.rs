@@ -140,8 +140,46 @@ fn masked_step_mean(n: &Tensor, mask: &Tensor) -> Result<Tensor> {
     num.div(&den)?.mean_all()
 }
 
+/// Where the mode logits are trained (MODEL.md §5).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ClsStep {
+    /// QCNet: the last future step; an agent not observed there gives the logits no signal.
+    #[default]
+    Last,
+    /// Each agent's last observed future step. The same as `Last` for complete futures; a track
+    /// that ends early, or a training window whose future runs past its scenario, still teaches
+    /// which mode was right.
+    LastObserved,
+}
+
+impl ClsStep {
+    /// Per target: the step scored and its weight (1, or 0 where that step is not a target).
+    fn steps(self, mask: &Tensor) -> Result<(Vec<usize>, Vec<f32>)> {
+        let rows = mask.to_vec2::<f32>()?;
+        Ok(rows
+            .iter()
+            .map(|m| {
+                let last = m.len() - 1;
+                match self {
+                    ClsStep::Last => (last, m[last]),
+                    ClsStep::LastObserved => m
+                        .iter()
+                        .rposition(|&w| w > 0.0)
+                        .map_or((last, 0.0), |s| (s, 1.0)),
+                }
+            })
+            .unzip())
+    }
+}
+
 /// The full objective for one forward. `caip_lambda`: the sparsity weight (config `caip.lambda`).
-pub fn qcnet_loss(out: &ModelOutput, tg: &Targets, caip_lambda: Option<f32>) -> Result<LossParts> {
+pub fn qcnet_loss(
+    out: &ModelOutput,
+    tg: &Targets,
+    caip_lambda: Option<f32>,
+    cls_at: ClsStep,
+) -> Result<LossParts> {
     let (t, k, f, _) = out.loc_propose_pos.dims4()?;
     let dev = out.loc_propose_pos.device();
     // 1. Winner-take-all mode from the proposals: argmin_k Σ_t mask · ‖loc − y‖.
@@ -193,27 +231,39 @@ pub fn qcnet_loss(out: &ModelOutput, tg: &Targets, caip_lambda: Option<f32>) -> 
         &out.scale_refine_pos,
         h.map(|h| (&h.loc_refine_head, &h.conc_refine_head)),
     )?;
-    // 3. Mixture NLL at the last step, refine trajectories detached (only pi learns from it).
-    let last =
-        |x: &Tensor| -> Result<Tensor> { x.narrow(2, f - 1, 1)?.squeeze(2)?.detach().contiguous() };
-    let y_last = tg.pos.narrow(1, f - 1, 1)?; // [T, 1, 2]
-    let mask_last = tg.mask.narrow(1, f - 1, 1)?; // [T, 1]
+    // 3. Mixture NLL at one future step per agent, refine trajectories detached (only pi learns
+    // from it).
+    let (steps, weights) = cls_at.steps(&tg.mask)?;
+    let idx = |rows: Vec<u32>| Tensor::from_vec(rows, t * k, dev);
+    // Row (i·K + m)·F + step_i of a [T·K·F, …] tensor, for every target i and mode m.
+    let mode_rows = idx((0..t * k).map(|r| (r * f + steps[r / k]) as u32).collect())?;
+    // Row i·F + step_i of a [T·F, …] target, repeated for every mode.
+    let target_rows = idx((0..t * k)
+        .map(|r| ((r / k) * f + steps[r / k]) as u32)
+        .collect())?;
+    let at_step = |x: &Tensor, rows: &Tensor, last: &[usize]| -> Result<Tensor> {
+        let n = x.elem_count() / last.iter().product::<usize>();
+        let mut shape = vec![n];
+        shape.extend_from_slice(last);
+        let mut out_shape = vec![t, k];
+        out_shape.extend_from_slice(last);
+        x.reshape(shape)?.index_select(rows, 0)?.reshape(out_shape)
+    };
     let mut nll = laplace_nll(
-        &y_last.broadcast_as((t, k, 2))?.contiguous()?,
-        &last(&out.loc_refine_pos)?,
-        &last(&out.scale_refine_pos)?,
+        &at_step(&tg.pos, &target_rows, &[2])?,
+        &at_step(&out.loc_refine_pos.detach(), &mode_rows, &[2])?,
+        &at_step(&out.scale_refine_pos.detach(), &mode_rows, &[2])?,
     )?
     .sum(D::Minus1)?;
     if let Some(h) = h {
-        let yh = tg
-            .head
-            .narrow(1, f - 1, 1)?
-            .broadcast_as((t, k))?
-            .contiguous()?;
-        let lh = h.loc_refine_head.narrow(2, f - 1, 1)?.squeeze(2)?.detach();
-        let ch = h.conc_refine_head.narrow(2, f - 1, 1)?.squeeze(2)?.detach();
-        nll = (nll + von_mises_nll(&yh, &lh, &ch)?)?;
+        nll = (nll
+            + von_mises_nll(
+                &at_step(&tg.head, &target_rows, &[])?,
+                &at_step(&h.loc_refine_head.detach(), &mode_rows, &[])?,
+                &at_step(&h.conc_refine_head.detach(), &mode_rows, &[])?,
+            )?)?;
     }
+    let mask_last = Tensor::from_vec(weights, (t, 1), dev)?;
     let nll = nll.broadcast_mul(&mask_last)?;
     let log_pi = candle_nn::ops::log_softmax(&out.pi, D::Minus1)?;
     let per_agent = (log_pi - nll)?.log_sum_exp(D::Minus1)?.neg()?; // [T]
@@ -240,6 +290,67 @@ pub fn qcnet_loss(out: &ModelOutput, tg: &Targets, caip_lambda: Option<f32>) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Two targets, two modes, unit scales: target 0 observed over its whole future, modes 0 and
+    /// 3 m off; target 1 observed for its first 20 steps only, modes 1 and 0 m off.
+    fn two_targets() -> (ModelOutput, Targets) {
+        let dev = Device::Cpu;
+        let f = FUTURE_STEPS;
+        let (mut y, mut mask, mut loc) = (Vec::new(), Vec::new(), Vec::new());
+        for (i, offsets, observed) in [(0, [0f32, 3.0], f), (1, [1.0, 0.0], 20)] {
+            for s in 0..f {
+                let seen = s < observed;
+                let p = if seen { [s as f32, i as f32] } else { [0.0; 2] };
+                y.extend(p);
+                mask.push(if seen { 1f32 } else { 0.0 });
+            }
+            for off in offsets {
+                for s in 0..f {
+                    loc.extend([y[(i * f + s) * 2] + off, y[(i * f + s) * 2 + 1]]);
+                }
+            }
+        }
+        let loc = Tensor::from_vec(loc, (2, 2, f, 2), &dev).unwrap();
+        let scale = loc.ones_like().unwrap();
+        let zeros = Tensor::zeros((1, 1), DType::F32, &dev).unwrap();
+        let out = ModelOutput {
+            targets: vec![0, 1],
+            loc_propose_pos: loc.clone(),
+            scale_propose_pos: scale.clone(),
+            loc_refine_pos: loc,
+            scale_refine_pos: scale,
+            pi: Tensor::zeros((2, 2), DType::F32, &dev).unwrap(),
+            heading: None,
+            caip: Default::default(),
+            caip_mean_weight: None,
+            map: super::super::MapEncoding {
+                x_pl: zeros.clone(),
+                x_pt: zeros.clone(),
+            },
+            x_a: zeros,
+            stage_times: Default::default(),
+        };
+        let tg = Targets {
+            pos: Tensor::from_vec(y, (2, f, 2), &dev).unwrap(),
+            head: Tensor::zeros((2, f), DType::F32, &dev).unwrap(),
+            mask: Tensor::from_vec(mask, (2, f), &dev).unwrap(),
+        };
+        (out, tg)
+    }
+
+    #[test]
+    fn mode_logits_learn_at_the_chosen_step() {
+        let (out, tg) = two_targets();
+        // −log Σ_k ½ exp(−nll_k), nll_k = 2 log 2 + offset_k (unit scales, two dimensions).
+        let per_agent = |a: f64, b: f64| {
+            -((0.5 * (-(2.0 * 2f64.ln() + a)).exp()) + 0.5 * (-(2.0 * 2f64.ln() + b)).exp()).ln()
+        };
+        let cls = |at| scalar(&qcnet_loss(&out, &tg, None, at).unwrap().cls);
+        // QCNet's rule: target 1 is not observed at the last step and gives nothing.
+        assert!((cls(ClsStep::Last) - per_agent(0.0, 3.0)).abs() < 1e-5);
+        let both = (per_agent(0.0, 3.0) + per_agent(1.0, 0.0)) / 2.0;
+        assert!((cls(ClsStep::LastObserved) - both).abs() < 1e-5);
+    }
 
     fn scalar(t: &Tensor) -> f64 {
         t.to_dtype(DType::F64)

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use super::data::DataSource;
 use super::optim::{AdamW, OptimConfig};
 use crate::graph::Batch;
-use crate::model::loss::{qcnet_loss, Targets};
+use crate::model::loss::{qcnet_loss, ClsStep, Targets};
 use crate::model::{weights, Config, LaNet};
 
 /// Everything that defines a run (saved as `train.json` in the run folder).
@@ -40,6 +40,9 @@ pub struct TrainConfig {
     /// Also validate on the scenes with a future of this AV2 split folder.
     #[serde(default)]
     pub val_av2: Option<PathBuf>,
+    /// Where the mode logits are trained (QCNet: the last future step).
+    #[serde(default)]
+    pub cls_at: ClsStep,
 }
 
 impl TrainConfig {
@@ -117,8 +120,10 @@ impl Trainer {
         let mut trainer = Self::initialised(cfg)?;
         if let Some(dir) = trainer.cfg.init_from.clone() {
             let saved = Config::load(&dir.join("config.json"))?;
+            // Dropout and the heading repair change no parameter: a fine-tune may set them anew.
             let ours = Config {
                 dropout: saved.dropout,
+                heading_repair: saved.heading_repair.clone(),
                 ..trainer.cfg.model.clone()
             };
             if saved != ours {
@@ -197,7 +202,7 @@ impl Trainer {
             .with_context(|| format!("step {step}: forward"))?;
         let tg = Targets::from_inputs(inputs, self.model.device())?;
         let lambda = self.cfg.model.caip.as_ref().map(|c| c.lambda);
-        let parts = qcnet_loss(&out, &tg, lambda)?;
+        let parts = qcnet_loss(&out, &tg, lambda, self.cfg.cls_at)?;
         let loss = scalar(&parts.total)?;
         if !loss.is_finite() {
             anyhow::bail!("step {step}: the loss is {loss}");
@@ -226,7 +231,8 @@ impl Trainer {
     pub fn loss(&self, batch: &Batch) -> anyhow::Result<f64> {
         let out = self.model.forward(&batch.inputs, None)?;
         let tg = Targets::from_inputs(&batch.inputs, self.model.device())?;
-        let parts = qcnet_loss(&out, &tg, self.cfg.model.caip.as_ref().map(|c| c.lambda))?;
+        let lambda = self.cfg.model.caip.as_ref().map(|c| c.lambda);
+        let parts = qcnet_loss(&out, &tg, lambda, self.cfg.cls_at)?;
         Ok(scalar(&parts.total)?)
     }
 
