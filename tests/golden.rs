@@ -377,7 +377,8 @@ fn check_all_gradients(cfg: &Config) {
     let out = net.forward(&inputs, None).unwrap();
     let tg = model::loss::Targets::from_inputs(&inputs, &dev).unwrap();
     let lambda = cfg.caip.as_ref().map(|c| c.lambda);
-    let loss = model::loss::qcnet_loss(&out, &tg, lambda, Default::default()).unwrap();
+    let loss =
+        model::loss::qcnet_loss(&out, &tg, lambda, Default::default(), Default::default()).unwrap();
     assert!(loss.total.to_scalar::<f32>().unwrap().is_finite());
     let grads = loss.total.backward().unwrap();
     let data = vm.data().lock().unwrap();

@@ -75,6 +75,7 @@ fn train_config(steps: usize, batch_size: usize, checkpoint_every: usize) -> Tra
         init_from: None,
         val_av2: None,
         cls_at: Default::default(),
+        cls_loss: Default::default(),
     }
 }
 

@@ -33,3 +33,13 @@ export RAYON_NUM_THREADS=1
   --val-av2 tests/data/av2/scenarios \
   --steps 300 --batch-size 4 --lr 3e-4 --min-lr 1e-5 --warmup 10 --clip 5 \
   --val-count 32 --val-seed 1000000000 --val-every 100 --checkpoint-every 50 --threads 1
+
+# Stretch 3: the heading repair (docs/MODEL.md §1.3) switched on, and the mode probabilities trained at
+# each agent's last observed future step. It starts from stretch 2's weights with the repair in the
+# configuration (the shipped models/lanet-small/config.json; a fine-tune may change the repair, which
+# has no parameters).
+"$LANET" train --out "$OUT-3" --init "$OUT-2" --model-config models/lanet-small/config.json \
+  --data synthetic:30000000@1 --data av2:tests/data/av2/extra@1 --fault-scale 3 --cls-at last-observed \
+  --val-av2 tests/data/av2/scenarios \
+  --steps 400 --batch-size 4 --lr 3e-4 --min-lr 1e-5 --warmup 10 --clip 5 \
+  --val-count 32 --val-seed 1000000000 --val-every 100 --checkpoint-every 50 --threads 1

@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
-use lanet::model::loss::ClsStep;
+use lanet::model::loss::{ClsLoss, ClsStep};
 use lanet::model::Config;
 use lanet::train::run::{self, Event};
 use lanet::train::{DataSource, OptimConfig, TrainConfig, Trainer};
@@ -50,6 +50,10 @@ pub struct Args {
     /// an agent not observed there) or `last-observed` (each agent's last observed future step).
     #[arg(long, default_value = "last", value_parser = parse_cls_at)]
     cls_at: ClsStep,
+    /// What teaches the mode probabilities: `mixture-nll` (QCNet) or `soft-nearest` (cross-entropy
+    /// against softmax(−distance / 1 m) of each mode's distance to the truth, after HiVT).
+    #[arg(long, default_value = "mixture-nll", value_parser = parse_cls_loss)]
+    cls_loss: ClsLoss,
     /// Optimisation steps.
     #[arg(long, default_value_t = 1000)]
     steps: usize,
@@ -140,6 +144,16 @@ fn parse_cls_at(s: &str) -> Result<ClsStep, String> {
     }
 }
 
+fn parse_cls_loss(s: &str) -> Result<ClsLoss, String> {
+    match s {
+        "mixture-nll" => Ok(ClsLoss::MixtureNll),
+        "soft-nearest" => Ok(ClsLoss::SoftNearest),
+        other => Err(format!(
+            "{other:?}: expected `mixture-nll` or `soft-nearest`"
+        )),
+    }
+}
+
 fn resume_dir(path: &Path) -> anyhow::Result<PathBuf> {
     if path.join("state.json").is_file() {
         return Ok(path.to_path_buf());
@@ -185,6 +199,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 init_from: args.init.clone(),
                 val_av2: args.val_av2.clone(),
                 cls_at: args.cls_at,
+                cls_loss: args.cls_loss,
             };
             Trainer::new(cfg)?
         }

@@ -173,12 +173,31 @@ impl ClsStep {
     }
 }
 
+/// What teaches the mode logits (MODEL.md §5).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ClsLoss {
+    /// QCNet: the mixture NLL of the refined trajectories. Its responsibilities are set by the
+    /// predicted scales, so where every mode's scale is metres wide they are nearly uniform and so
+    /// is what π learns.
+    #[default]
+    MixtureNll,
+    /// Cross-entropy against softmax(−d_k / τ) of each mode's distance d_k to the truth (τ =
+    /// [`SOFT_NEAREST_TAU_M`]), after HiVT's soft classification target: the nearer mode is the
+    /// likelier whatever the scales say.
+    SoftNearest,
+}
+
+/// The temperature of [`ClsLoss::SoftNearest`]: a mode 1 m nearer the truth is e times likelier.
+pub const SOFT_NEAREST_TAU_M: f64 = 1.0;
+
 /// The full objective for one forward. `caip_lambda`: the sparsity weight (config `caip.lambda`).
 pub fn qcnet_loss(
     out: &ModelOutput,
     tg: &Targets,
     caip_lambda: Option<f32>,
     cls_at: ClsStep,
+    cls_loss: ClsLoss,
 ) -> Result<LossParts> {
     let (t, k, f, _) = out.loc_propose_pos.dims4()?;
     let dev = out.loc_propose_pos.device();
@@ -249,24 +268,32 @@ pub fn qcnet_loss(
         out_shape.extend_from_slice(last);
         x.reshape(shape)?.index_select(rows, 0)?.reshape(out_shape)
     };
-    let mut nll = laplace_nll(
-        &at_step(&tg.pos, &target_rows, &[2])?,
-        &at_step(&out.loc_refine_pos.detach(), &mode_rows, &[2])?,
-        &at_step(&out.scale_refine_pos.detach(), &mode_rows, &[2])?,
-    )?
-    .sum(D::Minus1)?;
-    if let Some(h) = h {
-        nll = (nll
-            + von_mises_nll(
-                &at_step(&tg.head, &target_rows, &[])?,
-                &at_step(&h.loc_refine_head.detach(), &mode_rows, &[])?,
-                &at_step(&h.conc_refine_head.detach(), &mode_rows, &[])?,
-            )?)?;
-    }
+    let y = at_step(&tg.pos, &target_rows, &[2])?;
+    let loc = at_step(&out.loc_refine_pos.detach(), &mode_rows, &[2])?;
     let mask_last = Tensor::from_vec(weights, (t, 1), dev)?;
-    let nll = nll.broadcast_mul(&mask_last)?;
     let log_pi = candle_nn::ops::log_softmax(&out.pi, D::Minus1)?;
-    let per_agent = (log_pi - nll)?.log_sum_exp(D::Minus1)?.neg()?; // [T]
+    let per_agent = match cls_loss {
+        ClsLoss::MixtureNll => {
+            let scale = at_step(&out.scale_refine_pos.detach(), &mode_rows, &[2])?;
+            let mut nll = laplace_nll(&y, &loc, &scale)?.sum(D::Minus1)?;
+            if let Some(h) = h {
+                nll = (nll
+                    + von_mises_nll(
+                        &at_step(&tg.head, &target_rows, &[])?,
+                        &at_step(&h.loc_refine_head.detach(), &mode_rows, &[])?,
+                        &at_step(&h.conc_refine_head.detach(), &mode_rows, &[])?,
+                    )?)?;
+            }
+            let nll = nll.broadcast_mul(&mask_last)?;
+            (log_pi - nll)?.log_sum_exp(D::Minus1)?.neg()?
+        }
+        ClsLoss::SoftNearest => {
+            let dist = (y - loc)?.sqr()?.sum(D::Minus1)?.sqrt()?;
+            let target =
+                candle_nn::ops::softmax(&(dist * (-1.0 / SOFT_NEAREST_TAU_M))?, D::Minus1)?;
+            (target * log_pi)?.sum(D::Minus1)?.neg()?
+        }
+    }; // [T]
     let m = mask_last.squeeze(1)?;
     let cls = ((per_agent * &m)?.sum_all()? / m.sum_all()?.clamp(1.0, f64::INFINITY)?)?;
     let mut total = ((&reg_propose + &reg_refine)? + &cls)?;
@@ -345,11 +372,40 @@ mod tests {
         let per_agent = |a: f64, b: f64| {
             -((0.5 * (-(2.0 * 2f64.ln() + a)).exp()) + 0.5 * (-(2.0 * 2f64.ln() + b)).exp()).ln()
         };
-        let cls = |at| scalar(&qcnet_loss(&out, &tg, None, at).unwrap().cls);
+        let cls = |at| {
+            scalar(
+                &qcnet_loss(&out, &tg, None, at, ClsLoss::MixtureNll)
+                    .unwrap()
+                    .cls,
+            )
+        };
         // QCNet's rule: target 1 is not observed at the last step and gives nothing.
         assert!((cls(ClsStep::Last) - per_agent(0.0, 3.0)).abs() < 1e-5);
         let both = (per_agent(0.0, 3.0) + per_agent(1.0, 0.0)) / 2.0;
         assert!((cls(ClsStep::LastObserved) - both).abs() < 1e-5);
+        // Soft-nearest: −Σ_k softmax(−d/τ)_k · log ½ = log 2 whatever the distances (uniform π).
+        let soft =
+            qcnet_loss(&out, &tg, None, ClsStep::LastObserved, ClsLoss::SoftNearest).unwrap();
+        assert!((scalar(&soft.cls) - 2f64.ln()).abs() < 1e-5);
+    }
+
+    #[test]
+    fn soft_nearest_pushes_the_nearer_mode_up() {
+        let (out, tg) = two_targets();
+        let pi = candle_core::Var::from_tensor(&out.pi).unwrap();
+        let out = ModelOutput {
+            pi: pi.as_tensor().clone(),
+            ..out
+        };
+        let loss =
+            qcnet_loss(&out, &tg, None, ClsStep::LastObserved, ClsLoss::SoftNearest).unwrap();
+        let g = loss.cls.backward().unwrap();
+        let g = g.get(pi.as_tensor()).unwrap().to_vec2::<f32>().unwrap();
+        // Gradient descent raises the logit of the nearer mode: target 0's mode 0 (0 vs 3 m) and
+        // target 1's mode 1 (0 vs 1 m), the more the larger the gap.
+        assert!(g[0][0] < 0.0 && g[0][1] > 0.0, "{g:?}");
+        assert!(g[1][1] < 0.0 && g[1][0] > 0.0, "{g:?}");
+        assert!(g[0][0] < g[1][1], "{g:?}");
     }
 
     fn scalar(t: &Tensor) -> f64 {

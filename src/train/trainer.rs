@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use super::data::DataSource;
 use super::optim::{AdamW, OptimConfig};
 use crate::graph::Batch;
-use crate::model::loss::{qcnet_loss, ClsStep, Targets};
+use crate::model::loss::{qcnet_loss, ClsLoss, ClsStep, Targets};
 use crate::model::{weights, Config, LaNet};
 
 /// Everything that defines a run (saved as `train.json` in the run folder).
@@ -43,6 +43,9 @@ pub struct TrainConfig {
     /// Where the mode logits are trained (QCNet: the last future step).
     #[serde(default)]
     pub cls_at: ClsStep,
+    /// What teaches the mode logits (QCNet: the mixture NLL).
+    #[serde(default)]
+    pub cls_loss: ClsLoss,
 }
 
 impl TrainConfig {
@@ -202,7 +205,7 @@ impl Trainer {
             .with_context(|| format!("step {step}: forward"))?;
         let tg = Targets::from_inputs(inputs, self.model.device())?;
         let lambda = self.cfg.model.caip.as_ref().map(|c| c.lambda);
-        let parts = qcnet_loss(&out, &tg, lambda, self.cfg.cls_at)?;
+        let parts = qcnet_loss(&out, &tg, lambda, self.cfg.cls_at, self.cfg.cls_loss)?;
         let loss = scalar(&parts.total)?;
         if !loss.is_finite() {
             anyhow::bail!("step {step}: the loss is {loss}");
@@ -232,7 +235,7 @@ impl Trainer {
         let out = self.model.forward(&batch.inputs, None)?;
         let tg = Targets::from_inputs(&batch.inputs, self.model.device())?;
         let lambda = self.cfg.model.caip.as_ref().map(|c| c.lambda);
-        let parts = qcnet_loss(&out, &tg, lambda, self.cfg.cls_at)?;
+        let parts = qcnet_loss(&out, &tg, lambda, self.cfg.cls_at, self.cfg.cls_loss)?;
         Ok(scalar(&parts.total)?)
     }
 
