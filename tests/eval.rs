@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use candle_nn::VarMap;
-use lanet::eval::evaluate::{evaluate, Method, Scope};
+use lanet::eval::evaluate::{evaluate, evaluate_batched, Method, Scope};
 use lanet::eval::metrics::Forecast;
 use lanet::eval::submission::{self, Prediction};
 use lanet::model::{weights, Config};
@@ -35,6 +35,71 @@ fn micro_model() -> Config {
         pt2pt: Some(lanet::model::Pt2ptConfig { k: 3 }),
         ..Config::small()
     }
+}
+
+/// Scenes batched four to a forward (the serving path: collate, forward, split per scene) score as
+/// one scene per forward: the same agents, the same metrics up to float rounding, the same CAIP share.
+#[test]
+fn metrics_at_batch_four_equal_metrics_at_batch_one() {
+    // 7 fixtures and 2 synthetic scenes: batches of 4, 4 and 1.
+    let mut scenes = fixtures();
+    scenes.extend(lanet::scene::synth::generate_batch(
+        2_000_000_000,
+        2,
+        &lanet::scene::synth::SynthConfig::default(),
+    ));
+    let varmap = VarMap::new();
+    weights::init(&micro_model(), &varmap, &candle_core::Device::Cpu, 1).unwrap();
+    let model = weights::detached(&micro_model(), &varmap, &candle_core::Device::Cpu).unwrap();
+    let run = |batch| {
+        let mut seen = Vec::new();
+        let report = evaluate_batched(
+            Some(&model),
+            scenes.iter().cloned().map(Ok),
+            batch,
+            |scene, forecasts| {
+                seen.push((scene.scenario_id.clone(), forecasts.len()));
+                Ok(())
+            },
+        )
+        .unwrap();
+        (report, seen)
+    };
+    let (one, seen_one) = run(1);
+    let (four, seen_four) = run(4);
+    assert_eq!(seen_one, seen_four, "scenes or forecast counts differ");
+    assert_eq!(one.scenes, scenes.len());
+    assert_eq!(one.scenes, four.scenes);
+    assert_eq!(one.model_fallbacks, four.model_fallbacks);
+    assert_eq!(one.rows.len(), four.rows.len());
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-4 * (1.0 + a.abs());
+    for (a, b) in one.rows.iter().zip(&four.rows) {
+        assert_eq!((a.method, a.scope), (b.method, b.scope));
+        for (x, y) in [(&a.k6, &b.k6), (&a.k1, &b.k1)] {
+            assert_eq!((x.k, x.agents), (y.k, y.agents));
+            for (u, v) in [
+                (x.min_ade, y.min_ade),
+                (x.min_fde, y.min_fde),
+                (x.miss_rate, y.miss_rate),
+                (x.brier_min_fde, y.brier_min_fde),
+                (x.mean_p_best, y.mean_p_best),
+                (x.top_is_best, y.top_is_best),
+            ] {
+                assert!(close(u, v), "{:?} {:?}: {x:?} vs {y:?}", a.method, a.scope);
+            }
+        }
+    }
+    match (one.caip_kept_fraction, four.caip_kept_fraction) {
+        (Some(a), Some(b)) => assert!(close(a, b), "CAIP kept {a} vs {b}"),
+        (a, b) => assert_eq!(a, b),
+    }
+    assert!(one.row(Method::Model, Scope::Scored).unwrap().k6.agents > 0);
+    assert!(
+        evaluate_batched(Some(&model), scenes.iter().cloned().map(Ok), 0, |_, _| Ok(
+            ()
+        ))
+        .is_err()
+    );
 }
 
 #[test]

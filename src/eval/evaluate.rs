@@ -113,45 +113,74 @@ impl Report {
 /// The model's forecasts of one scene, by track id, in the global frame.
 pub type SceneForecasts = HashMap<String, Forecast>;
 
-/// The forecasts of `model` for the scored agents of `scene` (one scene per forward, so positions come
-/// back in the scene's global frame), with the CAIP counts of the forward.
+/// The forecasts of `model` for the scored agents of `scene` (one scene alone in its forward), with
+/// the CAIP counts of the forward.
 pub fn model_forecasts(
     model: &LaNet,
     scene: &Scene,
 ) -> anyhow::Result<(SceneForecasts, Option<CaipCounts>)> {
-    let features = SceneFeatures::from_scene(scene, model.config().map_style);
-    let wanted: Vec<u32> = scene
-        .agents
-        .iter()
-        .filter(|a| is_scored(a.category) && a.current().is_some())
-        .filter_map(|a| features.agent_index(&a.id))
-        .collect();
-    if wanted.is_empty() {
-        return Ok((HashMap::new(), None));
+    let (mut forecasts, caip) = model_forecasts_batch(model, std::slice::from_ref(scene))?;
+    Ok((forecasts.pop().unwrap_or_default(), caip))
+}
+
+/// The forecasts of `model` for the scored agents of each of `scenes`, all in one forward: the path
+/// serving takes (collate, forward, [`crate::model::ModelOutput::per_scene`]: each scene's
+/// forecasts in its own global frame). The CAIP counts are the batch's.
+pub fn model_forecasts_batch(
+    model: &LaNet,
+    scenes: &[Scene],
+) -> anyhow::Result<(Vec<SceneForecasts>, Option<CaipCounts>)> {
+    let cfg = model.config();
+    // Scenes with no scored agent observed now stay out of the forward (nothing to decode).
+    let mut inputs = Vec::with_capacity(scenes.len());
+    let mut batched = Vec::with_capacity(scenes.len());
+    for (i, scene) in scenes.iter().enumerate() {
+        let features = SceneFeatures::from_scene(scene, cfg.map_style);
+        let wanted: Vec<u32> = scene
+            .agents
+            .iter()
+            .filter(|a| is_scored(a.category) && a.current().is_some())
+            .filter_map(|a| features.agent_index(&a.id))
+            .collect();
+        if !wanted.is_empty() {
+            inputs.push(SceneInputs::build(
+                features,
+                &cfg.graph_config(Targets::Agents(wanted)),
+            ));
+            batched.push(i);
+        }
     }
-    let inputs = SceneInputs::build(
-        features,
-        &model.config().graph_config(Targets::Agents(wanted)),
-    );
-    let batch = Batch::collate([&inputs]);
-    let out = model
+    let mut out: Vec<SceneForecasts> = scenes.iter().map(|_| HashMap::new()).collect();
+    if inputs.is_empty() {
+        return Ok((out, None));
+    }
+    let ids = || {
+        batched
+            .iter()
+            .map(|&i| scenes[i].scenario_id.as_str())
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let batch = Batch::collate(&inputs);
+    let output = model
         .forward(&batch.inputs, None)
-        .with_context(|| format!("scene {}: model forward failed", scene.scenario_id))?;
-    let forecasts = out
+        .with_context(|| format!("scenes {}: model forward failed", ids()))?;
+    let per_scene = output
         .per_scene(&batch)
-        .with_context(|| format!("scene {}: cannot read the forecasts", scene.scenario_id))?;
-    let map = forecasts
-        .into_iter()
-        .flatten()
-        .map(|f| {
-            let fc = Forecast {
-                trajectories: f.positions,
-                probabilities: f.probabilities.iter().map(|&p| p as f64).collect(),
-            };
-            (f.agent_id, fc)
-        })
-        .collect();
-    Ok((map, out.caip.pl2m))
+        .with_context(|| format!("scenes {}: cannot read the forecasts", ids()))?;
+    for (&i, forecasts) in batched.iter().zip(per_scene) {
+        out[i] = forecasts
+            .into_iter()
+            .map(|f| {
+                let fc = Forecast {
+                    trajectories: f.positions,
+                    probabilities: f.probabilities.iter().map(|&p| p as f64).collect(),
+                };
+                (f.agent_id, fc)
+            })
+            .collect();
+    }
+    Ok((out, output.caip.pl2m))
 }
 
 fn is_scored(c: AgentCategory) -> bool {
@@ -194,15 +223,20 @@ impl Evaluator {
         }
     }
 
-    /// Records the CAIP counts and forward time of one model forward.
+    /// Records the CAIP counts and forward time of one model forward of one scene.
     pub fn record_model_run(&mut self, caip: Option<CaipCounts>, secs: f64) {
+        self.record_model_batch(caip, secs, 1);
+    }
+
+    /// Records the CAIP counts and forward time of one model forward of `scenes` scenes.
+    pub fn record_model_batch(&mut self, caip: Option<CaipCounts>, secs: f64, scenes: usize) {
         if let Some(c) = caip {
             self.caip.kept += c.kept;
             self.caip.pruned += c.pruned;
             self.caip_seen = true;
         }
         self.model_secs += secs;
-        self.model_scenes += 1;
+        self.model_scenes += scenes;
     }
 
     /// Scores one scene; `model` holds the model's forecasts when the model is among the methods.
@@ -276,16 +310,33 @@ impl Evaluator {
     }
 }
 
-/// Evaluates `model` (if any, in evaluation mode) and both baselines on `scenes`; `on_scene` sees
-/// every scene with the model's forecasts (e.g. to collect a submission).
+/// Evaluates `model` (if any, in evaluation mode) and both baselines on `scenes`, one scene per
+/// forward; `on_scene` sees every scene with the model's forecasts (e.g. to collect a submission).
 pub fn evaluate_with<I>(
     model: Option<&LaNet>,
     scenes: I,
+    on_scene: impl FnMut(&Scene, &SceneForecasts) -> anyhow::Result<()>,
+) -> anyhow::Result<Report>
+where
+    I: IntoIterator<Item = anyhow::Result<Scene>>,
+{
+    evaluate_batched(model, scenes, 1, on_scene)
+}
+
+/// [`evaluate_with`] with up to `batch` scenes in one model forward ([`model_forecasts_batch`]);
+/// the metrics are those of one scene per forward (batched forecasts equal the scene alone).
+pub fn evaluate_batched<I>(
+    model: Option<&LaNet>,
+    scenes: I,
+    batch: usize,
     mut on_scene: impl FnMut(&Scene, &SceneForecasts) -> anyhow::Result<()>,
 ) -> anyhow::Result<Report>
 where
     I: IntoIterator<Item = anyhow::Result<Scene>>,
 {
+    if batch == 0 {
+        anyhow::bail!("evaluate: a batch of 0 scenes");
+    }
     let mut methods = vec![Method::ConstantVelocity, Method::LaneFollowing];
     let k = model.map_or(6, |m| m.config().num_modes);
     if let Some(m) = model {
@@ -296,21 +347,31 @@ where
     }
     let mut ev = Evaluator::new(&methods, k);
     let empty = SceneForecasts::new();
-    for scene in scenes {
-        let scene = scene?;
+    let mut pending: Vec<Scene> = Vec::with_capacity(batch);
+    let mut scenes = scenes.into_iter().peekable();
+    while let Some(scene) = scenes.next() {
+        pending.push(scene?);
+        if pending.len() < batch && scenes.peek().is_some() {
+            continue;
+        }
         match model {
             Some(m) => {
                 let t0 = std::time::Instant::now();
-                let (f, caip) = model_forecasts(m, &scene)?;
-                ev.record_model_run(caip, t0.elapsed().as_secs_f64());
-                ev.add_scene(&scene, Some(&f));
-                on_scene(&scene, &f)?;
+                let (forecasts, caip) = model_forecasts_batch(m, &pending)?;
+                ev.record_model_batch(caip, t0.elapsed().as_secs_f64(), pending.len());
+                for (scene, f) in pending.iter().zip(&forecasts) {
+                    ev.add_scene(scene, Some(f));
+                    on_scene(scene, f)?;
+                }
             }
             None => {
-                ev.add_scene(&scene, None);
-                on_scene(&scene, &empty)?;
+                for scene in &pending {
+                    ev.add_scene(scene, None);
+                    on_scene(scene, &empty)?;
+                }
             }
         }
+        pending.clear();
     }
     Ok(ev.report())
 }
