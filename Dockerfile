@@ -47,6 +47,6 @@ EXPOSE 50051 50052 9090
 # Model loading takes a few seconds; the server answers NOT_SERVING until ready and while draining.
 # The probe listener answers health whether or not TLS and tokens are on.
 HEALTHCHECK --interval=10s --timeout=5s --start-period=30s --retries=3 \
-    CMD ["lanet", "health", "--addr", "127.0.0.1:50052", "--timeout-s", "3"]
-# Exec form: SIGTERM reaches lanet directly, which drains (LANET_DRAIN_TIMEOUT_S, default 30 s).
+    CMD ["lanet", "health", "--addr", "127.0.0.1:50052", "--timeout", "3s"]
+# Exec form: SIGTERM reaches lanet directly, which drains (LANET_DRAIN_TIMEOUT, default 30 s).
 ENTRYPOINT ["lanet", "serve"]

@@ -16,7 +16,7 @@ OUT=${OUT:-target/bench-overload}
 mkdir -p "$OUT"
 ADDR=127.0.0.1:50171
 METRICS=127.0.0.1:9271
-"$LANET" serve --model "$MODEL" --addr "$ADDR" --metrics-addr "$METRICS" --drain-grace-s 0 ${SERVE_ARGS:-} \
+"$LANET" serve --model "$MODEL" --addr "$ADDR" --metrics-addr "$METRICS" --drain-grace 0s ${SERVE_ARGS:-} \
   >"$OUT/serve.log" 2>&1 &
 PID=$!
 trap 'kill -TERM $PID 2>/dev/null || true' EXIT
@@ -27,7 +27,7 @@ ok_rate() { python3 -c "import json,sys; r=json.load(open(sys.argv[1])); print(r
 run() {
   local name=$1; shift
   echo "== $name: ${*}"
-  "${L[@]}" --json "$OUT/$name.json" "$@" 2>&1 | grep -E "^(requests|throughput|latency|errors|  )" || true
+  "${L[@]}" --json-out "$OUT/$name.json" "$@" 2>&1 | grep -E "^(requests|throughput|latency|errors|  )" || true
   grep -E "^(VmRSS|Threads)" /proc/$PID/status | tr '\n' ' '; echo
 }
 run peak -c 4

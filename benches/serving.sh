@@ -22,7 +22,7 @@ OUT=${OUT:-target/bench-serving}
 CONCURRENCY=${CONCURRENCY:-"1 8 32 64"}
 RATES=${RATES:-"10 20"}
 THETAS=${THETAS:-"0.5 0.6 0.7 0.8"}
-# What `lanet bench` and the tests use; `lanet serve` sets its own from --threads-per-worker.
+# What `lanet bench` and the tests use; `lanet serve` sets its own from --threads.
 export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
 ADDR=127.0.0.1:50071
 METRICS=127.0.0.1:9171
@@ -63,7 +63,7 @@ load() {
   local name=$1
   shift
   "$LANET" loadtest --addr "http://$ADDR" --metrics-url "http://$METRICS/metrics" \
-    --scenes "$SCENES" --duration "$DURATION" --warmup "$WARMUP" --json "$OUT/$name.json" "$@" \
+    --scenes "$SCENES" --duration "$DURATION" --warmup "$WARMUP" --json-out "$OUT/$name.json" "$@" \
     > "$OUT/$name.txt" 2> /dev/null || true  # a run whose every request failed still has its report
 }
 
@@ -100,7 +100,7 @@ echo "# loadtest: $DURATION measured after $WARMUP warm-up, scenes from $SCENES"
 engine_flags() {
   case $1 in
     workers) echo "" ;;                                            # default: a worker per core, 1 thread
-    one-worker) echo "--workers 1 --threads-per-worker 2" ;;
+    one-worker) echo "--workers 1 --threads 2" ;;
     unbatched) echo "--max-batch-scenes 1" ;;
   esac
 }

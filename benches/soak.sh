@@ -16,7 +16,7 @@ OUT=${OUT:-target/bench-soak}
 mkdir -p "$OUT"
 ADDR=127.0.0.1:50181
 METRICS=127.0.0.1:9281
-"$LANET" serve --model "$MODEL" --addr "$ADDR" --metrics-addr "$METRICS" --drain-grace-s 0 ${SERVE_ARGS:-} \
+"$LANET" serve --model "$MODEL" --addr "$ADDR" --metrics-addr "$METRICS" --drain-grace 0s ${SERVE_ARGS:-} \
   >"$OUT/serve.log" 2>&1 &
 PID=$!
 trap 'kill -TERM $PID 2>/dev/null || true' EXIT
@@ -29,7 +29,7 @@ echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 for m in $(seq "$MINUTES"); do
   warm=0s; [ "$m" = 1 ] && warm=5s
   "$LANET" loadtest --addr "http://$ADDR" --metrics-url "http://$METRICS/metrics" --scenes tests/data/recorded \
-    -c "$CLIENTS" --duration 60s --warmup "$warm" --json "$OUT/minute-$m.json" >/dev/null 2>&1
+    -c "$CLIENTS" --duration 60s --warmup "$warm" --json-out "$OUT/minute-$m.json" >/dev/null 2>&1
   read -r tput p50 p99 errs < <(python3 -c "
 import json,sys; r=json.load(open(sys.argv[1]))
 print(round(r['scenes_per_s'],2), round(r['latency_ms']['p50'],1), round(r['latency_ms']['p99'],1), sum(r['errors'].values()))" "$OUT/minute-$m.json")

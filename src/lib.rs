@@ -1,6 +1,7 @@
 #![deny(unsafe_op_in_unsafe_fn, clippy::undocumented_unsafe_blocks)]
 
 pub mod client;
+pub mod duration;
 pub mod eval;
 pub mod graph;
 pub mod import;

@@ -10,20 +10,20 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
-use lanet::model::{Config, MapEncoding};
+use lanet::model::MapEncoding;
 use lanet::serve::lanet_backend::{LanetBackend, LanetInput, LoadedModel};
 use lanet::serve::pb::predictor_client::PredictorClient;
 use lanet::serve::pb::{self, map_element::Kind, scene_request::MapSource};
 use lanet::serve::{Backend, BatchOutput, ServeConfig, Server, Work};
 use prost::bytes::BufMut;
 use prost::Message;
+
+mod common;
+use common::serving::{bounded, channel, client, loopback, start_with, tiny_random, LIMIT};
 use tonic::codec::{Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
 use tonic::codegen::http::uri::PathAndQuery;
 use tonic::transport::Channel;
 use tonic::{Code, Status};
-
-/// Every await on the server is bounded by this.
-const LIMIT: Duration = Duration::from_secs(60);
 
 /// The limits of the matrix server: small, so that scenes at a limit run in milliseconds.
 const MAX_AGENTS: usize = 8;
@@ -31,59 +31,22 @@ const MAX_ELEMENTS: usize = 48;
 const MAX_POINTS: usize = 4000;
 const MAX_MESSAGE_MIB: u32 = 2;
 
-/// LANet `small` narrowed so that a forward takes milliseconds.
-fn tiny() -> Config {
-    Config {
-        hidden_dim: 32,
-        num_heads: 2,
-        head_dim: 16,
-        num_freq_bands: 8,
-        num_agent_layers: 1,
-        num_dec_layers: 1,
-        ..Config::small()
-    }
-}
-
 fn config() -> ServeConfig {
     ServeConfig {
-        addr: "127.0.0.1:0".parse().unwrap(),
-        metrics_addr: "127.0.0.1:0".parse().unwrap(),
-        drain_timeout_s: 20.0,
         max_agents: MAX_AGENTS,
         max_map_elements: MAX_ELEMENTS,
         max_map_points: MAX_POINTS,
         max_message_mib: MAX_MESSAGE_MIB,
-        ..ServeConfig::default()
+        ..loopback()
     }
 }
 
 fn loaded() -> LoadedModel {
-    LoadedModel::random(&tiny(), "tiny", 7).unwrap()
+    tiny_random()
 }
 
 async fn start(config: &ServeConfig) -> Server {
-    let (prepare, backend, info) = loaded().into_parts();
-    Server::start(config, prepare, backend, info).await.unwrap()
-}
-
-async fn bounded<F: std::future::Future>(f: F) -> F::Output {
-    tokio::time::timeout(LIMIT, f)
-        .await
-        .expect("the server did not answer in time")
-}
-
-async fn channel(addr: SocketAddr) -> Channel {
-    bounded(
-        Channel::from_shared(format!("http://{addr}"))
-            .unwrap()
-            .connect(),
-    )
-    .await
-    .unwrap()
-}
-
-async fn client(addr: SocketAddr) -> PredictorClient<Channel> {
-    PredictorClient::new(channel(addr).await).max_decoding_message_size(64 << 20)
+    start_with(config, loaded(), |b| b).await
 }
 
 // ---------------------------------------------------------------- scenes

@@ -12,10 +12,12 @@ use lanet::scene::synth::{self, SynthConfig};
 use lanet::scene::Scene;
 use lanet::serve::lanet_backend::LoadedModel;
 use lanet::serve::pb;
-use lanet::serve::{ServeConfig, Server};
+use lanet::serve::Server;
 
 /// Every run and every wait in these tests is bounded by this.
 const LIMIT: Duration = Duration::from_secs(120);
+
+mod common;
 
 fn root() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -27,13 +29,7 @@ async fn start() -> Server {
     let (prepare, backend, info) = LoadedModel::load(&dir, "lanet-small", cfg.preset_name())
         .unwrap()
         .into_parts();
-    let config = ServeConfig {
-        addr: "127.0.0.1:0".parse().unwrap(),
-        metrics_addr: "127.0.0.1:0".parse().unwrap(),
-        drain_grace_s: 0.0,
-        ..ServeConfig::default()
-    };
-    Server::start(&config, prepare, backend, info)
+    Server::start(&common::serving::loopback(), prepare, backend, info)
         .await
         .unwrap()
 }

@@ -5,22 +5,19 @@
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Arc, Condvar, Mutex, OnceLock};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use candle_core::Device;
-use lanet::model::{weights, Config};
-use lanet::serve::lanet_backend::{LanetBackend, LanetInput, LoadedModel};
+use lanet::serve::lanet_backend::{LanetBackend, LanetInput};
 use lanet::serve::pb::predictor_client::PredictorClient;
 use lanet::serve::pb::{self, scene_request::MapSource};
 use lanet::serve::{
     AgentForecast, Backend, BatchOutput, Mode, SceneOutput, ServeConfig, Server, Work,
 };
 use prost::Message;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
@@ -29,92 +26,21 @@ use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 use tonic_health::pb::HealthCheckRequest;
 
-/// Every await on a server is bounded by this.
-const LIMIT: Duration = Duration::from_secs(60);
-
-/// A model whose forward takes milliseconds.
-fn tiny() -> Config {
-    Config {
-        hidden_dim: 32,
-        num_heads: 2,
-        head_dim: 16,
-        num_freq_bands: 8,
-        num_agent_layers: 1,
-        num_dec_layers: 1,
-        ..Config::small()
-    }
-}
-
-/// The tiny model's weights, drawn once per test process and saved as `lanet serve` loads them.
-fn model_dir() -> &'static Path {
-    static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
-            .join(format!("overload-tiny-model-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let varmap = candle_nn::VarMap::new();
-        weights::init(&tiny(), &varmap, &Device::Cpu, 7).unwrap();
-        varmap.save(dir.join("model.safetensors")).unwrap();
-        tiny().save(&dir.join("config.json")).unwrap();
-        dir
-    })
-}
+mod common;
+use common::serving::{
+    bounded, channel, client, get_metrics, loopback, tiny_loaded, tiny_model_dir as model_dir,
+    Gate, LIMIT,
+};
 
 fn config() -> ServeConfig {
-    ServeConfig {
-        addr: "127.0.0.1:0".parse().unwrap(),
-        metrics_addr: "127.0.0.1:0".parse().unwrap(),
-        drain_grace_s: 0.0,
-        drain_timeout_s: 20.0,
-        ..ServeConfig::default()
-    }
+    loopback()
 }
 
 async fn start_with<B>(config: &ServeConfig, wrap: impl FnOnce(LanetBackend) -> B) -> Server
 where
     B: Backend<Input = LanetInput>,
 {
-    let (prepare, backend, info) = LoadedModel::load(model_dir(), "lanet-tiny", "tiny")
-        .unwrap()
-        .into_parts();
-    Server::start(config, prepare, wrap(backend), info)
-        .await
-        .unwrap()
-}
-
-async fn channel(addr: SocketAddr) -> Channel {
-    tokio::time::timeout(
-        LIMIT,
-        Channel::from_shared(format!("http://{addr}"))
-            .unwrap()
-            .connect(),
-    )
-    .await
-    .expect("connect timed out")
-    .unwrap()
-}
-
-async fn client(addr: SocketAddr) -> PredictorClient<Channel> {
-    PredictorClient::new(channel(addr).await)
-}
-
-async fn bounded<F: std::future::Future>(f: F) -> F::Output {
-    tokio::time::timeout(LIMIT, f)
-        .await
-        .expect("the server did not answer in time")
-}
-
-async fn get_metrics(addr: SocketAddr) -> String {
-    bounded(async {
-        let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
-        s.write_all(b"GET /metrics HTTP/1.1\r\nHost: localhost\r\n\r\n")
-            .await
-            .unwrap();
-        let mut text = String::new();
-        s.read_to_string(&mut text).await.unwrap();
-        text.split_once("\r\n\r\n").unwrap().1.to_string()
-    })
-    .await
+    common::serving::start_with(config, tiny_loaded(), wrap).await
 }
 
 /// The sum of every series whose text contains all `fragments`.
@@ -239,66 +165,6 @@ impl Backend for Replicated {
 
     fn replica(&self) -> Option<Self> {
         Some(self.clone())
-    }
-}
-
-/// While closed, holds every batch at the door; counts the batches that arrived.
-#[derive(Clone, Default)]
-struct Gate {
-    state: Arc<(Mutex<(bool, usize)>, Condvar)>,
-}
-
-impl Gate {
-    fn closed() -> Gate {
-        let g = Gate::default();
-        g.state.0.lock().unwrap().0 = true;
-        g
-    }
-    fn open(&self) {
-        self.state.0.lock().unwrap().0 = false;
-        self.state.1.notify_all();
-    }
-    async fn wait_arrivals(&self, n: usize) {
-        let g = self.clone();
-        bounded(tokio::task::spawn_blocking(move || {
-            let deadline = Instant::now() + LIMIT;
-            let mut s = g.state.0.lock().unwrap();
-            while s.1 < n {
-                assert!(Instant::now() < deadline, "no batch reached the model");
-                s = g
-                    .state
-                    .1
-                    .wait_timeout(s, Duration::from_millis(20))
-                    .unwrap()
-                    .0;
-            }
-        }))
-        .await
-        .unwrap();
-    }
-}
-
-struct Gated {
-    inner: LanetBackend,
-    gate: Gate,
-}
-
-impl Backend for Gated {
-    type Input = LanetInput;
-    type MapEncoding = lanet::model::MapEncoding;
-    fn forecast(
-        &mut self,
-        batch: &[Work<LanetInput, Self::MapEncoding>],
-    ) -> anyhow::Result<BatchOutput<Self::MapEncoding>> {
-        let (lock, changed) = &*self.gate.state;
-        let mut s = lock.lock().unwrap();
-        s.1 += 1;
-        changed.notify_all();
-        while s.0 {
-            s = changed.wait(s).unwrap();
-        }
-        drop(s);
-        self.inner.forecast(batch)
     }
 }
 
@@ -544,7 +410,7 @@ async fn overload_refuses_at_once_keeps_throughput_and_counts_every_call() {
 
 /// Four workers run four batches side by side: with a stand-in of fixed time per batch (so that the
 /// figure does not depend on free cores), four workers answer far more than one, and every forward
-/// runs inside its worker's own pool of `--threads-per-worker` threads.
+/// runs inside its worker's own pool of `--threads` threads.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn workers_run_batches_side_by_side_each_in_its_own_pool() {
     let mut throughput = Vec::new();
@@ -606,10 +472,7 @@ async fn calls_shed_before_the_handler_are_counted() {
             max_concurrent_requests: 1,
             ..config()
         },
-        |inner| Gated {
-            inner,
-            gate: gate.clone(),
-        },
+        |inner| gate.guard(inner),
     )
     .await;
     let addr = server.addr();
@@ -654,10 +517,7 @@ async fn held_scenes_are_bounded_in_bytes() {
             max_batch_scenes: 1,
             ..config()
         },
-        |inner| Gated {
-            inner,
-            gate: gate.clone(),
-        },
+        |inner| gate.guard(inner),
     )
     .await;
     let addr = server.addr();
@@ -754,15 +614,12 @@ async fn drain_answers_in_flight_scenes_then_ends_streams_and_stops_early() {
     let gate = Gate::closed();
     let server = start_with(
         &ServeConfig {
-            drain_grace_s: 0.5,
-            drain_timeout_s: 30.0,
+            drain_grace: Duration::from_millis(500),
+            drain_timeout: Duration::from_secs(30),
             max_batch_scenes: 1,
             ..config()
         },
-        |inner| Gated {
-            inner,
-            gate: gate.clone(),
-        },
+        |inner| gate.guard(inner),
     )
     .await;
     let addr = server.addr();
@@ -867,10 +724,10 @@ async fn sigterm_drains_the_lanet_process_and_it_exits_as_soon_as_done() {
             "127.0.0.1:0",
             "--metrics-addr",
             "127.0.0.1:0",
-            "--drain-grace-s",
-            "1",
-            "--drain-timeout-s",
-            "30",
+            "--drain-grace",
+            "1s",
+            "--drain-timeout",
+            "30s",
             "--log-format",
             "json",
         ])

@@ -6,58 +6,32 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use lanet::model::Config;
+use lanet::client::connect::{Client, ClientSecurity};
 use lanet::scene::{synth, Limits};
-use lanet::serve::client::{Client, ClientSecurity};
 use lanet::serve::lanet_backend::LoadedModel;
 use lanet::serve::pb;
 use lanet::serve::pb::predictor_client::PredictorClient;
 use lanet::serve::{listener, ServeConfig, Server};
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::io::AsyncReadExt;
 use tokio::net::TcpStream;
 use tonic::Code;
 use tonic_health::pb::health_client::HealthClient;
 use tonic_health::pb::HealthCheckRequest;
 
-/// Every await on the server is bounded by this.
-const LIMIT: Duration = Duration::from_secs(30);
+mod common;
+use common::serving::{bounded, get_metrics, loopback, start_with, tiny, tiny_random, LIMIT};
+
 const TOKEN: &str = "the-right-token-0123456789";
-
-async fn bounded<F: std::future::Future>(f: F) -> F::Output {
-    tokio::time::timeout(LIMIT, f)
-        .await
-        .expect("the server did not answer in time")
-}
-
-/// LANet `small` narrowed so that a forward takes milliseconds.
-fn tiny() -> Config {
-    Config {
-        hidden_dim: 32,
-        num_heads: 2,
-        head_dim: 16,
-        num_freq_bands: 8,
-        num_agent_layers: 1,
-        num_dec_layers: 1,
-        ..Config::small()
-    }
-}
 
 fn config() -> ServeConfig {
     ServeConfig {
-        addr: "127.0.0.1:0".parse().unwrap(),
-        metrics_addr: "127.0.0.1:0".parse().unwrap(),
-        drain_timeout_s: 10.0,
-        ..ServeConfig::default()
+        drain_timeout: Duration::from_secs(10),
+        ..loopback()
     }
 }
 
 async fn start(config: &ServeConfig) -> Server {
-    let (prepare, backend, info) = LoadedModel::random(&tiny(), "tiny", 7)
-        .unwrap()
-        .into_parts();
-    bounded(Server::start(config, prepare, backend, info))
-        .await
-        .unwrap()
+    start_with(config, tiny_random(), |b| b).await
 }
 
 async fn connect(addr: SocketAddr, security: &ClientSecurity) -> anyhow::Result<Client> {
@@ -95,19 +69,6 @@ async fn health(addr: SocketAddr, security: &ClientSecurity) -> Result<(), Code>
 fn scene() -> pb::SceneRequest {
     let scene = synth::generate(0, &synth::SynthConfig::default());
     lanet::client::encode::record_scene(&scene, "synth-0", &Limits::default()).unwrap()
-}
-
-async fn get_metrics(addr: SocketAddr) -> String {
-    bounded(async {
-        let mut s = TcpStream::connect(addr).await.unwrap();
-        s.write_all(b"GET /metrics HTTP/1.1\r\nHost: localhost\r\n\r\n")
-            .await
-            .unwrap();
-        let mut text = String::new();
-        s.read_to_string(&mut text).await.unwrap();
-        text.split_once("\r\n\r\n").unwrap().1.to_string()
-    })
-    .await
 }
 
 /// The value of an unlabelled series.
@@ -423,7 +384,7 @@ async fn connections_over_the_limit_are_closed_and_counted_and_the_server_recove
 async fn idle_connections_are_closed_and_connections_with_open_calls_are_not() {
     let idle = Duration::from_millis(400);
     let server = start(&ServeConfig {
-        idle_timeout_s: idle.as_secs_f64(),
+        idle_timeout: idle,
         ..config()
     })
     .await;

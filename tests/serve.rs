@@ -3,41 +3,26 @@
 //! LANet. Every wait is bounded; nothing leaves 127.0.0.1.
 
 use std::collections::HashMap;
-use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Arc, Condvar, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
 use candle_core::Device;
 use lanet::graph::{SceneFeatures, SceneInputs, Targets};
-use lanet::model::{weights, Config};
+use lanet::model::weights;
 use lanet::scene::{av2, synth, Scene};
-use lanet::serve::lanet_backend::{LanetBackend, LanetInput, LoadedModel};
+use lanet::serve::lanet_backend::{LanetBackend, LanetInput};
 use lanet::serve::pb::predictor_client::PredictorClient;
 use lanet::serve::pb::{self, scene_request::MapSource};
 use lanet::serve::{convert, Backend, BatchOutput, ServeConfig, Server, Work};
 use prost::Message;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tonic::transport::Channel;
 use tonic::Code;
 
-const SEED: u64 = 7;
-/// Every await on the server is bounded by this.
-const LIMIT: Duration = Duration::from_secs(60);
-
-/// The model of these tests: LANet `small` narrowed further so that a forward takes milliseconds.
-fn tiny() -> Config {
-    Config {
-        hidden_dim: 32,
-        num_heads: 2,
-        head_dim: 16,
-        num_freq_bands: 8,
-        num_agent_layers: 1,
-        num_dec_layers: 1,
-        ..Config::small()
-    }
-}
+mod common;
+use common::serving::{
+    bounded, client, get_metrics, loopback, start_with, tiny, tiny_loaded as loaded,
+    tiny_model_dir as model_dir, Gate, LIMIT,
+};
 
 fn data() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data")
@@ -90,7 +75,7 @@ fn recorded() -> Vec<(String, pb::SceneRequest)> {
 
 /// The AV2 recordings are what the fixtures convert to today, and the synthetic ones are valid
 /// requests. `LANET_UPDATE_RECORDINGS=1` rewrites them all, as
-/// `lanet record --out tests/data/recorded --av2 tests/data/av2/scenarios --synth 3` does. (The
+/// `lanet record --out tests/data/recorded --av2 tests/data/av2/scenarios --synthetic 3` does. (The
 /// synthetic world may change; its recordings stay fixed inputs until rewritten on purpose.)
 #[test]
 fn recorded_scenes_are_up_to_date() {
@@ -145,57 +130,11 @@ fn recorded_scenes_are_up_to_date() {
 // ---------------------------------------------------------------- servers and clients
 
 fn config() -> ServeConfig {
-    ServeConfig {
-        addr: "127.0.0.1:0".parse().unwrap(),
-        metrics_addr: "127.0.0.1:0".parse().unwrap(),
-        drain_grace_s: 0.0,
-        drain_timeout_s: 20.0,
-        ..ServeConfig::default()
-    }
-}
-
-/// The tiny model's weights, drawn once per test process and saved as `lanet serve` loads them
-/// (candle cannot seed its CPU generator, so the offline comparison must read the same file).
-fn model_dir() -> &'static Path {
-    static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
-            .join(format!("serve-tiny-model-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let varmap = candle_nn::VarMap::new();
-        weights::init(&tiny(), &varmap, &Device::Cpu, SEED).unwrap();
-        varmap.save(dir.join("model.safetensors")).unwrap();
-        tiny().save(&dir.join("config.json")).unwrap();
-        dir
-    })
-}
-
-fn loaded() -> LoadedModel {
-    LoadedModel::load(model_dir(), "lanet-tiny", "tiny").unwrap()
+    loopback()
 }
 
 async fn start(config: &ServeConfig) -> Server {
-    let (prepare, backend, info) = loaded().into_parts();
-    Server::start(config, prepare, backend, info).await.unwrap()
-}
-
-async fn client(addr: SocketAddr) -> PredictorClient<Channel> {
-    let channel = tokio::time::timeout(
-        LIMIT,
-        Channel::from_shared(format!("http://{addr}"))
-            .unwrap()
-            .connect(),
-    )
-    .await
-    .expect("connect timed out")
-    .unwrap();
-    PredictorClient::new(channel).max_decoding_message_size(64 << 20)
-}
-
-async fn bounded<F: std::future::Future>(f: F) -> F::Output {
-    tokio::time::timeout(LIMIT, f)
-        .await
-        .expect("the server did not answer in time")
+    start_with(config, loaded(), |b| b).await
 }
 
 async fn predict_one(
@@ -219,21 +158,6 @@ async fn stream(
         out.push(r);
     }
     out
-}
-
-async fn get_metrics(addr: SocketAddr) -> String {
-    bounded(async {
-        let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
-        s.write_all(b"GET /metrics HTTP/1.1\r\nHost: localhost\r\n\r\n")
-            .await
-            .unwrap();
-        let mut text = String::new();
-        s.read_to_string(&mut text).await.unwrap();
-        let (head, body) = text.split_once("\r\n\r\n").unwrap();
-        assert!(head.starts_with("HTTP/1.1 200"), "{head}");
-        body.to_string()
-    })
-    .await
 }
 
 /// `(series, value)` of a Prometheus text exposition; panics on a malformed line.
@@ -309,73 +233,8 @@ fn max_difference(a: &pb::SceneResponse, b: &pb::SceneResponse) -> f64 {
 
 // ---------------------------------------------------------------- a backend the tests can hold
 
-/// Counts the scenes that reach the model and, while closed, holds every batch at the door.
-#[derive(Clone, Default)]
-struct Gate {
-    state: Arc<(Mutex<(bool, usize)>, Condvar)>,
-    scenes_run: Arc<AtomicUsize>,
-}
-
-impl Gate {
-    fn closed() -> Gate {
-        let g = Gate::default();
-        g.state.0.lock().unwrap().0 = true;
-        g
-    }
-    fn open(&self) {
-        self.state.0.lock().unwrap().0 = false;
-        self.state.1.notify_all();
-    }
-    /// Waits until `n` batches are waiting at (or went through) the gate.
-    fn wait_arrivals(&self, n: usize) {
-        let deadline = Instant::now() + LIMIT;
-        let mut s = self.state.0.lock().unwrap();
-        while s.1 < n {
-            assert!(Instant::now() < deadline, "no batch reached the model");
-            s = self
-                .state
-                .1
-                .wait_timeout(s, Duration::from_millis(50))
-                .unwrap()
-                .0;
-        }
-    }
-}
-
-struct Gated {
-    inner: LanetBackend,
-    gate: Gate,
-}
-
-impl Backend for Gated {
-    type Input = LanetInput;
-    type MapEncoding = lanet::model::MapEncoding;
-    fn forecast(
-        &mut self,
-        batch: &[Work<LanetInput, Self::MapEncoding>],
-    ) -> anyhow::Result<BatchOutput<Self::MapEncoding>> {
-        let (lock, changed) = &*self.gate.state;
-        let mut s = lock.lock().unwrap();
-        s.1 += 1;
-        changed.notify_all();
-        while s.0 {
-            s = changed.wait(s).unwrap();
-        }
-        drop(s);
-        self.gate
-            .scenes_run
-            .fetch_add(batch.len(), Ordering::SeqCst);
-        self.inner.forecast(batch)
-    }
-}
-
 async fn start_gated(config: &ServeConfig, gate: &Gate) -> Server {
-    let (prepare, backend, info) = loaded().into_parts();
-    let backend = Gated {
-        inner: backend,
-        gate: gate.clone(),
-    };
-    Server::start(config, prepare, backend, info).await.unwrap()
+    start_with(config, loaded(), |b| gate.guard(b)).await
 }
 
 /// `req` cut down to a neighbourhood of its first current agent: at most `agents` agents observed now
@@ -512,7 +371,7 @@ async fn every_recorded_scene_matches_the_offline_model() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn concurrent_streams_get_what_they_get_alone_and_batch_together() {
     let server = start(&ServeConfig {
-        max_wait_ms: 5,
+        max_wait: Duration::from_millis(5),
         ..config()
     })
     .await;
@@ -609,10 +468,7 @@ async fn deadlines_and_cancellation_drop_work_before_compute() {
         let scene = scene.clone();
         tokio::spawn(async move { predict_one(&mut a, scene).await })
     };
-    let g = gate.clone();
-    bounded(tokio::task::spawn_blocking(move || g.wait_arrivals(1)))
-        .await
-        .unwrap();
+    gate.wait_arrivals(1).await;
 
     // B: a stream scene whose own timeout passes while it is queued.
     let mut b = client(addr).await;
@@ -662,7 +518,7 @@ async fn deadlines_and_cancellation_drop_work_before_compute() {
     assert_eq!(late[0].request_id, "late");
     // Only A ever reached the model.
     let text = get_metrics(server.metrics_addr()).await;
-    assert_eq!(gate.scenes_run.load(Ordering::SeqCst), 1);
+    assert_eq!(gate.scenes_run(), 1);
     let dropped = metric(&text, &["lanet_scenes_dropped_total", "deadline"])
         + metric(&text, &["lanet_scenes_dropped_total", "cancelled"]);
     assert_eq!(dropped, 3.0, "B, C and D dropped before compute:\n{text}");
@@ -671,7 +527,7 @@ async fn deadlines_and_cancellation_drop_work_before_compute() {
     // The server goes on serving.
     let mut e = client(addr).await;
     assert!(predict_one(&mut e, scene).await.is_ok());
-    assert_eq!(gate.scenes_run.load(Ordering::SeqCst), 2);
+    assert_eq!(gate.scenes_run(), 2);
     bounded(server.shutdown()).await.unwrap();
 }
 
@@ -699,10 +555,7 @@ async fn a_full_queue_answers_resource_exhausted_at_once() {
         })
     };
     let running = spawn("running");
-    let g = gate.clone();
-    bounded(tokio::task::spawn_blocking(move || g.wait_arrivals(1)))
-        .await
-        .unwrap();
+    gate.wait_arrivals(1).await;
     let queued = [spawn("q1"), spawn("q2")];
     // Wait until both are queued.
     let deadline = Instant::now() + LIMIT;
@@ -1040,10 +893,7 @@ async fn health_reflection_model_info_and_metrics_before_the_first_request() {
         let scene = small_scene();
         tokio::spawn(async move { predict_one(&mut c, scene).await })
     };
-    let g = gate.clone();
-    bounded(tokio::task::spawn_blocking(move || g.wait_arrivals(1)))
-        .await
-        .unwrap();
+    gate.wait_arrivals(1).await;
     let stopping = tokio::spawn(server.shutdown());
     let deadline = Instant::now() + LIMIT;
     loop {
@@ -1087,10 +937,7 @@ async fn calls_over_the_concurrency_limit_are_shed_on_every_connection() {
         let mut c = client(addr).await;
         predict_one(&mut c, small_scene()).await
     });
-    let g = gate.clone();
-    bounded(tokio::task::spawn_blocking(move || g.wait_arrivals(1)))
-        .await
-        .unwrap();
+    gate.wait_arrivals(1).await;
     // Another connection: the limit is global, and the refusal immediate.
     let mut other = client(addr).await;
     let started = Instant::now();
@@ -1223,7 +1070,7 @@ async fn several_workers_answer_as_one_alone_and_share_the_map_cache() {
     const WORKERS: usize = 3;
     let server = start(&ServeConfig {
         workers: WORKERS as u32,
-        max_wait_ms: 5,
+        max_wait: Duration::from_millis(5),
         ..config()
     })
     .await;

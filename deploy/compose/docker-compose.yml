@@ -15,13 +15,13 @@ services:
     environment:
       LANET_MAX_BATCH_SCENES: "4"
       LANET_QUEUE_CAPACITY: "256"
-      LANET_DRAIN_TIMEOUT_S: "30"
+      LANET_DRAIN_TIMEOUT: "30s"
       LANET_WORKERS: "4"
-      LANET_THREADS_PER_WORKER: "1"
+      LANET_THREADS: "1"
     ports:
       - "127.0.0.1:50051:50051"
       - "127.0.0.1:9090:9090"
-    # The drain (LANET_DRAIN_TIMEOUT_S) plus a margin, so that SIGKILL never cuts it short.
+    # The drain (LANET_DRAIN_TIMEOUT) plus a margin, so that SIGKILL never cuts it short.
     stop_grace_period: 40s
     restart: unless-stopped
 

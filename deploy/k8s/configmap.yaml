@@ -19,20 +19,20 @@ data:
   LANET_TLS_KEY: "/etc/lanet/tls/tls.key"
   LANET_AUTH_TOKEN_FILE: "/etc/lanet/auth/tokens"
   LANET_MAX_CONNECTIONS: "1024"
-  LANET_IDLE_TIMEOUT_S: "120"
+  LANET_IDLE_TIMEOUT: "120s"
   LANET_MAX_BATCH_SCENES: "4"
   LANET_MAX_BATCH_AGENTS: "512"
-  LANET_MAX_WAIT_MS: "1"
+  LANET_MAX_WAIT: "1ms"
   LANET_QUEUE_CAPACITY: "256"
   LANET_MAX_CONCURRENT_REQUESTS: "512"
-  LANET_REQUEST_TIMEOUT_S: "30"
+  LANET_REQUEST_TIMEOUT: "30s"
   # deployment.yaml's terminationGracePeriodSeconds (45) = preStop 5 + this 30 + 10 margin: change together.
-  LANET_DRAIN_TIMEOUT_S: "30"
+  LANET_DRAIN_TIMEOUT: "30s"
   # The preStop hook's 5 s sleep already lets endpoints drop the pod before SIGTERM: no second grace.
-  LANET_DRAIN_GRACE_S: "0"
+  LANET_DRAIN_GRACE: "0s"
   LANET_LOG_FORMAT: "json"
   RUST_LOG: "info"
   # Model workers × threads per worker = the CPU the pod gets (resources in deployment.yaml): one
   # single-threaded worker per core.
   LANET_WORKERS: "2"
-  LANET_THREADS_PER_WORKER: "1"
+  LANET_THREADS: "1"

@@ -26,7 +26,7 @@ spec:
         prometheus.io/port: "9090"
         prometheus.io/path: "/metrics"
     spec:
-      # preStop 5 s + LANET_DRAIN_TIMEOUT_S 30 s + 10 s margin: the kubelet's SIGKILL never cuts the
+      # preStop 5 s + LANET_DRAIN_TIMEOUT 30 s + 10 s margin: the kubelet's SIGKILL never cuts the
       # drain short (configmap.yaml).
       terminationGracePeriodSeconds: 45
       securityContext:

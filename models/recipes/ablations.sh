@@ -31,13 +31,13 @@ for row in $ROWS; do
   if [ ! -f "$dir/model.safetensors" ]; then
     rm -rf "$dir"
     "$LANET" train --out "$dir" --model-config "$cfg" --data synthetic:0 --plain-data \
-      --steps "$STEPS" --batch-size 4 --lr 1.5e-3 --min-lr 1e-5 --warmup 20 --clip 5 --seed 2023 \
-      --val-count 16 --val-every "$STEPS" --checkpoint-every "$STEPS" --threads 1 \
+      --steps "$STEPS" --batch-size 4 --lr 1.5e-3 --min-lr 1e-5 --warmup-steps 20 --clip 5 --seed 2023 \
+      --val-synthetic 16 --val-every "$STEPS" --checkpoint-every "$STEPS" --threads 1 \
       > "$dir.train.log" 2>&1
     rm -rf "$dir/checkpoints"
     mv "$dir.train.log" "$dir/train.log"
   fi
-  "$LANET" eval --model "$dir" --synthetic "$EVAL" --seed 2000000000 --json "$dir/eval.json" \
+  "$LANET" eval --model "$dir" --synthetic "$EVAL" --seed 2000000000 --json-out "$dir/eval.json" \
     --threads 1 > "$dir/eval.txt"
   echo "== $row"
   cat "$dir/eval.txt"

@@ -25,11 +25,11 @@ export RAYON_NUM_THREADS=1
 "$LANET" train --out "$OUT" --init "$INIT" \
   --data synthetic:10000000@1 --data av2:tests/data/av2/extra@1 \
   --val-av2 tests/data/av2/scenarios \
-  --steps 320 --batch-size 4 --lr 5e-4 --min-lr 1e-5 --warmup 20 --clip 5 \
-  --val-count 32 --val-seed 1000000000 --val-every 100 --checkpoint-every 50 --threads 1
+  --steps 320 --batch-size 4 --lr 5e-4 --min-lr 1e-5 --warmup-steps 20 --clip 5 \
+  --val-synthetic 32 --val-seed 1000000000 --val-every 100 --checkpoint-every 50 --threads 1
 
 "$LANET" train --out "$OUT-2" --init "$OUT" \
   --data synthetic:20000000@1 --data av2:tests/data/av2/extra@1 --fault-scale 3 \
   --val-av2 tests/data/av2/scenarios \
-  --steps 300 --batch-size 4 --lr 3e-4 --min-lr 1e-5 --warmup 10 --clip 5 \
-  --val-count 32 --val-seed 1000000000 --val-every 100 --checkpoint-every 50 --threads 1
+  --steps 300 --batch-size 4 --lr 3e-4 --min-lr 1e-5 --warmup-steps 10 --clip 5 \
+  --val-synthetic 32 --val-seed 1000000000 --val-every 100 --checkpoint-every 50 --threads 1

@@ -44,6 +44,8 @@ pub struct Args {
     /// Also time a batch of this many copies of each scene (0: skip).
     #[arg(long, default_value_t = 8)]
     batch: usize,
+    #[command(flatten)]
+    threads: super::args::Threads,
 }
 
 struct Case {
@@ -82,6 +84,7 @@ fn matmul_peak(threads: &str) -> Option<f64> {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
+    let threads = args.threads.set()?.to_string();
     let dev = Device::Cpu;
     let mut cases = Vec::new();
     for dir in &args.scenes {
@@ -101,7 +104,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         scene: synthetic,
     });
 
-    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "unset".into());
     println!(
         "lanet bench — release build, RAYON_NUM_THREADS={threads}, median of {} runs",
         args.runs

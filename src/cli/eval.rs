@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use lanet::eval::evaluate::{evaluate_with, load_model, Method, SceneForecasts, Scope};
+use lanet::eval::evaluate::{evaluate_batched, load_model, Method, SceneForecasts, Scope};
 use lanet::eval::metrics::{agent_metrics, Forecast, Truth};
 use lanet::eval::submission::{self, Prediction};
 use lanet::scene::synth::{self, SynthConfig};
@@ -16,8 +16,8 @@ pub struct Args {
     /// Model folder (config.json + model.safetensors). Without it only the baselines are scored.
     #[arg(long)]
     model: Option<PathBuf>,
-    /// Evaluate on this many synthetic scenes (seeds --seed ..).
-    #[arg(long, conflicts_with = "av2")]
+    /// Evaluate on this many synthetic scenes, seeds `--seed`, `--seed + 1`, ….
+    #[arg(long, value_name = "N", conflicts_with = "av2")]
     synthetic: Option<usize>,
     /// First synthetic seed (the default range is disjoint from `lanet train`'s training and
     /// validation seeds).
@@ -29,16 +29,21 @@ pub struct Args {
     /// Write the focal agents' forecasts as an AV2 challenge submission (parquet).
     #[arg(long)]
     submission: Option<PathBuf>,
-    /// Write the report as JSON.
+    /// Print the report as JSON instead of text.
     #[arg(long)]
-    json: Option<PathBuf>,
+    json: bool,
+    /// Also write the report as JSON to this file.
+    #[arg(long, value_name = "FILE")]
+    json_out: Option<PathBuf>,
     /// Replace the model's learned CAIP thresholds θ by this value (threshold sweeps; a large value
     /// keeps every edge).
     #[arg(long)]
     caip_theta: Option<f32>,
-    /// Compute threads (default: $RAYON_NUM_THREADS, else all cores).
-    #[arg(long)]
-    threads: Option<usize>,
+    /// Scenes per model forward (batched as the server batches them; the metrics do not change).
+    #[arg(long, value_name = "N", default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+    batch: u32,
+    #[command(flatten)]
+    threads: super::args::Threads,
     /// Draw the model's worst focal forecasts (largest minFDE6) into this folder, one PNG each,
     /// named `<rank>-<scenario id>-minFDE6-<metres>m.png`.
     #[arg(long, value_name = "DIR", requires = "model")]
@@ -101,11 +106,6 @@ impl Worst {
                 &dir.join(name),
             )?;
         }
-        println!(
-            "drew the {} worst focal forecasts into {}",
-            self.cases.len(),
-            dir.display()
-        );
         Ok(())
     }
 }
@@ -128,7 +128,7 @@ fn scenario_dirs(path: &Path) -> anyhow::Result<Vec<PathBuf>> {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    super::train::set_threads(args.threads)?;
+    args.threads.set()?;
     let model = args
         .model
         .as_deref()
@@ -151,7 +151,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     Ok(s)
                 }))
             }
-            _ => anyhow::bail!("give either --synthetic COUNT or --av2 PATH"),
+            _ => anyhow::bail!("give either --synthetic N or --av2 PATH"),
         };
     let mut predictions = Vec::new();
     let want_submission = args.submission.is_some();
@@ -163,31 +163,76 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         cases: Vec::new(),
         seen: 0,
     };
-    let report = evaluate_with(model.as_ref(), scenes, |scene, forecasts| {
-        if args.render.is_some() {
-            worst.add(scene, forecasts);
+    let report = evaluate_batched(
+        model.as_ref(),
+        scenes,
+        args.batch as usize,
+        |scene, forecasts| {
+            if args.render.is_some() {
+                worst.add(scene, forecasts);
+            }
+            if !want_submission {
+                return Ok(());
+            }
+            let focal = scene
+                .agents
+                .iter()
+                .find(|a| a.category == AgentCategory::Focal)
+                .with_context(|| {
+                    format!("scene {}: no focal agent to submit", scene.scenario_id)
+                })?;
+            let f: &Forecast = forecasts.get(&focal.id).with_context(|| {
+                format!(
+                    "scene {}: the model has no forecast of the focal agent",
+                    scene.scenario_id
+                )
+            })?;
+            predictions.push(Prediction {
+                scenario_id: scene.scenario_id.clone(),
+                track_id: focal.id.clone(),
+                forecast: f.clone(),
+            });
+            Ok(())
+        },
+    )?;
+    let json = serde_json::to_string_pretty(&report)?;
+    // With --json, stdout holds the one JSON document and notes go to stderr.
+    let note = |text: String| {
+        if args.json {
+            eprintln!("{text}");
+        } else {
+            println!("{text}");
         }
-        if !want_submission {
-            return Ok(());
-        }
-        let focal = scene
-            .agents
-            .iter()
-            .find(|a| a.category == AgentCategory::Focal)
-            .with_context(|| format!("scene {}: no focal agent to submit", scene.scenario_id))?;
-        let f: &Forecast = forecasts.get(&focal.id).with_context(|| {
-            format!(
-                "scene {}: the model has no forecast of the focal agent",
-                scene.scenario_id
-            )
-        })?;
-        predictions.push(Prediction {
-            scenario_id: scene.scenario_id.clone(),
-            track_id: focal.id.clone(),
-            forecast: f.clone(),
-        });
-        Ok(())
-    })?;
+    };
+    if args.json {
+        println!("{json}");
+    } else {
+        print_report(&report);
+    }
+    if let Some(path) = &args.submission {
+        submission::write(path, &predictions)?;
+        note(format!(
+            "wrote {} focal forecasts to {}",
+            predictions.len(),
+            path.display()
+        ));
+    }
+    if let Some(dir) = &args.render {
+        worst.draw(dir, &args.picture)?;
+        note(format!(
+            "drew the {} worst focal forecasts into {}",
+            worst.cases.len(),
+            dir.display()
+        ));
+    }
+    if let Some(path) = &args.json_out {
+        std::fs::write(path, json).with_context(|| format!("{}: cannot write", path.display()))?;
+    }
+    Ok(())
+}
+
+/// The report as text: the metrics table and what the model's modes and CAIP did.
+fn print_report(report: &lanet::eval::evaluate::Report) {
     print!("{}", report.table());
     println!("scenes {}", report.scenes);
     for scope in [Scope::Focal, Scope::Scored] {
@@ -207,20 +252,4 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(ms) = report.model_ms_per_scene {
         println!("model {ms:.0} ms/scene (graph building + forward)");
     }
-    if let Some(path) = &args.submission {
-        submission::write(path, &predictions)?;
-        println!(
-            "wrote {} focal forecasts to {}",
-            predictions.len(),
-            path.display()
-        );
-    }
-    if let Some(dir) = &args.render {
-        worst.draw(dir, &args.picture)?;
-    }
-    if let Some(path) = &args.json {
-        std::fs::write(path, serde_json::to_string_pretty(&report)?)
-            .with_context(|| format!("{}: cannot write", path.display()))?;
-    }
-    Ok(())
 }

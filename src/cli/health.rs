@@ -4,39 +4,34 @@
 use std::time::Duration;
 
 use anyhow::Context;
-use lanet::serve::client::ClientSecurity;
+use lanet::client::connect::Connect;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 use tonic_health::pb::HealthCheckRequest;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Server address, `host:port`, `http://host:port` or (TLS) `https://host:port`.
-    #[arg(long, env = "LANET_HEALTH_ADDR", default_value = "127.0.0.1:50051")]
-    addr: String,
     /// Health service name to ask about ("" is the whole server; `lanet.v1.Predictor` also works).
     #[arg(long, default_value = "")]
     service: String,
-    /// Seconds to wait for the connection and for the answer, each.
-    #[arg(long, default_value_t = 5.0)]
-    timeout_s: f64,
+    /// How long to wait for the connection and for the answer, each.
+    #[arg(long, value_name = "DURATION", default_value = "5s", value_parser = lanet::duration::parse)]
+    timeout: Duration,
     #[command(flatten)]
-    security: ClientSecurity,
+    connect: Connect,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    if !(args.timeout_s.is_finite() && args.timeout_s > 0.0 && args.timeout_s < 1.0e6) {
-        anyhow::bail!(
-            "--timeout-s: {} is not a positive number of seconds below 1e6",
-            args.timeout_s
-        );
+    let timeout = args.timeout;
+    if timeout.is_zero() {
+        anyhow::bail!("--timeout: 0s leaves no time to answer");
     }
-    let timeout = Duration::from_secs_f64(args.timeout_s);
     // A bare `host:port` (the form a HEALTHCHECK line or a probe usually carries) gets `http://`,
     // or `https://` with `--tls-ca`.
-    let uri = args.security.uri(&args.addr)?;
-    let endpoint = args.security.endpoint(&args.addr)?;
-    let bearer = args.security.bearer()?;
+    let Connect { addr, security } = &args.connect;
+    let uri = security.uri(addr)?;
+    let endpoint = security.endpoint(addr)?;
+    let bearer = security.bearer()?;
     // One short call: a current-thread runtime is all it needs.
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()

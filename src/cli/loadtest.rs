@@ -5,14 +5,12 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
+use lanet::client::connect::Connect;
+use lanet::duration::parse as parse_duration;
 use lanet::loadtest::{self, workload, Mode, Options, Stop};
-use lanet::serve::client::ClientSecurity;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Server address, `host:port`, `http://host:port` or (TLS) `https://host:port`.
-    #[arg(long, env = "LANET_LOADTEST_ADDR", default_value = "127.0.0.1:50051")]
-    addr: String,
     /// Scenes to send: request files (`*.pb`, from `lanet record`), AV2 scenario folders or
     /// `scenario_<id>.parquet` files, or folders of them. Repeatable.
     #[arg(long, value_name = "PATH")]
@@ -40,27 +38,27 @@ pub struct Args {
     #[arg(long, value_name = "HZ", conflicts_with = "rate", requires = "stream")]
     tick_hz: Option<f64>,
     /// How long to measure after the warm-up (`30s`, `2m`, `500ms`).
-    #[arg(long, value_parser = parse_duration, default_value = "30s", conflicts_with = "requests")]
+    #[arg(long, value_name = "DURATION", value_parser = parse_duration, default_value = "30s", conflicts_with = "requests")]
     duration: Duration,
     /// Measure this many requests (after the warm-up) instead of a duration.
     #[arg(long, value_name = "N")]
     requests: Option<u64>,
     /// Send, but leave out of the report, for this long first.
-    #[arg(long, value_parser = parse_duration, default_value = "5s")]
+    #[arg(long, value_name = "DURATION", value_parser = parse_duration, default_value = "5s")]
     warmup: Duration,
     /// Deadline of each request.
-    #[arg(long, value_parser = parse_duration, default_value = "30s")]
+    #[arg(long, value_name = "DURATION", value_parser = parse_duration, default_value = "30s")]
     timeout: Duration,
     /// Closed loop: after RESOURCE_EXHAUSTED (the server is overloaded) wait a random time up to
     /// this before the next request, doubling the ceiling with every refusal in a row up to
     /// `--max-backoff` (gRPC's retry backoff, full jitter); `0s`: retry at once.
-    #[arg(long, value_parser = parse_duration, default_value = "100ms")]
+    #[arg(long, value_name = "DURATION", value_parser = parse_duration, default_value = "100ms")]
     backoff: Duration,
     /// The most a refused client waits (see `--backoff`).
-    #[arg(long, value_parser = parse_duration, default_value = "5s")]
+    #[arg(long, value_name = "DURATION", value_parser = parse_duration, default_value = "5s")]
     max_backoff: Duration,
     /// How long to wait for each connection.
-    #[arg(long, value_parser = parse_duration, default_value = "5s")]
+    #[arg(long, value_name = "DURATION", value_parser = parse_duration, default_value = "5s")]
     connect_timeout: Duration,
     /// The server's Prometheus endpoint. Default: port 9090 of the `--addr` host.
     #[arg(long, value_name = "URL")]
@@ -68,31 +66,14 @@ pub struct Args {
     /// Do not read the server's `/metrics` (no server view in the report).
     #[arg(long, conflicts_with = "metrics_url")]
     no_metrics: bool,
+    /// Print the report as JSON instead of text.
+    #[arg(long)]
+    json: bool,
     /// Also write the report as JSON to this file.
     #[arg(long, value_name = "FILE")]
-    json: Option<PathBuf>,
+    json_out: Option<PathBuf>,
     #[command(flatten)]
-    security: ClientSecurity,
-}
-
-/// `1.5s`, `500ms`, `2m`, `1h`, or a bare number of seconds.
-fn parse_duration(text: &str) -> Result<Duration, String> {
-    let text = text.trim();
-    let split = text
-        .find(|c: char| !(c.is_ascii_digit() || c == '.'))
-        .unwrap_or(text.len());
-    let (number, unit) = text.split_at(split);
-    let value: f64 = number
-        .parse()
-        .map_err(|_| format!("{text:?} is not a duration (like 30s, 500ms, 2m)"))?;
-    let seconds = match unit.trim() {
-        "" | "s" => value,
-        "ms" => value / 1e3,
-        "m" | "min" => value * 60.0,
-        "h" => value * 3600.0,
-        other => return Err(format!("{text:?}: unknown unit {other:?} (ms, s, m, h)")),
-    };
-    Duration::try_from_secs_f64(seconds).map_err(|e| format!("{text:?}: {e}"))
+    connect: Connect,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -122,10 +103,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             Some(
                 args.metrics_url
                     .clone()
-                    .unwrap_or_else(|| loadtest::default_metrics_url(&args.addr)),
+                    .unwrap_or_else(|| loadtest::default_metrics_url(&args.connect.addr)),
             )
         },
-        addr: args.addr,
+        addr: args.connect.addr,
         concurrency: args.concurrency,
         rate,
         mode: if args.stream {
@@ -141,7 +122,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         timeout: args.timeout,
         connect_timeout: args.connect_timeout,
         progress: true,
-        security: args.security,
+        security: args.connect.security,
         backoff: loadtest::Backoff {
             initial: args.backoff,
             max: args.max_backoff,
@@ -151,32 +132,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .enable_all()
         .build()?;
     let report = runtime.block_on(loadtest::run(&options, sources))?;
-    print!("{report}");
-    if let Some(path) = &args.json {
-        let text = serde_json::to_string_pretty(&report)?;
-        std::fs::write(path, text + "\n")
+    let json = serde_json::to_string_pretty(&report)? + "\n";
+    if args.json {
+        print!("{json}");
+    } else {
+        print!("{report}");
+    }
+    if let Some(path) = &args.json_out {
+        std::fs::write(path, json)
             .with_context(|| format!("{}: cannot write the report", path.display()))?;
     }
     if report.sent > 0 && report.ok == 0 {
         anyhow::bail!("every measured request failed");
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::parse_duration;
-    use std::time::Duration;
-
-    #[test]
-    fn durations_parse_with_units_and_bad_ones_are_named() {
-        assert_eq!(parse_duration("30s"), Ok(Duration::from_secs(30)));
-        assert_eq!(parse_duration("500ms"), Ok(Duration::from_millis(500)));
-        assert_eq!(parse_duration("2m"), Ok(Duration::from_secs(120)));
-        assert_eq!(parse_duration("1.5"), Ok(Duration::from_millis(1500)));
-        assert!(parse_duration("fast").unwrap_err().contains("\"fast\""));
-        assert!(parse_duration("3 weeks")
-            .unwrap_err()
-            .contains("unknown unit"));
-    }
 }

@@ -1,5 +1,7 @@
-//! Subcommands of the `lanet` binary. Each lives in its own file; this one only parses and dispatches.
+//! Subcommands of the `lanet` binary. Each lives in its own file (the flags they share in `args.rs`);
+//! this one only parses and dispatches.
 
+mod args;
 mod bench;
 mod eval;
 mod health;
@@ -57,6 +59,7 @@ enum Command {
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
+    args::refuse_renamed_variables()?;
     match cli.command {
         Command::Serve(args) => serve::run(args),
         Command::Health(args) => health::run(args),

@@ -7,9 +7,9 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
+use lanet::client::connect::Connect;
 use lanet::client::encode::record_scene;
 use lanet::scene::{av2, Limits};
-use lanet::serve::client::ClientSecurity;
 use lanet::serve::pb::predictor_client::PredictorClient;
 use lanet::serve::pb::{self, SceneResponse};
 use prost::Message;
@@ -18,23 +18,20 @@ use super::render;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Server address, `host:port`, `http://host:port` or (TLS) `https://host:port`.
-    #[arg(long, env = "LANET_PREDICT_ADDR", default_value = "127.0.0.1:50051")]
-    addr: String,
     /// Request files (`*.pb`, from `lanet record`) or AV2 scenario folders, sent in this order.
     #[arg(required = true)]
     scenes: Vec<PathBuf>,
     /// Forecast only these agent ids (default: every agent observed at the current step).
     #[arg(long, value_delimiter = ',')]
     targets: Vec<String>,
-    /// Per-scene deadline in milliseconds (0: none).
-    #[arg(long, default_value_t = 0)]
-    timeout_ms: u32,
+    /// Deadline of each scene, e.g. `500ms` (default: none but the server's own).
+    #[arg(long, value_name = "DURATION", value_parser = lanet::duration::parse)]
+    timeout: Option<Duration>,
     /// Print each response as one JSON object per line (every trajectory) instead of a summary.
     #[arg(long)]
     json: bool,
     #[command(flatten)]
-    security: ClientSecurity,
+    connect: Connect,
     /// Also draw each forecast over its scene into this folder (`<request_id>.png`; AV2 folders show
     /// their ground truth too).
     #[arg(long, value_name = "DIR")]
@@ -56,6 +53,14 @@ fn load(path: &PathBuf) -> anyhow::Result<pb::SceneRequest> {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
+    // The request carries whole milliseconds, 0 for none: a shorter deadline would read as none.
+    let timeout_ms = match args.timeout {
+        None => 0,
+        Some(t) => match u32::try_from(t.as_millis()) {
+            Ok(ms) if ms > 0 => ms,
+            _ => anyhow::bail!("--timeout: {t:?} is not from 1ms to {} ms", u32::MAX),
+        },
+    };
     let mut requests = Vec::with_capacity(args.scenes.len());
     // The scenes to draw the responses over, by request id.
     let mut scenes = HashMap::new();
@@ -66,7 +71,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     for path in &args.scenes {
         let mut request = load(path)?;
         request.target_agent_ids = args.targets.clone();
-        request.timeout_ms = args.timeout_ms;
+        request.timeout_ms = timeout_ms;
         if args.render.is_some() {
             let scene = if path.is_dir() {
                 render::read_scene(path)?
@@ -77,8 +82,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         requests.push(request);
     }
-    let endpoint = args.security.endpoint(&args.addr)?;
-    let bearer = args.security.bearer()?;
+    let endpoint = args.connect.security.endpoint(&args.connect.addr)?;
+    let bearer = args.connect.security.bearer()?;
     let options = args.picture.options(Vec::new());
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -88,7 +93,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .connect_timeout(Duration::from_secs(10))
             .connect()
             .await
-            .with_context(|| format!("cannot connect to {}", args.addr))?;
+            .with_context(|| format!("cannot connect to {}", args.connect.addr))?;
         let mut client =
             PredictorClient::with_interceptor(channel, bearer).max_decoding_message_size(64 << 20);
         let mut responses = client

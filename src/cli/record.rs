@@ -18,17 +18,17 @@ pub struct Args {
     /// AV2 scenario folders, or folders of them; each becomes `av2-<scenario_id>.pb`.
     #[arg(long = "av2", value_name = "DIR")]
     av2: Vec<PathBuf>,
-    /// Number of synthetic scenes; seed `s` becomes `synth-<s>.pb`.
-    #[arg(long, default_value_t = 0)]
-    synth: u64,
+    /// Number of synthetic scenes, seeds `--seed`, `--seed + 1`, …; seed `s` becomes `synth-<s>.pb`.
+    #[arg(long, value_name = "N", alias = "synth", default_value_t = 0)]
+    synthetic: u64,
     /// First synthetic seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    if args.av2.is_empty() && args.synth == 0 {
-        anyhow::bail!("nothing to record: give --av2 DIR and/or --synth N");
+    if args.av2.is_empty() && args.synthetic == 0 {
+        anyhow::bail!("nothing to record: give --av2 DIR and/or --synthetic N");
     }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("{}: cannot create the output folder", args.out.display()))?;
@@ -44,7 +44,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             written += 1;
         }
     }
-    for i in 0..args.synth {
+    for i in 0..args.synthetic {
         let seed = args.seed.wrapping_add(i);
         let scene = synth::generate(seed, &SynthConfig::default());
         let name = format!("synth-{seed}");

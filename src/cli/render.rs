@@ -33,9 +33,8 @@ pub struct Args {
     out: PathBuf,
     #[command(flatten)]
     picture: PictureArgs,
-    /// Compute threads for --model (default: $RAYON_NUM_THREADS, else all cores).
-    #[arg(long)]
-    threads: Option<usize>,
+    #[command(flatten)]
+    threads: super::args::Threads,
 }
 
 /// How pictures are framed (`lanet render`, and `--render` of `lanet predict` / `lanet eval`).
@@ -80,7 +79,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let forecasts = match (&args.forecast, &args.model) {
         (Some(path), _) => read_forecast_file(path, &scene.scenario_id)?,
         (None, Some(dir)) => {
-            super::train::set_threads(args.threads)?;
+            args.threads.set()?;
             let model = load_model(dir, None)?;
             model_forecasts(&model, &scene)?.0
         }

@@ -71,14 +71,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     // candle's ops, its matmul and the model's kernels read their thread count from
     // RAYON_NUM_THREADS at every op (and candle's shared elementwise pool is sized from it once):
-    // each worker's forward gets `--threads-per-worker` threads. Unset, every matmul would also
+    // each worker's forward gets `--threads` threads. Unset, every matmul would also
     // re-read /proc/cpuinfo (ARCHITECTURE.md, engineering notes). Set before any thread starts.
     let threads = args.config.threads_per_worker.to_string();
     if let Some(given) = std::env::var_os("RAYON_NUM_THREADS").filter(|v| *v != *threads) {
         tracing::warn!(
             RAYON_NUM_THREADS = %given.to_string_lossy(),
-            threads_per_worker = %threads,
-            "RAYON_NUM_THREADS is replaced by --threads-per-worker (LANET_THREADS_PER_WORKER) in lanet serve"
+            threads = %threads,
+            "RAYON_NUM_THREADS is replaced by --threads (LANET_THREADS) in lanet serve"
         );
     }
     std::env::set_var("RAYON_NUM_THREADS", &threads);

@@ -13,8 +13,8 @@ pub struct Args {
     #[arg(long)]
     out: PathBuf,
     /// Number of scenes to generate.
-    #[arg(long, default_value_t = 100)]
-    count: u64,
+    #[arg(long, value_name = "N", alias = "count", default_value_t = 100)]
+    synthetic: u64,
     /// Seed of the first scene; scene i uses seed + i, so any range of a run can be regenerated alone.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -30,7 +30,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let config = SynthConfig::default();
     let limits = Limits::default();
     let started = Instant::now();
-    for i in 0..args.count {
+    for i in 0..args.synthetic {
         let seed = args.seed.wrapping_add(i);
         let mut scene = synth::generate(seed, &config);
         if args.tracker_faults {
@@ -47,10 +47,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let secs = started.elapsed().as_secs_f64();
     println!(
         "wrote {} scenes to {} in {:.2} s ({:.0} scenes/s)",
-        args.count,
+        args.synthetic,
         args.out.display(),
         secs,
-        args.count as f64 / secs.max(1e-9)
+        args.synthetic as f64 / secs.max(1e-9)
     );
     Ok(())
 }

@@ -60,18 +60,19 @@ pub struct Args {
     /// Weight decay of Linear/GRU weights (QCNet: 1e-4).
     #[arg(long, default_value_t = 1e-4)]
     weight_decay: f64,
-    /// Linear warm-up steps.
-    #[arg(long, default_value_t = 50)]
-    warmup: usize,
+    /// Linear warm-up steps of the learning rate.
+    #[arg(long, value_name = "STEPS", alias = "warmup", default_value_t = 50)]
+    warmup_steps: usize,
     /// Gradient clipping by global norm (0: off).
     #[arg(long, default_value_t = 5.0)]
     clip: f64,
     /// Seed of the parameter initialisation.
     #[arg(long, default_value_t = 2023)]
     seed: u64,
-    /// Held-out validation scenes (synthetic seeds --val-seed ..).
-    #[arg(long, default_value_t = 32)]
-    val_count: usize,
+    /// Held-out synthetic validation scenes, seeds `--val-seed`, `--val-seed + 1`, ….
+    #[arg(long, value_name = "N", alias = "val-count", default_value_t = 32)]
+    val_synthetic: usize,
+    /// First synthetic validation seed.
     #[arg(long, default_value_t = 1_000_000_000)]
     val_seed: u64,
     /// Validate every N steps (and at the end).
@@ -84,31 +85,8 @@ pub struct Args {
     /// settings (train.json) are used; the other flags are ignored except --out.
     #[arg(long)]
     resume: Option<PathBuf>,
-    /// Compute threads (default: $RAYON_NUM_THREADS, else all cores). Always set explicitly because
-    /// candle re-reads the CPU count on every matmul otherwise (ARCHITECTURE.md, engineering notes).
-    #[arg(long)]
-    threads: Option<usize>,
-}
-
-/// Sets RAYON_NUM_THREADS for this process before any compute starts.
-pub fn set_threads(threads: Option<usize>) -> anyhow::Result<usize> {
-    let n = match threads {
-        Some(n) => n,
-        None => match std::env::var("RAYON_NUM_THREADS") {
-            Ok(v) => v
-                .parse()
-                .with_context(|| format!("RAYON_NUM_THREADS={v:?} is not a number"))?,
-            Err(_) => std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(1),
-        },
-    };
-    if n == 0 {
-        anyhow::bail!("--threads must be positive");
-    }
-    // Single-threaded at this point: nothing else reads the environment concurrently.
-    std::env::set_var("RAYON_NUM_THREADS", n.to_string());
-    Ok(n)
+    #[command(flatten)]
+    threads: super::args::Threads,
 }
 
 fn model_config(args: &Args) -> anyhow::Result<Config> {
@@ -140,7 +118,7 @@ fn resume_dir(path: &Path) -> anyhow::Result<PathBuf> {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let threads = set_threads(args.threads)?;
+    let threads = args.threads.set()?;
     let mut trainer = match &args.resume {
         Some(p) => {
             let dir = resume_dir(p)?;
@@ -156,7 +134,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     beta1: 0.9,
                     beta2: 0.999,
                     eps: 1e-8,
-                    warmup_steps: args.warmup,
+                    warmup_steps: args.warmup_steps,
                     total_steps: args.steps,
                     min_lr: args.min_lr,
                     clip_norm: (args.clip > 0.0).then_some(args.clip),
@@ -166,7 +144,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 data: DataSource::from_args(&args.data, args.plain_data)?
                     .with_fault_scale(args.fault_scale),
                 val_seed: args.val_seed,
-                val_count: args.val_count,
+                val_count: args.val_synthetic,
                 val_every: args.val_every,
                 checkpoint_every: args.checkpoint_every,
                 init_from: args.init.clone(),

@@ -1,3 +1,5 @@
-//! What the client commands share with the server: the encoding of scenes and maps as requests.
+//! What the client commands share with each other and with the server: how they connect (address,
+//! TLS, bearer token) and the encoding of scenes and maps as requests.
 
+pub mod connect;
 pub mod encode;

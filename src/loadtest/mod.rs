@@ -36,7 +36,7 @@ pub use prom::ServerView;
 pub use report::{Latency, Report};
 pub use workload::Source;
 
-use crate::serve::client::{AuthChannel, Client, ClientSecurity};
+use crate::client::connect::{AuthChannel, Client, ClientSecurity};
 use crate::serve::error::code_label;
 use crate::serve::pb::predictor_client::PredictorClient;
 use crate::serve::pb::{self, SceneRequest, SceneResponse};

@@ -1,5 +1,7 @@
 //! Service configuration: flags of `lanet serve`, each also read from a `LANET_*` environment
 //! variable (a flag wins over the variable), with defaults that serve a single machine sensibly.
+//! Listen addresses are `host:port` (TLS comes from `--tls-cert`, not from a scheme); durations
+//! carry their unit (`30s`, `1ms`: `crate::duration`).
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -13,8 +15,9 @@ use super::queue::BatchPolicy;
 
 #[derive(Clone, Debug, clap::Args)]
 pub struct ServeConfig {
-    /// gRPC listen address. Loopback unless told otherwise: a container or a host that serves
-    /// others sets `0.0.0.0:50051` (the image does).
+    /// gRPC listen address, `host:port` (the variable the client commands read too). Loopback
+    /// unless told otherwise: a container or a host that serves others sets `0.0.0.0:50051` (the
+    /// image does).
     #[arg(long, env = "LANET_ADDR", default_value = "127.0.0.1:50051")]
     pub addr: SocketAddr,
     /// Prometheus `/metrics` listen address (plain HTTP, no authentication): loopback unless told
@@ -55,16 +58,17 @@ pub struct ServeConfig {
     /// `lanet_connections_refused_total`). Lowered at start to what the open-file limit allows.
     #[arg(long, env = "LANET_MAX_CONNECTIONS", default_value_t = 1024, value_parser = clap::value_parser!(u32).range(1..))]
     pub max_connections: u32,
-    /// Seconds a connection may stay silent with no call open before it is closed.
-    #[arg(long, env = "LANET_IDLE_TIMEOUT_S", default_value_t = 120.0)]
-    pub idle_timeout_s: f64,
+    /// How long a connection may stay silent with no call open before it is closed.
+    #[arg(long, env = "LANET_IDLE_TIMEOUT", value_name = "DURATION", default_value = "120s", value_parser = crate::duration::parse)]
+    pub idle_timeout: Duration,
     /// Model workers: each runs whole batches on its own threads, all sharing one copy of the
-    /// weights. 0: one per core divided by `--threads-per-worker`.
+    /// weights. 0: one per core divided by `--threads`.
     #[arg(long, env = "LANET_WORKERS", default_value_t = 0)]
     pub workers: u32,
-    /// Threads inside each worker's forward (candle's ops, the matmuls). The shipped model gains
-    /// little from a second thread inside one forward, much from a second worker.
-    #[arg(long, env = "LANET_THREADS_PER_WORKER", default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+    /// Compute threads of each forward (candle's ops, the matmuls), as `--threads` of `lanet
+    /// train` / `eval` / `bench`, here per model worker. The shipped model gains little from a
+    /// second thread inside one forward, much from a second worker.
+    #[arg(long = "threads", value_name = "N", alias = "threads-per-worker", env = "LANET_THREADS", default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
     pub threads_per_worker: u32,
     /// Most scenes in one model batch. A batched forward is not linear in its size on CPU: with
     /// `small` weights 2–4 scenes cost less per scene than one alone and 8 twice as much per scene,
@@ -74,10 +78,10 @@ pub struct ServeConfig {
     /// Most agents in one model batch (a single larger scene still runs, alone).
     #[arg(long, env = "LANET_MAX_BATCH_AGENTS", default_value_t = 512, value_parser = clap::value_parser!(u32).range(1..))]
     pub max_batch_agents: u32,
-    /// Milliseconds a scene may wait for a fuller batch while the model is idle (0: none; batches
-    /// still grow while the model is busy).
-    #[arg(long, env = "LANET_MAX_WAIT_MS", default_value_t = 1)]
-    pub max_wait_ms: u64,
+    /// How long a scene may wait for a fuller batch while the model is idle (`0s`: not at all;
+    /// batches still grow while the model is busy).
+    #[arg(long, env = "LANET_MAX_WAIT", value_name = "DURATION", default_value = "1ms", value_parser = crate::duration::parse)]
+    pub max_wait: Duration,
     /// Scenes the server holds at once, arrival to answer (waiting to prepare, preparing, queued, in
     /// the model); a scene arriving beyond it is refused at once with RESOURCE_EXHAUSTED.
     #[arg(long, env = "LANET_QUEUE_CAPACITY", default_value_t = 256, value_parser = clap::value_parser!(u32).range(1..))]
@@ -109,17 +113,17 @@ pub struct ServeConfig {
     /// is answered (backpressure through HTTP/2 flow control).
     #[arg(long, env = "LANET_STREAM_IN_FLIGHT", default_value_t = 32, value_parser = clap::value_parser!(u32).range(1..))]
     pub stream_in_flight: u32,
-    /// Longest unary call, seconds (a shorter grpc-timeout from the client wins).
-    #[arg(long, env = "LANET_REQUEST_TIMEOUT_S", default_value_t = 30.0)]
-    pub request_timeout_s: f64,
-    /// On SIGTERM: seconds health reports NOT_SERVING while the server still serves as usual, so that
-    /// load balancers stop sending before the listener closes (Ctrl-C skips it).
-    #[arg(long, env = "LANET_DRAIN_GRACE_S", default_value_t = 5.0)]
-    pub drain_grace_s: f64,
-    /// After the grace: seconds to wait for open calls and queued scenes before exiting anyway (the
-    /// server exits as soon as they are done).
-    #[arg(long, env = "LANET_DRAIN_TIMEOUT_S", default_value_t = 30.0)]
-    pub drain_timeout_s: f64,
+    /// Longest unary call (a shorter grpc-timeout from the client wins).
+    #[arg(long, env = "LANET_REQUEST_TIMEOUT", value_name = "DURATION", default_value = "30s", value_parser = crate::duration::parse)]
+    pub request_timeout: Duration,
+    /// On SIGTERM: how long health reports NOT_SERVING while the server still serves as usual, so
+    /// that load balancers stop sending before the listener closes (Ctrl-C skips it).
+    #[arg(long, env = "LANET_DRAIN_GRACE", value_name = "DURATION", default_value = "5s", value_parser = crate::duration::parse)]
+    pub drain_grace: Duration,
+    /// After the grace: how long to wait for open calls and queued scenes before exiting anyway
+    /// (the server exits as soon as they are done).
+    #[arg(long, env = "LANET_DRAIN_TIMEOUT", value_name = "DURATION", default_value = "30s", value_parser = crate::duration::parse)]
+    pub drain_timeout: Duration,
     /// Largest accepted request message, MiB.
     #[arg(long, env = "LANET_MAX_MESSAGE_MIB", default_value_t = 64)]
     pub max_message_mib: u32,
@@ -148,12 +152,12 @@ impl Default for ServeConfig {
             auth_tokens: Vec::new(),
             auth_exempt_health: true,
             max_connections: 1024,
-            idle_timeout_s: 120.0,
+            idle_timeout: Duration::from_secs(120),
             workers: 0,
             threads_per_worker: 1,
             max_batch_scenes: 4,
             max_batch_agents: 512,
-            max_wait_ms: 1,
+            max_wait: Duration::from_millis(1),
             queue_capacity: 256,
             queue_max_mib: 1024,
             prepare_workers: 0,
@@ -162,9 +166,9 @@ impl Default for ServeConfig {
             map_cache_capacity: 64,
             max_concurrent_requests: 512,
             stream_in_flight: 32,
-            request_timeout_s: 30.0,
-            drain_grace_s: 5.0,
-            drain_timeout_s: 30.0,
+            request_timeout: Duration::from_secs(30),
+            drain_grace: Duration::from_secs(5),
+            drain_timeout: Duration::from_secs(30),
             max_message_mib: 64,
             max_agents: limits.max_agents,
             max_map_elements: limits.max_elements,
@@ -178,11 +182,11 @@ impl ServeConfig {
         BatchPolicy {
             max_scenes: self.max_batch_scenes as usize,
             max_agents: self.max_batch_agents as usize,
-            max_wait: Duration::from_millis(self.max_wait_ms),
+            max_wait: self.max_wait,
         }
     }
 
-    /// Model workers: `--workers`, or one per core divided by `--threads-per-worker`.
+    /// Model workers: `--workers`, or one per core divided by `--threads`.
     pub fn workers(&self) -> usize {
         match self.workers {
             0 => (cores() / self.threads_per_worker.max(1) as usize).max(1),
@@ -216,21 +220,20 @@ impl ServeConfig {
         }
     }
 
-    /// Checks what clap's parsers cannot (durations given as seconds).
+    /// Checks what clap's parsers cannot (durations in range, flags that need each other).
     pub fn check(&self) -> anyhow::Result<()> {
-        if !(self.drain_grace_s.is_finite() && (0.0..1.0e6).contains(&self.drain_grace_s)) {
-            anyhow::bail!(
-                "--drain-grace-s: {} is not a number of seconds from 0 to 1e6",
-                self.drain_grace_s
-            );
-        }
-        for (name, value) in [
-            ("--request-timeout-s", self.request_timeout_s),
-            ("--drain-timeout-s", self.drain_timeout_s),
-            ("--idle-timeout-s", self.idle_timeout_s),
+        // Deadlines are instants `now + duration`: bounded far below where that could overflow.
+        let longest = Duration::from_secs(1_000_000);
+        for (name, value, zero_allowed) in [
+            ("--drain-grace", self.drain_grace, true),
+            ("--max-wait", self.max_wait, true),
+            ("--request-timeout", self.request_timeout, false),
+            ("--drain-timeout", self.drain_timeout, false),
+            ("--idle-timeout", self.idle_timeout, false),
         ] {
-            if !(value.is_finite() && value > 0.0 && value < 1.0e6) {
-                anyhow::bail!("{name}: {value} is not a positive number of seconds below 1e6");
+            if value >= longest || (value.is_zero() && !zero_allowed) {
+                let range = if zero_allowed { "from 0s" } else { "above 0s" };
+                anyhow::bail!("{name}: {value:?} is not a duration {range} and below 1000000s");
             }
         }
         match (&self.tls_cert, &self.tls_key) {
@@ -280,15 +283,22 @@ mod tests {
     #[test]
     fn bad_values_are_refused_with_the_flag_name() {
         assert!(Cli::try_parse_from(["lanet", "--max-batch-scenes", "0"]).is_err());
+        assert!(Cli::try_parse_from(["lanet", "--request-timeout", "30"]).is_err());
+        let parsed =
+            Cli::try_parse_from(["lanet", "--request-timeout", "1.5s", "--max-wait", "0s"])
+                .unwrap()
+                .config;
+        assert_eq!(parsed.request_timeout, Duration::from_millis(1500));
+        assert!(parsed.check().is_ok());
         let c = ServeConfig {
-            drain_timeout_s: f64::NAN,
+            drain_timeout: Duration::ZERO,
             ..ServeConfig::default()
         };
         assert!(c
             .check()
             .unwrap_err()
             .to_string()
-            .contains("--drain-timeout-s"));
+            .contains("--drain-timeout"));
         let c = ServeConfig {
             tls_cert: Some("cert.pem".into()),
             ..ServeConfig::default()

@@ -24,7 +24,6 @@ pub mod auth;
 pub mod backend;
 pub mod batcher;
 pub mod calls;
-pub mod client;
 pub mod config;
 pub mod convert;
 pub mod engine;

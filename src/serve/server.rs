@@ -3,10 +3,10 @@
 //! shutdown.
 //!
 //! Shutdown (SIGTERM, or [`Server::shutdown`]): health reports NOT_SERVING at once while everything
-//! else serves on for the grace (`--drain-grace-s`), so that load balancers stop sending; then the
+//! else serves on for the grace (`--drain-grace`), so that load balancers stop sending; then the
 //! drain: the listener closes, new scenes are answered UNAVAILABLE, `Predict` streams answer what they
 //! have read and end UNAVAILABLE, health `Watch` streams end, queued scenes run; the process exits as
-//! soon as that is done (at the latest after `--drain-timeout-s`).
+//! soon as that is done (at the latest after `--drain-timeout`).
 
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
@@ -211,7 +211,7 @@ impl Server {
             tokio::spawn(health.serve_with_incoming(incoming))
         });
         let router = builder
-            .timeout(Duration::from_secs_f64(config.request_timeout_s))
+            .timeout(config.request_timeout)
             .trace_fn(|request| tracing::info_span!("grpc", path = %request.uri().path()))
             .layer(layers)
             .add_service(health)
@@ -237,7 +237,7 @@ impl Server {
         );
 
         let (stop, stopped) = oneshot::channel::<Duration>();
-        let drain = Duration::from_secs_f64(config.drain_timeout_s);
+        let drain = config.drain_timeout;
         let done = tokio::spawn(async move {
             // Shutdown: report NOT_SERVING and serve on for the grace; then refuse new scenes, end
             // the streams, stop accepting calls and let open ones finish (bounded by the drain
@@ -282,7 +282,7 @@ impl Server {
             probe_addr,
             telemetry,
             stop: Some(stop),
-            grace: Duration::from_secs_f64(config.drain_grace_s),
+            grace: config.drain_grace,
             done,
         })
     }
@@ -368,7 +368,7 @@ fn transport(config: &ServeConfig, telemetry: &Telemetry) -> anyhow::Result<Tran
         auth,
         limits: ConnLimits {
             max_connections,
-            idle_timeout: Duration::from_secs_f64(config.idle_timeout_s),
+            idle_timeout: config.idle_timeout,
         },
         tokens: tokens.len(),
     })

@@ -1,6 +1,8 @@
 //! Helpers shared by the integration tests (each test binary uses some of them).
 #![allow(dead_code)]
 
+pub mod serving;
+
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 use lanet::graph::{SceneFeatures, SceneInputs, Targets};

@@ -62,9 +62,17 @@ def exported_names():
 def server_env_vars():
     """LANET_* variables the binary reads (clap `env = "…"` attributes)."""
     found = set()
-    for path in list((ROOT / "src/cli").glob("*.rs")) + list((ROOT / "src/serve").glob("*.rs")):
+    for path in [p for d in ("src/cli", "src/serve", "src/client") for p in (ROOT / d).glob("*.rs")]:
         found |= set(re.findall(r'env = "(LANET_[A-Z0-9_]+)"', path.read_text()))
     return found
+
+
+def seconds(duration):
+    """Seconds of a duration as lanet reads it: a number with its unit (`30s`, `500ms`, `2m`)."""
+    match = re.fullmatch(r"\s*([0-9.]+)\s*(ms|s|m|min|h)\s*", str(duration))
+    if not match:
+        raise ValueError(f"{duration!r} is not a duration like 30s")
+    return float(match[1]) * {"ms": 1e-3, "s": 1.0, "m": 60.0, "min": 60.0, "h": 3600.0}[match[2]]
 
 
 def query_metrics(expr):
@@ -156,7 +164,7 @@ def check_compose():
         if not str(port).startswith("127.0.0.1:"):
             fail(rel(path), f"lanet publishes {port} on every host interface (use 127.0.0.1:…)")
     grace = lanet.get("stop_grace_period", "10s")
-    drain = float(env.get("LANET_DRAIN_TIMEOUT_S", 30))
+    drain = seconds(env.get("LANET_DRAIN_TIMEOUT", "30s"))
     if not (str(grace).endswith("s") and float(str(grace)[:-1]) > drain):
         fail(rel(path), f"stop_grace_period {grace} does not exceed the drain timeout {drain} s")
 
@@ -293,7 +301,7 @@ def check_k8s():
             fail("deploy/k8s/configmap.yaml", f"sets {key}, which the server does not read")
     pod = objects["Deployment"]["spec"]["template"]
     container = pod["spec"]["containers"][0]
-    drain = float(config.get("LANET_DRAIN_TIMEOUT_S", 30))
+    drain = seconds(config.get("LANET_DRAIN_TIMEOUT", "30s"))
     pre_stop = container.get("lifecycle", {}).get("preStop", {}).get("exec", {}).get("command", [])
     pre_stop_s = float(pre_stop[-1]) if pre_stop and pre_stop[0] == "sleep" else 0.0
     grace = pod["spec"].get("terminationGracePeriodSeconds", 30)

@@ -55,7 +55,7 @@ token="integration-$(od -An -N16 -tx1 /dev/urandom | tr -d ' \n')"
 LANET_AUTH_TOKENS="$token" RUST_LOG=warn "$lanet" serve --addr "$grpc" --metrics-addr "$metrics" \
   > "$work/lanet.log" 2>&1 &
 pids+=("$!")
-wait_for 90 "lanet health SERVING on $grpc" "$lanet" health --addr "$grpc" --timeout-s 1
+wait_for 90 "lanet health SERVING on $grpc" "$lanet" health --addr "$grpc" --timeout 1s
 note "lanet serve SERVING on $grpc, /metrics on $metrics"
 
 curl -sf --max-time 5 "http://$metrics/metrics" > "$work/metrics-before.txt" || die "GET /metrics failed"

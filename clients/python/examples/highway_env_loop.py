@@ -8,7 +8,7 @@
 
 It prints minADE6 / minFDE6 / miss rate of the forecasts (K = 6) and minFDE of the most probable
 mode, beside a constant-velocity extrapolation, over the vehicles that drove on for the 6 s after
-each forecast. ``--json FILE`` writes the same numbers for scripts.
+each forecast. ``--json-out FILE`` writes the same numbers for scripts.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ def main() -> int:
         default=1.0,
         help="multiply every vehicle's speed by this (0.5: urban speeds, 10-15 m/s)",
     )
-    parser.add_argument("--json", help="also write the scores to this file")
+    parser.add_argument("--json-out", metavar="FILE", help="also write the scores to this file")
     args = parser.parse_args()
 
     env = gym.make(
@@ -84,8 +84,8 @@ def main() -> int:
           f"  MR6 {s.miss_rate6:5.3f}  minFDE1 {s.min_fde1:6.2f} m")
     print(f"  constant velocity   ADE    {s.cv_ade:6.2f} m   FDE    {s.cv_fde:6.2f} m"
           f"  MR  {s.cv_miss_rate:5.3f}")
-    if args.json:
-        with open(args.json, "w") as out:
+    if args.json_out:
+        with open(args.json_out, "w") as out:
             json.dump({"model_id": info.model_id, "args": vars(args), "wall_s": wall, **s.as_dict()},
                       out, indent=2)
     return 0 if s.count else 1
