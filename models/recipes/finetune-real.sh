@@ -25,14 +25,14 @@ export RAYON_NUM_THREADS=1
 "$LANET" train --out "$OUT" --init "$INIT" \
   --data synthetic:10000000@1 --data av2:tests/data/av2/extra@1 \
   --val-av2 tests/data/av2/scenarios \
-  --steps 320 --batch-size 4 --lr 5e-4 --min-lr 1e-5 --warmup 20 --clip 5 \
-  --val-count 32 --val-seed 1000000000 --val-every 100 --checkpoint-every 50 --threads 1
+  --steps 320 --batch-size 4 --lr 5e-4 --min-lr 1e-5 --warmup-steps 20 --clip 5 \
+  --val-synthetic 32 --val-seed 1000000000 --val-every 100 --checkpoint-every 50 --threads 1
 
 "$LANET" train --out "$OUT-2" --init "$OUT" \
   --data synthetic:20000000@1 --data av2:tests/data/av2/extra@1 --fault-scale 3 \
   --val-av2 tests/data/av2/scenarios \
-  --steps 300 --batch-size 4 --lr 3e-4 --min-lr 1e-5 --warmup 10 --clip 5 \
-  --val-count 32 --val-seed 1000000000 --val-every 100 --checkpoint-every 50 --threads 1
+  --steps 300 --batch-size 4 --lr 3e-4 --min-lr 1e-5 --warmup-steps 10 --clip 5 \
+  --val-synthetic 32 --val-seed 1000000000 --val-every 100 --checkpoint-every 50 --threads 1
 
 # Stretch 3: the heading repair (docs/MODEL.md §1.3) switched on, and the mode probabilities trained at
 # each agent's last observed future step. It starts from stretch 2's weights with the repair in the
@@ -41,5 +41,5 @@ export RAYON_NUM_THREADS=1
 "$LANET" train --out "$OUT-3" --init "$OUT-2" --model-config models/lanet-small/config.json \
   --data synthetic:30000000@1 --data av2:tests/data/av2/extra@1 --fault-scale 3 --cls-at last-observed \
   --val-av2 tests/data/av2/scenarios \
-  --steps 400 --batch-size 4 --lr 3e-4 --min-lr 1e-5 --warmup 10 --clip 5 \
-  --val-count 32 --val-seed 1000000000 --val-every 100 --checkpoint-every 50 --threads 1
+  --steps 400 --batch-size 4 --lr 3e-4 --min-lr 1e-5 --warmup-steps 10 --clip 5 \
+  --val-synthetic 32 --val-seed 1000000000 --val-every 100 --checkpoint-every 50 --threads 1

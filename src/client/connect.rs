@@ -1,5 +1,5 @@
-//! The client side of the server's transport security, shared by `lanet health`, `lanet predict` and
-//! `lanet loadtest`: TLS (optionally mutual) and the bearer token sent with every call.
+//! How the client commands (`lanet health`, `lanet predict`, `lanet loadtest`) reach a server: its
+//! address, TLS (optionally mutual) and the bearer token sent with every call.
 
 use std::path::PathBuf;
 
@@ -8,9 +8,21 @@ use tonic::metadata::{Ascii, MetadataValue};
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Channel, Endpoint};
 
-use super::auth::Token;
-use super::pb::predictor_client::PredictorClient;
-use super::tls;
+use crate::serve::auth::{self, Token};
+use crate::serve::pb::predictor_client::PredictorClient;
+use crate::serve::tls;
+
+/// The server a client command talks to: `--addr` (or `LANET_ADDR`, the variable `lanet serve` listens
+/// on) and how to connect to it.
+#[derive(Clone, Debug, clap::Args)]
+pub struct Connect {
+    /// The server's gRPC address: `host:port` (`https://` with `--tls-ca`, else `http://`), or
+    /// `http://host:port` / `https://host:port`.
+    #[arg(long, env = "LANET_ADDR", default_value = "127.0.0.1:50051")]
+    pub addr: String,
+    #[command(flatten)]
+    pub security: ClientSecurity,
+}
 
 /// How a client connects: flags of the client commands, each also read from a `LANET_*` variable.
 #[derive(Clone, Debug, Default, clap::Args)]
@@ -104,7 +116,7 @@ impl ClientSecurity {
     pub fn bearer(&self) -> anyhow::Result<BearerToken> {
         let token = match (&self.token, &self.token_file) {
             (Some(token), _) => token.clone(),
-            (None, Some(path)) => super::auth::read_token_file(path)?.swap_remove(0),
+            (None, Some(path)) => auth::read_token_file(path)?.swap_remove(0),
             (None, None) => return Ok(BearerToken(None)),
         };
         let value = format!("Bearer {}", token.as_str())
