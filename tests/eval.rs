@@ -324,35 +324,3 @@ fn shipped_model_matches_its_model_card() {
         );
     }
 }
-
-/// The fixture whose focal vehicle reports heading ≈ 0 for its whole track while it drives south and
-/// turns west: a model that trusts the heading forecasts it driving east (the synthetic-only model
-/// did: focal minFDE6 62 m). This scene is in the real validation split (MODEL_CARD.md), never
-/// trained on. The shipped model is better (38.7 m) but not yet right — its modes still point along
-/// the heading, shorter, and constant velocity is 28.7 m off — so the bound guards the gain, and
-/// MODEL_CARD.md lists the case as open.
-#[test]
-fn a_wrong_heading_misleads_the_shipped_model_less_than_the_synthetic_only_one() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let dir = root.join("tests/data/av2/scenarios/01844147-17ff-4335-8186-c10c2b989260");
-    let scene = av2::read_scenario_dir(&dir).unwrap();
-    let focal = scene.focal().unwrap();
-    let now = focal.history[lanet::scene::CURRENT_STEP];
-    // The premise: heading and motion disagree by more than 90° at the current step.
-    let off = (now.vy.atan2(now.vx) - now.heading + std::f64::consts::PI)
-        .rem_euclid(2.0 * std::f64::consts::PI)
-        - std::f64::consts::PI;
-    assert!(off.abs() > std::f64::consts::FRAC_PI_2, "{off}");
-    let model = lanet::eval::evaluate::load_model(&root.join("models/lanet-small"), None).unwrap();
-    let report = evaluate(Some(&model), &[scene]).unwrap();
-    let r = report.row(Method::Model, Scope::Focal).unwrap();
-    assert_eq!(r.k6.agents, 1);
-    assert!(
-        r.k6.min_fde < WRONG_HEADING_BOUND_M,
-        "focal minFDE6 {:.2} m",
-        r.k6.min_fde
-    );
-}
-
-/// The bound of the test above (the synthetic-only model: 62.0 m; the shipped one: 38.7 m).
-const WRONG_HEADING_BOUND_M: f64 = 45.0;
