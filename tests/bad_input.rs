@@ -6,7 +6,7 @@
 
 use std::marker::PhantomData;
 use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
@@ -19,6 +19,7 @@ use prost::bytes::BufMut;
 use prost::Message;
 
 mod common;
+use common::recorded::{crop, inline_map as map_of, keep_relations_within, recorded};
 use common::serving::{bounded, channel, client, loopback, start_with, tiny_random, LIMIT};
 use tonic::codec::{Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
 use tonic::codegen::http::uri::PathAndQuery;
@@ -54,39 +55,20 @@ async fn start(config: &ServeConfig) -> Server {
 /// The smallest recorded scene, cut to the 4 agents observed now nearest its first one and at most
 /// 20 map elements near them, plus a crosswalk (so that every map field has an instance).
 fn good_scene() -> pb::SceneRequest {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/recorded");
-    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
-        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|x| x == "pb"))
-        .collect();
-    files.sort();
-    let req = files
-        .iter()
-        .map(|p| pb::SceneRequest::decode(std::fs::read(p).unwrap().as_slice()).unwrap())
+    let smallest = recorded()
+        .into_iter()
+        .map(|(_, r)| r)
         .min_by_key(|r| r.encoded_len())
         .expect("no recorded scenes");
-    let now = |a: &pb::Agent| a.history.last().filter(|s| !s.missing).map(|s| (s.x, s.y));
-    let (cx, cy) = req.agents.iter().find_map(now).unwrap();
-    let near = |x: f64, y: f64, r: f64| (x - cx).hypot(y - cy) < r;
-    let mut out = req.clone();
+    let mut out = crop(&smallest, 4);
     out.request_id = "good".into();
-    out.agents = req
-        .agents
-        .iter()
-        .filter(|a| now(a).is_some_and(|(x, y)| near(x, y, 30.0)))
-        .take(4)
-        .cloned()
-        .collect();
-    let Some(MapSource::Map(mut map)) = req.map_source.clone() else {
+    let now = |a: &pb::Agent| a.history.last().filter(|s| !s.missing).map(|s| (s.x, s.y));
+    let (cx, cy) = out.agents.iter().find_map(now).unwrap();
+    let Some(MapSource::Map(mut map)) = out.map_source.take() else {
         panic!("recordings carry their map inline")
     };
-    map.elements
-        .retain(|e| e.points.iter().any(|p| near(p.x, p.y, 40.0)));
     map.elements.truncate(20);
-    let ids: std::collections::HashSet<u64> = map.elements.iter().map(|e| e.id).collect();
-    map.relations
-        .retain(|r| ids.contains(&r.from_id) && ids.contains(&r.to_id));
+    keep_relations_within(&mut map);
     let p = |x: f64, y: f64| pb::Point {
         x: cx + x,
         y: cy + y,
@@ -105,13 +87,6 @@ fn good_scene() -> pb::SceneRequest {
 }
 
 const CROSSWALK_ID: u64 = 9_000_001;
-
-fn map_of(req: &pb::SceneRequest) -> &pb::Map {
-    match &req.map_source {
-        Some(MapSource::Map(m)) => m,
-        _ => panic!("inline map expected"),
-    }
-}
 
 fn map_mut(req: &mut pb::SceneRequest) -> &mut pb::Map {
     match &mut req.map_source {

@@ -273,3 +273,57 @@ fn renamed_variables_and_bare_durations_are_refused_by_name() {
     );
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
 }
+
+/// `record`, `inspect --stats` and `eval --av2` find the scenario folders of a path the same way: the
+/// folder itself, or its sub-folders; a file is refused by name.
+#[test]
+fn a_folder_of_scenarios_is_read_alike_by_every_command() {
+    let fixtures = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/av2/scenarios");
+    let count = std::fs::read_dir(fixtures)
+        .unwrap()
+        .filter(|e| e.as_ref().unwrap().path().is_dir())
+        .count();
+    assert!(count >= 2, "{fixtures}: too few scenario folders");
+    let out = tempfile::tempdir().unwrap();
+    let recorded = lanet(&[
+        "record",
+        "--out",
+        out.path().to_str().unwrap(),
+        "--av2",
+        fixtures,
+    ]);
+    assert!(
+        recorded.status.success(),
+        "{}",
+        String::from_utf8_lossy(&recorded.stderr)
+    );
+    assert_eq!(std::fs::read_dir(out.path()).unwrap().count(), count);
+    let stats = lanet(&["inspect", "--stats", "--json", fixtures]);
+    assert!(
+        stats.status.success(),
+        "{}",
+        String::from_utf8_lossy(&stats.stderr)
+    );
+    let json: serde_json::Value = serde_json::from_slice(&stats.stdout).unwrap();
+    assert!(json.is_object(), "{json}");
+    let file = concat!(env!("CARGO_MANIFEST_DIR"), "/Cargo.toml");
+    for args in [
+        vec![
+            "record",
+            "--out",
+            out.path().to_str().unwrap(),
+            "--av2",
+            file,
+        ],
+        vec!["inspect", "--stats", file],
+        vec!["eval", "--av2", file],
+    ] {
+        let refused = lanet(&args);
+        let stderr = String::from_utf8_lossy(&refused.stderr);
+        assert!(!refused.status.success(), "{args:?} accepted a file");
+        assert!(
+            stderr.contains("Cargo.toml: not a folder"),
+            "{args:?}: {stderr}"
+        );
+    }
+}

@@ -5,19 +5,17 @@
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
-use std::path::Path;
 use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use lanet::serve::lanet_backend::{LanetBackend, LanetInput};
+use lanet::serve::pb;
 use lanet::serve::pb::predictor_client::PredictorClient;
-use lanet::serve::pb::{self, scene_request::MapSource};
 use lanet::serve::{
     AgentForecast, Backend, BatchOutput, Mode, SceneOutput, ServeConfig, Server, Work,
 };
-use prost::Message;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
@@ -27,6 +25,7 @@ use tonic_health::pb::health_client::HealthClient;
 use tonic_health::pb::HealthCheckRequest;
 
 mod common;
+use common::recorded::{crop, recording};
 use common::serving::{
     bounded, channel, client, get_metrics, loopback, tiny_loaded, tiny_model_dir as model_dir,
     Gate, LIMIT,
@@ -55,32 +54,7 @@ fn metric_sum(text: &str, fragments: &[&str]) -> f64 {
 
 /// A recorded AV2 scene cut down to a few agents and the map near them (quick to prepare and run).
 fn small_scene() -> pb::SceneRequest {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/data/recorded/av2-000f20cc-2507-4d6e-9490-73cf07e66eb3.pb");
-    let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let req = pb::SceneRequest::decode(bytes.as_slice()).unwrap();
-    let now = |a: &pb::Agent| a.history.last().filter(|s| !s.missing).map(|s| (s.x, s.y));
-    let (cx, cy) = req.agents.iter().find_map(now).unwrap();
-    let near = |x: f64, y: f64, r: f64| (x - cx).hypot(y - cy) < r;
-    let mut out = req.clone();
-    out.agents = req
-        .agents
-        .iter()
-        .filter(|a| now(a).is_some_and(|(x, y)| near(x, y, 30.0)))
-        .take(4)
-        .cloned()
-        .collect();
-    let Some(MapSource::Map(map)) = &req.map_source else {
-        panic!("recordings carry their map inline")
-    };
-    let mut map = map.clone();
-    map.elements
-        .retain(|e| e.points.iter().any(|p| near(p.x, p.y, 40.0)));
-    let ids: std::collections::HashSet<u64> = map.elements.iter().map(|e| e.id).collect();
-    map.relations
-        .retain(|r| ids.contains(&r.from_id) && ids.contains(&r.to_id));
-    out.map_source = Some(MapSource::Map(map));
-    out
+    crop(&recording("av2-000f20cc-2507-4d6e-9490-73cf07e66eb3"), 4)
 }
 
 // ---------------------------------------------------------------- backends the tests can slow or hold

@@ -19,6 +19,7 @@ use tonic::transport::Channel;
 use tonic::Code;
 
 mod common;
+use common::recorded::{crop, inline_map, recorded};
 use common::serving::{
     bounded, client, get_metrics, loopback, start_with, tiny, tiny_loaded as loaded,
     tiny_model_dir as model_dir, Gate, LIMIT,
@@ -53,24 +54,6 @@ const SYNTH_SEEDS: std::ops::Range<u64> = 0..3;
 /// The request `lanet record` writes for a scene.
 fn record(name: &str, scene: &Scene) -> pb::SceneRequest {
     lanet::client::encode::record_scene(scene, name, &lanet::scene::Limits::default()).unwrap()
-}
-
-fn recorded() -> Vec<(String, pb::SceneRequest)> {
-    let dir = data().join("recorded");
-    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
-        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|x| x == "pb"))
-        .collect();
-    files.sort();
-    files
-        .into_iter()
-        .map(|p| {
-            let name = p.file_stem().unwrap().to_string_lossy().into_owned();
-            let bytes = std::fs::read(&p).unwrap();
-            (name, pb::SceneRequest::decode(bytes.as_slice()).unwrap())
-        })
-        .collect()
 }
 
 /// The AV2 recordings are what the fixtures convert to today, and the synthetic ones are valid
@@ -205,13 +188,6 @@ fn metric(text: &str, fragments: &[&str]) -> f64 {
     hits[0]
 }
 
-fn inline_map(req: &pb::SceneRequest) -> &pb::Map {
-    match &req.map_source {
-        Some(MapSource::Map(m)) => m,
-        _ => panic!("recordings carry their map inline"),
-    }
-}
-
 fn max_difference(a: &pb::SceneResponse, b: &pb::SceneResponse) -> f64 {
     assert_eq!(a.agents.len(), b.agents.len());
     let mut worst = 0.0f64;
@@ -235,30 +211,6 @@ fn max_difference(a: &pb::SceneResponse, b: &pb::SceneResponse) -> f64 {
 
 async fn start_gated(config: &ServeConfig, gate: &Gate) -> Server {
     start_with(config, loaded(), |b| gate.guard(b)).await
-}
-
-/// `req` cut down to a neighbourhood of its first current agent: at most `agents` agents observed now
-/// within 30 m, and the map elements with a point within 40 m (for tests that run many scenes).
-fn crop(req: &pb::SceneRequest, agents: usize) -> pb::SceneRequest {
-    let now = |a: &pb::Agent| a.history.last().filter(|s| !s.missing).map(|s| (s.x, s.y));
-    let (cx, cy) = req.agents.iter().find_map(now).unwrap();
-    let near = |x: f64, y: f64, r: f64| (x - cx).hypot(y - cy) < r;
-    let mut out = req.clone();
-    out.agents = req
-        .agents
-        .iter()
-        .filter(|a| now(a).is_some_and(|(x, y)| near(x, y, 30.0)))
-        .take(agents)
-        .cloned()
-        .collect();
-    let mut map = inline_map(req).clone();
-    map.elements
-        .retain(|e| e.points.iter().any(|p| near(p.x, p.y, 40.0)));
-    let ids: std::collections::HashSet<u64> = map.elements.iter().map(|e| e.id).collect();
-    map.relations
-        .retain(|r| ids.contains(&r.from_id) && ids.contains(&r.to_id));
-    out.map_source = Some(MapSource::Map(map));
-    out
 }
 
 /// A small recorded scene (the quickest to run).

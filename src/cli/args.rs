@@ -8,7 +8,10 @@
 //! - durations with their unit (`lanet::duration`), `--addr` / `LANET_ADDR` for the server's address
 //!   (`lanet::client::connect::Connect`).
 
+use std::path::{Path, PathBuf};
+
 use anyhow::Context;
+use lanet::scene::av2;
 
 /// `--threads`: how many threads a forward (and training's backward) runs on.
 #[derive(Clone, Debug, clap::Args)]
@@ -41,6 +44,29 @@ impl Threads {
         std::env::set_var("RAYON_NUM_THREADS", n.to_string());
         Ok(n)
     }
+}
+
+/// The scenario folders a path names: itself when it holds a scenario, else its sub-folders (a
+/// dataset split such as `<root>/val`), sorted.
+pub fn scenario_dirs(path: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    if !path.is_dir() {
+        anyhow::bail!(
+            "{}: not a folder (a scenario folder or a folder of them)",
+            path.display()
+        );
+    }
+    if av2::scenario_files(path).is_ok() {
+        return Ok(vec![path.to_path_buf()]);
+    }
+    let dirs = av2::Dataset::open(path, "")?.dirs().to_vec();
+    if dirs.is_empty() {
+        anyhow::bail!(
+            "{}: neither a scenario folder (scenario_<id>.parquet + log_map_archive_<id>.json) nor a \
+             folder of them",
+            path.display()
+        );
+    }
+    Ok(dirs)
 }
 
 /// `LANET_*` variables that were renamed: one still set would otherwise be ignored without a word.

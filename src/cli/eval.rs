@@ -11,6 +11,8 @@ use lanet::eval::submission::{self, Prediction};
 use lanet::scene::synth::{self, SynthConfig};
 use lanet::scene::{av2, AgentCategory, Limits, Scene};
 
+use super::args::scenario_dirs;
+
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Model folder (config.json + model.safetensors). Without it only the baselines are scored.
@@ -108,23 +110,6 @@ impl Worst {
         }
         Ok(())
     }
-}
-
-/// The scenario folders under `path`: itself when it holds a scenario, else its sub-folders.
-fn scenario_dirs(path: &Path) -> anyhow::Result<Vec<PathBuf>> {
-    if av2::scenario_files(path).is_ok() {
-        return Ok(vec![path.to_path_buf()]);
-    }
-    let root = path.parent().unwrap_or(Path::new("."));
-    let split = path
-        .file_name()
-        .and_then(|s| s.to_str())
-        .with_context(|| format!("{}: not a folder name", path.display()))?;
-    let ds = av2::Dataset::open(root, split)?;
-    if ds.is_empty() {
-        anyhow::bail!("{}: holds no scenario folder", path.display());
-    }
-    Ok(ds.dirs().to_vec())
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {

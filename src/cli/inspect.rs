@@ -10,6 +10,8 @@ use lanet::scene::stats::StatsBuilder;
 use lanet::scene::summary::SceneSummary;
 use lanet::scene::{ElementClass, Limits, Scene};
 
+use super::args::scenario_dirs;
+
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Scenario folders, `scenario_<id>.parquet` files (the map is looked up beside them),
@@ -33,28 +35,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         inspect(path, args.json)?;
     }
     Ok(())
-}
-
-/// The scenario folders under `path`: itself, or the scenario folders of a split.
-fn scenario_dirs(path: &Path) -> anyhow::Result<Vec<PathBuf>> {
-    if !path.is_dir() {
-        anyhow::bail!(
-            "{}: not a folder (--stats reads scenario folders or splits)",
-            path.display()
-        );
-    }
-    if av2::scenario_files(path).is_ok() {
-        return Ok(vec![path.to_path_buf()]);
-    }
-    let (root, split) = match (path.parent(), path.file_name().and_then(|n| n.to_str())) {
-        (Some(root), Some(split)) => (root, split),
-        _ => (path, ""),
-    };
-    let dirs = av2::Dataset::open(root, split)?.dirs().to_vec();
-    if dirs.is_empty() {
-        anyhow::bail!("{}: holds no scenario folders", path.display());
-    }
-    Ok(dirs)
 }
 
 fn print_stats(paths: &[PathBuf], json: bool) -> anyhow::Result<()> {

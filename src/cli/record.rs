@@ -10,6 +10,8 @@ use lanet::scene::synth::{self, SynthConfig};
 use lanet::scene::{av2, Limits};
 use prost::Message;
 
+use super::args::scenario_dirs;
+
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Output folder (created if missing).
@@ -55,30 +57,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     println!("wrote {written} request files to {}", args.out.display());
     Ok(())
-}
-
-/// `root` itself when it is a scenario folder, else its scenario subfolders (sorted).
-fn scenario_dirs(root: &Path) -> anyhow::Result<Vec<PathBuf>> {
-    if av2::scenario_files(root).is_ok() {
-        return Ok(vec![root.to_path_buf()]);
-    }
-    let mut dirs = Vec::new();
-    for entry in
-        std::fs::read_dir(root).with_context(|| format!("{}: cannot list", root.display()))?
-    {
-        let path = entry?.path();
-        if path.is_dir() && av2::scenario_files(&path).is_ok() {
-            dirs.push(path);
-        }
-    }
-    if dirs.is_empty() {
-        anyhow::bail!(
-            "{}: neither a scenario folder nor a folder of them",
-            root.display()
-        );
-    }
-    dirs.sort();
-    Ok(dirs)
 }
 
 fn write(out: &Path, name: &str, request: &lanet::serve::pb::SceneRequest) -> anyhow::Result<()> {
