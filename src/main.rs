@@ -26,7 +26,8 @@ fn keep_freed_pages() {
     }
 }
 
-/// How long candle's CPU worker threads spin for the next op before parking. candle's default (25 k
+/// How long candle's CPU worker threads (only with `CANDLE_NUM_THREADS` > 1, see below) spin for
+/// the next op before parking. candle's default (25 k
 /// spins) parks them between most of the forward's many small ops, and every unpark is a futex
 /// wake-up; 200 k keeps them awake across an op gap: the shipped model on the AV2-size synthetic
 /// scene, 2 threads, 3 interleaved pairs of `lanet bench` runs: 110/110/124 ms → 92/93/111 ms.
@@ -34,9 +35,21 @@ fn keep_freed_pages() {
 /// `CANDLE_BARRIER_POOL_SPIN_LIMIT` wins.
 const CANDLE_SPIN_LIMIT: &str = "200000";
 
+/// candle's elementwise ops run on a pool of their own (its "barrier pool", sized from
+/// `CANDLE_NUM_THREADS`, else RAYON_NUM_THREADS), beside rayon's pool that gemm and the model's
+/// kernels use: with 2 threads that is three busy threads on two cores, the barrier pool's worker
+/// spinning for the next op while rayon's two run the matmul that follows. One pool is the fix:
+/// candle's elementwise ops run on the calling thread (the forward's large ones are fused kernels
+/// on rayon's pool). qcnet, 2 threads, side by side: BENCHMARKS.md §1d. An explicit
+/// `CANDLE_NUM_THREADS` wins.
+const CANDLE_THREADS: &str = "1";
+
 fn main() -> std::process::ExitCode {
     keep_freed_pages();
-    // Before any thread exists and before candle's pool reads it on its first op.
+    // Before any thread exists and before candle's pool reads them on its first op.
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", CANDLE_THREADS);
+    }
     if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
         std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", CANDLE_SPIN_LIMIT);
     }

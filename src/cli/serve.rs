@@ -69,9 +69,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Ok(limit) => tracing::info!(open_files = limit, "open-file limit"),
         Err(e) => tracing::warn!(error = %e, "cannot raise the open-file limit"),
     }
-    // candle's ops, its matmul and the model's kernels read their thread count from
-    // RAYON_NUM_THREADS at every op (and candle's shared elementwise pool is sized from it once):
-    // each worker's forward gets `--threads-per-worker` threads. Unset, every matmul would also
+    // candle's matmul and the model's kernels read their thread count from RAYON_NUM_THREADS at
+    // every op: each worker's forward gets `--threads-per-worker` threads on its own rayon pool.
+    // candle's elementwise ops stay on the calling worker thread (CANDLE_NUM_THREADS = 1, as
+    // `main` sets it): candle's one shared pool for them would spin beside every worker's pool. Unset, every matmul would also
     // re-read /proc/cpuinfo (ARCHITECTURE.md, engineering notes). Set before any thread starts.
     let threads = args.config.threads_per_worker.to_string();
     if let Some(given) = std::env::var_os("RAYON_NUM_THREADS").filter(|v| *v != *threads) {
@@ -82,7 +83,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     std::env::set_var("RAYON_NUM_THREADS", &threads);
-    std::env::remove_var("CANDLE_NUM_THREADS");
+    std::env::set_var("CANDLE_NUM_THREADS", "1");
     let loaded = match &args.model {
         Some(dir) => load(dir, args.caip_theta)?,
         None if Path::new(DEFAULT_MODEL).join("model.safetensors").exists() => {
