@@ -4,7 +4,8 @@
 //! on the hottest path of the model. Optionally with the ReLU that follows most LayerNorms, and for
 //! G stacked inputs written side by side (the Fourier embedding's first LayerNorms).
 
-use super::parallel::uninit_row_blocks;
+use super::ops::{check, with_rows};
+use super::parallel::{uninit_row_blocks, uninit_rows};
 use super::simd::avx2_dispatch;
 use super::storage::f32_contiguous;
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
@@ -223,6 +224,38 @@ avx2_dispatch! {
     }
 }
 
+/// res + LayerNorm(x) · w + b for 2-D `res`, `x` [N, D] in one pass (the attention layer's residual
+/// connections around its post-norms): inference only, no backward. The arithmetic is the
+/// composed ops' (LayerNorm, then one add), so the two agree exactly.
+pub fn add_to_residual(res: &Tensor, x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let (n, d) = x.dims2()?;
+    let (w, b) = (w.to_vec1::<f32>()?, b.to_vec1::<f32>()?);
+    if w.len() != d || b.len() != d {
+        candle_core::bail!(
+            "layer norm: norm of width {} for rows of width {d}",
+            w.len()
+        );
+    }
+    let out = with_rows(res, "residual", |r| {
+        with_rows(x, "input", |xr| {
+            check(&r, n, d, "residual")?;
+            // SAFETY: every slot of each row is written.
+            Ok(unsafe {
+                uninit_rows(n, d, |i, row| {
+                    let xi = xr.row(i);
+                    let (mean, rstd) = row_stats(xi);
+                    for ((((o, &xv), &wv), &bv), &rv) in
+                        row.iter_mut().zip(xi).zip(&w).zip(&b).zip(r.row(i))
+                    {
+                        o.write(rv + ((xv - mean) * rstd * wv + bv));
+                    }
+                })
+            })
+        })
+    })?;
+    Tensor::from_vec(out, (n, d), x.device())
+}
+
 /// Sum of a row with 8 independent accumulators (lets the compiler vectorise a float reduction,
 /// which it may not reorder on its own).
 #[inline(always)]
@@ -354,6 +387,22 @@ mod tests {
             let c = g2.get(v.as_tensor()).unwrap();
             assert!(max(a, c) < 1e-4, "gradient differs by {}", max(a, c));
         }
+    }
+
+    /// res + LayerNorm(x) in one pass equals the norm then the add, bit for bit, also for a
+    /// residual whose rows lie apart (a column slice).
+    #[test]
+    fn add_to_residual_matches_norm_then_add() {
+        let dev = Device::Cpu;
+        let x = (Tensor::randn(0f32, 2.0, (300, 16), &dev).unwrap() + 1.0).unwrap();
+        let wide = Tensor::randn(0f32, 1.0, (300, 40), &dev).unwrap();
+        let res = wide.narrow(1, 8, 16).unwrap();
+        let w = Tensor::randn(1f32, 0.3, 16, &dev).unwrap();
+        let b = Tensor::randn(0f32, 0.3, 16, &dev).unwrap();
+        let ours = add_to_residual(&res, &x, &w, &b).unwrap();
+        let theirs = (&res + forward(&x, &w, &b, false).unwrap()).unwrap();
+        assert_eq!(max_abs_diff(&ours, &theirs), 0.0);
+        assert!(add_to_residual(&res, &x, &w.narrow(0, 0, 8).unwrap(), &b).is_err());
     }
 
     /// Throughput of the fused LayerNorm (+ReLU) on edge-sized inputs, 1 thread:

@@ -7,6 +7,7 @@
 //! * [`layer_norm`]: LayerNorm (+ ReLU, + stacked groups) with its backward;
 //! * [`fourier`]: the Fourier features op (with its backward) and the fused inference embedding;
 //! * [`ops`]: the edge-list attention ops with their backward (training);
+//! * [`gru`]: one GRU step's gates in one pass (inference);
 //! * [`attention`]: the fused inference kernels of an attention layer;
 //! * [`parallel`], [`simd`], [`storage`]: row-parallel loops over candle's thread pool, output
 //!   buffers without a zero-fill, the AVX2 dispatch, the f32 view of a CPU storage.
@@ -17,6 +18,7 @@
 pub mod attention;
 pub mod fourier;
 pub mod gemm;
+pub mod gru;
 pub mod layer_norm;
 pub mod ops;
 pub mod parallel;

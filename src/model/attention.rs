@@ -21,7 +21,7 @@ use super::edges::Edges;
 use super::layers::{dropout, linear, LayerNorm};
 use super::Mode;
 use crate::kernels::attention::{self as fused, Core, EdgeProjection};
-use crate::kernels::gemm::{linear_forward, matmul};
+use crate::kernels::gemm::{linear_forward, linear_relu_forward, matmul};
 use crate::kernels::ops::{
     EdgeScores, GatherAdd, HeadShape, SegmentAggregate, SegmentSoftmax, Segments,
 };
@@ -366,6 +366,16 @@ impl AttentionLayer {
             let g = candle_nn::ops::sigmoid(&(g_agg + g_dn)?)?;
             (&agg + g.mul(&(s - &agg)?)?)?
         };
+        if self.fused_runs(&agg, mode) {
+            // The residual adds and the ReLU fused into the ops before them (one pool of
+            // threads for the whole forward: candle's elementwise ops run on one thread).
+            let y = self
+                .postnorm
+                .add_to(x_dst, &linear_forward(&self.to_out, &u)?)?;
+            let h = linear_relu_forward(&self.ff1, &y.apply(&self.ff_prenorm)?)?;
+            let h = linear_forward(&self.ff2, &h)?;
+            return self.ff_postnorm.add_to(&y, &h);
+        }
         let y = (x_dst + linear_forward(&self.to_out, &u)?.apply(&self.postnorm)?)?;
         let h = linear_forward(&self.ff1, &y.apply(&self.ff_prenorm)?)?.relu()?;
         let h = linear_forward(&self.ff2, &dropout(&h, self.dropout, mode)?)?;

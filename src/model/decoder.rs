@@ -378,7 +378,7 @@ impl Decoder {
             .forward(Some(&traj.reshape((t * k * f, width))?), &[], mode)?
             .reshape((t * k, f, d))?;
         let h0 = self.traj_emb_h0.broadcast_as((t * k, d))?.contiguous()?;
-        let m = self.traj_emb.forward(&y, &h0)?;
+        let m = self.traj_emb.forward(&y, &h0, mode)?;
         let m = self.refine.context(m, &ctx, mode)?;
         let m = self.refine.modes(&m, &ctx, mode)?;
         let loc_refine =

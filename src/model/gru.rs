@@ -1,8 +1,11 @@
 //! One-layer GRU with PyTorch's conventions (gate order r, z, n; the reset gate multiplies
 //! W_hn h + b_hn), names `weight_ih_l0`, `weight_hh_l0`, `bias_ih_l0`, `bias_hh_l0`.
 
-use candle_core::{Result, Tensor, D};
-use candle_nn::{Init, VarBuilder};
+use super::Mode;
+use crate::kernels::gemm::linear_forward;
+use crate::kernels::gru::gru_step;
+use candle_core::{DType, Result, Tensor, D};
+use candle_nn::{Init, Linear, VarBuilder};
 
 #[derive(Clone, Debug)]
 pub struct Gru {
@@ -45,9 +48,24 @@ impl Gru {
     }
 
     /// Runs over `x` [N, T, input] from `h0` [N, hidden]; returns the final hidden state [N, hidden].
-    pub fn forward(&self, x: &Tensor, h0: &Tensor) -> Result<Tensor> {
+    /// Inference runs each step as one matmul (the bias fused) and one gate kernel
+    /// ([`crate::kernels::gru`]); training the composed, differentiable ops.
+    pub fn forward(&self, x: &Tensor, h0: &Tensor, mode: Mode) -> Result<Tensor> {
         let (n, t, inp) = x.dims3()?;
         let hd = self.hidden;
+        if mode == Mode::Inference && x.device().is_cpu() && x.dtype() == DType::F32 {
+            let w_ih = Linear::new(self.w_ih.clone(), Some(self.b_ih.clone()));
+            let w_hh = Linear::new(self.w_hh.clone(), Some(self.b_hh.clone()));
+            // [N, T·3H]: step s of row i at columns s·3H..
+            let gi = linear_forward(&w_ih, &x.reshape((n * t, inp))?.contiguous()?)?
+                .reshape((n, t * 3 * hd))?;
+            let mut h = h0.contiguous()?;
+            for step in 0..t {
+                let gh = linear_forward(&w_hh, &h)?;
+                h = gru_step(&gi.narrow(1, step * 3 * hd, 3 * hd)?, &gh, &h)?;
+            }
+            return Ok(h);
+        }
         // All input projections in one matmul.
         let gi = x
             .reshape((n * t, inp))?
@@ -75,4 +93,50 @@ impl Gru {
 
     /// Names of the recurrent weight (for orthogonal initialisation) relative to this module.
     pub const RECURRENT_WEIGHT: &'static str = "weight_hh_l0";
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernels::testing::max_abs_diff;
+    use candle_core::Device;
+    use candle_nn::VarMap;
+
+    /// The fused inference steps against the composed ops, with non-zero biases and h0.
+    #[test]
+    fn inference_matches_composed() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let (n, t, inp, hd) = (7, 5, 6, 8);
+        let gru = Gru::new(&vb.pp("gru"), inp, hd).unwrap();
+        for (name, var) in vm.data().lock().unwrap().iter() {
+            if name.contains("bias") {
+                var.set(&Tensor::randn(0f32, 0.5, var.shape(), &dev).unwrap())
+                    .unwrap();
+            }
+        }
+        // (`set` writes into the variables' storage, which the GRU's tensors share.)
+        assert!(
+            gru.b_hh
+                .abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                > 0.0
+        );
+        let x = Tensor::randn(0f32, 1.0, (n, t, inp), &dev).unwrap();
+        let h0 = Tensor::randn(0f32, 1.0, (n, hd), &dev).unwrap();
+        let composed = gru.forward(&x, &h0, Mode::Training).unwrap();
+        let fused = gru.forward(&x, &h0, Mode::Inference).unwrap();
+        assert_eq!(fused.dims(), &[n, hd]);
+        let d = max_abs_diff(&composed, &fused);
+        assert!(d < 1e-5, "fused GRU differs by {d}");
+        assert!(
+            max_abs_diff(&fused, &h0) > 1e-2,
+            "the GRU must move the state"
+        );
+    }
 }

@@ -91,6 +91,14 @@ impl LayerNorm {
     }
 }
 
+impl LayerNorm {
+    /// res + LayerNorm(x) in one pass, for inference (no backward): one full read and write of
+    /// [N, D] fewer than the norm and an add.
+    pub fn add_to(&self, res: &Tensor, x: &Tensor) -> Result<Tensor> {
+        layer_norm::add_to_residual(res, x, &self.weight, &self.bias)
+    }
+}
+
 /// relu(LayerNorm_g(x[g])) for G stacked inputs `x` [G, N, D], one LayerNorm each, written side by
 /// side and followed by a column of 1s: [N, G·D + 1] — what the Fourier embedding feeds its
 /// Linears: one op instead of G LayerNorms, G ReLUs and a `cat`, and the 1s let the next Linear's
