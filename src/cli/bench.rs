@@ -5,8 +5,8 @@
 //! what it learned to prune.
 //!
 //! It also counts the forward's matmul FLOPs (2·m·n·k of every matmul that goes through
-//! `kernels::gemm::{matmul, linear_forward}`) and sets the achieved rate against this CPU's measured
-//! matmul peak (ARCHITECTURE.md, engineering notes: ≈ 93 GFLOP/s on 1 thread, ≈ 178 on 2, candle's gemm).
+//! `kernels::gemm`), in total and per stage (map encoder, agent encoder, decoder), and sets the
+//! achieved rates against this CPU's matmul peak, measured at start-up at the same thread count.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -72,13 +72,21 @@ fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
-/// This CPU's measured f32 matmul peak in GFLOP/s for a thread count (ARCHITECTURE.md, engineering notes), where measured.
-fn matmul_peak(threads: &str) -> Option<f64> {
-    match threads {
-        "1" => Some(93.0),
-        "2" => Some(178.0),
-        _ => None,
+/// The f32 matmul peak of this CPU at the current thread count, measured now (GFLOP/s): the best
+/// of 10 products [2048, 512] · [512, 512] through the model's matmul. Measured rather than quoted
+/// because the rate depends on the CPU (AVX2 or AVX-512, clock) and on what else runs.
+fn matmul_peak() -> anyhow::Result<f64> {
+    let dev = Device::Cpu;
+    let a = candle_core::Tensor::randn(0f32, 1.0, (2048, 512), &dev)?;
+    let b = candle_core::Tensor::randn(0f32, 1.0, (512, 512), &dev)?;
+    let mut best = f64::MAX;
+    for _ in 0..10 {
+        let t = Instant::now();
+        gemm::matmul(&a, &b)?;
+        best = best.min(t.elapsed().as_secs_f64());
     }
+    gemm::take_matmul_flops();
+    Ok(2.0 * 2048.0 * 512.0 * 512.0 / best * 1e-9)
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -106,7 +114,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "lanet bench — release build, RAYON_NUM_THREADS={threads}, median of {} runs",
         args.runs
     );
-    let peak = matmul_peak(&threads);
+    let peak = matmul_peak()?;
+    println!(
+        "matmul peak measured now: {peak:.1} GFLOP/s (% peak below is against it; per stage: \
+         that stage's matmul GFLOP and their rate over its wall time)"
+    );
     println!(
         "{:<8} {:<20} {:>5} {:>5} {:>6} {:>7} {:>8} {:>8} {:>8} {:>8} {:>9} {:>17} {:>7} {:>8} {:>6}",
         "preset",
@@ -168,13 +180,13 @@ fn time_case(
     batch: usize,
     runs: usize,
     preset: &str,
-    peak: Option<f64>,
+    peak: f64,
 ) -> anyhow::Result<()> {
     let (mut graph, mut map, mut agent, mut dec, mut total) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut last = None;
-    // Matmul FLOPs of the map encoder + forward (the same every run).
-    let mut flops = 0u64;
+    // Matmul FLOPs of the map encoder + forward, and per stage (the same every run).
+    let (mut flops, mut map_flops, mut stage_flops) = (0u64, 0u64, (0u64, 0u64));
     for run in 0..=runs {
         let t0 = Instant::now();
         let scenes: Vec<SceneInputs> = (0..batch).map(|_| build(&case.scene, cfg)).collect();
@@ -183,11 +195,16 @@ fn time_case(
         let t1 = Instant::now();
         let encoding = model.encode_map(&inputs)?;
         let t2 = Instant::now();
+        map_flops = gemm::matmul_flops();
         let out = model.forward(&inputs, Some(&encoding))?;
         // Reading the outputs back forces every lazy op to finish inside the timed region.
         let _ = out.forecasts(&inputs)?;
         let t3 = Instant::now();
         flops = gemm::take_matmul_flops();
+        stage_flops = (
+            out.stage_times.agent_encoder_flops,
+            out.stage_times.decoder_flops,
+        );
         if run > 0 {
             graph.push(t1 - t0);
             map.push(t2 - t1);
@@ -220,7 +237,7 @@ fn time_case(
     };
     let gflop = flops as f64 * 1e-9;
     let rate = gflop / t.saturating_sub(g).as_secs_f64();
-    let of_peak = peak.map_or_else(|| "-".into(), |p| format!("{:.0}", 100.0 * rate / p));
+    let of_peak = format!("{:.0}", 100.0 * rate / peak);
     println!(
         "{:<8} {:<20} {:>5} {:>5} {:>6} {:>7} {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>9.1} {:>17} {:>7.2} {:>8.1} {:>6}",
         preset,
@@ -238,6 +255,19 @@ fn time_case(
         gflop,
         rate,
         of_peak
+    );
+    let stage = |name: &str, flops: u64, time: Duration| {
+        let (gflop, s) = (flops as f64 * 1e-9, time.as_secs_f64());
+        format!(
+            "{name} {gflop:.2} GFLOP {:.0} % peak",
+            100.0 * gflop / s.max(1e-9) / peak
+        )
+    };
+    println!(
+        "         per stage: {} | {} | {}",
+        stage("map", map_flops, m),
+        stage("agent", stage_flops.0, a),
+        stage("decoder", stage_flops.1, d)
     );
     if batch == 1 {
         println!(

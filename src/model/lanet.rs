@@ -8,6 +8,7 @@ use super::map_encoder::{MapEncoder, MapEncoding};
 use super::{CaipCounts, Mode};
 use crate::graph::features::STEPS;
 use crate::graph::{Batch, SceneInputs};
+use crate::kernels::gemm::matmul_flops;
 use crate::scene::CURRENT_STEP;
 use candle_core::{Device, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -71,6 +72,9 @@ pub struct ModelOutput {
 pub struct StageTimes {
     pub agent_encoder: std::time::Duration,
     pub decoder: std::time::Duration,
+    /// Matmul FLOPs of each stage ([`crate::kernels::gemm::matmul_flops`]), for `lanet bench`.
+    pub agent_encoder_flops: u64,
+    pub decoder_flops: u64,
 }
 
 /// Global-frame forecast of one target agent.
@@ -135,17 +139,19 @@ impl LaNet {
             Some(m) => m.clone(),
             None => self.encode_map(inputs)?,
         };
-        let t0 = std::time::Instant::now();
+        let (t0, f0) = (std::time::Instant::now(), matmul_flops());
         let enc = self
             .agent_encoder
             .forward(inputs, &map, &self.device, self.mode)?;
-        let t1 = std::time::Instant::now();
+        let (t1, f1) = (std::time::Instant::now(), matmul_flops());
         let dec = self
             .decoder
             .forward(inputs, &map, &enc.x_a, &self.device, self.mode)?;
         let stage_times = StageTimes {
             agent_encoder: t1 - t0,
             decoder: t1.elapsed(),
+            agent_encoder_flops: f1.saturating_sub(f0),
+            decoder_flops: matmul_flops().saturating_sub(f1),
         };
         let caip_mean_weight = match (enc.caip_mean_weight, dec.caip_mean_weight) {
             (Some(a), Some(b)) => Some(((a + b)? * 0.5)?),
