@@ -12,10 +12,12 @@
 //!
 //! Inference only: no backward (training keeps the composed ops, whose gradients are tested). The
 //! arithmetic and its order (edges in list order within a destination) are the composed ops', so
-//! the two paths agree to rounding of the edge projection's matmul (`tests::fused_matches_composed`).
+//! the two paths agree to rounding of the edge projection's matmul and of the vectorised exp
+//! ([`super::math`]; `tests::fused_matches_composed`).
 
 use super::gemm::{add_matmul_flops, block_matmul};
 use super::layer_norm::row_stats;
+use super::math::{exp, sigmoid};
 use super::ops::{axpy, check, dot, with_rows, HeadShape, Rows, Segments};
 use super::parallel::{par_row_blocks_when, uninit_rows};
 use super::simd::avx2_dispatch;
@@ -52,7 +54,7 @@ pub struct Core<'a> {
 
 /// Edges per inner block: its buffers (≈ 64 · (D + 2·inner + K·H) floats) stay in L1/L2. A
 /// destination with more edges gets a block of its own.
-const EDGE_BLOCK: usize = 64;
+const EDGE_BLOCK: usize = 128;
 
 struct Args<'a> {
     q: Rows<'a>,
@@ -154,7 +156,7 @@ avx2_dispatch! {
                 den.fill(0.0);
                 for row in sc[lo * cols..hi * cols].chunks_exact_mut(cols) {
                     for ((v, &mv), z) in row.iter_mut().zip(&mx).zip(den.iter_mut()) {
-                        *v = (*v - mv).exp();
+                        *v = exp(*v - mv);
                         *z += *v;
                     }
                 }
@@ -287,8 +289,7 @@ pub fn gated_update(agg: &Tensor, g_agg: &Tensor, qsg: &Tensor) -> Result<Tensor
                         for ((((o, &av), &gv), &sv), &dv) in
                             row.iter_mut().zip(ar).zip(gr).zip(s).zip(gd)
                         {
-                            // candle's sigmoid: 1 / (exp(−x) + 1).
-                            let g = ((-(gv + dv)).exp() + 1.0).recip();
+                            let g = sigmoid(gv + dv);
                             o.write(av + g * (sv - av));
                         }
                     })

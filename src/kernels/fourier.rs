@@ -44,7 +44,7 @@ pub struct FusedWeights {
 }
 
 /// Rows per inner block: its buffers (≈ 64 · (D_in·D + 2F + 3·D) floats) stay in L1/L2.
-const BLOCK: usize = 64;
+const BLOCK: usize = 128;
 
 /// relu(LayerNorm(x) · w + b) of one row into `out`.
 #[inline(always)]
