@@ -3,6 +3,7 @@
 pub mod client;
 pub mod duration;
 pub mod eval;
+pub mod forecast;
 pub mod graph;
 pub mod import;
 pub mod kernels;

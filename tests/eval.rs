@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 
 use candle_nn::VarMap;
 use lanet::eval::evaluate::{evaluate, evaluate_batched, Method, Scope};
-use lanet::eval::metrics::Forecast;
 use lanet::eval::submission::{self, Prediction};
+use lanet::forecast::{Forecast, Mode};
 use lanet::model::{weights, Config};
 use lanet::scene::{av2, Scene, FUTURE_STEPS};
 
@@ -157,8 +157,12 @@ fn predictions() -> Vec<Prediction> {
             scenario_id: "scene-a".into(),
             track_id: "17".into(),
             forecast: Forecast {
-                trajectories: (0..6).map(|k| traj(k as f64)).collect(),
-                probabilities: vec![0.3, 0.25, 0.2, 0.1, 0.1, 0.05],
+                agent_id: "17".into(),
+                modes: [0.3, 0.25, 0.2, 0.1, 0.1, 0.05]
+                    .into_iter()
+                    .enumerate()
+                    .map(|(k, p)| Mode::new(p, traj(k as f64)))
+                    .collect(),
             },
         },
         Prediction {
@@ -166,8 +170,8 @@ fn predictions() -> Vec<Prediction> {
             track_id: "AV".into(),
             // Unnormalised: written renormalised.
             forecast: Forecast {
-                trajectories: vec![traj(9.0), traj(-3.0)],
-                probabilities: vec![3.0, 1.0],
+                agent_id: "AV".into(),
+                modes: vec![Mode::new(3.0, traj(9.0)), Mode::new(1.0, traj(-3.0))],
             },
         },
     ]
@@ -185,18 +189,21 @@ fn submission_round_trips() {
     let path = write_submission(dir.path());
     let back = submission::read(&path).unwrap();
     let mut want = predictions();
-    want[1].forecast.probabilities = vec![0.75, 0.25];
+    want[1].forecast.modes[0].probability = 0.75;
+    want[1].forecast.modes[1].probability = 0.25;
     assert_eq!(back, want);
     // Bad forecasts are refused with the scenario named.
     let mut bad = predictions();
-    bad[0].forecast.trajectories[2].pop();
+    bad[0].forecast.modes[2].positions.pop();
     let err = submission::write(&dir.path().join("bad.parquet"), &bad)
         .err()
         .unwrap()
         .to_string();
     assert!(err.contains("scene-a") && err.contains("steps"), "{err}");
     let mut bad = predictions();
-    bad[1].forecast.probabilities = vec![0.0, 0.0];
+    for m in &mut bad[1].forecast.modes {
+        m.probability = 0.0;
+    }
     assert!(submission::write(&dir.path().join("bad.parquet"), &bad).is_err());
 }
 

@@ -447,10 +447,11 @@ fn serve(
     for a in agents {
         for m in &a.modes {
             let finite = m.probability.is_finite()
-                && m.states.iter().flatten().all(|v| v.is_finite())
+                && m.positions.iter().flatten().all(|v| v.is_finite())
+                && m.headings.iter().flatten().all(|v| v.is_finite())
                 && m.scales.iter().flatten().flatten().all(|v| v.is_finite());
             if !finite {
-                return Err(format!("non-finite forecast for agent {}", a.agent));
+                return Err(format!("non-finite forecast for agent {}", a.agent_id));
             }
         }
     }

@@ -518,18 +518,19 @@ fn forecasts_are_consistent() {
         .unwrap();
     let f = &inputs.features;
     for (row, fcst) in fc.iter().enumerate() {
-        let s: f32 = fcst.probabilities.iter().sum();
+        let s: f64 = fcst.probabilities().sum();
         assert!((s - 1.0).abs() < 1e-5, "probabilities sum to {s}");
-        assert_eq!(fcst.positions.len(), cfg.num_modes);
-        let a = fcst.agent as usize;
+        assert_eq!(fcst.modes.len(), cfg.num_modes);
+        let a = inputs.targets[row] as usize;
         let (p0, psi) = (
             f.agent_position[a * T + H - 1],
             f.agent_heading[a * T + H - 1],
         );
-        for (k, traj) in fcst.positions.iter().enumerate() {
-            assert_eq!(traj.len(), 60);
-            for (t, p) in traj.iter().enumerate() {
-                assert!(p[0].is_finite() && p[1].is_finite() && fcst.headings[k][t].is_finite());
+        for (k, mode) in fcst.modes.iter().enumerate() {
+            assert_eq!(mode.positions.len(), 60);
+            let headings = mode.headings.as_ref().expect("the model predicts headings");
+            for (t, p) in mode.positions.iter().enumerate() {
+                assert!(p[0].is_finite() && p[1].is_finite() && headings[t].is_finite());
                 let i = ((row * cfg.num_modes + k) * 60 + t) * 2;
                 let (x, y) = (loc[i] as f64, loc[i + 1] as f64);
                 let want = [

@@ -30,10 +30,10 @@ fn mode_directions(model: &lanet::model::LaNet, scene: &Scene) -> Vec<f64> {
     let now = focal.history[CURRENT_STEP];
     let (forecasts, _) = model_forecasts(model, scene).unwrap();
     let f = &forecasts[&focal.id];
-    f.trajectories
+    f.modes
         .iter()
         .map(|mode| {
-            let end = mode.last().unwrap();
+            let end = mode.positions.last().unwrap();
             (end[1] - now.y).atan2(end[0] - now.x)
         })
         .collect()
@@ -53,13 +53,23 @@ fn a_wrong_heading_is_repaired_from_the_motion() {
     assert!(model.config().heading_repair.is_some());
     // Every mode goes the way the vehicle moves, none along its reported heading.
     for d in mode_directions(&model, &scene) {
-        assert!(angle_between(d, motion) < PI / 3.0, "mode at {d:.2} rad, motion {motion:.2}");
-        assert!(angle_between(d, now.heading) > FRAC_PI_2, "mode at {d:.2} rad");
+        assert!(
+            angle_between(d, motion) < PI / 3.0,
+            "mode at {d:.2} rad, motion {motion:.2}"
+        );
+        assert!(
+            angle_between(d, now.heading) > FRAC_PI_2,
+            "mode at {d:.2} rad"
+        );
     }
     let report = evaluate(Some(&model), std::slice::from_ref(&scene)).unwrap();
     let r = report.row(Method::Model, Scope::Focal).unwrap();
     assert_eq!(r.k6.agents, 1);
-    assert!(r.k6.min_fde < BOUND_M, "focal minFDE6 {:.2} m", r.k6.min_fde);
+    assert!(
+        r.k6.min_fde < BOUND_M,
+        "focal minFDE6 {:.2} m",
+        r.k6.min_fde
+    );
 
     // The same weights trusting the reported heading: the modes turn towards it — the repair, not
     // the weights alone, is what sends them the right way.

@@ -50,10 +50,15 @@ fn rigid_motion_error(
     let (mut worst, mut worst_p) = (0f64, 0f64);
     for (a, b) in base.iter().zip(&after) {
         assert_eq!(a.agent_id, b.agent_id);
-        for (pa, pb) in a.probabilities.iter().zip(&b.probabilities) {
-            worst_p = worst_p.max((pa - pb).abs() as f64);
+        for (pa, pb) in a.probabilities().zip(b.probabilities()) {
+            worst_p = worst_p.max((pa - pb).abs());
         }
-        for (ta, tb) in a.positions.iter().zip(&b.positions) {
+        for (ta, tb) in a
+            .modes
+            .iter()
+            .map(|m| &m.positions)
+            .zip(b.modes.iter().map(|m| &m.positions))
+        {
             for (p, q) in ta.iter().zip(tb) {
                 let expect = [
                     c * p[0] - s * p[1] + shift[0],
@@ -168,7 +173,12 @@ fn reordering_agents_reorders_forecasts_only() {
             .iter()
             .find(|b| b.agent_id == a.agent_id)
             .expect("same agents forecast");
-        for (ta, tb) in a.positions.iter().zip(&b.positions) {
+        for (ta, tb) in a
+            .modes
+            .iter()
+            .map(|m| &m.positions)
+            .zip(b.modes.iter().map(|m| &m.positions))
+        {
             for (p, q) in ta.iter().zip(tb) {
                 let d = (p[0] - q[0]).hypot(p[1] - q[1]);
                 assert!(

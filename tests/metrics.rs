@@ -1,7 +1,8 @@
 //! lanet's AV2 metrics against the official av2 package on the same forecasts
 //! (reference values made by tests/python/make_metric_reference.py).
 
-use lanet::eval::{agent_metrics, Forecast, Truth};
+use lanet::eval::{agent_metrics, Truth};
+use lanet::forecast::{Forecast, Mode};
 use serde::Deserialize;
 
 #[derive(Deserialize)]
@@ -37,8 +38,13 @@ fn metrics_match_the_official_av2_package() {
     let mut misses = 0;
     for (i, case) in file.cases.iter().enumerate() {
         let forecast = Forecast {
-            trajectories: case.trajectories.clone(),
-            probabilities: case.probabilities.clone(),
+            agent_id: format!("case {i}"),
+            modes: case
+                .trajectories
+                .iter()
+                .zip(&case.probabilities)
+                .map(|(t, &p)| Mode::new(p, t.clone()))
+                .collect(),
         };
         let truth = Truth {
             positions: case.truth.clone(),

@@ -10,12 +10,11 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use lanet::forecast::{Forecast, Mode};
 use lanet::serve::lanet_backend::{LanetBackend, LanetInput};
 use lanet::serve::pb;
 use lanet::serve::pb::predictor_client::PredictorClient;
-use lanet::serve::{
-    AgentForecast, Backend, BatchOutput, Mode, SceneOutput, ServeConfig, Server, Work,
-};
+use lanet::serve::{Backend, BatchOutput, SceneOutput, ServeConfig, Server, Work};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
@@ -84,11 +83,12 @@ fn motionless(batch: &[Work<LanetInput, ()>]) -> BatchOutput<()> {
                 .input
                 .targets
                 .iter()
-                .map(|&(agent, _)| AgentForecast {
-                    agent,
+                .map(|&(_, feature)| Forecast {
+                    agent_id: w.input.inputs.features.agent_ids[feature as usize].clone(),
                     modes: vec![Mode {
                         probability: 1.0,
-                        states: vec![[0.0; 3]; 60],
+                        positions: vec![[0.0; 2]; 60],
+                        headings: Some(vec![0.0; 60]),
                         scales: None,
                     }],
                 })

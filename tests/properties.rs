@@ -11,8 +11,9 @@ mod common;
 use std::sync::OnceLock;
 
 use common::{current_inputs, moved, random_model};
+use lanet::forecast::Forecast;
 use lanet::graph::Batch;
-use lanet::model::{Config, Forecast, LaNet};
+use lanet::model::{Config, LaNet};
 use lanet::scene::synth::{self, SynthConfig};
 use lanet::scene::{Limits, Scene};
 use proptest::prelude::*;
@@ -58,10 +59,15 @@ fn worst_difference(a: &[Forecast], b: &[Forecast], map: impl Fn([f64; 2]) -> [f
             .iter()
             .find(|f| f.agent_id == fa.agent_id)
             .unwrap_or_else(|| panic!("agent {} not forecast", fa.agent_id));
-        for (pa, pb) in fa.probabilities.iter().zip(&fb.probabilities) {
-            worst = worst.max(f64::from((pa - pb).abs()));
+        for (pa, pb) in fa.probabilities().zip(fb.probabilities()) {
+            worst = worst.max((pa - pb).abs());
         }
-        for (ta, tb) in fa.positions.iter().zip(&fb.positions) {
+        for (ta, tb) in fa
+            .modes
+            .iter()
+            .map(|m| &m.positions)
+            .zip(fb.modes.iter().map(|m| &m.positions))
+        {
             for (p, q) in ta.iter().zip(tb) {
                 let p = map(*p);
                 worst = worst.max((p[0] - q[0]).hypot(p[1] - q[1]));

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use lanet::eval::metrics::Forecast;
+use lanet::forecast::{Forecast, Mode};
 use lanet::render::style::{self, Color};
 use lanet::render::{compose, Options, Raster, SceneForecasts, View, Window};
 use lanet::scene::{
@@ -50,8 +50,12 @@ fn known_forecast(scene: &Scene) -> (String, Forecast) {
             .collect()
     };
     let f = Forecast {
-        trajectories: vec![mode(12.0), mode(0.0), mode(-12.0)],
-        probabilities: vec![0.25, 0.6, 0.15],
+        agent_id: focal.id.clone(),
+        modes: vec![
+            Mode::new(0.25, mode(12.0)),
+            Mode::new(0.6, mode(0.0)),
+            Mode::new(0.15, mode(-12.0)),
+        ],
     };
     (focal.id.clone(), f)
 }
@@ -117,19 +121,19 @@ fn a_known_forecast_ends_where_the_view_puts_it_and_solid_marks_follow_their_pol
         .unwrap();
 
     // The most likely mode's endpoint is opaque forecast colour; without the forecast it is not.
-    let best_end = *forecast.trajectories[1].last().unwrap();
+    let best_end = *forecast.modes[1].positions.last().unwrap();
     let px = pixel_at(&raster, &view, best_end);
     assert_eq!(distance(px, style::FOCAL_FORECAST), 0, "{px:?}");
     assert!(distance(pixel_at(&bare, &view, best_end), style::FOCAL_FORECAST) > 60);
     // The other modes' endpoints are drawn translucent: nearer the forecast colour than the bare map.
     for m in [0, 2] {
-        let end = *forecast.trajectories[m].last().unwrap();
+        let end = *forecast.modes[m].positions.last().unwrap();
         let with = distance(pixel_at(&raster, &view, end), style::FOCAL_FORECAST);
         let without = distance(pixel_at(&bare, &view, end), style::FOCAL_FORECAST);
         assert!(with + 40 < without, "mode {m}: {with} vs {without}");
     }
     // Halfway along the best mode, the line itself.
-    let mid = forecast.trajectories[1][29];
+    let mid = forecast.modes[1].positions[29];
     assert_eq!(
         distance(pixel_at(&raster, &view, mid), style::FOCAL_FORECAST),
         0
@@ -292,20 +296,20 @@ fn bad_forecasts_and_windows_are_refused() {
             .to_string()
     };
     let e = bad(Forecast {
-        trajectories: vec![vec![[f64::NAN, 0.0]]],
-        probabilities: vec![1.0],
+        agent_id: "car".into(),
+        modes: vec![Mode::new(1.0, vec![[f64::NAN, 0.0]])],
     });
     assert!(e.contains("\"car\"") && e.contains("not finite"), "{e}");
     let e = bad(Forecast {
-        trajectories: vec![vec![[1.0, 0.0]]],
-        probabilities: vec![],
+        agent_id: "car".into(),
+        modes: vec![],
     });
-    assert!(e.contains("probabilities"), "{e}");
+    assert!(e.contains("at least one"), "{e}");
     let ghost: SceneForecasts = [(
         "ghost".to_string(),
         Forecast {
-            trajectories: vec![vec![[1.0, 0.0]]],
-            probabilities: vec![1.0],
+            agent_id: "ghost".into(),
+            modes: vec![Mode::new(1.0, vec![[1.0, 0.0]])],
         },
     )]
     .into();
@@ -361,10 +365,9 @@ fn run_err(cmd: &mut Command) -> String {
 /// A `lanet predict --json` line for request `id` with `forecast` for agent `agent`.
 fn response_line(id: &str, agent: &str, f: &Forecast) -> String {
     let modes: Vec<serde_json::Value> = f
-        .trajectories
+        .modes
         .iter()
-        .zip(&f.probabilities)
-        .map(|(t, p)| {
+        .map(|Mode { probability: p, positions: t, .. }| {
             let x: Vec<f64> = t.iter().map(|q| q[0]).collect();
             let y: Vec<f64> = t.iter().map(|q| q[1]).collect();
             serde_json::json!({"probability": p, "x": x, "y": y, "heading": [], "scale_forward": [], "scale_left": []})
@@ -405,7 +408,7 @@ fn render_draws_a_recorded_request_with_a_predict_json_forecast() {
     let raster = Raster::decode_png(&std::fs::read(&out).unwrap()).unwrap();
     let s = scene.focal().unwrap().current().unwrap();
     let view = View::square([s.x, s.y], 100.0, 800);
-    let end = *forecast.trajectories[1].last().unwrap();
+    let end = *forecast.modes[1].positions.last().unwrap();
     assert_eq!(
         distance(pixel_at(&raster, &view, end), style::FOCAL_FORECAST),
         0

@@ -287,21 +287,24 @@ async fn every_recorded_scene_matches_the_offline_model() {
                 .unwrap();
             assert_eq!(got.trajectories.len(), tiny().num_modes);
             // The service orders modes by probability; match each to the offline mode of that rank.
-            let mut order: Vec<usize> = (0..f.probabilities.len()).collect();
-            order.sort_by(|&a, &b| f.probabilities[b].total_cmp(&f.probabilities[a]));
+            let mut order: Vec<usize> = (0..f.modes.len()).collect();
+            order.sort_by(|&a, &b| f.modes[b].probability.total_cmp(&f.modes[a].probability));
             let total: f64 = got.trajectories.iter().map(|t| t.probability).sum();
             assert!(
                 (total - 1.0).abs() < 1e-5,
                 "{name}: probabilities sum to {total}"
             );
             for (t, &k) in got.trajectories.iter().zip(&order) {
-                worst = worst.max((t.probability - f64::from(f.probabilities[k])).abs());
+                worst = worst.max((t.probability - f.modes[k].probability).abs());
                 assert_eq!(t.x.len(), 60);
                 assert!(t.scale_forward.is_empty(), "scales only when asked for");
-                for step in 0..60 {
-                    worst = worst.max((t.x[step] - f.positions[k][step][0]).abs());
-                    worst = worst.max((t.y[step] - f.positions[k][step][1]).abs());
-                    worst = worst.max((t.heading[step] - f.headings[k][step]).abs());
+                let mode = &f.modes[k];
+                let headings = mode.headings.as_ref().expect("the model predicts headings");
+                assert_eq!((mode.positions.len(), headings.len()), (60, 60));
+                for (step, (p, h)) in mode.positions.iter().zip(headings).enumerate() {
+                    worst = worst.max((t.x[step] - p[0]).abs());
+                    worst = worst.max((t.y[step] - p[1]).abs());
+                    worst = worst.max((t.heading[step] - h).abs());
                 }
             }
         }

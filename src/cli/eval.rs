@@ -6,8 +6,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use lanet::eval::evaluate::{evaluate_batched, load_model, Method, SceneForecasts, Scope};
-use lanet::eval::metrics::{agent_metrics, Forecast, Truth};
+use lanet::eval::metrics::{agent_metrics, Truth};
 use lanet::eval::submission::{self, Prediction};
+use lanet::forecast::Forecast;
 use lanet::scene::synth::{self, SynthConfig};
 use lanet::scene::{av2, AgentCategory, Limits, Scene};
 

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use lanet::eval::evaluate::{load_model, model_forecasts};
-use lanet::eval::metrics::Forecast;
+use lanet::forecast::{Forecast, Mode};
 use lanet::render::{self, Options, SceneForecasts, Window};
 use lanet::scene::{av2, Limits, Scene};
 use lanet::serve::convert::{map_from_proto, scene_from_request, MapSource};
@@ -173,12 +173,15 @@ pub fn forecasts_of_response(response: &pb::SceneResponse) -> SceneForecasts {
         .iter()
         .map(|a| {
             let forecast = Forecast {
-                trajectories: a
+                agent_id: a.agent_id.clone(),
+                modes: a
                     .trajectories
                     .iter()
-                    .map(|t| t.x.iter().zip(&t.y).map(|(x, y)| [*x, *y]).collect())
+                    .map(|t| {
+                        let positions = t.x.iter().zip(&t.y).map(|(x, y)| [*x, *y]).collect();
+                        Mode::new(t.probability, positions)
+                    })
                     .collect(),
-                probabilities: a.trajectories.iter().map(|t| t.probability).collect(),
             };
             (a.agent_id.clone(), forecast)
         })
@@ -247,8 +250,8 @@ fn forecasts_of_json(response: &Value) -> anyhow::Result<SceneForecasts> {
             .and_then(Value::as_array)
             .with_context(|| format!("agents[{i}].trajectories: missing or not an array"))?;
         let mut forecast = Forecast {
-            trajectories: Vec::with_capacity(modes.len()),
-            probabilities: Vec::with_capacity(modes.len()),
+            agent_id: id.to_string(),
+            modes: Vec::with_capacity(modes.len()),
         };
         for (m, mode) in modes.iter().enumerate() {
             let at = format!("agents[{i}].trajectories[{m}]");
@@ -266,10 +269,8 @@ fn forecasts_of_json(response: &Value) -> anyhow::Result<SceneForecasts> {
             if x.len() != y.len() || x.is_empty() {
                 anyhow::bail!("{at}: x has {} numbers and y {}", x.len(), y.len());
             }
-            forecast
-                .trajectories
-                .push(x.into_iter().zip(y).map(|(x, y)| [x, y]).collect());
-            forecast.probabilities.push(p);
+            let positions = x.into_iter().zip(y).map(|(x, y)| [x, y]).collect();
+            forecast.modes.push(Mode::new(p, positions));
         }
         if forecasts.insert(id.to_string(), forecast).is_some() {
             anyhow::bail!("agents[{i}].agent_id: {id:?} appears twice");

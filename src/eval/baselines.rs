@@ -3,7 +3,7 @@
 
 use std::collections::HashMap;
 
-use super::metrics::Forecast;
+use crate::forecast::{Forecast, Mode};
 use crate::scene::{Agent, ElementKind, Map, RelationKind, State, FUTURE_STEPS, SAMPLE_HZ};
 
 /// The last observed history state (the current one when observed).
@@ -20,8 +20,8 @@ pub fn constant_velocity(agent: &Agent) -> Option<Forecast> {
         .map(|t| [s.x + s.vx * dt * t as f64, s.y + s.vy * dt * t as f64])
         .collect();
     Some(Forecast {
-        trajectories: vec![trajectory],
-        probabilities: vec![1.0],
+        agent_id: agent.id.clone(),
+        modes: vec![Mode::new(1.0, trajectory)],
     })
 }
 
@@ -68,8 +68,11 @@ pub fn lane_following(agent: &Agent, map: &Map, k: usize) -> Option<Forecast> {
     }
     let n = trajectories.len();
     Some(Forecast {
-        trajectories,
-        probabilities: vec![1.0 / n as f64; n],
+        agent_id: agent.id.clone(),
+        modes: trajectories
+            .into_iter()
+            .map(|t| Mode::new(1.0 / n as f64, t))
+            .collect(),
     })
 }
 
@@ -261,8 +264,8 @@ mod tests {
     #[test]
     fn constant_velocity_moves_straight() {
         let f = constant_velocity(&agent(1.0, 2.0, 0.0, 10.0)).unwrap();
-        assert_eq!(f.trajectories.len(), 1);
-        let end = f.trajectories[0][FUTURE_STEPS - 1];
+        assert_eq!(f.modes.len(), 1);
+        let end = f.modes[0].positions[FUTURE_STEPS - 1];
         assert!((end[0] - 61.0).abs() < 1e-9 && (end[1] - 2.0).abs() < 1e-9);
     }
 
@@ -289,10 +292,14 @@ mod tests {
             ],
         };
         let f = lane_following(&agent(5.0, 0.5, 0.05, 5.0), &map, 6).unwrap();
-        assert_eq!(f.trajectories.len(), 6);
-        assert!((f.probabilities.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+        assert_eq!(f.modes.len(), 6);
+        assert!((f.probabilities().sum::<f64>() - 1.0).abs() < 1e-12);
         // 6 s at 5 m/s from x = 5 along the lane: 35 m of arc, i.e. 15 m past the split.
-        let ends: Vec<[f64; 2]> = f.trajectories.iter().map(|t| t[FUTURE_STEPS - 1]).collect();
+        let ends: Vec<[f64; 2]> = f
+            .modes
+            .iter()
+            .map(|m| m.positions[FUTURE_STEPS - 1])
+            .collect();
         assert!(ends
             .iter()
             .any(|e| (e[0] - 35.0).abs() < 1e-6 && e[1].abs() < 1e-6));
@@ -301,6 +308,6 @@ mod tests {
             .any(|e| (e[0] - 20.0).abs() < 1e-6 && (e[1] - 15.0).abs() < 1e-6));
         // An agent heading the wrong way is off every lane: constant velocity.
         let f = lane_following(&agent(5.0, 0.5, 3.1, 5.0), &map, 6).unwrap();
-        assert_eq!(f.trajectories.len(), 1);
+        assert_eq!(f.modes.len(), 1);
     }
 }

@@ -8,7 +8,8 @@ use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
 use super::baselines::{constant_velocity, lane_following};
-use super::metrics::{Accumulator, Forecast, Summary, Truth};
+use super::metrics::{Accumulator, Summary, Truth};
+use crate::forecast::Forecast;
 use crate::graph::{Batch, SceneFeatures, SceneInputs, Targets};
 use crate::model::{CaipCounts, LaNet, ModelDir, Overrides};
 use crate::scene::{AgentCategory, Scene};
@@ -171,13 +172,7 @@ pub fn model_forecasts_batch(
     for (&i, forecasts) in batched.iter().zip(per_scene) {
         out[i] = forecasts
             .into_iter()
-            .map(|f| {
-                let fc = Forecast {
-                    trajectories: f.positions,
-                    probabilities: f.probabilities.iter().map(|&p| p as f64).collect(),
-                };
-                (f.agent_id, fc)
-            })
+            .map(|f| (f.agent_id.clone(), f))
             .collect();
     }
     Ok((out, output.caip.pl2m))

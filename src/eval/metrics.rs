@@ -8,17 +8,11 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::forecast::Forecast;
 use crate::scene::FUTURE_STEPS;
 
 /// The displacement beyond which an endpoint counts as a miss (AV2: 2 m).
 pub const MISS_THRESHOLD_M: f64 = 2.0;
-
-/// One agent's forecast: K trajectories of [`FUTURE_STEPS`] positions and their probabilities.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Forecast {
-    pub trajectories: Vec<Vec<[f64; 2]>>,
-    pub probabilities: Vec<f64>,
-}
 
 /// One agent's ground truth: [`FUTURE_STEPS`] positions, each with a validity flag.
 #[derive(Clone, Debug, PartialEq)]
@@ -49,18 +43,22 @@ fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
 /// as `numpy.argsort` / `argmin` do in the reference. `k` larger than the number of modes uses them all.
 pub fn agent_metrics(forecast: &Forecast, truth: &Truth, k: usize) -> Option<AgentMetrics> {
     let t_last = truth.valid.iter().rposition(|&v| v)?;
-    let mut order: Vec<usize> = (0..forecast.trajectories.len()).collect();
+    let mut order: Vec<usize> = (0..forecast.modes.len()).collect();
     // Stable sort: equal probabilities keep mode order.
-    order.sort_by(|&a, &b| forecast.probabilities[b].total_cmp(&forecast.probabilities[a]));
+    order.sort_by(|&a, &b| {
+        forecast.modes[b]
+            .probability
+            .total_cmp(&forecast.modes[a].probability)
+    });
     order.truncate(k.max(1));
     // The endpoint-best search runs in mode order, so a tie goes to the lower mode index as with
     // av2's `np.argmin` over the forecast array.
     order.sort_unstable();
-    let total: f64 = order.iter().map(|&m| forecast.probabilities[m]).sum();
+    let total: f64 = order.iter().map(|&m| forecast.modes[m].probability).sum();
 
     let mut best: Option<(usize, f64)> = None;
     for &m in &order {
-        let fde = dist(forecast.trajectories[m][t_last], truth.positions[t_last]);
+        let fde = dist(forecast.modes[m].positions[t_last], truth.positions[t_last]);
         // Strictly smaller: a tie keeps the mode that comes first.
         if best.is_none_or(|(_, b)| fde < b) {
             best = Some((m, fde));
@@ -75,19 +73,19 @@ pub fn agent_metrics(forecast: &Forecast, truth: &Truth, k: usize) -> Option<Age
             .filter(|(_, &v)| v)
             .fold((0.0, 0usize), |(s, n), (t, _)| {
                 (
-                    s + dist(forecast.trajectories[m][t], truth.positions[t]),
+                    s + dist(forecast.modes[m].positions[t], truth.positions[t]),
                     n + 1,
                 )
             });
     let p = if total > 0.0 {
-        forecast.probabilities[m] / total
+        forecast.modes[m].probability / total
     } else {
         // All-zero probabilities carry no information: treat the modes as equally likely.
         1.0 / order.len() as f64
     };
     // The first of the most probable modes, as the K = 1 selection takes it.
     let top = order.iter().copied().fold(order[0], |t, m| {
-        if forecast.probabilities[m] > forecast.probabilities[t] {
+        if forecast.modes[m].probability > forecast.modes[t].probability {
             m
         } else {
             t
@@ -192,6 +190,7 @@ impl Truth {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::forecast::Mode;
 
     /// A straight trajectory along x at `speed` m/step, offset by `dy`.
     fn line(speed: f64, dy: f64) -> Vec<[f64; 2]> {
@@ -210,8 +209,11 @@ mod tests {
         // Mode 0: 3 m to the side all along (ADE 3, FDE 3). Mode 1: right lateral, but 10 % too fast:
         // error at step t (1-based) is 0.1 t, so FDE = 6.0 and ADE = 0.1 · 30.5 = 3.05.
         let f = Forecast {
-            trajectories: vec![line(1.0, 3.0), line(1.1, 0.0)],
-            probabilities: vec![0.25, 0.75],
+            agent_id: String::new(),
+            modes: vec![
+                Mode::new(0.25, line(1.0, 3.0)),
+                Mode::new(0.75, line(1.1, 0.0)),
+            ],
         };
         let m = agent_metrics(&f, &truth(), 6).unwrap();
         // Endpoint-best is mode 0 (FDE 3 < 6) although its probability is lower.
@@ -234,8 +236,8 @@ mod tests {
         let mut m0 = line(1.0, 0.0);
         m0[FUTURE_STEPS - 1][1] = 2.5;
         let f = Forecast {
-            trajectories: vec![m0, line(1.0, 1.0)],
-            probabilities: vec![0.5, 0.5],
+            agent_id: String::new(),
+            modes: vec![Mode::new(0.5, m0), Mode::new(0.5, line(1.0, 1.0))],
         };
         let m = agent_metrics(&f, &truth(), 6).unwrap();
         assert!((m.fde - 1.0).abs() < 1e-12);
@@ -248,15 +250,21 @@ mod tests {
         // Same endpoint error, different probabilities: the first mode is chosen, so the brier term
         // uses its probability (0.2), not the second's (0.8).
         let f = Forecast {
-            trajectories: vec![line(1.0, 1.0), line(1.0, -1.0)],
-            probabilities: vec![0.2, 0.8],
+            agent_id: String::new(),
+            modes: vec![
+                Mode::new(0.2, line(1.0, 1.0)),
+                Mode::new(0.8, line(1.0, -1.0)),
+            ],
         };
         let m = agent_metrics(&f, &truth(), 6).unwrap();
         assert!((m.brier_fde - (1.0 + 0.8f64.powi(2))).abs() < 1e-12);
         // Equal probabilities and K = 1: the first mode is the top-1.
         let f = Forecast {
-            trajectories: vec![line(1.0, 5.0), line(1.0, 0.0)],
-            probabilities: vec![0.5, 0.5],
+            agent_id: String::new(),
+            modes: vec![
+                Mode::new(0.5, line(1.0, 5.0)),
+                Mode::new(0.5, line(1.0, 0.0)),
+            ],
         };
         assert!((agent_metrics(&f, &truth(), 1).unwrap().fde - 5.0).abs() < 1e-12);
     }
@@ -269,8 +277,8 @@ mod tests {
             *v = false;
         }
         let f = Forecast {
-            trajectories: vec![line(1.1, 0.0)],
-            probabilities: vec![1.0],
+            agent_id: String::new(),
+            modes: vec![Mode::new(1.0, line(1.1, 0.0))],
         };
         let m = agent_metrics(&f, &t, 6).unwrap();
         assert!((m.fde - 2.0).abs() < 1e-9);
@@ -289,12 +297,12 @@ mod tests {
     fn accumulator_averages_agents() {
         let mut acc = Accumulator::new(6);
         let exact = Forecast {
-            trajectories: vec![line(1.0, 0.0)],
-            probabilities: vec![1.0],
+            agent_id: String::new(),
+            modes: vec![Mode::new(1.0, line(1.0, 0.0))],
         };
         let off = Forecast {
-            trajectories: vec![line(1.0, 4.0)],
-            probabilities: vec![1.0],
+            agent_id: String::new(),
+            modes: vec![Mode::new(1.0, line(1.0, 4.0))],
         };
         acc.add(&exact, &truth());
         acc.add(&off, &truth());
@@ -309,8 +317,11 @@ mod tests {
     fn ranking_counts_whether_the_most_probable_mode_is_the_best() {
         // Mode 1 ends on the truth but mode 0 is the most probable: minFDE6 is 0, the ranking wrong.
         let f = Forecast {
-            trajectories: vec![line(1.0, 3.0), line(1.0, 0.0)],
-            probabilities: vec![0.75, 0.25],
+            agent_id: String::new(),
+            modes: vec![
+                Mode::new(0.75, line(1.0, 3.0)),
+                Mode::new(0.25, line(1.0, 0.0)),
+            ],
         };
         let m = agent_metrics(&f, &truth(), 6).unwrap();
         assert_eq!((m.fde, m.top_is_best, m.p_best), (0.0, false, 0.25));

@@ -5,4 +5,4 @@ pub mod evaluate;
 pub mod metrics;
 pub mod submission;
 
-pub use metrics::{agent_metrics, Accumulator, AgentMetrics, Forecast, Summary, Truth};
+pub use metrics::{agent_metrics, Accumulator, AgentMetrics, Summary, Truth};

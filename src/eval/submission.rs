@@ -16,7 +16,7 @@ use arrow_schema::{DataType, Field, Schema};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ArrowWriter;
 
-use super::metrics::Forecast;
+use crate::forecast::{Forecast, Mode};
 use crate::scene::FUTURE_STEPS;
 
 /// One track's forecast in a submission.
@@ -47,24 +47,23 @@ pub fn write(path: &Path, predictions: &[Prediction]) -> anyhow::Result<()> {
     for p in predictions {
         let f = &p.forecast;
         let what = || format!("scenario {} track {}", p.scenario_id, p.track_id);
-        if f.trajectories.len() != f.probabilities.len() || f.trajectories.is_empty() {
-            anyhow::bail!(
-                "{}: {} trajectories but {} probabilities",
-                what(),
-                f.trajectories.len(),
-                f.probabilities.len()
-            );
+        if f.modes.is_empty() {
+            anyhow::bail!("{}: no trajectories", what());
         }
-        let total: f64 = f.probabilities.iter().sum();
+        let total: f64 = f.probabilities().sum();
         // Written so that NaN fails too.
-        if total.is_nan() || total <= 0.0 || f.probabilities.iter().any(|p| p.is_nan() || *p < 0.0)
-        {
+        if total.is_nan() || total <= 0.0 || f.probabilities().any(|p| p.is_nan() || p < 0.0) {
             anyhow::bail!(
                 "{}: probabilities must be non-negative with a positive sum",
                 what()
             );
         }
-        for (traj, &pr) in f.trajectories.iter().zip(&f.probabilities) {
+        for Mode {
+            probability: pr,
+            positions: traj,
+            ..
+        } in &f.modes
+        {
             if traj.len() != FUTURE_STEPS {
                 anyhow::bail!(
                     "{}: a trajectory has {} steps, expected {FUTURE_STEPS}",
@@ -167,15 +166,14 @@ pub fn read(path: &Path) -> anyhow::Result<Vec<Prediction>> {
             let (s, t) = (sid.value(r), tid.value(r));
             match out.last_mut() {
                 Some(p) if p.scenario_id == s && p.track_id == t => {
-                    p.forecast.trajectories.push(traj);
-                    p.forecast.probabilities.push(prob.value(r));
+                    p.forecast.modes.push(Mode::new(prob.value(r), traj));
                 }
                 _ => out.push(Prediction {
                     scenario_id: s.to_string(),
                     track_id: t.to_string(),
                     forecast: Forecast {
-                        trajectories: vec![traj],
-                        probabilities: vec![prob.value(r)],
+                        agent_id: t.to_string(),
+                        modes: vec![Mode::new(prob.value(r), traj)],
                     },
                 }),
             }

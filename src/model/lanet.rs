@@ -6,6 +6,7 @@ use super::config::Config;
 use super::decoder::{Decoder, HeadingOutput};
 use super::map_encoder::{MapEncoder, MapEncoding};
 use super::{CaipCounts, Mode};
+use crate::forecast::{Forecast, Mode as ForecastMode};
 use crate::graph::features::STEPS;
 use crate::graph::{Batch, SceneInputs};
 use crate::scene::CURRENT_STEP;
@@ -71,23 +72,6 @@ pub struct ModelOutput {
 pub struct StageTimes {
     pub agent_encoder: std::time::Duration,
     pub decoder: std::time::Duration,
-}
-
-/// Global-frame forecast of one target agent.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Forecast {
-    /// Index of the agent in the scene features (in [`ModelOutput::per_scene`]: in its own scene's).
-    pub agent: u32,
-    pub agent_id: String,
-    /// [K][F] positions in the global frame (features' origin added back).
-    pub positions: Vec<Vec<[f64; 2]>>,
-    /// [K][F] headings in the global frame, wrapped to [−π, π). From the heading head when the model
-    /// has one, otherwise the direction of travel between consecutive predicted positions.
-    pub headings: Vec<Vec<f64>>,
-    /// [K][F] Laplace scales of the refined positions, along the agent's own x/y axes.
-    pub scales: Vec<Vec<[f32; 2]>>,
-    /// [K] mode probabilities, softmax(pi).
-    pub probabilities: Vec<f32>,
 }
 
 impl LaNet {
@@ -177,7 +161,10 @@ fn wrap(a: f64) -> f64 {
 }
 
 impl ModelOutput {
-    /// Global-frame forecasts of the target agents (refined trajectories).
+    /// Global-frame forecasts of the target agents (refined trajectories), in the order of
+    /// `inputs.targets`, modes in the model's order. Headings come from the heading head when the
+    /// model has one, otherwise from the direction of travel between consecutive predicted
+    /// positions; scales are the Laplace scales of the refined positions.
     pub fn forecasts(&self, inputs: &SceneInputs) -> Result<Vec<Forecast>> {
         let f = &inputs.features;
         if self.targets != inputs.targets {
@@ -204,9 +191,7 @@ impl ModelOutput {
             };
             let (c, s) = (psi.cos(), psi.sin());
             let origin = [p0[0] + f.origin[0], p0[1] + f.origin[1]];
-            let mut positions = Vec::with_capacity(k);
-            let mut headings = Vec::with_capacity(k);
-            let mut scales = Vec::with_capacity(k);
+            let mut modes = Vec::with_capacity(k);
             for mode in 0..k {
                 let base = (row * k + mode) * steps;
                 let mut pos = Vec::with_capacity(steps);
@@ -217,7 +202,7 @@ impl ModelOutput {
                     let i = base + step;
                     let (x, y) = (loc[2 * i] as f64, loc[2 * i + 1] as f64);
                     pos.push([origin[0] + c * x - s * y, origin[1] + s * x + c * y]);
-                    sc.push([scale[2 * i], scale[2 * i + 1]]);
+                    sc.push([f64::from(scale[2 * i]), f64::from(scale[2 * i + 1])]);
                     let local = match &head {
                         Some(h) => h[i] as f64,
                         None => {
@@ -232,63 +217,47 @@ impl ModelOutput {
                     prev = [x, y];
                     hd.push(wrap(local + psi));
                 }
-                positions.push(pos);
-                headings.push(hd);
-                scales.push(sc);
+                modes.push(ForecastMode {
+                    probability: f64::from(prob[row * k + mode]),
+                    positions: pos,
+                    headings: Some(hd),
+                    scales: Some(sc),
+                });
             }
             out.push(Forecast {
-                agent,
                 agent_id: f.agent_ids.get(agent as usize).cloned().unwrap_or_default(),
-                positions,
-                headings,
-                scales,
-                probabilities: prob[row * k..(row + 1) * k].to_vec(),
+                modes,
             });
         }
         Ok(out)
     }
 
-    /// The forecasts of a [`Batch`]'s forward, split per scene (in batch order): each scene's
-    /// origin added back (global frame), agent indices into the scene's own features, modes most
+    /// The forecasts of a [`Batch`]'s forward, split per scene (in batch order, each scene's in
+    /// the order of its targets): each scene's origin added back (global frame), modes most
     /// probable first (a stable sort: equally probable modes keep the model's order). The one way
     /// from a forward to forecasts for serving and evaluation alike.
     pub fn per_scene(&self, batch: &Batch) -> Result<Vec<Vec<Forecast>>> {
         let mut out: Vec<Vec<Forecast>> = batch.scenes.iter().map(|_| Vec::new()).collect();
-        for mut f in self.forecasts(&batch.inputs)? {
-            let agent = f.agent as usize;
+        for (mut f, &agent) in self
+            .forecasts(&batch.inputs)?
+            .into_iter()
+            .zip(&self.targets)
+        {
+            let agent = agent as usize;
             let Some(i) = batch.scenes.iter().position(|s| s.agents.contains(&agent)) else {
                 candle_core::bail!("forecasts: agent {agent} lies in no scene of the batch");
             };
             let span = &batch.scenes[i];
-            for p in f.positions.iter_mut().flatten() {
+            for p in f.modes.iter_mut().flat_map(|m| &mut m.positions) {
                 *p = [p[0] + span.origin[0], p[1] + span.origin[1]];
             }
-            f.agent = (agent - span.agents.start) as u32;
-            out[i].push(sorted_modes(f)?);
+            // Stable: equal probabilities keep mode order.
+            f.modes
+                .sort_by(|a, b| b.probability.total_cmp(&a.probability));
+            out[i].push(f);
         }
         Ok(out)
     }
-}
-
-/// `f` with its modes most probable first (stable).
-fn sorted_modes(f: Forecast) -> Result<Forecast> {
-    let k = f.probabilities.len();
-    if (f.positions.len(), f.headings.len(), f.scales.len()) != (k, k, k) {
-        candle_core::bail!("forecast of agent {}: modes disagree in number", f.agent);
-    }
-    let mut order: Vec<usize> = (0..k).collect();
-    order.sort_by(|&a, &b| f.probabilities[b].total_cmp(&f.probabilities[a]));
-    Ok(Forecast {
-        positions: reorder(&f.positions, &order),
-        headings: reorder(&f.headings, &order),
-        scales: reorder(&f.scales, &order),
-        probabilities: reorder(&f.probabilities, &order),
-        ..f
-    })
-}
-
-fn reorder<T: Clone>(v: &[T], order: &[usize]) -> Vec<T> {
-    order.iter().map(|&i| v[i].clone()).collect()
 }
 
 #[cfg(test)]

@@ -20,7 +20,7 @@ pub mod weights;
 
 pub use config::{CaipConfig, Config, Pt2ptConfig};
 pub use dir::{ModelDir, Overrides};
-pub use lanet::{Forecast, LaNet, ModelOutput, StageTimes};
+pub use lanet::{LaNet, ModelOutput, StageTimes};
 pub use map_encoder::MapEncoding;
 
 /// How a forward computes. Chosen explicitly ([`LaNet::set_mode`]), never guessed from the weights.

@@ -7,7 +7,7 @@ use std::collections::HashMap;
 use super::style::{self, Color, MarkLines, Paint};
 use super::view::{View, Window};
 use super::{text, Picture, RenderError, SceneForecasts, Shape, Stroke};
-use crate::eval::metrics::Forecast;
+use crate::forecast::Forecast;
 use crate::scene::{Agent, AgentCategory, AgentType, ElementKind, Map, Point, Scene};
 
 /// What a picture shows and how large it is.
@@ -79,14 +79,10 @@ fn check_forecasts(scene: &Scene, forecasts: &SceneForecasts) -> Result<(), Rend
         if !scene.agents.iter().any(|a| &a.id == id) {
             return fail("the scene has no such agent".into());
         }
-        if f.trajectories.is_empty() || f.trajectories.len() != f.probabilities.len() {
-            return fail(format!(
-                "{} trajectories with {} probabilities (need as many, at least one)",
-                f.trajectories.len(),
-                f.probabilities.len()
-            ));
+        if f.modes.is_empty() {
+            return fail("no trajectories (need at least one)".into());
         }
-        for (m, t) in f.trajectories.iter().enumerate() {
+        for (m, t) in f.modes.iter().map(|m| &m.positions).enumerate() {
             if t.is_empty() {
                 return fail(format!("mode {m} has no positions"));
             }
@@ -97,7 +93,7 @@ fn check_forecasts(scene: &Scene, forecasts: &SceneForecasts) -> Result<(), Rend
                 return fail(format!("mode {m} position {i} is not finite"));
             }
         }
-        if let Some(m) = f.probabilities.iter().position(|p| !p.is_finite()) {
+        if let Some(m) = f.probabilities().position(|p| !p.is_finite()) {
             return fail(format!("mode {m}'s probability is not finite"));
         }
     }
@@ -168,7 +164,7 @@ fn whole(scene: &Scene, forecasts: &SceneForecasts, width: u32) -> View {
         }
     }
     for f in forecasts.values() {
-        for p in f.trajectories.iter().flatten() {
+        for p in f.modes.iter().flat_map(|m| &m.positions) {
             add(p[0], p[1]);
         }
     }
@@ -419,25 +415,21 @@ impl Layout {
     /// One agent's modes, least likely first, the most likely (the first of equal ones) last, wider
     /// and opaque.
     fn modes(&mut self, agent: &Agent, f: &Forecast, color: Color) {
-        let p_max = f.probabilities.iter().copied().fold(0.0, f64::max);
-        let best = f
-            .probabilities
-            .iter()
-            .position(|&p| p == p_max)
-            .unwrap_or(0);
-        let mut order: Vec<usize> = (0..f.trajectories.len()).filter(|&m| m != best).collect();
-        order.sort_by(|&a, &b| f.probabilities[a].total_cmp(&f.probabilities[b]));
+        let p_max = f.probabilities().fold(0.0, f64::max);
+        let best = f.probabilities().position(|p| p == p_max).unwrap_or(0);
+        let mut order: Vec<usize> = (0..f.modes.len()).filter(|&m| m != best).collect();
+        order.sort_by(|&a, &b| f.modes[a].probability.total_cmp(&f.modes[b].probability));
         order.push(best);
         let start = agent.current().map(|s| [s.x, s.y]);
         for m in order {
             let (width, radius, alpha) = if m == best {
                 (style::BEST_MODE_WIDTH, style::BEST_MODE_END_RADIUS, 1.0)
             } else {
-                let a = style::mode_opacity(f.probabilities[m], p_max);
+                let a = style::mode_opacity(f.modes[m].probability, p_max);
                 (style::MODE_WIDTH, style::MODE_END_RADIUS, a)
             };
             let mut points: Vec<[f64; 2]> = start.into_iter().collect();
-            points.extend_from_slice(&f.trajectories[m]);
+            points.extend_from_slice(&f.modes[m].positions);
             self.line(&points, Stroke::solid(color.with_alpha(alpha), width));
             if let Some(end) = points.last() {
                 self.disc(*end, radius, color.with_alpha(alpha), None);
@@ -521,7 +513,7 @@ impl Layout {
             facts.push(scene.city.clone());
         }
         facts.push(format!("{} agents", scene.agents.len()));
-        if let Some(k) = forecasts.values().map(|f| f.trajectories.len()).max() {
+        if let Some(k) = forecasts.values().map(|f| f.modes.len()).max() {
             facts.push(format!("{} forecasts, K = {k}", forecasts.len()));
         }
         let mut lines = vec![

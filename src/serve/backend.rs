@@ -5,6 +5,7 @@
 //! [`Backend`] runs whole batches on the engine's model workers (OS threads of their own). The service never sees tensors: it
 //! hands over prepared inputs and gets forecasts in the caller's frame back.
 
+use crate::forecast::Forecast;
 use crate::scene::Scene;
 
 /// What a server says about its model (`GetModelInfo`, the `lanet_model_info` gauge, every response).
@@ -32,25 +33,6 @@ pub struct ModelInfo {
     pub source_sha256: Option<String>,
 }
 
-/// One forecast mode of one agent, in the caller's frame.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Mode {
-    pub probability: f64,
-    /// `[x, y, heading]` per future step.
-    pub states: Vec<[f64; 3]>,
-    /// Laplace scales per future step along the agent's own axes at the current step
-    /// (`[forward, left]`), when the model predicts them.
-    pub scales: Option<Vec<[f64; 2]>>,
-}
-
-/// The forecast of one target agent: its K modes, most probable first.
-#[derive(Clone, Debug, PartialEq)]
-pub struct AgentForecast {
-    /// Index of the agent in `Scene::agents`.
-    pub agent: usize,
-    pub modes: Vec<Mode>,
-}
-
 /// Builds model input from a validated scene. Called concurrently from the prepare pool.
 pub trait Prepare: Send + Sync + 'static {
     type Input: Send + 'static;
@@ -70,8 +52,8 @@ pub struct Work<I, M> {
 /// The answer for one scene of a batch.
 pub struct SceneOutput<M> {
     /// One forecast per target, in the order of the targets given to [`Prepare::prepare`], each with
-    /// its modes most probable first.
-    pub agents: Vec<AgentForecast>,
+    /// its modes most probable first, in the caller's frame.
+    pub agents: Vec<Forecast>,
     /// The map encoding computed for this scene, for the cache; `None` when a cached one was used.
     pub map_encoding: Option<M>,
 }

@@ -10,13 +10,12 @@ use anyhow::Context;
 use candle_core::{Device, Tensor};
 use sha2::{Digest, Sha256};
 
-use super::backend::{
-    AgentForecast, Backend, BatchOutput, Mode, ModelInfo, Prepare, SceneOutput, Work,
-};
+use super::backend::{Backend, BatchOutput, ModelInfo, Prepare, SceneOutput, Work};
+use crate::forecast::Forecast;
 use crate::graph::{Batch, SceneFeatures, SceneInputs, Targets};
 use crate::import::provenance::Provenance;
 use crate::model::dir::caip_thresholds;
-use crate::model::{weights, Config, Forecast, LaNet, MapEncoding, ModelDir, Overrides};
+use crate::model::{weights, Config, LaNet, MapEncoding, ModelDir, Overrides};
 use crate::scene::Scene;
 
 /// A prepared scene: its graph inputs, and for each requested target (in request order) its index in
@@ -209,42 +208,19 @@ fn model_info(
 }
 
 /// One scene's forecasts ([`crate::model::ModelOutput::per_scene`]) for its requested targets, in
-/// request order.
+/// request order. `input` is the scene's prepared input (its features name the agents).
 pub fn scene_forecasts(
     forecasts: &[Forecast],
-    targets: &[(usize, u32)],
-) -> anyhow::Result<Vec<AgentForecast>> {
-    let mut out = Vec::with_capacity(targets.len());
-    for &(scene_index, feature_index) in targets {
-        let f = forecasts
-            .iter()
-            .find(|f| f.agent == feature_index)
+    input: &LanetInput,
+) -> anyhow::Result<Vec<Forecast>> {
+    let ids = &input.inputs.features.agent_ids;
+    let mut out = Vec::with_capacity(input.targets.len());
+    for &(scene_index, feature_index) in &input.targets {
+        let f = ids
+            .get(feature_index as usize)
+            .and_then(|id| forecasts.iter().find(|f| &f.agent_id == id))
             .with_context(|| format!("no forecast for agent {scene_index}"))?;
-        let modes = f
-            .probabilities
-            .iter()
-            .zip(&f.positions)
-            .zip(&f.headings)
-            .zip(&f.scales)
-            .map(|(((&p, positions), headings), scales)| Mode {
-                probability: f64::from(p),
-                states: positions
-                    .iter()
-                    .zip(headings)
-                    .map(|(p, &h)| [p[0], p[1], h])
-                    .collect(),
-                scales: Some(
-                    scales
-                        .iter()
-                        .map(|s| [f64::from(s[0]), f64::from(s[1])])
-                        .collect(),
-                ),
-            })
-            .collect();
-        out.push(AgentForecast {
-            agent: scene_index,
-            modes,
-        });
+        out.push(f.clone());
     }
     Ok(out)
 }
@@ -267,19 +243,18 @@ impl Backend for LanetBackend {
             fresh.push(computed.then(|| encoding.clone()));
             encodings.push(encoding);
         }
-        let targets: Vec<&[(usize, u32)]> = batch.iter().map(|w| &w.input.targets[..]).collect();
-        let batch = Batch::collate(batch.iter().map(|w| &w.input.inputs));
+        let collated = Batch::collate(batch.iter().map(|w| &w.input.inputs));
         // Scenes are concatenated in order, so are their polygons and points.
         let map = MapEncoding {
             x_pl: Tensor::cat(&encodings.iter().map(|e| &e.x_pl).collect::<Vec<_>>(), 0)?,
             x_pt: Tensor::cat(&encodings.iter().map(|e| &e.x_pt).collect::<Vec<_>>(), 0)?,
         };
-        let output = self.model.forward(&batch.inputs, Some(&map))?;
-        let per_scene = output.per_scene(&batch)?;
+        let output = self.model.forward(&collated.inputs, Some(&map))?;
+        let per_scene = output.per_scene(&collated)?;
         let mut scenes = Vec::with_capacity(per_scene.len());
-        for ((forecasts, targets), map_encoding) in per_scene.iter().zip(&targets).zip(fresh) {
+        for ((forecasts, w), map_encoding) in per_scene.iter().zip(batch).zip(fresh) {
             scenes.push(SceneOutput {
-                agents: scene_forecasts(forecasts, targets)?,
+                agents: scene_forecasts(forecasts, &w.input)?,
                 map_encoding,
             });
         }

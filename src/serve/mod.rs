@@ -41,9 +41,7 @@ pub mod telemetry;
 pub mod tls;
 pub mod wire;
 
-pub use backend::{
-    AgentForecast, Backend, BatchOutput, Mode, ModelInfo, Prepare, SceneOutput, Work,
-};
+pub use backend::{Backend, BatchOutput, ModelInfo, Prepare, SceneOutput, Work};
 pub use config::ServeConfig;
 pub use error::ServeError;
 pub use server::Server;

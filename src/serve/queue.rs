@@ -12,8 +12,9 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::oneshot;
 
+use crate::forecast::Forecast;
+
 use super::admission::Ticket;
-use super::backend::AgentForecast;
 use super::error::ServeError;
 
 /// How the engine forms batches.
@@ -30,7 +31,7 @@ pub struct BatchPolicy {
 /// What the engine reports back for one scene that ran.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Done {
-    pub agents: Vec<AgentForecast>,
+    pub agents: Vec<Forecast>,
     pub queue_seconds: f64,
     pub model_seconds: f64,
     pub batch_scenes: usize,

@@ -49,7 +49,6 @@ struct Prepared<I> {
     map_id: String,
     /// Ids of the targets, in the order the backend answers them.
     target_ids: Vec<String>,
-    targets: Vec<usize>,
     agents: usize,
 }
 
@@ -162,7 +161,6 @@ impl<P: Prepare> Shared<P> {
                 .iter()
                 .map(|&i| decoded.scene.agents[i].id.clone())
                 .collect(),
-            targets: decoded.targets,
             agents: decoded.scene.agents.len(),
         })
     }
@@ -242,7 +240,6 @@ async fn forecast_scene<P: Prepare>(
         input,
         map_id,
         target_ids,
-        targets,
         agents,
     } = prepared;
     if deadline.is_some_and(|d| d <= Instant::now()) {
@@ -275,7 +272,6 @@ async fn forecast_scene<P: Prepare>(
         request_id,
         map_id,
         &target_ids,
-        &targets,
         done,
         include_scales,
         prepare_seconds,
@@ -289,16 +285,15 @@ fn response(
     request_id: String,
     map_id: String,
     target_ids: &[String],
-    targets: &[usize],
     done: Done,
     include_scales: bool,
     prepare_seconds: f64,
     arrival: Instant,
 ) -> Result<pb::SceneResponse, ServeError> {
-    let answered: Vec<usize> = done.agents.iter().map(|a| a.agent).collect();
-    if answered != targets {
+    let answered: Vec<&str> = done.agents.iter().map(|a| a.agent_id.as_str()).collect();
+    if answered != target_ids {
         return Err(ServeError::internal(format!(
-            "the model answered agents {answered:?} for targets {targets:?}"
+            "the model answered agents {answered:?} for targets {target_ids:?}"
         )));
     }
     let agents = done
@@ -318,9 +313,9 @@ fn response(
                         .unwrap_or_default();
                     pb::Trajectory {
                         probability: m.probability,
-                        x: m.states.iter().map(|s| s[0]).collect(),
-                        y: m.states.iter().map(|s| s[1]).collect(),
-                        heading: m.states.iter().map(|s| s[2]).collect(),
+                        x: m.positions.iter().map(|p| p[0]).collect(),
+                        y: m.positions.iter().map(|p| p[1]).collect(),
+                        heading: m.headings.clone().unwrap_or_default(),
                         scale_forward: scales.iter().map(|s| s[0]).collect(),
                         scale_left: scales.iter().map(|s| s[1]).collect(),
                     }
