@@ -30,10 +30,10 @@ fn mode_directions(model: &lanet::model::LaNet, scene: &Scene) -> Vec<f64> {
     let now = focal.history[CURRENT_STEP];
     let (forecasts, _) = model_forecasts(model, scene).unwrap();
     let f = &forecasts[&focal.id];
-    f.trajectories
+    f.modes
         .iter()
         .map(|mode| {
-            let end = mode.last().unwrap();
+            let end = mode.positions.last().unwrap();
             (end[1] - now.y).atan2(end[0] - now.x)
         })
         .collect()
