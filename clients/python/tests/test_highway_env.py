@@ -103,7 +103,10 @@ def test_a_seeded_episode_round_trips_and_scores(server: Server) -> None:
     for f in forecasts[::10]:
         ends = f.most_likely()[:, -1]
         assert (ends[:, 0] > f.trajectories[:, :, 0, 0].mean(axis=1) + 20).all(), ends
-        assert (np.abs(ends[:, 1] - f.trajectories[:, 0, 0, 1]) < 8).all(), ends
+        # Sideways: a vehicle's most likely mode may change lanes (one did by two, 8.1 m), but a
+        # mirrored or misplaced frame sends the typical vehicle off its lane and some off the road.
+        lateral = np.abs(ends[:, 1] - f.trajectories[:, 0, 0, 1])
+        assert np.median(lateral) < 4.0 and (lateral < 12).all(), ends
     # Straight lanes at steady speeds: constant velocity is within metres after 6 s, and the model's
     # best of 6 is too (measured: 3.0 m against constant velocity's 0.9 m).
     assert 0 < scores.cv_fde < 3 and 0 < scores.min_fde6 < 10, scores
