@@ -301,14 +301,7 @@ mod tests {
         let theirs =
             candle_nn::ops::layer_norm_slow(x.as_tensor(), w.as_tensor(), b.as_tensor(), LN_EPS)
                 .unwrap();
-        let diff = (&ours - &theirs)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = max_abs_diff(&ours, &theirs);
         assert!(diff < 1e-5, "forward differs by {diff}");
         let g1 = probe_backward(&ours, &probe);
         let g2 = probe_backward(&theirs, &probe);
@@ -317,14 +310,7 @@ mod tests {
                 .get(v.as_tensor())
                 .expect("fused LayerNorm gradient missing");
             let c = g2.get(v.as_tensor()).unwrap();
-            let d = (a - c)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let d = max_abs_diff(a, c);
             assert!(d < 1e-4, "gradient differs by {d}");
         }
     }
