@@ -588,10 +588,13 @@ fn scene_with_id(id: &str) -> pb::SceneRequest {
 /// ends health watches, and the server stops as soon as that is done, not after the drain timeout.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn drain_answers_in_flight_scenes_then_ends_streams_and_stops_early() {
+    const GRACE: Duration = Duration::from_secs(2);
     let gate = Gate::closed();
     let server = start_with(
         &ServeConfig {
-            drain_grace: Duration::from_millis(500),
+            // Long enough that the three calls made during the grace finish inside it on a loaded
+            // 2-core machine (at 500 ms one run in many missed it).
+            drain_grace: GRACE,
             drain_timeout: Duration::from_secs(30),
             max_batch_scenes: 1,
             ..config()
@@ -626,7 +629,7 @@ async fn drain_answers_in_flight_scenes_then_ends_streams_and_stops_early() {
     // Watchers learn at once.
     let update = bounded(watch.message()).await.unwrap().unwrap();
     assert_eq!(update.status(), ServingStatus::NotServing);
-    assert!(started.elapsed() < Duration::from_millis(400));
+    assert!(started.elapsed() < GRACE / 2, "{:?}", started.elapsed());
     // The listener still answers during the grace: a new connection is served and sees NOT_SERVING.
     let mut late = HealthClient::new(channel(addr).await);
     let status = bounded(late.check(health_request()))
@@ -652,7 +655,7 @@ async fn drain_answers_in_flight_scenes_then_ends_streams_and_stops_early() {
         }
     })
     .await;
-    assert!(started.elapsed() >= Duration::from_millis(450));
+    assert!(started.elapsed() >= GRACE - Duration::from_millis(50));
     let ended = end.expect_err("the watch ends with a status");
     assert_eq!(ended.code(), Code::Unavailable, "{ended:?}");
     // Sent after the drain began: never read, so never answered.
