@@ -15,10 +15,11 @@
 //! the two paths agree to rounding of the edge projection's matmul and of the vectorised exp
 //! ([`super::math`]; `tests::fused_matches_composed`).
 
-use super::gemm::{add_matmul_flops, block_matmul};
-use super::layer_norm::row_stats;
+use super::gemm::add_matmul_flops;
+use super::layer_norm::norm_rows;
 use super::math::{exp, sigmoid};
 use super::ops::{axpy, check, dot, with_rows, HeadShape, Rows, Segments};
+use super::packed::PackedWeights;
 use super::parallel::{par_row_blocks_when, uninit_rows};
 use super::simd::avx2_dispatch;
 use candle_core::{Result, Tensor};
@@ -30,8 +31,8 @@ pub struct EdgeProjection {
     pub d: usize,
     pub ln_w: Vec<f32>,
     pub ln_b: Vec<f32>,
-    /// [2·inner, D] row-major.
-    pub w: Vec<f32>,
+    /// [2·inner, D], packed.
+    pub w: PackedWeights,
 }
 
 /// What one call attends over.
@@ -86,6 +87,7 @@ avx2_dispatch! {
         let (w2, cols) = (2 * inner, modes * heads);
         let nd = block.len() / (modes * inner);
         let (mut rn, mut kvb, mut sc) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut raw, mut stats) = (Vec::new(), Vec::new());
         let (mut mx, mut den) = (vec![0f32; cols], vec![0f32; cols]);
         let mut d0 = 0;
         while d0 < nd {
@@ -99,23 +101,21 @@ avx2_dispatch! {
             let m = edges.len();
             if let Some((r, proj)) = &p.edge {
                 let d = proj.d;
+                raw.resize(m * d, 0.0);
                 rn.resize(m * d, 0.0);
                 kvb.resize(m * w2, 0.0);
-                for (row, &e) in rn.chunks_exact_mut(d).zip(edges) {
-                    let x = r.row(e as usize);
-                    let (mean, rstd) = row_stats(x);
-                    for (((o, &xv), &wv), &bv) in row.iter_mut().zip(x).zip(&proj.ln_w).zip(&proj.ln_b) {
-                        *o = (xv - mean) * rstd * wv + bv;
-                    }
+                // The edges' rows of r, gathered, then normalised.
+                for (row, &e) in raw.chunks_exact_mut(d).zip(edges) {
+                    row.copy_from_slice(r.row(e as usize));
+                }
+                norm_rows(&raw, &proj.ln_w, &proj.ln_b, false, &mut rn, d, 0, &mut stats);
+                // The gathered node keys and values, then [k_r | v_r] accumulated onto them.
+                for (row, &e) in kvb.chunks_exact_mut(w2).zip(edges) {
+                    row.copy_from_slice(p.kv.row(p.source(e as usize)));
                 }
                 if m > 0 {
-                    // SAFETY: rn is m × d, proj.w is w2 × d, kvb holds m·w2.
-                    unsafe { block_matmul(m, w2, d, &rn, &proj.w, kvb.as_mut_ptr()) };
-                }
-                for (row, &e) in kvb.chunks_exact_mut(w2).zip(edges) {
-                    for (o, &x) in row.iter_mut().zip(p.kv.row(p.source(e as usize))) {
-                        *o += x;
-                    }
+                    // SAFETY: rn is m × d, proj.w is w2 × d, kvb holds m·w2 initialised values.
+                    unsafe { proj.w.matmul(m, &rn, kvb.as_mut_ptr(), true) };
                 }
             }
             let kv_row = |i: usize| -> &[f32] {
@@ -251,7 +251,7 @@ pub fn attend(c: &Core) -> Result<Tensor> {
             match c.edge {
                 Some((r, proj)) => with_rows(r, "r", |r| {
                     check(&r, e, proj.d, "r")?;
-                    if proj.w.len() != 2 * inner * proj.d
+                    if (proj.w.n(), proj.w.k()) != (2 * inner, proj.d)
                         || proj.ln_w.len() != proj.d
                         || proj.ln_b.len() != proj.d
                     {

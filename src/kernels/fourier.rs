@@ -13,8 +13,9 @@
 //! tested); the two paths are checked against each other (`model::fourier`,
 //! `tests::fused_matches_composed`).
 
-use super::gemm::{add_matmul_flops, block_matmul};
-use super::layer_norm::row_stats;
+use super::gemm::add_matmul_flops;
+use super::layer_norm::norm_rows;
+use super::packed::PackedWeights;
 use super::parallel::uninit_row_blocks;
 use super::simd::avx2_dispatch;
 use super::storage::f32_contiguous;
@@ -30,30 +31,21 @@ pub struct FusedWeights {
     pub d: usize,
     /// [D_in, F] frequencies.
     pub freqs: Vec<f32>,
-    /// [D_in][D, 2F + 2]: each first Linear with its bias as the last column.
-    pub w1: Vec<f32>,
+    /// D_in × [D, 2F + 2]: each first Linear with its bias as the last column.
+    pub w1: Vec<PackedWeights>,
     /// [D_in·D] LayerNorm weights and biases of the first Linears.
     pub ln1_w: Vec<f32>,
     pub ln1_b: Vec<f32>,
     /// [D, D_in·D + 1]: the second Linears side by side, their summed bias as the last column.
-    pub w2: Vec<f32>,
+    pub w2: PackedWeights,
     pub ln_out_w: Vec<f32>,
     pub ln_out_b: Vec<f32>,
     /// [D, D + 1]: the closing Linear with its bias column.
-    pub w_out: Vec<f32>,
+    pub w_out: PackedWeights,
 }
 
 /// Rows per inner block: its buffers (≈ 64 · (D_in·D + 2F + 3·D) floats) stay in L1/L2.
 const BLOCK: usize = 128;
-
-/// relu(LayerNorm(x) · w + b) of one row into `out`.
-#[inline(always)]
-fn ln_relu(x: &[f32], w: &[f32], b: &[f32], out: &mut [f32]) {
-    let (mean, rstd) = row_stats(x);
-    for (((o, &xv), &wv), &bv) in out.iter_mut().zip(x).zip(w).zip(b) {
-        *o = ((xv - mean) * rstd * wv + bv).max(0.0);
-    }
-}
 
 struct Args<'a> {
     p: &'a FusedWeights,
@@ -75,6 +67,7 @@ avx2_dispatch! {
         let mut hcat = vec![0f32; BLOCK * cw];
         let mut h = vec![0f32; BLOCK * d];
         let mut hn = vec![0f32; BLOCK * (d + 1)];
+        let mut stats = Vec::with_capacity(2 * BLOCK);
         let rows = block.len() / d;
         let mut start = 0;
         while start < rows {
@@ -87,35 +80,30 @@ avx2_dispatch! {
                 }
                 // SAFETY: `feature_row` wrote all m·zw slots just above.
                 let zs = unsafe { std::slice::from_raw_parts(z.as_ptr() as *const f32, m * zw) };
-                let w1 = &p.w1[dim * d * zw..(dim + 1) * d * zw];
-                // SAFETY: zs is m × zw, w1 is d × zw, h1 holds BLOCK·d ≥ m·d.
-                unsafe { block_matmul(m, d, zw, zs, w1, h1.as_mut_ptr()) };
+                // SAFETY: zs is m × zw, the weights d × zw, h1 holds BLOCK·d ≥ m·d.
+                unsafe { p.w1[dim].matmul(m, zs, h1.as_mut_ptr(), false) };
                 let (lw, lb) = (&p.ln1_w[dim * d..(dim + 1) * d], &p.ln1_b[dim * d..(dim + 1) * d]);
-                for i in 0..m {
-                    let dst = &mut hcat[i * cw + dim * d..i * cw + (dim + 1) * d];
-                    ln_relu(&h1[i * d..(i + 1) * d], lw, lb, dst);
-                }
+                norm_rows(&h1[..m * d], lw, lb, true, &mut hcat, cw, dim * d, &mut stats);
             }
             for i in 0..m {
                 hcat[i * cw + cw - 1] = 1.0;
             }
             // SAFETY: hcat is m × cw, w2 is d × cw, h holds BLOCK·d.
-            unsafe { block_matmul(m, d, cw, &hcat, &p.w2, h.as_mut_ptr()) };
+            unsafe { p.w2.matmul(m, &hcat[..m * cw], h.as_mut_ptr(), false) };
             if !a.cat.is_empty() {
                 let c = &a.cat[r0 * d..(r0 + m) * d];
                 for (hv, &cv) in h[..m * d].iter_mut().zip(c) {
                     *hv += cv;
                 }
             }
+            norm_rows(&h[..m * d], &p.ln_out_w, &p.ln_out_b, true, &mut hn, d + 1, 0, &mut stats);
             for i in 0..m {
-                let dst = &mut hn[i * (d + 1)..(i + 1) * (d + 1)];
-                ln_relu(&h[i * d..(i + 1) * d], &p.ln_out_w, &p.ln_out_b, &mut dst[..d]);
-                dst[d] = 1.0;
+                hn[i * (d + 1) + d] = 1.0;
             }
             let out = &mut block[start * d..(start + m) * d];
             // SAFETY: hn is m × (d + 1), w_out is d × (d + 1), `out` holds m·d slots, all written
-            // by gemm (read_dst = false).
-            unsafe { block_matmul(m, d, d + 1, &hn, &p.w_out, out.as_mut_ptr() as *mut f32) };
+            // (no accumulation).
+            unsafe { p.w_out.matmul(m, &hn[..m * (d + 1)], out.as_mut_ptr() as *mut f32, false) };
             start += m;
         }
     }
@@ -215,12 +203,12 @@ fn cos_sin(x: f32) -> (f32, f32) {
         * (1.0
             + r2 * (-1.0 / 6.0
                 + r2 * (1.0 / 120.0
-                    + r2 * (-1.0 / 5040.0 + r2 * (1.0 / 362880.0 - r2 / 39916800.0)))));
+                    + r2 * (-1.0 / 5040.0 + r2 * (1.0 / 362880.0 - r2 * (1.0 / 39916800.0))))));
     let c = 1.0
         + r2 * (-0.5
             + r2 * (1.0 / 24.0
                 + r2 * (-1.0 / 720.0
-                    + r2 * (1.0 / 40320.0 + r2 * (-1.0 / 3628800.0 + r2 / 479001600.0)))));
+                    + r2 * (1.0 / 40320.0 + r2 * (-1.0 / 3628800.0 + r2 * (1.0 / 479001600.0))))));
     // Quadrant k: (cos, sin) = (c, s), (−s, c), (−c, −s), (s, −c) for k mod 4 = 0, 1, 2, 3.
     let (a, b) = if q & 1 == 0 { (c, s) } else { (s, c) };
     let a = f64::from_bits(a.to_bits() ^ (((q + 1) & 2) << 62));

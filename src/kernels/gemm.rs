@@ -278,18 +278,27 @@ impl CustomOp3 for Affine {
     }
 }
 
-/// y = x · wᵀ for a block: x [m, k] row-major, w [n, k] row-major, y [m, n] row-major (written),
-/// on the calling thread (the fused kernels call it per block of rows, from their own threads).
+/// y = (accumulate ? y : 0) + x · wᵀ for a block: x [m, k] row-major, w [n, k] row-major, y [m, n]
+/// row-major, on the calling thread (the fused kernels call it per block of rows, from their own
+/// threads; `packed` uses it where its micro-kernel cannot run).
 ///
 /// # Safety
-/// `y` must be valid for writes of m·n values.
-pub(crate) unsafe fn block_matmul(m: usize, n: usize, k: usize, x: &[f32], w: &[f32], y: *mut f32) {
+/// `y` must be valid for writes of m·n values (and initialised when `accumulate`).
+pub(crate) unsafe fn block_matmul_into(
+    m: usize,
+    n: usize,
+    k: usize,
+    x: &[f32],
+    w: &[f32],
+    y: *mut f32,
+    accumulate: bool,
+) {
     assert!(
         x.len() >= m * k && w.len() >= n * k,
         "block_matmul: operands too short"
     );
     // SAFETY: x and w hold the m·k and n·k values the strides address (asserted above); the
-    // caller guarantees that `y` has room for m·n.
+    // caller guarantees that `y` has room for m·n (initialised when read).
     unsafe {
         gemm::gemm(
             m,
@@ -298,7 +307,7 @@ pub(crate) unsafe fn block_matmul(m: usize, n: usize, k: usize, x: &[f32], w: &[
             y,
             1,
             n as isize,
-            false,
+            accumulate,
             x.as_ptr(),
             1,
             k as isize,

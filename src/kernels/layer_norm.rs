@@ -281,6 +281,46 @@ pub(crate) fn row_stats(x: &[f32]) -> (f32, f32) {
     (mean, 1.0 / (var + LN_EPS).sqrt())
 }
 
+/// out[i] = relu?(LayerNorm(x[i]) · w + b) for the m rows of `x` (width D = `w.len()`), each output
+/// row at `out[i · stride + offset..][..D]`. The same arithmetic as [`row_stats`] row by row, but
+/// every row's mean and variance first, then all the 1/sqrt in one vectorised pass, then the
+/// normalisation: the per-row sqrt and division no longer stall each row's chain (the fused
+/// kernels' LayerNorms over 32-wide rows were latency-bound, perf). `stats` is scratch space.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn norm_rows(
+    x: &[f32],
+    w: &[f32],
+    b: &[f32],
+    relu: bool,
+    out: &mut [f32],
+    stride: usize,
+    offset: usize,
+    stats: &mut Vec<f32>,
+) {
+    let d = w.len();
+    let m = x.len() / d;
+    stats.resize(2 * m, 0.0);
+    let (mean, rstd) = stats.split_at_mut(m);
+    let n = d as f32;
+    for ((xr, mv), vv) in x.chunks_exact(d).zip(mean.iter_mut()).zip(rstd.iter_mut()) {
+        let mu = sum8(xr, |v| v) / n;
+        *mv = mu;
+        *vv = sum8(xr, |v| (v - mu) * (v - mu)) / n;
+    }
+    for v in rstd.iter_mut() {
+        *v = 1.0 / (*v + LN_EPS).sqrt();
+    }
+    for (i, xr) in x.chunks_exact(d).enumerate() {
+        let (mu, rs) = (mean[i], rstd[i]);
+        let o = &mut out[i * stride + offset..i * stride + offset + d];
+        for (((o, &xv), &wv), &bv) in o.iter_mut().zip(xr).zip(w).zip(b) {
+            let v = (xv - mu) * rs * wv + bv;
+            *o = if relu { v.max(0.0) } else { v };
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -372,6 +412,37 @@ mod tests {
             let a = g1.get(v.as_tensor()).expect("fused gradient missing");
             let c = g2.get(v.as_tensor()).unwrap();
             assert!(max(a, c) < 1e-4, "gradient differs by {}", max(a, c));
+        }
+    }
+
+    /// The fused kernels' block LayerNorm gives the op's bits, with and without ReLU, into a
+    /// strided output.
+    #[test]
+    fn norm_rows_equals_the_op() {
+        let dev = Device::Cpu;
+        let (m, d) = (13, 32);
+        let x = (Tensor::randn(0f32, 2.0, (m, d), &dev).unwrap() + 1.5).unwrap();
+        let w = Tensor::randn(1f32, 0.3, d, &dev).unwrap();
+        let b = Tensor::randn(0f32, 0.3, d, &dev).unwrap();
+        let xs = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let (wv, bv) = (w.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
+        for relu in [false, true] {
+            let want = forward(&x, &w, &b, relu).unwrap().to_vec2::<f32>().unwrap();
+            let (stride, offset) = (d + 3, 2);
+            let mut out = vec![f32::NAN; m * stride];
+            norm_rows(
+                &xs,
+                &wv,
+                &bv,
+                relu,
+                &mut out,
+                stride,
+                offset,
+                &mut Vec::new(),
+            );
+            for (i, row) in want.iter().enumerate() {
+                assert_eq!(&out[i * stride + offset..i * stride + offset + d], &row[..]);
+            }
         }
     }
 

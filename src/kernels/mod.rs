@@ -9,6 +9,7 @@
 //! * [`ops`]: the edge-list attention ops with their backward (training);
 //! * [`gru`]: one GRU step's gates in one pass (inference);
 //! * [`attention`]: the fused inference kernels of an attention layer;
+//! * [`packed`]: the fused kernels' per-block matmuls against weights packed once;
 //! * [`math`]: exp, sigmoid and tanh that vectorise;
 //! * [`parallel`], [`simd`], [`storage`]: row-parallel loops over candle's thread pool, output
 //!   buffers without a zero-fill, the AVX2 dispatch, the f32 view of a CPU storage.
@@ -23,6 +24,7 @@ pub mod gru;
 pub mod layer_norm;
 pub(crate) mod math;
 pub mod ops;
+pub mod packed;
 pub mod parallel;
 pub(crate) mod simd;
 pub(crate) mod storage;

@@ -25,6 +25,7 @@ use crate::kernels::gemm::{linear_forward, linear_relu_forward, matmul};
 use crate::kernels::ops::{
     EdgeScores, GatherAdd, HeadShape, SegmentAggregate, SegmentSoftmax, Segments,
 };
+use crate::kernels::packed::PackedWeights;
 use candle_core::{DType, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use std::sync::{Arc, OnceLock};
@@ -186,7 +187,10 @@ impl AttentionLayer {
                     d: r.weight().dim(1)?,
                     ln_w: flat(norm.weight())?,
                     ln_b: flat(norm.bias())?,
-                    w: flat(r.weight())?,
+                    w: {
+                        let (n, k) = r.weight().dims2()?;
+                        PackedWeights::new(flat(r.weight())?, n, k)
+                    },
                 })
             }
             _ => None,

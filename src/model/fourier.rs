@@ -5,6 +5,7 @@ use super::layers::{layer_norm_relu_cat, linear, with_bias_column, LayerNorm};
 use super::Mode;
 use crate::kernels::fourier::{self as kernel, FusedWeights};
 use crate::kernels::gemm::matmul;
+use crate::kernels::packed::PackedWeights;
 use candle_core::{Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
 use std::sync::{Arc, OnceLock};
@@ -95,11 +96,16 @@ impl FourierEmbedding {
             candle_core::bail!("Fourier embedding: no continuous input to fuse");
         };
         let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+        // A [n, k] weight, packed once for the kernel's per-block matmuls.
+        let packed = |t: &Tensor| -> Result<PackedWeights> {
+            let (n, k) = t.dims2()?;
+            Ok(PackedWeights::new(flat(t)?, n, k))
+        };
         let (din, nf) = freqs.dims2()?;
         let d = self.out.weight().dim(0)?;
         let (mut w1, mut ln1_w, mut ln1_b) = (Vec::new(), Vec::new(), Vec::new());
         for (fc, norm) in &self.first {
-            w1.extend(flat(&with_bias_column(fc)?)?);
+            w1.push(packed(&with_bias_column(fc)?)?);
             ln1_w.extend(flat(norm.weight())?);
             ln1_b.extend(flat(norm.bias())?);
         }
@@ -111,10 +117,10 @@ impl FourierEmbedding {
             w1,
             ln1_w,
             ln1_b,
-            w2: flat(&self.joint_second()?)?,
+            w2: packed(&self.joint_second()?)?,
             ln_out_w: flat(self.out_norm.weight())?,
             ln_out_b: flat(self.out_norm.bias())?,
-            w_out: flat(&with_bias_column(&self.out)?)?,
+            w_out: packed(&with_bias_column(&self.out)?)?,
         });
         // A concurrent first call may have won the race; either copy is the same.
         Ok(self.fused.get_or_init(|| w).clone())
