@@ -3,9 +3,11 @@
 
 use super::Mode;
 use crate::kernels::gemm::linear_forward;
-use crate::kernels::gru::gru_step;
+use crate::kernels::gru::{gru_run, Recurrent};
+use crate::kernels::packed::PackedWeights;
 use candle_core::{DType, Result, Tensor, D};
 use candle_nn::{Init, Linear, VarBuilder};
+use std::sync::{Arc, OnceLock};
 
 #[derive(Clone, Debug)]
 pub struct Gru {
@@ -14,6 +16,9 @@ pub struct Gru {
     b_ih: Tensor,
     b_hh: Tensor,
     hidden: usize,
+    /// Host copies of the recurrent weights for the inference kernel, made on the first inference
+    /// call (in inference the weights do not change, see [`Mode::Inference`]).
+    recurrent: OnceLock<Arc<Recurrent>>,
 }
 
 impl Gru {
@@ -44,27 +49,36 @@ impl Gru {
             b_ih: vb.get_with_hints(3 * hidden, "bias_ih_l0", Init::Const(0.0))?,
             b_hh: vb.get_with_hints(3 * hidden, "bias_hh_l0", Init::Const(0.0))?,
             hidden,
+            recurrent: OnceLock::new(),
         })
     }
 
+    fn recurrent(&self) -> Result<Arc<Recurrent>> {
+        if let Some(r) = self.recurrent.get() {
+            return Ok(r.clone());
+        }
+        let (n, k) = self.w_hh.dims2()?;
+        let r = Arc::new(Recurrent {
+            w_hh: PackedWeights::new(self.w_hh.flatten_all()?.to_vec1::<f32>()?, n, k),
+            b_hh: self.b_hh.to_vec1::<f32>()?,
+        });
+        // A concurrent first call may have won the race; either copy is the same.
+        Ok(self.recurrent.get_or_init(|| r).clone())
+    }
+
     /// Runs over `x` [N, T, input] from `h0` [N, hidden]; returns the final hidden state [N, hidden].
-    /// Inference runs each step as one matmul (the bias fused) and one gate kernel
-    /// ([`crate::kernels::gru`]); training the composed, differentiable ops.
+    /// Inference runs all steps in one kernel ([`crate::kernels::gru`]); training the composed,
+    /// differentiable ops.
     pub fn forward(&self, x: &Tensor, h0: &Tensor, mode: Mode) -> Result<Tensor> {
         let (n, t, inp) = x.dims3()?;
         let hd = self.hidden;
         if mode == Mode::Inference && x.device().is_cpu() && x.dtype() == DType::F32 {
             let w_ih = Linear::new(self.w_ih.clone(), Some(self.b_ih.clone()));
-            let w_hh = Linear::new(self.w_hh.clone(), Some(self.b_hh.clone()));
             // [N, T·3H]: step s of row i at columns s·3H..
             let gi = linear_forward(&w_ih, &x.reshape((n * t, inp))?.contiguous()?)?
                 .reshape((n, t * 3 * hd))?;
-            let mut h = h0.contiguous()?;
-            for step in 0..t {
-                let gh = linear_forward(&w_hh, &h)?;
-                h = gru_step(&gi.narrow(1, step * 3 * hd, 3 * hd)?, &gh, &h)?;
-            }
-            return Ok(h);
+            let rec = self.recurrent()?;
+            return gru_run(&gi, &rec, &h0.contiguous()?);
         }
         // All input projections in one matmul.
         let gi = x
@@ -105,10 +119,17 @@ mod tests {
     /// The fused inference steps against the composed ops, with non-zero biases and h0.
     #[test]
     fn inference_matches_composed() {
+        // Small (one block), and large enough for the rows to be split over the threads
+        // (partial micro-kernel tiles, H not a multiple of 16 and one that is).
+        for (n, t, inp, hd) in [(7, 5, 6, 8), (229, 12, 32, 32), (61, 9, 20, 24)] {
+            inference_matches_composed_at(n, t, inp, hd);
+        }
+    }
+
+    fn inference_matches_composed_at(n: usize, t: usize, inp: usize, hd: usize) {
         let dev = Device::Cpu;
         let vm = VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
-        let (n, t, inp, hd) = (7, 5, 6, 8);
         let gru = Gru::new(&vb.pp("gru"), inp, hd).unwrap();
         for (name, var) in vm.data().lock().unwrap().iter() {
             if name.contains("bias") {
