@@ -22,11 +22,33 @@ avx2_dispatch! {
         let hd = out.len();
         let (ar, az, an) = (&a[..hd], &a[hd..2 * hd], &a[2 * hd..3 * hd]);
         let (br, bz, bn) = (&b[..hd], &b[hd..2 * hd], &b[2 * hd..3 * hd]);
-        for j in 0..hd {
-            let r = sigmoid(ar[j] + br[j]);
-            let z = sigmoid(az[j] + bz[j]);
-            let c = tanh(an[j] + r * bn[j]);
-            out[j].write(c + z * (h[j] - c));
+        // Eight columns at a time through fixed-size arrays, so that the body vectorises at any
+        // H (a loop over 0..H stayed scalar at H = 32, perf), then the rest.
+        let n8 = hd / 8 * 8;
+        let cell = |a: f32, az: f32, an: f32, b: f32, bz: f32, bn: f32, h: f32| {
+            let r = sigmoid(a + b);
+            let z = sigmoid(az + bz);
+            let c = tanh(an + r * bn);
+            c + z * (h - c)
+        };
+        let arr = |s: &[f32], j: usize| -> [f32; 8] {
+            let mut v = [0f32; 8];
+            v.copy_from_slice(&s[j..j + 8]);
+            v
+        };
+        for j in (0..n8).step_by(8) {
+            let (a, az, an) = (arr(ar, j), arr(az, j), arr(an, j));
+            let (b, bz, bn, h8) = (arr(br, j), arr(bz, j), arr(bn, j), arr(h, j));
+            let mut o = [0f32; 8];
+            for i in 0..8 {
+                o[i] = cell(a[i], az[i], an[i], b[i], bz[i], bn[i], h8[i]);
+            }
+            for (s, &v) in out[j..j + 8].iter_mut().zip(&o) {
+                s.write(v);
+            }
+        }
+        for j in n8..hd {
+            out[j].write(cell(ar[j], az[j], an[j], br[j], bz[j], bn[j], h[j]));
         }
     }
 }

@@ -303,13 +303,18 @@ pub(crate) fn norm_rows(
     stats.resize(2 * m, 0.0);
     let (mean, rstd) = stats.split_at_mut(m);
     let n = d as f32;
-    for ((xr, mv), vv) in x.chunks_exact(d).zip(mean.iter_mut()).zip(rstd.iter_mut()) {
-        let mu = sum8(xr, |v| v) / n;
-        *mv = mu;
-        *vv = sum8(xr, |v| (v - mu) * (v - mu)) / n;
+    // Each pass over all rows, the divisions and square roots vectorised across rows.
+    for (xr, mv) in x.chunks_exact(d).zip(mean.iter_mut()) {
+        *mv = sum8(xr, |v| v);
+    }
+    for mv in mean.iter_mut() {
+        *mv /= n;
+    }
+    for ((xr, &mu), vv) in x.chunks_exact(d).zip(mean.iter()).zip(rstd.iter_mut()) {
+        *vv = sum8(xr, |v| (v - mu) * (v - mu));
     }
     for v in rstd.iter_mut() {
-        *v = 1.0 / (*v + LN_EPS).sqrt();
+        *v = 1.0 / (*v / n + LN_EPS).sqrt();
     }
     for (i, xr) in x.chunks_exact(d).enumerate() {
         let (mu, rs) = (mean[i], rstd[i]);
