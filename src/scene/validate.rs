@@ -100,7 +100,7 @@ impl Scene {
                 ));
             }
             for (t, s) in agent.history.iter().enumerate() {
-                check_state(s, &at(&format!("history[{t}]")), limits)?;
+                check_state(s, || at(&format!("history[{t}]")), limits)?;
             }
             if let Some(future) = &agent.future {
                 if future.len() != FUTURE_STEPS {
@@ -110,7 +110,7 @@ impl Scene {
                     ));
                 }
                 for (t, s) in future.iter().enumerate() {
-                    check_state(s, &at(&format!("future[{t}]")), limits)?;
+                    check_state(s, || at(&format!("future[{t}]")), limits)?;
                 }
             }
         }
@@ -150,9 +150,9 @@ impl Map {
                     format!("duplicate element id {}", element.id),
                 ));
             }
-            check_polyline(&element.points, &at("points"), limits)?;
+            check_polyline(&element.points, || at("points"), limits)?;
             if let ElementKind::Crosswalk { edge2 } = &element.kind {
-                check_polyline(edge2, &at("edge2"), limits)?;
+                check_polyline(edge2, || at("edge2"), limits)?;
             }
         }
         Ok(())
@@ -180,13 +180,19 @@ fn over_limit(field: &str, count: usize, max: usize) -> Result<(), SceneError> {
     Ok(())
 }
 
-fn check_coordinate(value: f64, field: String, limits: &Limits) -> Result<(), SceneError> {
+// The field paths below are built only for an error: formatting one per value was a fifth of a
+// served scene's preparation.
+fn check_coordinate(
+    value: f64,
+    field: impl FnOnce() -> String,
+    limits: &Limits,
+) -> Result<(), SceneError> {
     if !value.is_finite() {
-        return Err(SceneError::new(field, format!("is not finite ({value})")));
+        return Err(SceneError::new(field(), format!("is not finite ({value})")));
     }
     if value.abs() > limits.max_abs_coordinate {
         return Err(SceneError::new(
-            field,
+            field(),
             format!(
                 "{} is beyond ±{} m (wrong units or frame?)",
                 shown(value),
@@ -198,31 +204,40 @@ fn check_coordinate(value: f64, field: String, limits: &Limits) -> Result<(), Sc
 }
 
 /// A finite value with |value| ≤ `max` (`what` says what the bound is, for the message).
-fn check_bounded(value: f64, max: f64, what: &str, field: String) -> Result<(), SceneError> {
+fn check_bounded(
+    value: f64,
+    max: f64,
+    what: &str,
+    field: impl FnOnce() -> String,
+) -> Result<(), SceneError> {
     if !value.is_finite() {
-        return Err(SceneError::new(field, format!("is not finite ({value})")));
+        return Err(SceneError::new(field(), format!("is not finite ({value})")));
     }
     if value.abs() > max {
         return Err(SceneError::new(
-            field,
+            field(),
             format!("{} is beyond ±{max} {what}", shown(value)),
         ));
     }
     Ok(())
 }
 
-fn check_state(s: &State, at: &str, limits: &Limits) -> Result<(), SceneError> {
-    check_coordinate(s.x, format!("{at}.x"), limits)?;
-    check_coordinate(s.y, format!("{at}.y"), limits)?;
+fn check_state(s: &State, at: impl Fn() -> String, limits: &Limits) -> Result<(), SceneError> {
+    check_coordinate(s.x, || format!("{}.x", at()), limits)?;
+    check_coordinate(s.y, || format!("{}.y", at()), limits)?;
     check_bounded(
         s.heading,
         limits.max_abs_heading,
         "rad (radians, within one turn either way)",
-        format!("{at}.heading"),
+        || format!("{}.heading", at()),
     )?;
     let speed = "m/s (wrong units?)";
-    check_bounded(s.vx, limits.max_abs_velocity, speed, format!("{at}.vx"))?;
-    check_bounded(s.vy, limits.max_abs_velocity, speed, format!("{at}.vy"))
+    check_bounded(s.vx, limits.max_abs_velocity, speed, || {
+        format!("{}.vx", at())
+    })?;
+    check_bounded(s.vy, limits.max_abs_velocity, speed, || {
+        format!("{}.vy", at())
+    })
 }
 
 /// A number as messages show it: plainly, or in exponent form when plain digits would run long.
@@ -245,17 +260,21 @@ pub fn quoted(s: &str) -> String {
     }
 }
 
-fn check_polyline(points: &[Point], at: &str, limits: &Limits) -> Result<(), SceneError> {
+fn check_polyline(
+    points: &[Point],
+    at: impl Fn() -> String,
+    limits: &Limits,
+) -> Result<(), SceneError> {
     if points.len() < 2 {
         return Err(SceneError::new(
-            at,
+            at(),
             format!("has {} points, a polyline needs at least 2", points.len()),
         ));
     }
     for (j, p) in points.iter().enumerate() {
-        check_coordinate(p.x, format!("{at}[{j}].x"), limits)?;
-        check_coordinate(p.y, format!("{at}[{j}].y"), limits)?;
-        check_coordinate(p.z, format!("{at}[{j}].z"), limits)?;
+        check_coordinate(p.x, || format!("{}[{j}].x", at()), limits)?;
+        check_coordinate(p.y, || format!("{}[{j}].y", at()), limits)?;
+        check_coordinate(p.z, || format!("{}[{j}].z", at()), limits)?;
     }
     Ok(())
 }
