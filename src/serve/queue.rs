@@ -3,8 +3,9 @@
 //! Handlers push without waiting (what the server holds is bounded before the queue, by
 //! [`admission`](super::admission): every entry carries its ticket); a worker pops a batch only when
 //! it is free, so batches grow while the workers are busy (as in TEI) and the optional `max_wait`
-//! lets a lone scene wait briefly for company (as Triton's queue delay). With several workers, the
-//! queued scenes are shared among the free ones rather than batched onto one of them.
+//! lets a lone scene wait briefly for company (as Triton's queue delay) while no other worker is
+//! free. With several workers, the queued scenes are shared among the free ones rather than batched
+//! onto one of them.
 
 use std::collections::VecDeque;
 use std::sync::{Condvar, Mutex, MutexGuard, PoisonError};
@@ -150,10 +151,16 @@ impl<I> Queue<I> {
         loop {
             Self::remove_dead(&mut state, &mut popped, margin);
             if let Some(oldest) = state.entries.front() {
-                // Wait for company only while the queue is open and the batch is not full yet.
+                // Wait for company only while the queue is open, the batch is not full yet and
+                // no other worker is free: company that arrives while another worker waits goes to
+                // that worker (the share below), so waiting would only delay this scene.
                 let until = oldest.enqueued + policy.max_wait;
                 let now = Instant::now();
-                if state.closed || now >= until || Self::full(&state.entries, policy) {
+                if state.closed
+                    || now >= until
+                    || state.waiting > 0
+                    || Self::full(&state.entries, policy)
+                {
                     break;
                 }
                 state.waiting += 1;
@@ -382,6 +389,41 @@ mod tests {
             "{:?}",
             started.elapsed()
         );
+    }
+
+    #[test]
+    fn a_lone_scene_waits_for_no_company_while_another_worker_is_free() {
+        let q = std::sync::Arc::new(Queue::default());
+        let p = BatchPolicy {
+            max_scenes: 2,
+            max_agents: 100,
+            max_wait: Duration::from_millis(300),
+        };
+        // One free worker waits for work (it gets the second scene below).
+        let other = {
+            let q = q.clone();
+            std::thread::spawn(move || ids(&q.pop(&p, Duration::ZERO).unwrap()))
+        };
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while q.lock().waiting < 1 {
+            assert!(Instant::now() < deadline, "the other worker never waited");
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        let (e, _rx0) = entry(0, 1);
+        let started = Instant::now();
+        {
+            // Queued without a wake-up, so that this thread's pop sees it first.
+            q.lock().entries.push_back(e);
+        }
+        assert_eq!(ids(&q.pop(&p, Duration::ZERO).unwrap()), vec![0]);
+        assert!(
+            started.elapsed() < Duration::from_millis(150),
+            "{:?}",
+            started.elapsed()
+        );
+        let (e, _rx1) = entry(1, 1);
+        assert!(q.push(e).is_ok());
+        assert_eq!(other.join().unwrap(), vec![1]);
     }
 
     #[test]
