@@ -33,6 +33,7 @@ pub mod lanet_backend;
 pub mod listener;
 pub mod lru;
 pub mod pb;
+pub mod prepare_pool;
 pub mod queue;
 pub mod refuse;
 pub mod server;

@@ -31,6 +31,7 @@ use super::health::DrainingHealth;
 use super::listener::{self, CallsLayer, ConnLimits};
 use super::lru::Lru;
 use super::pb;
+use super::prepare_pool::PreparePool;
 use super::queue::Queue;
 use super::refuse::RefuseLayer;
 use super::service::{PredictorService, Shared};
@@ -160,12 +161,21 @@ impl Server {
             }
         };
         admission.set_workers(engine.workers());
+        let prepare_threads = match PreparePool::new(admission_limits.prepare_workers) {
+            Ok(pool) => pool,
+            Err(e) => {
+                // Stops the workers.
+                queue.close();
+                return Err(anyhow::Error::new(e).context("cannot start the prepare threads"));
+            }
+        };
 
         let shared = Arc::new(Shared {
             prepare,
             queue: queue.clone(),
             admission,
-            prepare_pool: Arc::new(Semaphore::new(admission_limits.prepare_workers)),
+            prepare_pool: Arc::new(Semaphore::new(prepare_threads.threads())),
+            prepare_threads,
             maps: Mutex::new(Lru::with_max_bytes(
                 config.map_store_capacity as usize,
                 config.map_store_bytes(),

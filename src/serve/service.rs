@@ -18,6 +18,7 @@ use super::convert::{self, MapSource};
 use super::error::{ErrorKind, ServeError};
 use super::lru::Lru;
 use super::pb;
+use super::prepare_pool::PreparePool;
 use super::queue::{Closed, Done, Entry, Queue};
 use super::telemetry::Telemetry;
 use super::wire::client_status;
@@ -32,6 +33,8 @@ pub struct Shared<P: Prepare> {
     /// The prepare pool: a permit per scene being decoded and prepared (or map being decoded), so
     /// that CPU work and the threads doing it stay bounded under any load.
     pub prepare_pool: Arc<Semaphore>,
+    /// The threads the permits run on.
+    pub prepare_threads: PreparePool,
     /// Accepted (validated) maps by content hash, for `map_id` references.
     pub maps: Mutex<Lru<String, Arc<Map>>>,
     pub limits: Limits,
@@ -218,17 +221,19 @@ async fn forecast_scene<P: Prepare>(
     let request_id = req.request_id.clone();
     let permit = shared.prepare_worker(deadline).await?;
     let worker = shared.clone();
-    let (prepared, mut ticket, seconds) = tokio::task::spawn_blocking(move || {
-        let _permit = permit;
-        let started = Instant::now();
-        let prepared = worker.prepare_scene(&req).map(|p| {
-            let bytes = worker.prepare.input_bytes(&p.input);
-            (p, bytes)
-        });
-        (prepared, ticket, started.elapsed().as_secs_f64())
-    })
-    .await
-    .map_err(|e| ServeError::internal(format!("scene preparation failed: {e}")))?;
+    let (prepared, mut ticket, seconds) = shared
+        .prepare_threads
+        .run(move || {
+            let _permit = permit;
+            let started = Instant::now();
+            let prepared = worker.prepare_scene(&req).map(|p| {
+                let bytes = worker.prepare.input_bytes(&p.input);
+                (p, bytes)
+            });
+            (prepared, ticket, started.elapsed().as_secs_f64())
+        })
+        .await
+        .map_err(|e| ServeError::internal(format!("scene preparation failed: {e}")))?;
     let (prepared, bytes) = prepared?;
     shared.telemetry.prepare_seconds.record(seconds);
     shared
@@ -445,29 +450,33 @@ impl<P: Prepare> pb::predictor_server::Predictor for PredictorService<P> {
             .prepare_worker(call_deadline(&request))
             .await
             .map_err(|e| e.to_status())?;
-        let result = tokio::task::spawn_blocking(move || {
-            let _permit = permit;
-            let Some(map) = request.into_inner().map else {
-                return Err(ServeError::invalid("map", "is not set"));
-            };
-            let id = convert::map_id(&map);
-            let decoded = convert::map_from_proto(&map, "map")?;
-            let valid = convert::validate_map(decoded, &shared.limits)?;
-            let bytes = map_bytes(&valid);
-            if !shared.store_map(id.clone(), Arc::new(valid)) {
-                return Err(ServeError::at(
-                    ErrorKind::TooLarge,
-                    "map",
-                    format!(
-                        "the map holds {bytes} bytes, more than the whole map store \
+        let worker = shared.clone();
+        let result = shared
+            .prepare_threads
+            .run(move || {
+                let shared = worker;
+                let _permit = permit;
+                let Some(map) = request.into_inner().map else {
+                    return Err(ServeError::invalid("map", "is not set"));
+                };
+                let id = convert::map_id(&map);
+                let decoded = convert::map_from_proto(&map, "map")?;
+                let valid = convert::validate_map(decoded, &shared.limits)?;
+                let bytes = map_bytes(&valid);
+                if !shared.store_map(id.clone(), Arc::new(valid)) {
+                    return Err(ServeError::at(
+                        ErrorKind::TooLarge,
+                        "map",
+                        format!(
+                            "the map holds {bytes} bytes, more than the whole map store \
                          (--map-store-mib)"
-                    ),
-                ));
-            }
-            Ok::<_, ServeError>(id)
-        })
-        .await
-        .unwrap_or_else(|e| Err(ServeError::internal(format!("map decoding failed: {e}"))));
+                        ),
+                    ));
+                }
+                Ok::<_, ServeError>(id)
+            })
+            .await
+            .unwrap_or_else(|e| Err(ServeError::internal(format!("map decoding failed: {e}"))));
         match result {
             Ok(map_id) => Ok(Response::new(pb::PutMapResponse { map_id })),
             Err(e) => Err(e.to_status()),

@@ -1,0 +1,120 @@
+//! The prepare pool's threads: a fixed set of OS threads that decode, validate and build graph
+//! inputs (CPU work that must neither run on a tokio worker nor wait for the model).
+//!
+//! Fixed rather than tokio's blocking threads, which come and go (a blocking thread idle for 10 s
+//! exits, a new one starts under the next burst): every new thread gets a fresh allocator heap, and
+//! the pages an exited thread's heap kept are reused only slowly, so a server whose load varies
+//! grew in resident memory (BENCHMARKS.md, soak). How many scenes prepare at once is bounded
+//! before this pool, by the service's permits (one per thread).
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::mpsc::{self, Receiver, Sender};
+use std::sync::{Arc, Mutex, PoisonError};
+
+use tokio::sync::oneshot;
+
+type Job = Box<dyn FnOnce() + Send>;
+
+/// The threads and the channel that feeds them; they stop once the pool is dropped and the jobs
+/// sent before are done.
+pub struct PreparePool {
+    jobs: Mutex<Sender<Job>>,
+    threads: usize,
+}
+
+/// Why a job gave no result.
+#[derive(Debug, PartialEq, Eq, thiserror::Error)]
+pub enum JobError {
+    #[error("it panicked")]
+    Panicked,
+    #[error("the prepare pool has stopped")]
+    Stopped,
+}
+
+impl PreparePool {
+    /// Starts `threads` threads (at least 1), named `lanet-prepare-{i}`.
+    pub fn new(threads: usize) -> std::io::Result<PreparePool> {
+        let (tx, rx) = mpsc::channel::<Job>();
+        let rx = Arc::new(Mutex::new(rx));
+        let threads = threads.max(1);
+        for i in 0..threads {
+            let rx = rx.clone();
+            std::thread::Builder::new()
+                .name(format!("lanet-prepare-{i}"))
+                .spawn(move || run(&rx))?;
+        }
+        Ok(PreparePool {
+            jobs: Mutex::new(tx),
+            threads,
+        })
+    }
+
+    pub fn threads(&self) -> usize {
+        self.threads
+    }
+
+    /// Runs `f` on one of the threads and waits (asynchronously) for its result; a panic in `f`
+    /// fails this job alone.
+    pub async fn run<T: Send + 'static>(
+        &self,
+        f: impl FnOnce() -> T + Send + 'static,
+    ) -> Result<T, JobError> {
+        let (tx, rx) = oneshot::channel();
+        let job: Job = Box::new(move || {
+            let _ = tx.send(catch_unwind(AssertUnwindSafe(f)));
+        });
+        let sent = self
+            .jobs
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .send(job);
+        if sent.is_err() {
+            return Err(JobError::Stopped);
+        }
+        match rx.await {
+            Ok(Ok(value)) => Ok(value),
+            Ok(Err(_)) => Err(JobError::Panicked),
+            Err(_) => Err(JobError::Stopped),
+        }
+    }
+}
+
+/// One thread's loop: the next job, until the pool is dropped.
+fn run(jobs: &Mutex<Receiver<Job>>) {
+    loop {
+        let next = jobs.lock().unwrap_or_else(PoisonError::into_inner).recv();
+        match next {
+            // A job catches its own panics (`PreparePool::run`): the thread survives them.
+            Ok(job) => job(),
+            Err(_) => return,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn jobs_run_on_the_same_few_threads_and_a_panic_fails_its_job_alone() {
+        let pool = PreparePool::new(2).unwrap();
+        let mut names = std::collections::BTreeSet::new();
+        for i in 0..20 {
+            let name = pool
+                .run(move || (i, std::thread::current().name().map(str::to_string)))
+                .await
+                .unwrap();
+            assert_eq!(name.0, i);
+            names.insert(name.1.unwrap());
+        }
+        assert!(
+            names.iter().all(|n| n.starts_with("lanet-prepare-")) && names.len() <= 2,
+            "{names:?}"
+        );
+        let failed = pool.run(|| -> u32 { panic!("a bad scene") }).await;
+        assert_eq!(failed, Err(JobError::Panicked));
+        // Both threads still serve.
+        let (a, b) = tokio::join!(pool.run(|| 1), pool.run(|| 2));
+        assert_eq!((a, b), (Ok(1), Ok(2)));
+    }
+}
