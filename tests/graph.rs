@@ -7,7 +7,8 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use lanet::graph::{
-    Angles, Batch, EdgeSet, GraphConfig, MapStyle, SceneFeatures, SceneInputs, TargetError, Targets,
+    Angles, Batch, EdgeSet, GraphConfig, MapGraph, MapStyle, SceneFeatures, SceneInputs,
+    TargetError, Targets,
 };
 use lanet::scene::av2::read_scenario_dir;
 use lanet::scene::{
@@ -989,11 +990,14 @@ fn graph_building_speed() {
             let (features_min, features_med) =
                 time_ms(|| drop(SceneFeatures::from_scene(s, style)), 31);
             let (build_min, build_med) = time_ms(|| drop(SceneInputs::build(f.clone(), &cfg)), 31);
+            let graph = MapGraph::new(&s.map, style, &cfg).unwrap();
+            let (kept_min, kept_med) = time_ms(|| drop(graph.scene_inputs(s, style, &cfg)), 31);
             let edges: usize = edge_sets(&x).iter().map(|(_, e)| e.len()).sum();
             println!(
                 "{name} {style:?}: A {} P {} Q {} targets {} edges {edges} (pt2pt {}) — \
                  features {features_min:.2} / {features_med:.2} ms, build {build_min:.2} / \
-                 {build_med:.2} ms (min / median of 31)",
+                 {build_med:.2} ms, both on a kept map graph {kept_min:.2} / {kept_med:.2} ms \
+                 (min / median of 31)",
                 f.num_agents(),
                 f.num_polygons(),
                 f.num_points(),
@@ -1225,5 +1229,63 @@ fn av2_files_through_our_graph_reproduce_the_reference_forward() {
                 "{label}: {name} deviates by {abs} ({rel} relative)"
             );
         }
+    }
+}
+
+/// A scene built on its map's cached graph ([`MapGraph`], what the server keeps per map) is bit for
+/// bit the scene built from scratch: every recorded scenario, both map styles, the shipped model's
+/// settings (heading repair on), and another scene (other agents) on the same graph. A graph built
+/// with other map settings is not reused.
+#[test]
+fn a_cached_map_graph_builds_what_a_fresh_scene_builds() {
+    let mut ids: Vec<String> = std::fs::read_dir(data("av2/scenarios"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    ids.sort();
+    assert!(ids.len() >= 7, "{ids:?}");
+    let shipped = lanet::model::Config::load(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("models/lanet-small/config.json"),
+    )
+    .unwrap()
+    .graph_config(Targets::CurrentObserved);
+    assert!(shipped.heading_repair.is_some());
+    let fresh = |s: &Scene, style, cfg: &GraphConfig| {
+        SceneInputs::build(SceneFeatures::from_scene(s, style), cfg)
+    };
+    for id in &ids {
+        let s = scene(id);
+        // Every second agent: other agents, other targets, the same map.
+        let mut other = s.clone();
+        let mut keep = false;
+        other.agents.retain(|_| {
+            keep = !keep;
+            keep
+        });
+        for (style, cfg) in [
+            (MapStyle::Qcnet, GraphConfig::qcnet()),
+            (MapStyle::Lanet, GraphConfig::lanet()),
+            (MapStyle::Lanet, shipped.clone()),
+        ] {
+            let graph = MapGraph::new(&s.map, style, &cfg).unwrap();
+            for scene in [&s, &other] {
+                let cached = graph.scene_inputs(scene, style, &cfg);
+                assert!(cached.pt2pt.len() + cached.pl2pl.len() > 0, "{id}");
+                assert!(
+                    cached == fresh(scene, style, &cfg),
+                    "{id} {style:?}: the cached map graph built other inputs"
+                );
+            }
+        }
+        let k8 = GraphConfig {
+            pt2pt_k: Some(8),
+            ..GraphConfig::lanet()
+        };
+        let graph = MapGraph::new(&s.map, MapStyle::Lanet, &k8).unwrap();
+        let lanet = GraphConfig::lanet();
+        assert!(
+            graph.scene_inputs(&s, MapStyle::Lanet, &lanet) == fresh(&s, MapStyle::Lanet, &lanet)
+        );
+        assert!(graph.scene_inputs(&s, MapStyle::Qcnet, &k8) == fresh(&s, MapStyle::Qcnet, &k8));
     }
 }

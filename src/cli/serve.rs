@@ -105,6 +105,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "model loaded"
     );
     let (prepare, mut backend, info) = loaded.into_parts();
+    // The map's share of graph building is kept for as many maps as their encodings.
+    let prepare = prepare.with_map_graphs(args.config.map_cache_capacity as usize);
     warm_up(&prepare, &mut backend)?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()

@@ -208,8 +208,17 @@ impl SceneInputs {
 
     /// [`build`](Self::build) with a choice of angle convention ([`Angles::Reference`]: the
     /// reference's values bit for bit).
-    pub fn build_with(
+    pub fn build_with(features: SceneFeatures, cfg: &GraphConfig, angles: Angles) -> SceneInputs {
+        let map = MapInputs::build(&features, cfg, angles);
+        SceneInputs::build_on_map(features, map, cfg, angles)
+    }
+
+    /// [`build_with`](Self::build_with) with the map's edge sets given: `map` must be what
+    /// [`MapInputs::build`] makes of these features' map with the same settings (a cached map's,
+    /// [`MapGraph`](super::MapGraph)). The agents' edge sets are built here.
+    pub fn build_on_map(
         mut features: SceneFeatures,
+        map: MapInputs,
         cfg: &GraphConfig,
         angles: Angles,
     ) -> SceneInputs {
@@ -219,90 +228,24 @@ impl SceneInputs {
         let f = &features;
         let agents = f.num_agents();
         let polygons = f.num_polygons();
-        let points = f.num_points();
         let targets = cfg.targets.select(f);
         let pos = |a: usize, t: usize| f.agent_position[a * T + t];
         let head = |a: usize, t: usize| f.agent_heading[a * T + t];
         let valid = |a: usize, t: usize| f.agent_valid[a * T + t];
         let mut hits: Vec<Hit> = Vec::new();
-        let poses = |p: &[[f64; 2]], h: &[f64]| -> Vec<Pose> {
-            p.iter().zip(h).map(|(&p, &h)| Pose::new(p, h)).collect()
-        };
-        let point_poses = poses(&f.point_position, &f.point_orientation);
         let polygon_poses = poses(&f.polygon_position, &f.polygon_orientation);
         // Agent-time nodes (a * H + t).
         let nodes: Vec<Pose> = (0..agents)
             .flat_map(|a| (0..H).map(move |t| (a, t)))
             .map(|(a, t)| Pose::new(pos(a, t), head(a, t)))
             .collect();
-
-        // ---- map ----
-        let mut pt2pl_pairs: Vec<(u32, u32)> = (0..points)
-            .filter(|&q| (f.point_polygon[q] as usize) < polygons)
-            .map(|q| (f.point_polygon[q], q as u32))
-            .collect();
-        pt2pl_pairs.sort_unstable();
-        let pt2pl = edge_set(&pt2pl_pairs, |q, p| {
-            relative(&point_poses[q as usize], &polygon_poses[p as usize], angles)
-        });
-
         let radius = |r: f32| r as f64;
-        let polygon_grid = Grid::new(&f.polygon_position, radius(cfg.pl2pl_radius));
-        let mut typed: Vec<(u32, u32, u8)> = Vec::new();
-        for i in 0..polygons {
-            polygon_grid.within(
-                f.polygon_position[i],
-                radius(cfg.pl2pl_radius),
-                Some(i as u32),
-                cfg.max_neighbours,
-                &mut hits,
-            );
-            typed.extend(hits.iter().map(|h| (i as u32, h.1, 0u8)));
-        }
-        for (e, &[s, d]) in f.pl2pl_edges.iter().enumerate() {
-            if (s as usize) < polygons && (d as usize) < polygons {
-                typed.push((d, s, f.pl2pl_type.get(e).copied().unwrap_or(0)));
-            }
-        }
-        // Duplicates merged keeping the largest type: a typed relation overrides the radius NONE.
-        typed.sort_unstable();
-        let mut pl2pl_pairs: Vec<(u32, u32)> = Vec::with_capacity(typed.len());
-        let mut pl2pl_type: Vec<u8> = Vec::with_capacity(typed.len());
-        for (d, s, k) in typed {
-            if pl2pl_pairs.last() == Some(&(d, s)) {
-                let last = pl2pl_type.len() - 1;
-                pl2pl_type[last] = pl2pl_type[last].max(k);
-            } else {
-                pl2pl_pairs.push((d, s));
-                pl2pl_type.push(k);
-            }
-        }
-        let pl2pl = edge_set(&pl2pl_pairs, |s, d| {
-            relative(
-                &polygon_poses[s as usize],
-                &polygon_poses[d as usize],
-                angles,
-            )
-        });
-
-        let pt2pt = match cfg.pt2pt_k {
-            Some(k) if k > 0 && points > 1 => {
-                let grid = Grid::new(&f.point_position, knn_cell(&f.point_position, k));
-                let mut pairs = Vec::with_capacity(points * k);
-                for q in 0..points {
-                    grid.nearest(f.point_position[q], k, Some(q as u32), &mut hits);
-                    pairs.extend(hits.iter().map(|h| (q as u32, h.1)));
-                }
-                edge_set(&pairs, |s, d| {
-                    relative(&point_poses[s as usize], &point_poses[d as usize], angles)
-                })
-            }
-            _ => EdgeSet {
-                width: 3,
-                ..EdgeSet::default()
-            },
-        };
-
+        let MapInputs {
+            pt2pl,
+            pl2pl,
+            pl2pl_type,
+            pt2pt,
+        } = map;
         // ---- agent encoder ----
         let node = |a: usize, t: usize| (a * H + t) as u32;
         let mut t2t_pairs = Vec::new();
@@ -450,6 +393,123 @@ impl SceneInputs {
             features,
         }
     }
+}
+
+/// The map's share of a scene's edge sets (pt2pl, pl2pl with its types, pt2pt): they depend on the
+/// map and the graph settings alone (positions relative to the map's first point, [`scene_origin`]),
+/// so a map sent once serves every later scene on it without rebuilding them.
+///
+/// [`scene_origin`]: super::scene_origin
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct MapInputs {
+    pub pt2pl: EdgeSet,
+    pub pl2pl: EdgeSet,
+    pub pl2pl_type: Vec<u8>,
+    pub pt2pt: EdgeSet,
+}
+
+impl MapInputs {
+    /// The map edge sets of `features` (only its polygon and point arrays are read).
+    pub fn build(features: &SceneFeatures, cfg: &GraphConfig, angles: Angles) -> MapInputs {
+        let f = features;
+        let polygons = f.num_polygons();
+        let points = f.num_points();
+        let mut hits: Vec<Hit> = Vec::new();
+        let point_poses = poses(&f.point_position, &f.point_orientation);
+        let polygon_poses = poses(&f.polygon_position, &f.polygon_orientation);
+        let radius = |r: f32| r as f64;
+        let mut pt2pl_pairs: Vec<(u32, u32)> = (0..points)
+            .filter(|&q| (f.point_polygon[q] as usize) < polygons)
+            .map(|q| (f.point_polygon[q], q as u32))
+            .collect();
+        pt2pl_pairs.sort_unstable();
+        let pt2pl = edge_set(&pt2pl_pairs, |q, p| {
+            relative(&point_poses[q as usize], &polygon_poses[p as usize], angles)
+        });
+
+        let polygon_grid = Grid::new(&f.polygon_position, radius(cfg.pl2pl_radius));
+        let mut typed: Vec<(u32, u32, u8)> = Vec::new();
+        for i in 0..polygons {
+            polygon_grid.within(
+                f.polygon_position[i],
+                radius(cfg.pl2pl_radius),
+                Some(i as u32),
+                cfg.max_neighbours,
+                &mut hits,
+            );
+            typed.extend(hits.iter().map(|h| (i as u32, h.1, 0u8)));
+        }
+        for (e, &[s, d]) in f.pl2pl_edges.iter().enumerate() {
+            if (s as usize) < polygons && (d as usize) < polygons {
+                typed.push((d, s, f.pl2pl_type.get(e).copied().unwrap_or(0)));
+            }
+        }
+        // Duplicates merged keeping the largest type: a typed relation overrides the radius NONE.
+        typed.sort_unstable();
+        let mut pl2pl_pairs: Vec<(u32, u32)> = Vec::with_capacity(typed.len());
+        let mut pl2pl_type: Vec<u8> = Vec::with_capacity(typed.len());
+        for (d, s, k) in typed {
+            if pl2pl_pairs.last() == Some(&(d, s)) {
+                let last = pl2pl_type.len() - 1;
+                pl2pl_type[last] = pl2pl_type[last].max(k);
+            } else {
+                pl2pl_pairs.push((d, s));
+                pl2pl_type.push(k);
+            }
+        }
+        let pl2pl = edge_set(&pl2pl_pairs, |s, d| {
+            relative(
+                &polygon_poses[s as usize],
+                &polygon_poses[d as usize],
+                angles,
+            )
+        });
+
+        let pt2pt = match cfg.pt2pt_k {
+            Some(k) if k > 0 && points > 1 => {
+                let grid = Grid::new(&f.point_position, knn_cell(&f.point_position, k));
+                let mut pairs = Vec::with_capacity(points * k);
+                for q in 0..points {
+                    grid.nearest(f.point_position[q], k, Some(q as u32), &mut hits);
+                    pairs.extend(hits.iter().map(|h| (q as u32, h.1)));
+                }
+                edge_set(&pairs, |s, d| {
+                    relative(&point_poses[s as usize], &point_poses[d as usize], angles)
+                })
+            }
+            _ => EdgeSet {
+                width: 3,
+                ..EdgeSet::default()
+            },
+        };
+
+        MapInputs {
+            pt2pl,
+            pl2pl,
+            pl2pl_type,
+            pt2pt,
+        }
+    }
+
+    /// Bytes of its arrays.
+    pub fn heap_bytes(&self) -> usize {
+        [&self.pt2pl, &self.pl2pl, &self.pt2pt]
+            .iter()
+            .map(|e| e.heap_bytes())
+            .sum::<usize>()
+            + size_of_val(&self.pl2pl_type[..])
+    }
+
+    /// Whether edge sets built with `a` serve a scene built with `b` (the settings they read agree).
+    pub fn same_settings(a: &GraphConfig, b: &GraphConfig) -> bool {
+        a.pl2pl_radius == b.pl2pl_radius
+            && a.max_neighbours == b.max_neighbours
+            && a.pt2pt_k == b.pt2pt_k
+    }
+}
+
+fn poses(p: &[[f64; 2]], h: &[f64]) -> Vec<Pose> {
+    p.iter().zip(h).map(|(&p, &h)| Pose::new(p, h)).collect()
 }
 
 /// A grid cell for kNN over points: about k/2 points per cell at the scene's mean density.

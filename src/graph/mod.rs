@@ -30,6 +30,7 @@ pub mod features;
 pub mod geometry;
 pub mod inputs;
 mod lanet_map;
+mod map_graph;
 mod polygons;
 mod polyline;
 mod qcnet_map;
@@ -37,7 +38,8 @@ mod spatial;
 
 pub use agents::{scene_origin, HeadingRepair};
 pub use batch::{Batch, SceneSpan};
-pub use build::{GraphConfig, TargetError, Targets};
+pub use build::{GraphConfig, MapInputs, TargetError, Targets};
 pub use features::{MapStyle, SceneFeatures};
 pub use geometry::Angles;
 pub use inputs::{EdgeSet, SceneInputs};
+pub use map_graph::MapGraph;

@@ -39,6 +39,18 @@ pub trait Prepare: Send + Sync + 'static {
     /// `targets` are indices into `scene.agents`, each observed at the current step; the backend must
     /// answer them in this order.
     fn prepare(&self, scene: &Scene, targets: &[usize]) -> anyhow::Result<Self::Input>;
+    /// [`Prepare::prepare`] for a scene whose map has content hash `map_id`: an implementation may
+    /// keep what it built of that map for the next scene on it, and must then give exactly what
+    /// `prepare` gives.
+    fn prepare_on_map(
+        &self,
+        scene: &Scene,
+        map_id: &str,
+        targets: &[usize],
+    ) -> anyhow::Result<Self::Input> {
+        let _ = map_id;
+        self.prepare(scene, targets)
+    }
     /// Bytes an input holds (what the queue's byte bound counts for it).
     fn input_bytes(&self, input: &Self::Input) -> usize;
 }

@@ -102,7 +102,8 @@ pub struct ServeConfig {
     /// limit holds ~5 MiB.
     #[arg(long, env = "LANET_MAP_STORE_MIB", default_value_t = 256)]
     pub map_store_mib: u32,
-    /// Map encodings kept by the model thread (a cached map skips the map encoder).
+    /// Maps whose encoding (model workers) and graph (prepare pool) are kept: a scene on a cached
+    /// map skips the map encoder and the map's share of graph building.
     #[arg(long, env = "LANET_MAP_CACHE_CAPACITY", default_value_t = 64)]
     pub map_cache_capacity: u32,
     /// RPC calls handled at once over all connections; beyond it calls are shed with

@@ -4,15 +4,16 @@
 //! forecasts are split back per scene.
 
 use std::path::Path;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, PoisonError};
 
 use anyhow::Context;
 use candle_core::{Device, Tensor};
 use sha2::{Digest, Sha256};
 
 use super::backend::{Backend, BatchOutput, ModelInfo, Prepare, SceneOutput, Work};
+use super::lru::Lru;
 use crate::forecast::Forecast;
-use crate::graph::{Batch, SceneFeatures, SceneInputs, Targets};
+use crate::graph::{Batch, MapGraph, SceneFeatures, SceneInputs, Targets};
 use crate::import::provenance::Provenance;
 use crate::model::dir::caip_thresholds;
 use crate::model::{weights, Config, LaNet, MapEncoding, ModelDir, Overrides};
@@ -26,33 +27,89 @@ pub struct LanetInput {
     pub targets: Vec<(usize, u32)>,
 }
 
-/// Builds graph inputs with the model's graph settings.
-#[derive(Clone, Debug)]
+/// Builds graph inputs with the model's graph settings, keeping the map's share of the graph
+/// ([`MapGraph`]) of recently served maps: a map sent again or named by `map_id` is not rebuilt.
+#[derive(Clone)]
 pub struct LanetPrepare {
     cfg: Config,
+    /// Map graphs by map content hash, shared by the prepare threads.
+    maps: Arc<Mutex<Lru<String, Arc<MapGraph>>>>,
 }
+
+/// Map graphs kept by default, and the bytes they may hold together.
+pub const MAP_GRAPHS: usize = 64;
+pub const MAP_GRAPH_BYTES: usize = 256 << 20;
 
 impl LanetPrepare {
     pub fn new(cfg: &Config) -> Self {
-        LanetPrepare { cfg: cfg.clone() }
+        LanetPrepare {
+            cfg: cfg.clone(),
+            maps: Arc::new(Mutex::new(Lru::with_max_bytes(MAP_GRAPHS, MAP_GRAPH_BYTES))),
+        }
     }
-}
 
-impl Prepare for LanetPrepare {
-    type Input = LanetInput;
+    /// Keeping at most `capacity` map graphs (0: none, every scene builds its map's graph).
+    pub fn with_map_graphs(self, capacity: usize) -> Self {
+        LanetPrepare {
+            maps: Arc::new(Mutex::new(Lru::with_max_bytes(capacity, MAP_GRAPH_BYTES))),
+            ..self
+        }
+    }
 
-    fn prepare(&self, scene: &Scene, targets: &[usize]) -> anyhow::Result<LanetInput> {
-        let features = SceneFeatures::from_scene(scene, self.cfg.map_style);
+    /// Map graphs held now.
+    pub fn map_graphs(&self) -> usize {
+        self.lock_maps().len()
+    }
+
+    // Every change under this lock is one call that leaves the store consistent.
+    fn lock_maps(&self) -> std::sync::MutexGuard<'_, Lru<String, Arc<MapGraph>>> {
+        self.maps.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    /// The graph of `scene`'s map, from the store or built now (and kept).
+    fn map_graph(&self, scene: &Scene, map_id: &str) -> Option<Arc<MapGraph>> {
+        let key = map_id.to_string();
+        if let Some(graph) = self.lock_maps().get(&key) {
+            return Some(graph.clone());
+        }
+        let cfg = self.cfg.graph_config(Targets::CurrentObserved);
+        let graph = Arc::new(MapGraph::new(&scene.map, self.cfg.map_style, &cfg)?);
+        let bytes = graph.heap_bytes();
+        self.lock_maps().insert_sized(key, graph.clone(), bytes);
+        Some(graph)
+    }
+
+    fn build(
+        &self,
+        scene: &Scene,
+        targets: &[usize],
+        map: Option<&MapGraph>,
+    ) -> anyhow::Result<LanetInput> {
+        let features = match map {
+            // Only the agents' ids are read below; the map graph fills the rest.
+            Some(_) => None,
+            None => Some(SceneFeatures::from_scene(scene, self.cfg.map_style)),
+        };
+        let agent_index = |id: &str| match &features {
+            Some(f) => f.agent_index(id),
+            None => observed_agent_index(scene, id),
+        };
         let mut mapped = Vec::with_capacity(targets.len());
         for &t in targets {
             let id = &scene.agents.get(t).context("target out of range")?.id;
-            let f = features
-                .agent_index(id)
+            let f = agent_index(id)
                 .with_context(|| format!("target {} has no features", crate::scene::quoted(id)))?;
             mapped.push((t, f));
         }
         let list = mapped.iter().map(|&(_, f)| f).collect();
-        let inputs = SceneInputs::build(features, &self.cfg.graph_config(Targets::Agents(list)));
+        let cfg = self.cfg.graph_config(Targets::Agents(list));
+        let inputs = match (map, features) {
+            (Some(graph), _) => graph.scene_inputs(scene, self.cfg.map_style, &cfg),
+            (None, features) => SceneInputs::build(
+                features.unwrap_or_else(|| SceneFeatures::from_scene(scene, self.cfg.map_style)),
+                &cfg,
+            ),
+        };
         if inputs.targets.len() != mapped.len() {
             anyhow::bail!(
                 "graph building decodes {} agents for {} targets",
@@ -64,6 +121,35 @@ impl Prepare for LanetPrepare {
             inputs,
             targets: mapped,
         })
+    }
+}
+
+/// The feature row of agent `id`, as [`SceneFeatures::agent_index`] finds it: features keep the
+/// agents observed at least once, in scene order.
+fn observed_agent_index(scene: &Scene, id: &str) -> Option<u32> {
+    scene
+        .agents
+        .iter()
+        .filter(|a| a.history.iter().any(|s| s.observed))
+        .position(|a| a.id == id)
+        .and_then(|i| u32::try_from(i).ok())
+}
+
+impl Prepare for LanetPrepare {
+    type Input = LanetInput;
+
+    fn prepare(&self, scene: &Scene, targets: &[usize]) -> anyhow::Result<LanetInput> {
+        self.build(scene, targets, None)
+    }
+
+    fn prepare_on_map(
+        &self,
+        scene: &Scene,
+        map_id: &str,
+        targets: &[usize],
+    ) -> anyhow::Result<LanetInput> {
+        let graph = self.map_graph(scene, map_id);
+        self.build(scene, targets, graph.as_deref())
     }
 
     fn input_bytes(&self, input: &LanetInput) -> usize {
@@ -280,6 +366,52 @@ impl Backend for LanetBackend {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A scene prepared on a kept map graph is the scene prepared from scratch; graphs are kept per
+    /// map id, and not at all with capacity 0.
+    #[test]
+    fn kept_map_graphs_prepare_what_a_fresh_build_prepares() {
+        use crate::scene::synth::{self, SynthConfig};
+        let cfg = Config::load(
+            &Path::new(env!("CARGO_MANIFEST_DIR")).join("models/lanet-small/config.json"),
+        )
+        .unwrap();
+        let prepare = LanetPrepare::new(&cfg);
+        let scenes: Vec<Scene> = (0..2)
+            .map(|seed| synth::generate(seed, &SynthConfig::default()))
+            .collect();
+        let current = |s: &Scene| -> Vec<usize> {
+            (0..s.agents.len())
+                .filter(|&i| s.agents[i].current().is_some())
+                .collect()
+        };
+        let ids = ["a".repeat(64), "b".repeat(64)];
+        for round in 0..2 {
+            for (s, id) in scenes.iter().zip(&ids) {
+                let targets = current(s);
+                // The last target first: request order is kept.
+                let targets: Vec<usize> = targets.iter().rev().copied().collect();
+                let fresh = prepare.prepare(s, &targets).unwrap();
+                let kept = prepare.prepare_on_map(s, id, &targets).unwrap();
+                assert!(kept.inputs == fresh.inputs, "round {round}");
+                assert_eq!(kept.targets, fresh.targets);
+                // Fewer agents on the same map (the second round reads the kept graph).
+                let fewer = Scene {
+                    agents: s.agents[..s.agents.len() / 2 + 1].to_vec(),
+                    ..s.clone()
+                };
+                let targets = current(&fewer);
+                let kept = prepare.prepare_on_map(&fewer, id, &targets).unwrap();
+                assert!(kept.inputs == prepare.prepare(&fewer, &targets).unwrap().inputs);
+            }
+            assert_eq!(prepare.map_graphs(), 2);
+        }
+        let none = LanetPrepare::new(&cfg).with_map_graphs(0);
+        let targets = current(&scenes[0]);
+        let built = none.prepare_on_map(&scenes[0], &ids[0], &targets).unwrap();
+        assert!(built.inputs == prepare.prepare(&scenes[0], &targets).unwrap().inputs);
+        assert_eq!(none.map_graphs(), 0);
+    }
 
     /// The shipped model's thresholds moved away from the configured 0.7 in training; model info
     /// reports what the weights hold.

@@ -154,7 +154,7 @@ impl<P: Prepare> Shared<P> {
         }
         let input = self
             .prepare
-            .prepare(&decoded.scene, &decoded.targets)
+            .prepare_on_map(&decoded.scene, &map_id, &decoded.targets)
             .map_err(|e| ServeError::internal(format!("graph building failed: {e:#}")))?;
         Ok(Prepared {
             input,
