@@ -1289,3 +1289,50 @@ fn a_cached_map_graph_builds_what_a_fresh_scene_builds() {
         assert!(graph.scene_inputs(&s, MapStyle::Qcnet, &k8) == fresh(&s, MapStyle::Qcnet, &k8));
     }
 }
+
+/// pl2a and pl2m are searched from the agents' side when no cap can bind: they hold exactly the
+/// pairs closer than the radius (strictly), in (dst, src) order, as a brute-force search finds them.
+#[test]
+fn polygon_to_agent_edges_are_every_pair_within_the_radius() {
+    for id in [SAMPLE, "fff0dc7c-2001-4393-a24e-bdbc4eab4fb0"] {
+        let s = scene(id);
+        let cfg = GraphConfig {
+            targets: Targets::CurrentObserved,
+            ..GraphConfig::lanet()
+        };
+        let f = SceneFeatures::from_scene(&s, MapStyle::Lanet);
+        let x = SceneInputs::build(f.clone(), &cfg);
+        let d2 = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2);
+        let h = HISTORY_STEPS;
+        let mut pl2a = Vec::new();
+        for a in 0..f.num_agents() {
+            for t in 0..h {
+                if !f.agent_valid[a * T + t] {
+                    continue;
+                }
+                for p in 0..f.num_polygons() {
+                    let r = cfg.pl2a_radius as f64;
+                    if d2(f.polygon_position[p], f.agent_position[a * T + t]) < r * r {
+                        pl2a.push(((a * h + t) as u32, p as u32));
+                    }
+                }
+            }
+        }
+        let got: Vec<(u32, u32)> = x.pl2a.dst.iter().copied().zip(x.pl2a.src.clone()).collect();
+        assert!(!got.is_empty());
+        assert_eq!(got, pl2a, "{id}: pl2a");
+        let mut pl2m = Vec::new();
+        for (k, &a) in x.targets.iter().enumerate() {
+            for p in 0..f.num_polygons() {
+                let r = cfg.pl2m_radius as f64;
+                let q = f.agent_position[a as usize * T + HISTORY_STEPS - 1];
+                if d2(f.polygon_position[p], q) < r * r {
+                    pl2m.push((k as u32, p as u32));
+                }
+            }
+        }
+        let got: Vec<(u32, u32)> = x.pl2m.dst.iter().copied().zip(x.pl2m.src.clone()).collect();
+        assert!(!got.is_empty());
+        assert_eq!(got, pl2m, "{id}: pl2m");
+    }
+}

@@ -210,18 +210,28 @@ impl SceneInputs {
     /// reference's values bit for bit).
     pub fn build_with(features: SceneFeatures, cfg: &GraphConfig, angles: Angles) -> SceneInputs {
         let map = MapInputs::build(&features, cfg, angles);
-        SceneInputs::build_on_map(features, map, cfg, angles)
+        SceneInputs::build_on_map(features, map, None, cfg, angles)
     }
 
     /// [`build_with`](Self::build_with) with the map's edge sets given: `map` must be what
-    /// [`MapInputs::build`] makes of these features' map with the same settings (a cached map's,
+    /// [`MapInputs::build`] makes of these features' map with the same settings, and `grids` (built
+    /// here when not given) the [`PolygonGrids`] of its polygons (a cached map's,
     /// [`MapGraph`](super::MapGraph)). The agents' edge sets are built here.
     pub fn build_on_map(
         mut features: SceneFeatures,
         map: MapInputs,
+        grids: Option<&PolygonGrids>,
         cfg: &GraphConfig,
         angles: Angles,
     ) -> SceneInputs {
+        let built;
+        let grids = match grids {
+            Some(g) if g.serve(cfg) => g,
+            _ => {
+                built = PolygonGrids::new(&features, cfg);
+                &built
+            }
+        };
         if let Some(repair) = &cfg.heading_repair {
             repair.apply(&mut features);
         }
@@ -281,17 +291,35 @@ impl SceneInputs {
             if step_agents.is_empty() {
                 continue;
             }
-            let grid = Grid::new(&step_pos, radius(cfg.pl2a_radius.max(cfg.a2a_radius)));
-            for p in 0..polygons {
-                grid.within(
-                    f.polygon_position[p],
-                    radius(cfg.pl2a_radius),
-                    None,
-                    cfg.max_neighbours,
-                    &mut hits,
-                );
-                for h in &hits {
-                    pl2a_pairs.push((node(step_agents[h.1 as usize] as usize, t), p as u32));
+            let grid = Grid::new(&step_pos, radius(cfg.a2a_radius));
+            if step_agents.len() <= cfg.max_neighbours {
+                // No polygon can have more agents in reach than the cap: searched from the agents'
+                // side, over the map's polygon grid (a few agents against hundreds of polygons),
+                // with the same pairs as from the polygons' side (distances are symmetric).
+                for (local, &a) in step_agents.iter().enumerate() {
+                    grids.pl2a.within(
+                        step_pos[local],
+                        radius(cfg.pl2a_radius),
+                        None,
+                        usize::MAX,
+                        &mut hits,
+                    );
+                    hits.sort_unstable_by_key(|h| h.1);
+                    pl2a_pairs.extend(hits.iter().map(|h| (node(a as usize, t), h.1)));
+                }
+            } else {
+                let grid = Grid::new(&step_pos, radius(cfg.pl2a_radius));
+                for p in 0..polygons {
+                    grid.within(
+                        f.polygon_position[p],
+                        radius(cfg.pl2a_radius),
+                        None,
+                        cfg.max_neighbours,
+                        &mut hits,
+                    );
+                    for h in &hits {
+                        pl2a_pairs.push((node(step_agents[h.1 as usize] as usize, t), p as u32));
+                    }
                 }
             }
             for (local, &a) in step_agents.iter().enumerate() {
@@ -337,17 +365,28 @@ impl SceneInputs {
         });
 
         let target_pos: Vec<[f64; 2]> = targets.iter().map(|&a| pos(a as usize, c)).collect();
-        let target_grid = Grid::new(&target_pos, radius(cfg.pl2m_radius));
         let mut pl2m_pairs = Vec::new();
-        for p in 0..polygons {
-            target_grid.within(
-                f.polygon_position[p],
-                radius(cfg.pl2m_radius),
-                None,
-                cfg.max_neighbours,
-                &mut hits,
-            );
-            pl2m_pairs.extend(hits.iter().map(|h| (h.1, p as u32)));
+        if targets.len() <= cfg.max_neighbours {
+            // As pl2a: from the targets' side when no polygon can reach past the cap.
+            for (k, &q) in target_pos.iter().enumerate() {
+                grids
+                    .pl2m
+                    .within(q, radius(cfg.pl2m_radius), None, usize::MAX, &mut hits);
+                hits.sort_unstable_by_key(|h| h.1);
+                pl2m_pairs.extend(hits.iter().map(|h| (k as u32, h.1)));
+            }
+        } else {
+            let target_grid = Grid::new(&target_pos, radius(cfg.pl2m_radius));
+            for p in 0..polygons {
+                target_grid.within(
+                    f.polygon_position[p],
+                    radius(cfg.pl2m_radius),
+                    None,
+                    cfg.max_neighbours,
+                    &mut hits,
+                );
+                pl2m_pairs.extend(hits.iter().map(|h| (h.1, p as u32)));
+            }
         }
         let pl2m_pairs = Pairs(pl2m_pairs).sorted_by_dst(targets.len());
         let pl2m = edge_set(&pl2m_pairs, |p, k| {
@@ -505,6 +544,30 @@ impl MapInputs {
         a.pl2pl_radius == b.pl2pl_radius
             && a.max_neighbours == b.max_neighbours
             && a.pt2pt_k == b.pt2pt_k
+    }
+}
+
+/// Grids over a map's polygons for the agents' searches of pl2a and pl2m (cells of each radius).
+pub struct PolygonGrids {
+    pl2a: Grid,
+    pl2m: Grid,
+    radii: [f32; 2],
+}
+
+impl PolygonGrids {
+    pub fn new(features: &SceneFeatures, cfg: &GraphConfig) -> PolygonGrids {
+        let cell = |r: f32| r as f64;
+        PolygonGrids {
+            pl2a: Grid::new(&features.polygon_position, cell(cfg.pl2a_radius)),
+            pl2m: Grid::new(&features.polygon_position, cell(cfg.pl2m_radius)),
+            radii: [cfg.pl2a_radius, cfg.pl2m_radius],
+        }
+    }
+
+    /// Whether these grids were built for `cfg`'s radii (a grid answers any radius exactly; its
+    /// cell only sets the speed).
+    fn serve(&self, cfg: &GraphConfig) -> bool {
+        self.radii == [cfg.pl2a_radius, cfg.pl2m_radius]
     }
 }
 

@@ -8,17 +8,17 @@
 //!
 //! [`scene_origin`]: super::scene_origin
 
-use super::build::MapInputs;
+use super::build::{MapInputs, PolygonGrids};
 use super::geometry::Angles;
 use super::{GraphConfig, MapStyle, SceneFeatures, SceneInputs};
 use crate::scene::{Map, Scene};
 
-/// One map's features and edge sets, with the settings they were built with.
-#[derive(Clone, Debug, PartialEq)]
+/// One map's features, edge sets and polygon grids, with the settings they were built with.
 pub struct MapGraph {
     /// Origin and the polygon, point and relation arrays; no agents.
     features: SceneFeatures,
     inputs: MapInputs,
+    grids: PolygonGrids,
     style: MapStyle,
     cfg: GraphConfig,
 }
@@ -37,9 +37,11 @@ impl MapGraph {
             MapStyle::Lanet => super::lanet_map::fill_map(map, &mut features),
         }
         let inputs = MapInputs::build(&features, cfg, Angles::Invariant);
+        let grids = PolygonGrids::new(&features, cfg);
         Some(MapGraph {
             features,
             inputs,
+            grids,
             style,
             cfg: cfg.clone(),
         })
@@ -53,11 +55,20 @@ impl MapGraph {
         }
         let mut features = self.features.clone();
         super::agents::fill_agents(scene, &mut features);
-        SceneInputs::build_on_map(features, self.inputs.clone(), cfg, Angles::Invariant)
+        SceneInputs::build_on_map(
+            features,
+            self.inputs.clone(),
+            Some(&self.grids),
+            cfg,
+            Angles::Invariant,
+        )
     }
 
-    /// Bytes of its arrays (what a cache of map graphs counts).
+    /// Bytes of its arrays (what a cache of map graphs counts; the grids hold about two more
+    /// copies of the polygon positions).
     pub fn heap_bytes(&self) -> usize {
-        self.features.heap_bytes() + self.inputs.heap_bytes()
+        self.features.heap_bytes()
+            + self.inputs.heap_bytes()
+            + 2 * size_of_val(&self.features.polygon_position[..])
     }
 }

@@ -38,7 +38,7 @@ mod spatial;
 
 pub use agents::{scene_origin, HeadingRepair};
 pub use batch::{Batch, SceneSpan};
-pub use build::{GraphConfig, MapInputs, TargetError, Targets};
+pub use build::{GraphConfig, MapInputs, PolygonGrids, TargetError, Targets};
 pub use features::{MapStyle, SceneFeatures};
 pub use geometry::Angles;
 pub use inputs::{EdgeSet, SceneInputs};
