@@ -385,6 +385,44 @@ async fn overload_refuses_at_once_keeps_throughput_and_counts_every_call() {
     bounded(server.shutdown()).await.unwrap();
 }
 
+/// A lone batch (every other worker idle, nothing queued) runs on the pool of lone batches, with
+/// `--lone-threads` threads; under load the workers run side by side on their own pools again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lone_batch_uses_the_idle_cores_and_batches_side_by_side_do_not() {
+    let backend = Replicated::new(Duration::from_millis(20));
+    let server = start_with(
+        &ServeConfig {
+            workers: 2,
+            threads_per_worker: 1,
+            lone_threads: 3,
+            max_batch_scenes: 1,
+            ..config()
+        },
+        |_| backend.clone(),
+    )
+    .await;
+    let alone = closed_loop(server.addr(), 1, Duration::from_millis(400)).await;
+    assert_eq!(alone.count(Code::Ok), alone.calls(), "{:?}", alone.codes);
+    let sizes = std::mem::take(&mut *backend.pool_sizes.lock().unwrap());
+    assert!(
+        sizes.len() >= 3 && sizes.iter().all(|&n| n == 3),
+        "one client: pool sizes {sizes:?}"
+    );
+    let loaded = closed_loop(server.addr(), 8, Duration::from_millis(600)).await;
+    assert_eq!(loaded.count(Code::Ok), loaded.calls(), "{:?}", loaded.codes);
+    let sizes = backend.pool_sizes.lock().unwrap().clone();
+    assert_eq!(backend.most_inside.load(Ordering::SeqCst), 2);
+    let own = sizes.iter().filter(|&&n| n == 1).count();
+    assert!(
+        own * 2 >= sizes.len() && sizes.iter().all(|&n| n == 1 || n == 3),
+        "eight clients: pool sizes {sizes:?}"
+    );
+    let text = get_metrics(server.metrics_addr()).await;
+    let lone = metric_sum(&text, &["lanet_lone_batches_total"]);
+    assert!(lone >= 3.0, "{text}");
+    bounded(server.shutdown()).await.unwrap();
+}
+
 /// Four workers run four batches side by side: with a stand-in of fixed time per batch (so that the
 /// figure does not depend on free cores), four workers answer far more than one, and every forward
 /// runs inside its worker's own pool of `--threads` threads.
@@ -397,6 +435,8 @@ async fn workers_run_batches_side_by_side_each_in_its_own_pool() {
             &ServeConfig {
                 workers,
                 threads_per_worker: 2,
+                // No lone batches: every forward on its worker's pool.
+                lone_threads: 1,
                 max_batch_scenes: 1,
                 ..config()
             },

@@ -82,10 +82,11 @@ pub struct BatchOutput<M> {
 /// Runs the model on batches of prepared scenes; each engine worker owns one (a [`Backend::replica`]
 /// of the first).
 pub trait Backend: Send + 'static {
-    type Input: Send + 'static;
+    /// Sync too: a lone batch runs on another thread pool than its worker's.
+    type Input: Send + Sync + 'static;
     /// The map encoder's output for one scene's map, cached by map content hash: a scene whose map is
     /// cached skips the map encoder.
-    type MapEncoding: Clone + Send + 'static;
+    type MapEncoding: Clone + Send + Sync + 'static;
     /// The batch is lent, not handed over: when it fails, the engine reruns its scenes one by one
     /// so that only a scene at fault gets the error.
     fn forecast(

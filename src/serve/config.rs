@@ -70,6 +70,11 @@ pub struct ServeConfig {
     /// second thread inside one forward, much from a second worker.
     #[arg(long = "threads", value_name = "N", alias = "threads-per-worker", env = "LANET_THREADS", default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
     pub threads_per_worker: u32,
+    /// Threads of a lone batch: one formed while every other worker is idle and nothing else is
+    /// queued (a single scene at low load) runs on a shared pool of this many threads instead of
+    /// its worker's `--threads`. 0: every core; at most `--threads`: off.
+    #[arg(long, env = "LANET_LONE_THREADS", default_value_t = 0)]
+    pub lone_threads: u32,
     /// Most scenes in one model batch. A batched forward is not linear in its size on CPU: with
     /// `small` weights 2–4 scenes cost less per scene than one alone and 8 twice as much per scene,
     /// hence 4 (re-measure when the model changes: 1 turns cross-client batching off).
@@ -156,6 +161,7 @@ impl Default for ServeConfig {
             idle_timeout: Duration::from_secs(120),
             workers: 0,
             threads_per_worker: 1,
+            lone_threads: 0,
             max_batch_scenes: 4,
             max_batch_agents: 512,
             max_wait: Duration::from_millis(1),
@@ -191,6 +197,14 @@ impl ServeConfig {
     pub fn workers(&self) -> usize {
         match self.workers {
             0 => (cores() / self.threads_per_worker.max(1) as usize).max(1),
+            n => n as usize,
+        }
+    }
+
+    /// Threads of a lone batch: `--lone-threads`, or every core.
+    pub fn lone_threads(&self) -> usize {
+        match self.lone_threads {
+            0 => cores(),
             n => n as usize,
         }
     }

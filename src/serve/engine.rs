@@ -8,6 +8,9 @@
 //! by side. Each worker runs its forwards inside its own rayon pool of `threads_per_worker` threads,
 //! so that ops that use rayon stay on the worker's threads.
 //!
+//! A batch formed while every other worker is idle and nothing else is queued (a lone scene at low
+//! load) runs on a shared pool of `lone_threads` threads instead, so that the idle cores shorten it.
+//!
 //! Batching and compute share a worker's thread on purpose: a batch is formed at the moment a worker
 //! becomes free, from everything that queued meanwhile (from all clients), so batches grow exactly
 //! while the workers are busy; its size is bounded by what batching measurably pays
@@ -36,6 +39,10 @@ pub struct EngineConfig {
     pub workers: usize,
     /// Threads of each worker's forward (its rayon pool).
     pub threads_per_worker: usize,
+    /// Threads of a lone batch: one a worker forms while every other worker is idle and nothing
+    /// else is queued runs on a shared pool of this many threads, so that a single scene at low
+    /// load uses the idle cores too. At most `threads_per_worker`: off.
+    pub lone_threads: usize,
     pub policy: BatchPolicy,
     /// Map encodings kept, shared by the workers.
     pub cache_capacity: usize,
@@ -61,8 +68,10 @@ struct Shared<B: Backend> {
     cache: Mutex<Lru<String, B::MapEncoding>>,
     telemetry: Arc<Telemetry>,
     next_batch: AtomicU64,
-    /// Workers running a batch now.
+    /// Workers running the model now.
     busy: AtomicUsize,
+    /// The pool of lone batches ([`EngineConfig::lone_threads`]); `None` when off.
+    lone: Option<rayon::ThreadPool>,
 }
 
 // Every change under these locks is one call that leaves the value consistent, so a poisoned lock
@@ -150,6 +159,21 @@ impl<B: Backend> Engine<B> {
         backends.insert(0, backend);
         let threads_per_worker = config.threads_per_worker.max(1);
         telemetry.engine(backends.len(), threads_per_worker);
+        let lone = if backends.len() > 1 && config.lone_threads > threads_per_worker {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(config.lone_threads)
+                .thread_name(|j| format!("lanet-lone-{j}"))
+                .build();
+            match pool {
+                Ok(pool) => Some(pool),
+                Err(e) => {
+                    tracing::warn!(error = %e, "cannot build the pool of lone batches: off");
+                    None
+                }
+            }
+        } else {
+            None
+        };
         let shared = Arc::new(Shared {
             queue,
             admission,
@@ -159,6 +183,7 @@ impl<B: Backend> Engine<B> {
             telemetry: telemetry.clone(),
             next_batch: AtomicU64::new(0),
             busy: AtomicUsize::new(0),
+            lone,
         });
         let mut threads = Vec::with_capacity(backends.len());
         for (id, backend) in backends.into_iter().enumerate() {
@@ -241,13 +266,9 @@ impl<B: Backend> Worker<B> {
                 ))));
             }
             if !batch.is_empty() {
-                let busy = self.shared.busy.fetch_add(1, Ordering::Relaxed) + 1;
-                telemetry.workers_busy.set(busy as f64);
                 let started = Instant::now();
                 self.run_batch(batch);
                 self.busy_seconds.increment(started.elapsed().as_secs_f64());
-                let busy = self.shared.busy.fetch_sub(1, Ordering::Relaxed) - 1;
-                self.shared.telemetry.workers_busy.set(busy as f64);
             }
         }
         tracing::info!(worker = self.id, "worker stopped: queue closed and drained");
@@ -326,13 +347,32 @@ impl<B: Backend> Worker<B> {
         agents: usize,
     ) -> Result<(BatchOutput<B::MapEncoding>, f64), Failure> {
         let scenes = work.len();
+        let shared = self.shared.clone();
+        // Counted around the model alone, so that a worker still answering its scenes counts as
+        // idle: the next scene of a lone client then finds the others idle.
+        let busy = shared.busy.fetch_add(1, Ordering::Relaxed) + 1;
+        shared.telemetry.workers_busy.set(busy as f64);
         let started = Instant::now();
         // A panicking model must fail its batch, not the thread every later request needs.
-        let result = catch_unwind(AssertUnwindSafe(|| self.backend.forecast(work)));
+        let mut run = || catch_unwind(AssertUnwindSafe(|| self.backend.forecast(work)));
+        // Exactly one worker sees the others idle (the count is one atomic step); a scene arriving
+        // meanwhile runs beside it on its own worker's thread.
+        let (result, lone) = match &shared.lone {
+            Some(pool) if busy == 1 && shared.queue.is_empty() => {
+                shared.telemetry.lone_batches.increment(1);
+                (pool.install(run), true)
+            }
+            _ => (run(), false),
+        };
         let model_seconds = started.elapsed().as_secs_f64();
-        let shared = &self.shared;
-        shared.admission.record_batch(scenes, model_seconds);
-        lock(&shared.batcher).record(scenes, started.elapsed());
+        let busy = shared.busy.fetch_sub(1, Ordering::Relaxed) - 1;
+        shared.telemetry.workers_busy.set(busy as f64);
+        // The costs that batch sizes and admission are chosen by are those of the workers' own
+        // pools (what a batch costs under load); a lone batch is faster.
+        if !lone {
+            shared.admission.record_batch(scenes, model_seconds);
+            lock(&shared.batcher).record(scenes, started.elapsed());
+        }
         shared.telemetry.model_seconds.record(model_seconds);
         shared.telemetry.batches.increment(1);
         shared.telemetry.batch_scenes.record(scenes as f64);

@@ -147,6 +147,7 @@ impl Server {
             EngineConfig {
                 workers: config.workers(),
                 threads_per_worker: config.threads_per_worker as usize,
+                lone_threads: config.lone_threads(),
                 policy: config.policy(),
                 cache_capacity: config.map_cache_capacity as usize,
             },

@@ -44,6 +44,7 @@ pub mod names {
     pub const AGENTS: &str = "lanet_agents_forecast_total";
     pub const DROPPED: &str = "lanet_scenes_dropped_total";
     pub const BATCHES: &str = "lanet_batches_total";
+    pub const LONE_BATCHES: &str = "lanet_lone_batches_total";
     pub const REQUEST_SECONDS: &str = "lanet_request_duration_seconds";
     pub const PREPARE_SECONDS: &str = "lanet_prepare_duration_seconds";
     pub const QUEUE_SECONDS: &str = "lanet_queue_duration_seconds";
@@ -77,6 +78,8 @@ pub struct Telemetry {
     handle: PrometheusHandle,
     pub agents: Counter,
     pub batches: Counter,
+    /// Batches run on the lone pool (every other worker idle).
+    pub lone_batches: Counter,
     pub dropped_deadline: Counter,
     pub dropped_cancelled: Counter,
     pub prepare_seconds: Histogram,
@@ -127,6 +130,7 @@ impl Telemetry {
         let telemetry = Telemetry {
             agents: counter(names::AGENTS),
             batches: counter(names::BATCHES),
+            lone_batches: counter(names::LONE_BATCHES),
             dropped_deadline: dropped("deadline"),
             dropped_cancelled: dropped("cancelled"),
             prepare_seconds: histogram(names::PREPARE_SECONDS),
@@ -281,6 +285,10 @@ fn describe(recorder: &PrometheusRecorder) {
     counter(
         names::BATCHES,
         "Model batches run (average batch size = scenes / batches).",
+    );
+    counter(
+        names::LONE_BATCHES,
+        "Batches run on the pool of lone batches (every other worker idle, nothing queued).",
     );
     counter(
         names::MAP_CACHE_HITS,
