@@ -8,8 +8,10 @@
 #   MODEL=models/lanet-small DURATION=10s WARMUP=3s benches/serving.sh
 #
 # Server and client share the machine. The server runs its default engine (one single-threaded model
-# worker per core) unless a row says otherwise; §2 and §3 compare it with one worker of two threads
-# (the engine before model workers) and with batching off, interleaved per concurrency or rate.
+# worker per core, a lone batch on every core) unless a row says otherwise; §2 and §3 compare it with
+# one worker of two threads (the engine before model workers), with batching off (§2) and with lone
+# batches off (§3), interleaved per concurrency or rate; §4 with lone batches off and the map cache
+# off. Overhead % = (prepare + queue) / client end-to-end mean.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -88,6 +90,9 @@ vals = {
     "server": f(s.get("mean_server_latency_ms")),
     "kept": f(None if pruned is None else 1 - pruned, 3),
     "hit": f(s.get("map_cache_hit_rate"), 3),
+    # Serving overhead: the server's prepare and queue time per scene against the client's mean.
+    "overhead": f(None if s.get("mean_prepare_ms") is None or s.get("mean_queue_wait_ms") is None
+                  else 100 * (s["mean_prepare_ms"] + s["mean_queue_wait_ms"]) / lat["mean"]),
 }
 print("| " + " | ".join([label] + [vals[k] for k in fields]) + " |")
 EOF
@@ -102,6 +107,7 @@ engine_flags() {
     workers) echo "" ;;                                            # default: a worker per core, 1 thread
     one-worker) echo "--workers 1 --threads 2" ;;
     unbatched) echo "--max-batch-scenes 1" ;;
+    no-lone) echo "--lone-threads 1" ;;                            # a lone batch on its worker's thread
   esac
 }
 engine_label() {
@@ -109,6 +115,7 @@ engine_label() {
     workers) echo "$(nproc) workers × 1 thread (default)" ;;
     one-worker) echo "1 worker × 2 threads" ;;
     unbatched) echo "$(nproc) workers, batching off (max 1)" ;;
+    no-lone) echo "$(nproc) workers × 1 thread, lone batches off" ;;
   esac
 }
 
@@ -134,21 +141,29 @@ echo "## 3. Latency under load: open loop (64 clients) at fixed rates (interleav
 echo "| engine | target scenes/s | achieved | p50 ms | p90 ms | p99 ms | max ms | not sent in time | mean batch | errors |"
 echo "|---|---|---|---|---|---|---|---|---|---|"
 for r in $RATES; do
-  for e in workers one-worker; do
+  for e in workers no-lone one-worker; do
     # shellcheck disable=SC2046
     start_server "$e-rate-$r" $(engine_flags "$e")
     load "$e-rate-$r" -c 64 --rate "$r"
     row "$OUT/$e-rate-$r.json" "$(engine_label "$e") | $r" rate p50 p90 p99 max behind batch errors
   done
 done
-start_server overhead
 
 echo
 echo "## 4. Serving overhead at low load: one client, closed loop"
-echo "| server | end-to-end mean ms | p50 ms | server-side mean ms | prepare ms | queue ms | forward ms |"
-echo "|---|---|---|---|---|---|---|"
+echo "| server | end-to-end mean ms | p50 ms | server-side mean ms | prepare ms | queue ms | forward ms | overhead % |"
+echo "|---|---|---|---|---|---|---|---|"
+# Default (map graphs and encodings kept per map: the recorded scenes repeat their maps), lone
+# batches off, and nothing kept per map (every scene builds its whole graph and encodes its map).
+start_server overhead
 load overhead -c 1
-row "$OUT/overhead.json" "default" mean p50 server prepare queue model
+row "$OUT/overhead.json" "default" mean p50 server prepare queue model overhead
+start_server overhead-no-lone --lone-threads 1
+load overhead-no-lone -c 1
+row "$OUT/overhead-no-lone.json" "lone batches off" mean p50 server prepare queue model overhead
+start_server overhead-no-cache --map-cache-capacity 0
+load overhead-no-cache -c 1
+row "$OUT/overhead-no-cache.json" "map cache off (capacity 0)" mean p50 server prepare queue model overhead
 
 echo
 echo "## 5. CAIP: one client, closed loop, thresholds replaced at load time"
