@@ -33,7 +33,7 @@ use tonic::{Code, Streaming};
 
 pub use check::Shape;
 pub use prom::ServerView;
-pub use report::{Latency, Report};
+pub use report::{Latency, Report, Tail};
 pub use workload::Source;
 
 use crate::client::connect::{AuthChannel, Client, ClientSecurity};
@@ -219,8 +219,8 @@ impl Failure {
     }
 }
 
-/// Agents forecast, or why not.
-type Outcome = Result<usize, Failure>;
+/// Agents forecast and the server's timings of the answer, or why not.
+type Outcome = Result<(usize, Option<pb::Timings>), Failure>;
 
 /// Counters and histograms, shared by the clients and the progress bar.
 struct Stats {
@@ -233,6 +233,8 @@ struct Stats {
     warmup_sent: u64,
     warmup_errors: u64,
     last_answer: Option<Instant>,
+    /// Latency (µs) and server timings of every measured answer that had timings.
+    timed: Vec<(u64, pb::Timings)>,
     /// Since the progress bar last looked (both phases): latencies and count of successes.
     recent: Histogram<u64>,
     recent_ok: u64,
@@ -275,10 +277,13 @@ impl Shared {
         s.sent += 1;
         s.last_answer = Some(s.last_answer.map_or(now, |t| t.max(now)));
         match outcome {
-            Ok(agents) => {
+            Ok((agents, timings)) => {
                 s.ok += 1;
                 s.agents += agents as u64;
                 s.latency.saturating_record(micros);
+                if let Some(t) = timings {
+                    s.timed.push((micros, t));
+                }
             }
             Err(f) => {
                 *s.errors.entry(f.category.clone()).or_default() += 1;
@@ -288,6 +293,31 @@ impl Shared {
             }
         }
     }
+}
+
+/// The means of the server's timings over the answers at or above the p99 of `latency`.
+fn tail(latency: &Histogram<u64>, timed: &[(u64, pb::Timings)]) -> Option<report::Tail> {
+    if latency.is_empty() {
+        return None;
+    }
+    // The histogram's p99 is the highest value equivalent to it: compare on the lowest one.
+    let p99 = latency.lowest_equivalent(latency.value_at_quantile(0.99));
+    let slow: Vec<&(u64, pb::Timings)> = timed.iter().filter(|(us, _)| *us >= p99).collect();
+    if slow.is_empty() {
+        return None;
+    }
+    let n = slow.len() as f64;
+    let mean = |f: &dyn Fn(&(u64, pb::Timings)) -> f64| slow.iter().map(|x| f(x)).sum::<f64>() / n;
+    Some(report::Tail {
+        count: slow.len() as u64,
+        latency_ms: mean(&|(us, _)| *us as f64 / 1e3),
+        server_ms: mean(&|(_, t)| t.total_seconds * 1e3),
+        prepare_ms: mean(&|(_, t)| t.prepare_seconds * 1e3),
+        queue_ms: mean(&|(_, t)| t.queue_seconds * 1e3),
+        model_ms: mean(&|(_, t)| t.model_seconds * 1e3),
+        batch_scenes: mean(&|(_, t)| f64::from(t.batch_scenes)),
+        batch_agents: mean(&|(_, t)| f64::from(t.batch_agents)),
+    })
 }
 
 /// The first line of an error message, at most 300 characters: some servers append a backtrace.
@@ -372,6 +402,7 @@ pub async fn run(options: &Options, sources: Vec<Source>) -> anyhow::Result<Repo
             warmup_sent: 0,
             warmup_errors: 0,
             last_answer: None,
+            timed: Vec::new(),
             recent: histogram,
             recent_ok: 0,
         }),
@@ -448,6 +479,7 @@ pub async fn run(options: &Options, sources: Vec<Source>) -> anyhow::Result<Repo
         scenes_per_s: per_s(s.ok),
         agents_per_s: per_s(s.agents),
         latency_ms: Latency::from_micros(&s.latency),
+        tail: tail(&s.latency, &s.timed),
         behind_schedule: match (options.rate, options.stop) {
             (Some(r), Stop::Duration(d)) => {
                 // Schedule numbers due in the window: ⌈warm-up·r⌉ … ⌈(warm-up + d)·r⌉ − 1.
@@ -564,9 +596,9 @@ async fn unary(
     match tokio::time::timeout(limit, client.predict_one(call)).await {
         Err(_) => Err(Failure::timeout(limit)),
         Ok(Err(status)) => Err(Failure::status(&status)),
-        Ok(Ok(r)) => {
-            check::response(r.get_ref(), &id, expected, shared.shape).map_err(Failure::invalid)
-        }
+        Ok(Ok(r)) => check::response(r.get_ref(), &id, expected, shared.shape)
+            .map(|agents| (agents, r.get_ref().timings))
+            .map_err(Failure::invalid),
     }
 }
 
@@ -635,7 +667,9 @@ async fn stream_tick(
                 )
             }
             None => (
-                check::response(&r, &id, expected, shared.shape).map_err(Failure::invalid),
+                check::response(&r, &id, expected, shared.shape)
+                    .map(|agents| (agents, r.timings))
+                    .map_err(Failure::invalid),
                 true,
             ),
         },
@@ -710,6 +744,33 @@ mod tests {
         for n in 1..10 {
             assert!(b.pause(n) <= b.ceiling(n));
         }
+    }
+
+    #[test]
+    fn the_tail_is_the_answers_at_or_above_the_p99_with_their_server_timings() {
+        let mut latency = Histogram::<u64>::new_with_bounds(1, 3_600_000_000, 3).unwrap();
+        let mut timed = Vec::new();
+        for ms in 1..=200u64 {
+            let us = ms * 1000;
+            latency.saturating_record(us);
+            let t = pb::Timings {
+                total_seconds: ms as f64 / 1e3,
+                prepare_seconds: 0.001,
+                queue_seconds: if ms > 190 { 0.1 } else { 0.0 },
+                model_seconds: 0.02,
+                batch_scenes: if ms > 190 { 3 } else { 1 },
+                batch_agents: 40,
+                map_cache_hit: true,
+            };
+            timed.push((us, t));
+        }
+        let t = tail(&latency, &timed).unwrap();
+        // 1 % of 200: the two slowest (199 and 200 ms).
+        assert_eq!(t.count, 2, "{t:?}");
+        assert!((t.latency_ms - 199.5).abs() < 1e-9, "{t:?}");
+        assert!((t.queue_ms - 100.0).abs() < 1e-9 && (t.batch_scenes - 3.0).abs() < 1e-9);
+        assert!((t.prepare_ms - 1.0).abs() < 1e-9 && (t.model_ms - 20.0).abs() < 1e-9);
+        assert_eq!(tail(&Histogram::new(3).unwrap(), &[]), None);
     }
 
     #[test]

@@ -39,6 +39,24 @@ impl Latency {
     }
 }
 
+/// What the slowest answers were made of: the means of the server's own timings
+/// (`SceneResponse.timings`) over the answers at or above the client-side p99.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Tail {
+    /// Answers in the tail (those with timings).
+    pub count: u64,
+    /// Their client-side latency, mean.
+    pub latency_ms: f64,
+    /// Their server-side arrival to answer, decoding and graph building, queue wait, forward.
+    pub server_ms: f64,
+    pub prepare_ms: f64,
+    pub queue_ms: f64,
+    pub model_ms: f64,
+    /// The batches they ran in.
+    pub batch_scenes: f64,
+    pub batch_agents: f64,
+}
+
 /// The model the server reported (`GetModelInfo`).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Model {
@@ -74,6 +92,8 @@ pub struct Report {
     /// Latency of successful requests: from the intended send time with `--rate` (so a server that
     /// falls behind is charged for the wait: no coordinated omission), from the send otherwise.
     pub latency_ms: Latency,
+    /// The answers at or above the p99, broken down by the server's timings; `None` without any.
+    pub tail: Option<Tail>,
     /// Open loop with a duration: requests due in the window that were not sent by its end,
     /// because the server fell behind the rate (their latency is in no percentile).
     pub behind_schedule: u64,
@@ -162,6 +182,21 @@ impl fmt::Display for Report {
             "latency ms  p50 {:.1}  p90 {:.1}  p99 {:.1}  p99.9 {:.1}  max {:.1}  (mean {:.1})",
             l.p50, l.p90, l.p99, l.p999, l.max, l.mean
         )?;
+        if let Some(t) = &self.tail {
+            writeln!(
+                f,
+                "slowest 1 % {} answers, mean {:.1} ms: server {:.1} = prepare {:.1} + queue {:.1} \
+                 + forward {:.1} ms; batches of {:.2} scenes, {:.1} agents",
+                t.count,
+                t.latency_ms,
+                t.server_ms,
+                t.prepare_ms,
+                t.queue_ms,
+                t.model_ms,
+                t.batch_scenes,
+                t.batch_agents
+            )?;
+        }
         if self.errors.is_empty() {
             writeln!(f, "errors      none")?;
         } else {
