@@ -765,9 +765,9 @@ mod tests {
             timed.push((us, t));
         }
         let t = tail(&latency, &timed).unwrap();
-        // 1 % of 200: the two slowest (199 and 200 ms).
-        assert_eq!(t.count, 2, "{t:?}");
-        assert!((t.latency_ms - 199.5).abs() < 1e-9, "{t:?}");
+        // The p99 of 200 answers is the 198th (198 ms): it and the two above it.
+        assert_eq!(t.count, 3, "{t:?}");
+        assert!((t.latency_ms - 199.0).abs() < 1e-9, "{t:?}");
         assert!((t.queue_ms - 100.0).abs() < 1e-9 && (t.batch_scenes - 3.0).abs() < 1e-9);
         assert!((t.prepare_ms - 1.0).abs() < 1e-9 && (t.model_ms - 20.0).abs() < 1e-9);
         assert_eq!(tail(&Histogram::new(3).unwrap(), &[]), None);
