@@ -208,35 +208,255 @@ impl SceneInputs {
 
     /// [`build`](Self::build) with a choice of angle convention ([`Angles::Reference`]: the
     /// reference's values bit for bit).
-    pub fn build_with(
+    pub fn build_with(features: SceneFeatures, cfg: &GraphConfig, angles: Angles) -> SceneInputs {
+        let map = MapInputs::build(&features, cfg, angles);
+        SceneInputs::build_on_map(features, map, None, cfg, angles)
+    }
+
+    /// [`build_with`](Self::build_with) with the map's edge sets given: `map` must be what
+    /// [`MapInputs::build`] makes of these features' map with the same settings, and `grids` (built
+    /// here when not given) the [`PolygonGrids`] of its polygons (a cached map's,
+    /// [`MapGraph`](super::MapGraph)). The agents' edge sets are built here.
+    pub fn build_on_map(
         mut features: SceneFeatures,
+        map: MapInputs,
+        grids: Option<&PolygonGrids>,
         cfg: &GraphConfig,
         angles: Angles,
     ) -> SceneInputs {
+        let built;
+        let grids = match grids {
+            Some(g) if g.serve(cfg) => g,
+            _ => {
+                built = PolygonGrids::new(&features, cfg);
+                &built
+            }
+        };
         if let Some(repair) = &cfg.heading_repair {
             repair.apply(&mut features);
         }
         let f = &features;
         let agents = f.num_agents();
         let polygons = f.num_polygons();
-        let points = f.num_points();
         let targets = cfg.targets.select(f);
         let pos = |a: usize, t: usize| f.agent_position[a * T + t];
         let head = |a: usize, t: usize| f.agent_heading[a * T + t];
         let valid = |a: usize, t: usize| f.agent_valid[a * T + t];
         let mut hits: Vec<Hit> = Vec::new();
-        let poses = |p: &[[f64; 2]], h: &[f64]| -> Vec<Pose> {
-            p.iter().zip(h).map(|(&p, &h)| Pose::new(p, h)).collect()
-        };
-        let point_poses = poses(&f.point_position, &f.point_orientation);
         let polygon_poses = poses(&f.polygon_position, &f.polygon_orientation);
         // Agent-time nodes (a * H + t).
         let nodes: Vec<Pose> = (0..agents)
             .flat_map(|a| (0..H).map(move |t| (a, t)))
             .map(|(a, t)| Pose::new(pos(a, t), head(a, t)))
             .collect();
+        let radius = |r: f32| r as f64;
+        let MapInputs {
+            pt2pl,
+            pl2pl,
+            pl2pl_type,
+            pt2pt,
+        } = map;
+        // ---- agent encoder ----
+        let node = |a: usize, t: usize| (a * H + t) as u32;
+        let mut t2t_pairs = Vec::new();
+        for a in 0..agents {
+            for t in 0..H {
+                if !valid(a, t) {
+                    continue;
+                }
+                for s in t.saturating_sub(cfg.time_span)..t {
+                    if valid(a, s) {
+                        t2t_pairs.push((node(a, t), node(a, s)));
+                    }
+                }
+            }
+        }
+        let step_of = |n: u32| (n as usize % H) as f32;
+        let t2t = edge_set(&t2t_pairs, |s, d| {
+            let r = relative(&nodes[s as usize], &nodes[d as usize], angles);
+            with_time(r, step_of(s) - step_of(d))
+        });
 
-        // ---- map ----
+        let mut pl2a_pairs = Vec::new();
+        let mut a2a_pairs = Vec::new();
+        let mut step_agents: Vec<u32> = Vec::with_capacity(agents);
+        let mut step_pos: Vec<[f64; 2]> = Vec::with_capacity(agents);
+        for t in 0..H {
+            step_agents.clear();
+            step_pos.clear();
+            for a in (0..agents).filter(|&a| valid(a, t)) {
+                step_agents.push(a as u32);
+                step_pos.push(pos(a, t));
+            }
+            if step_agents.is_empty() {
+                continue;
+            }
+            let grid = Grid::new(&step_pos, radius(cfg.a2a_radius));
+            if step_agents.len() <= cfg.max_neighbours {
+                // No polygon can have more agents in reach than the cap: searched from the agents'
+                // side, over the map's polygon grid (a few agents against hundreds of polygons),
+                // with the same pairs as from the polygons' side (distances are symmetric).
+                for (local, &a) in step_agents.iter().enumerate() {
+                    grids.pl2a.within(
+                        step_pos[local],
+                        radius(cfg.pl2a_radius),
+                        None,
+                        usize::MAX,
+                        &mut hits,
+                    );
+                    hits.sort_unstable_by_key(|h| h.1);
+                    pl2a_pairs.extend(hits.iter().map(|h| (node(a as usize, t), h.1)));
+                }
+            } else {
+                let grid = Grid::new(&step_pos, radius(cfg.pl2a_radius));
+                for p in 0..polygons {
+                    grid.within(
+                        f.polygon_position[p],
+                        radius(cfg.pl2a_radius),
+                        None,
+                        cfg.max_neighbours,
+                        &mut hits,
+                    );
+                    for h in &hits {
+                        pl2a_pairs.push((node(step_agents[h.1 as usize] as usize, t), p as u32));
+                    }
+                }
+            }
+            for (local, &a) in step_agents.iter().enumerate() {
+                grid.within(
+                    step_pos[local],
+                    radius(cfg.a2a_radius),
+                    Some(local as u32),
+                    cfg.max_neighbours,
+                    &mut hits,
+                );
+                hits.sort_unstable_by_key(|h| h.1);
+                for h in &hits {
+                    a2a_pairs.push((
+                        node(a as usize, t),
+                        node(step_agents[h.1 as usize] as usize, t),
+                    ));
+                }
+            }
+        }
+        let pl2a_pairs = Pairs(pl2a_pairs).sorted_by_dst(nodes.len());
+        let pl2a = edge_set(&pl2a_pairs, |p, n| {
+            relative(&polygon_poses[p as usize], &nodes[n as usize], angles)
+        });
+        let a2a_pairs = Pairs(a2a_pairs).sorted_by_dst(nodes.len());
+        let a2a = edge_set(&a2a_pairs, |s, d| {
+            relative(&nodes[s as usize], &nodes[d as usize], angles)
+        });
+
+        // ---- decoder context, per target agent (the model broadcasts over the K modes) ----
+        let c = CURRENT_STEP;
+        let anchor = |k: u32| &nodes[targets[k as usize] as usize * H + c];
+        let mut t2m_pairs = Vec::new();
+        for (k, &a) in targets.iter().enumerate() {
+            for t in H.saturating_sub(cfg.num_t2m_steps)..H {
+                if valid(a as usize, t) {
+                    t2m_pairs.push((k as u32, node(a as usize, t)));
+                }
+            }
+        }
+        let t2m = edge_set(&t2m_pairs, |n, k| {
+            let r = relative(&nodes[n as usize], anchor(k), angles);
+            with_time(r, step_of(n) - c as f32)
+        });
+
+        let target_pos: Vec<[f64; 2]> = targets.iter().map(|&a| pos(a as usize, c)).collect();
+        let mut pl2m_pairs = Vec::new();
+        if targets.len() <= cfg.max_neighbours {
+            // As pl2a: from the targets' side when no polygon can reach past the cap.
+            for (k, &q) in target_pos.iter().enumerate() {
+                grids
+                    .pl2m
+                    .within(q, radius(cfg.pl2m_radius), None, usize::MAX, &mut hits);
+                hits.sort_unstable_by_key(|h| h.1);
+                pl2m_pairs.extend(hits.iter().map(|h| (k as u32, h.1)));
+            }
+        } else {
+            let target_grid = Grid::new(&target_pos, radius(cfg.pl2m_radius));
+            for p in 0..polygons {
+                target_grid.within(
+                    f.polygon_position[p],
+                    radius(cfg.pl2m_radius),
+                    None,
+                    cfg.max_neighbours,
+                    &mut hits,
+                );
+                pl2m_pairs.extend(hits.iter().map(|h| (h.1, p as u32)));
+            }
+        }
+        let pl2m_pairs = Pairs(pl2m_pairs).sorted_by_dst(targets.len());
+        let pl2m = edge_set(&pl2m_pairs, |p, k| {
+            relative(&polygon_poses[p as usize], anchor(k), angles)
+        });
+
+        // a2m sources: agents valid at the current step under the vector rule.
+        let sources: Vec<u32> = (0..agents)
+            .filter(|&a| valid(a, c))
+            .map(|a| a as u32)
+            .collect();
+        let source_pos: Vec<[f64; 2]> = sources.iter().map(|&a| pos(a as usize, c)).collect();
+        let source_grid = Grid::new(&source_pos, radius(cfg.a2m_radius));
+        let mut a2m_pairs = Vec::new();
+        for (k, &a) in targets.iter().enumerate() {
+            let own = sources.binary_search(&a).ok().map(|i| i as u32);
+            source_grid.within(
+                pos(a as usize, c),
+                radius(cfg.a2m_radius),
+                own,
+                cfg.max_neighbours,
+                &mut hits,
+            );
+            hits.sort_unstable_by_key(|h| h.1);
+            a2m_pairs.extend(hits.iter().map(|h| (k as u32, sources[h.1 as usize])));
+        }
+        let a2m = edge_set(&a2m_pairs, |j, k| {
+            relative(&nodes[j as usize * H + c], anchor(k), angles)
+        });
+
+        SceneInputs {
+            targets,
+            pt2pl,
+            pl2pl,
+            pl2pl_type,
+            pt2pt,
+            t2t,
+            pl2a,
+            a2a,
+            t2m,
+            pl2m,
+            a2m,
+            features,
+        }
+    }
+}
+
+/// The map's share of a scene's edge sets (pt2pl, pl2pl with its types, pt2pt): they depend on the
+/// map and the graph settings alone (positions relative to the map's first point, [`scene_origin`]),
+/// so a map sent once serves every later scene on it without rebuilding them.
+///
+/// [`scene_origin`]: super::scene_origin
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct MapInputs {
+    pub pt2pl: EdgeSet,
+    pub pl2pl: EdgeSet,
+    pub pl2pl_type: Vec<u8>,
+    pub pt2pt: EdgeSet,
+}
+
+impl MapInputs {
+    /// The map edge sets of `features` (only its polygon and point arrays are read).
+    pub fn build(features: &SceneFeatures, cfg: &GraphConfig, angles: Angles) -> MapInputs {
+        let f = features;
+        let polygons = f.num_polygons();
+        let points = f.num_points();
+        let mut hits: Vec<Hit> = Vec::new();
+        let point_poses = poses(&f.point_position, &f.point_orientation);
+        let polygon_poses = poses(&f.polygon_position, &f.polygon_orientation);
+        let radius = |r: f32| r as f64;
         let mut pt2pl_pairs: Vec<(u32, u32)> = (0..points)
             .filter(|&q| (f.point_polygon[q] as usize) < polygons)
             .map(|q| (f.point_polygon[q], q as u32))
@@ -246,7 +466,6 @@ impl SceneInputs {
             relative(&point_poses[q as usize], &polygon_poses[p as usize], angles)
         });
 
-        let radius = |r: f32| r as f64;
         let polygon_grid = Grid::new(&f.polygon_position, radius(cfg.pl2pl_radius));
         let mut typed: Vec<(u32, u32, u8)> = Vec::new();
         for i in 0..polygons {
@@ -303,153 +522,57 @@ impl SceneInputs {
             },
         };
 
-        // ---- agent encoder ----
-        let node = |a: usize, t: usize| (a * H + t) as u32;
-        let mut t2t_pairs = Vec::new();
-        for a in 0..agents {
-            for t in 0..H {
-                if !valid(a, t) {
-                    continue;
-                }
-                for s in t.saturating_sub(cfg.time_span)..t {
-                    if valid(a, s) {
-                        t2t_pairs.push((node(a, t), node(a, s)));
-                    }
-                }
-            }
-        }
-        let step_of = |n: u32| (n as usize % H) as f32;
-        let t2t = edge_set(&t2t_pairs, |s, d| {
-            let r = relative(&nodes[s as usize], &nodes[d as usize], angles);
-            with_time(r, step_of(s) - step_of(d))
-        });
-
-        let mut pl2a_pairs = Vec::new();
-        let mut a2a_pairs = Vec::new();
-        let mut step_agents: Vec<u32> = Vec::with_capacity(agents);
-        let mut step_pos: Vec<[f64; 2]> = Vec::with_capacity(agents);
-        for t in 0..H {
-            step_agents.clear();
-            step_pos.clear();
-            for a in (0..agents).filter(|&a| valid(a, t)) {
-                step_agents.push(a as u32);
-                step_pos.push(pos(a, t));
-            }
-            if step_agents.is_empty() {
-                continue;
-            }
-            let grid = Grid::new(&step_pos, radius(cfg.pl2a_radius.max(cfg.a2a_radius)));
-            for p in 0..polygons {
-                grid.within(
-                    f.polygon_position[p],
-                    radius(cfg.pl2a_radius),
-                    None,
-                    cfg.max_neighbours,
-                    &mut hits,
-                );
-                for h in &hits {
-                    pl2a_pairs.push((node(step_agents[h.1 as usize] as usize, t), p as u32));
-                }
-            }
-            for (local, &a) in step_agents.iter().enumerate() {
-                grid.within(
-                    step_pos[local],
-                    radius(cfg.a2a_radius),
-                    Some(local as u32),
-                    cfg.max_neighbours,
-                    &mut hits,
-                );
-                hits.sort_unstable_by_key(|h| h.1);
-                for h in &hits {
-                    a2a_pairs.push((
-                        node(a as usize, t),
-                        node(step_agents[h.1 as usize] as usize, t),
-                    ));
-                }
-            }
-        }
-        let pl2a_pairs = Pairs(pl2a_pairs).sorted_by_dst(nodes.len());
-        let pl2a = edge_set(&pl2a_pairs, |p, n| {
-            relative(&polygon_poses[p as usize], &nodes[n as usize], angles)
-        });
-        let a2a_pairs = Pairs(a2a_pairs).sorted_by_dst(nodes.len());
-        let a2a = edge_set(&a2a_pairs, |s, d| {
-            relative(&nodes[s as usize], &nodes[d as usize], angles)
-        });
-
-        // ---- decoder context, per target agent (the model broadcasts over the K modes) ----
-        let c = CURRENT_STEP;
-        let anchor = |k: u32| &nodes[targets[k as usize] as usize * H + c];
-        let mut t2m_pairs = Vec::new();
-        for (k, &a) in targets.iter().enumerate() {
-            for t in H.saturating_sub(cfg.num_t2m_steps)..H {
-                if valid(a as usize, t) {
-                    t2m_pairs.push((k as u32, node(a as usize, t)));
-                }
-            }
-        }
-        let t2m = edge_set(&t2m_pairs, |n, k| {
-            let r = relative(&nodes[n as usize], anchor(k), angles);
-            with_time(r, step_of(n) - c as f32)
-        });
-
-        let target_pos: Vec<[f64; 2]> = targets.iter().map(|&a| pos(a as usize, c)).collect();
-        let target_grid = Grid::new(&target_pos, radius(cfg.pl2m_radius));
-        let mut pl2m_pairs = Vec::new();
-        for p in 0..polygons {
-            target_grid.within(
-                f.polygon_position[p],
-                radius(cfg.pl2m_radius),
-                None,
-                cfg.max_neighbours,
-                &mut hits,
-            );
-            pl2m_pairs.extend(hits.iter().map(|h| (h.1, p as u32)));
-        }
-        let pl2m_pairs = Pairs(pl2m_pairs).sorted_by_dst(targets.len());
-        let pl2m = edge_set(&pl2m_pairs, |p, k| {
-            relative(&polygon_poses[p as usize], anchor(k), angles)
-        });
-
-        // a2m sources: agents valid at the current step under the vector rule.
-        let sources: Vec<u32> = (0..agents)
-            .filter(|&a| valid(a, c))
-            .map(|a| a as u32)
-            .collect();
-        let source_pos: Vec<[f64; 2]> = sources.iter().map(|&a| pos(a as usize, c)).collect();
-        let source_grid = Grid::new(&source_pos, radius(cfg.a2m_radius));
-        let mut a2m_pairs = Vec::new();
-        for (k, &a) in targets.iter().enumerate() {
-            let own = sources.binary_search(&a).ok().map(|i| i as u32);
-            source_grid.within(
-                pos(a as usize, c),
-                radius(cfg.a2m_radius),
-                own,
-                cfg.max_neighbours,
-                &mut hits,
-            );
-            hits.sort_unstable_by_key(|h| h.1);
-            a2m_pairs.extend(hits.iter().map(|h| (k as u32, sources[h.1 as usize])));
-        }
-        let a2m = edge_set(&a2m_pairs, |j, k| {
-            relative(&nodes[j as usize * H + c], anchor(k), angles)
-        });
-
-        SceneInputs {
-            targets,
+        MapInputs {
             pt2pl,
             pl2pl,
             pl2pl_type,
             pt2pt,
-            t2t,
-            pl2a,
-            a2a,
-            t2m,
-            pl2m,
-            a2m,
-            features,
         }
     }
+
+    /// Bytes of its arrays.
+    pub fn heap_bytes(&self) -> usize {
+        [&self.pt2pl, &self.pl2pl, &self.pt2pt]
+            .iter()
+            .map(|e| e.heap_bytes())
+            .sum::<usize>()
+            + size_of_val(&self.pl2pl_type[..])
+    }
+
+    /// Whether edge sets built with `a` serve a scene built with `b` (the settings they read agree).
+    pub fn same_settings(a: &GraphConfig, b: &GraphConfig) -> bool {
+        a.pl2pl_radius == b.pl2pl_radius
+            && a.max_neighbours == b.max_neighbours
+            && a.pt2pt_k == b.pt2pt_k
+    }
+}
+
+/// Grids over a map's polygons for the agents' searches of pl2a and pl2m (cells of each radius).
+pub struct PolygonGrids {
+    pl2a: Grid,
+    pl2m: Grid,
+    radii: [f32; 2],
+}
+
+impl PolygonGrids {
+    pub fn new(features: &SceneFeatures, cfg: &GraphConfig) -> PolygonGrids {
+        let cell = |r: f32| r as f64;
+        PolygonGrids {
+            pl2a: Grid::new(&features.polygon_position, cell(cfg.pl2a_radius)),
+            pl2m: Grid::new(&features.polygon_position, cell(cfg.pl2m_radius)),
+            radii: [cfg.pl2a_radius, cfg.pl2m_radius],
+        }
+    }
+
+    /// Whether these grids were built for `cfg`'s radii (a grid answers any radius exactly; its
+    /// cell only sets the speed).
+    fn serve(&self, cfg: &GraphConfig) -> bool {
+        self.radii == [cfg.pl2a_radius, cfg.pl2m_radius]
+    }
+}
+
+fn poses(p: &[[f64; 2]], h: &[f64]) -> Vec<Pose> {
+    p.iter().zip(h).map(|(&p, &h)| Pose::new(p, h)).collect()
 }
 
 /// A grid cell for kNN over points: about k/2 points per cell at the scene's mean density.

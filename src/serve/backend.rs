@@ -39,6 +39,18 @@ pub trait Prepare: Send + Sync + 'static {
     /// `targets` are indices into `scene.agents`, each observed at the current step; the backend must
     /// answer them in this order.
     fn prepare(&self, scene: &Scene, targets: &[usize]) -> anyhow::Result<Self::Input>;
+    /// [`Prepare::prepare`] for a scene whose map has content hash `map_id`: an implementation may
+    /// keep what it built of that map for the next scene on it, and must then give exactly what
+    /// `prepare` gives.
+    fn prepare_on_map(
+        &self,
+        scene: &Scene,
+        map_id: &str,
+        targets: &[usize],
+    ) -> anyhow::Result<Self::Input> {
+        let _ = map_id;
+        self.prepare(scene, targets)
+    }
     /// Bytes an input holds (what the queue's byte bound counts for it).
     fn input_bytes(&self, input: &Self::Input) -> usize;
 }
@@ -70,10 +82,11 @@ pub struct BatchOutput<M> {
 /// Runs the model on batches of prepared scenes; each engine worker owns one (a [`Backend::replica`]
 /// of the first).
 pub trait Backend: Send + 'static {
-    type Input: Send + 'static;
+    /// Sync too: a lone batch runs on another thread pool than its worker's.
+    type Input: Send + Sync + 'static;
     /// The map encoder's output for one scene's map, cached by map content hash: a scene whose map is
     /// cached skips the map encoder.
-    type MapEncoding: Clone + Send + 'static;
+    type MapEncoding: Clone + Send + Sync + 'static;
     /// The batch is lent, not handed over: when it fails, the engine reruns its scenes one by one
     /// so that only a scene at fault gets the error.
     fn forecast(
