@@ -16,9 +16,12 @@ use super::storage::f32_from_offset;
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, D};
 use std::cell::Cell;
 
-/// candle's own thread count (RAYON_NUM_THREADS), as its matmul uses.
+/// The threads of the rayon pool the matmul runs in: the global pool (RAYON_NUM_THREADS) for the
+/// CLI, a serving worker's own pool, or the pool of every core that a lone batch borrows
+/// (ARCHITECTURE.md, serving). candle's process-wide count would keep a lone batch's matmuls on
+/// one thread.
 fn parallelism() -> gemm::Parallelism {
-    match candle_core::utils::get_num_threads() {
+    match rayon::current_num_threads() {
         0 | 1 => gemm::Parallelism::None,
         n => gemm::Parallelism::Rayon(n),
     }
