@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The second training stage of the shipped `models/lanet-small` (MODEL_CARD.md, "Real roads"):
 # fine-tuning the synthetic-only model on real AV2 scenes and the synthetic world seen through the
-# faulty tracker, half and half, in two stretches (the second with three times the faulty tracks).
+# faulty tracker, half and half, in five stretches (from the second on with three times the faulty tracks).
 #
 # Split of the 17 real scenarios with futures (folders, so that nothing else needs to list them):
 #   training   tests/data/av2/extra      (12 scenarios; time-shifted windows, every agent a target)
@@ -43,3 +43,17 @@ export RAYON_NUM_THREADS=1
   --val-av2 tests/data/av2/scenarios \
   --steps 400 --batch-size 4 --lr 3e-4 --min-lr 1e-5 --warmup-steps 10 --clip 5 \
   --val-synthetic 32 --val-seed 1000000000 --val-every 100 --checkpoint-every 50 --threads 1
+
+# Stretches 4 and 5: the same mix, longer (1,500 and 1,000 steps), fresh synthetic seeds each; stretch
+# 5's final weights are the shipped models/lanet-small. Stretch 4 started from stretch 3's weights.
+"$LANET" train --out "$OUT-4" --init "$OUT-3" --model-config models/lanet-small/config.json \
+  --data synthetic:40000000@1 --data av2:tests/data/av2/extra@1 --fault-scale 3 --cls-at last-observed \
+  --val-av2 tests/data/av2/scenarios \
+  --steps 1500 --batch-size 4 --lr 3e-4 --min-lr 1e-5 --warmup-steps 20 --clip 5 \
+  --val-synthetic 32 --val-seed 1000000000 --val-every 250 --checkpoint-every 100 --threads 1
+
+"$LANET" train --out "$OUT-5" --init "$OUT-4" --model-config models/lanet-small/config.json \
+  --data synthetic:50000000@1 --data av2:tests/data/av2/extra@1 --fault-scale 3 --cls-at last-observed \
+  --val-av2 tests/data/av2/scenarios \
+  --steps 1000 --batch-size 4 --lr 2e-4 --min-lr 1e-5 --warmup-steps 20 --clip 5 \
+  --val-synthetic 32 --val-seed 1000000000 --val-every 250 --checkpoint-every 100 --threads 1
