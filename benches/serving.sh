@@ -9,9 +9,9 @@
 #
 # Server and client share the machine. The server runs its default engine (one single-threaded model
 # worker per core, a lone batch on every core) unless a row says otherwise; §2 and §3 compare it with
-# one worker of two threads (the engine before model workers), with batching off (§2) and with lone
-# batches off (§3), interleaved per concurrency or rate; §4 with lone batches off and the map cache
-# off. Overhead % = (prepare + queue) / client end-to-end mean.
+# one worker of two threads (the engine before model workers), one worker of one thread (§2), with
+# batching off (§2) and with lone batches off (§3), interleaved per concurrency or rate; §4 with lone
+# batches off and the map cache off. Overhead % = (prepare + queue) / client end-to-end mean.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -106,6 +106,7 @@ engine_flags() {
   case $1 in
     workers) echo "" ;;                                            # default: a worker per core, 1 thread
     one-worker) echo "--workers 1 --threads 2" ;;
+    one-thread) echo "--workers 1 --threads 1 --lone-threads 1" ;;   # the baseline of "× one worker"
     unbatched) echo "--max-batch-scenes 1" ;;
     no-lone) echo "--lone-threads 1" ;;                            # a lone batch on its worker's thread
   esac
@@ -114,6 +115,7 @@ engine_label() {
   case $1 in
     workers) echo "$(nproc) workers × 1 thread (default)" ;;
     one-worker) echo "1 worker × 2 threads" ;;
+    one-thread) echo "1 worker × 1 thread" ;;
     unbatched) echo "$(nproc) workers, batching off (max 1)" ;;
     no-lone) echo "$(nproc) workers × 1 thread, lone batches off" ;;
   esac
@@ -125,7 +127,7 @@ echo "| engine | clients | scenes/s | agents/s | p50 ms | p99 ms | mean batch | 
 echo "|---|---|---|---|---|---|---|---|---|---|---|"
 heavy_hwm=0
 for c in $CONCURRENCY; do
-  for e in workers one-worker unbatched; do
+  for e in workers one-worker one-thread unbatched; do
     # shellcheck disable=SC2046
     start_server "$e-c$c" $(engine_flags "$e")
     [ -n "${idle_rss:-}" ] || idle_rss=$(rss_kib "$server_pid" VmRSS)
