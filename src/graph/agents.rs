@@ -1,6 +1,6 @@
 //! The agent half of QCNet's preprocessing (MODEL.md §1.1) and the choice of the scene origin.
 
-use crate::scene::{AgentCategory, Scene, State, CURRENT_STEP, HISTORY_STEPS, TOTAL_STEPS};
+use crate::scene::{Agent, AgentCategory, Scene, State, CURRENT_STEP, HISTORY_STEPS, TOTAL_STEPS};
 
 use super::geometry::wrap_angle_f64;
 use super::SceneFeatures;
@@ -45,16 +45,18 @@ fn mean(points: impl Iterator<Item = [f64; 2]>) -> Option<[f64; 2]> {
 /// Fills the agent arrays of `out` (whose `origin` is set). Agents are the scene's agents observed at
 /// least once in the history, in scene order (the AV2 reader keeps file order, which is QCNet's
 /// "order of first appearance").
+/// Whether `agent` gets a feature row: the agents observed at least once do, in scene order.
+pub fn has_features(agent: &Agent) -> bool {
+    agent.history.iter().any(|s| s.observed)
+}
+
 pub fn fill_agents(scene: &Scene, out: &mut SceneFeatures) {
     let [ox, oy] = out.origin;
     // Without any future the scene is a test-split (or serving) scene: QCNet then predicts the whole
     // future of every current-valid, scored or focal agent.
     let test_split = !scene.has_future();
     let unobserved = State::default();
-    for agent in &scene.agents {
-        if !agent.history.iter().any(|s| s.observed) {
-            continue;
-        }
+    for agent in scene.agents.iter().filter(|a| has_features(a)) {
         out.agent_ids.push(agent.id.clone());
         out.agent_type.push(agent.agent_type.index() as u8);
         out.agent_category.push(agent.category.index() as u8);

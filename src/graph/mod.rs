@@ -36,7 +36,7 @@ mod polyline;
 mod qcnet_map;
 mod spatial;
 
-pub use agents::{scene_origin, HeadingRepair};
+pub use agents::{has_features, scene_origin, HeadingRepair};
 pub use batch::{Batch, SceneSpan};
 pub use build::{GraphConfig, MapInputs, PolygonGrids, TargetError, Targets};
 pub use features::{MapStyle, SceneFeatures};

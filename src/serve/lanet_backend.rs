@@ -13,7 +13,7 @@ use sha2::{Digest, Sha256};
 use super::backend::{Backend, BatchOutput, ModelInfo, Prepare, SceneOutput, Work};
 use super::lru::Lru;
 use crate::forecast::Forecast;
-use crate::graph::{Batch, MapGraph, SceneFeatures, SceneInputs, Targets};
+use crate::graph::{has_features, Batch, MapGraph, SceneFeatures, SceneInputs, Targets};
 use crate::import::provenance::Provenance;
 use crate::model::dir::caip_thresholds;
 use crate::model::{weights, Config, LaNet, MapEncoding, ModelDir, Overrides};
@@ -124,13 +124,13 @@ impl LanetPrepare {
     }
 }
 
-/// The feature row of agent `id`, as [`SceneFeatures::agent_index`] finds it: features keep the
-/// agents observed at least once, in scene order.
+/// The feature row of agent `id`, as [`SceneFeatures::agent_index`] finds it, without building the
+/// features.
 fn observed_agent_index(scene: &Scene, id: &str) -> Option<u32> {
     scene
         .agents
         .iter()
-        .filter(|a| a.history.iter().any(|s| s.observed))
+        .filter(|a| has_features(a))
         .position(|a| a.id == id)
         .and_then(|i| u32::try_from(i).ok())
 }

@@ -18,7 +18,7 @@ type Job = Box<dyn FnOnce() + Send>;
 /// The threads and the channel that feeds them; they stop once the pool is dropped and the jobs
 /// sent before are done.
 pub struct PreparePool {
-    jobs: Mutex<Sender<Job>>,
+    jobs: Sender<Job>,
     threads: usize,
 }
 
@@ -43,10 +43,7 @@ impl PreparePool {
                 .name(format!("lanet-prepare-{i}"))
                 .spawn(move || run(&rx))?;
         }
-        Ok(PreparePool {
-            jobs: Mutex::new(tx),
-            threads,
-        })
+        Ok(PreparePool { jobs: tx, threads })
     }
 
     pub fn threads(&self) -> usize {
@@ -63,12 +60,8 @@ impl PreparePool {
         let job: Job = Box::new(move || {
             let _ = tx.send(catch_unwind(AssertUnwindSafe(f)));
         });
-        let sent = self
-            .jobs
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .send(job);
-        if sent.is_err() {
+        // `Sender` is `Sync`: the handlers send without a lock of their own.
+        if self.jobs.send(job).is_err() {
             return Err(JobError::Stopped);
         }
         match rx.await {
