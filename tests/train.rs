@@ -470,6 +470,11 @@ fn fine_tuning_starts_from_the_given_weights_and_validates_on_real_scenes() {
     assert_eq!(real, Some(5));
     let log = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
     assert_eq!(log.matches("\"kind\":\"validation_av2\"").count(), 1);
+    // CAIP's sparsity weight is no parameter: a fine-tune may change it, and trains with its own.
+    let mut sparser = cfg.clone();
+    sparser.model.caip.as_mut().unwrap().lambda = 0.05;
+    let c = Trainer::new(sparser).unwrap();
+    assert_eq!(c.config().model.caip.as_ref().unwrap().lambda, 0.05);
     // Another model's folder is refused.
     cfg.model.pl2a_radius = 25.0;
     let err = Trainer::new(cfg).err().unwrap().to_string();

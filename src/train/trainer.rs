@@ -123,12 +123,16 @@ impl Trainer {
         let mut trainer = Self::initialised(cfg)?;
         if let Some(dir) = trainer.cfg.init_from.clone() {
             let saved = Config::load(&dir.join("config.json"))?;
-            // Dropout and the heading repair change no parameter: a fine-tune may set them anew.
-            let ours = Config {
+            // Dropout, the heading repair and CAIP's sparsity weight λ change no parameter (θ and τ
+            // are learned, their config values only initialise them): a fine-tune may set them anew.
+            let mut ours = Config {
                 dropout: saved.dropout,
                 heading_repair: saved.heading_repair.clone(),
                 ..trainer.cfg.model.clone()
             };
+            if let (Some(o), Some(s)) = (ours.caip.as_mut(), saved.caip.as_ref()) {
+                o.lambda = s.lambda;
+            }
             if saved != ours {
                 anyhow::bail!(
                     "{}: its config.json is not the model being trained (give the same --model-config)",
