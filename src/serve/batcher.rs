@@ -2,31 +2,49 @@
 //!
 //! A batched forward is not linear in its size on a CPU: depending on the model and the machine a
 //! batch of 4 can cost less than four single forwards (fixed per-forward costs shared) or more (a
-//! larger working set out of cache). The batcher keeps a moving average of the forward time of
-//! each batch size it has run and lets the engine form the size with the lowest cost per scene, so
-//! a batch is formed only where it pays (measurably cheaper per scene than a single forward) and the
-//! steady state is never worse than unbatched. Larger sizes not measured yet are allowed (so that
-//! they get measured), and every [`EXPLORE`]-th batch tries the sizes
-//! in turn, so that a size that stopped or started paying (load, scene mix) is noticed; while a size
-//! is unmeasured, every fourth batch tries the smallest such size (under steady load the queue never
-//! runs short enough to measure it otherwise).
+//! larger working set out of cache). The batcher keeps, for each batch size it has run, moving
+//! averages of the forward time and of the agents in the batch, and lets the engine form the size
+//! with the lowest cost **per agent**, so a batch is formed only where it pays (measurably cheaper
+//! per agent than a single forward) and the steady state is never worse than unbatched. Per agent,
+//! not per scene: a forward's time follows its agents (7 to 104 in the recorded workload), and a
+//! single forward measured on a large scene would otherwise make any batch of small ones look cheap.
+//! Larger sizes not measured yet are allowed (so that they get measured), and every [`EXPLORE`]-th
+//! batch tries the sizes in turn, so that a size that stopped or started paying (load, scene mix)
+//! is noticed; while a size is unmeasured, every fourth batch tries the smallest such size (under
+//! steady load the queue never runs short enough to measure it otherwise).
 
 use std::time::Duration;
 
 /// Every this many batches, one batch tries the next size in turn instead of the best one.
 pub const EXPLORE: u64 = 16;
 
-/// A batch pays when its cost per scene is below this share of a single forward's.
+/// A batch pays when its cost per agent is below this share of a single forward's.
 pub const PAYS: f64 = 0.9;
 
 /// Weight of the newest forward time of a size: about the last ten count.
 const WEIGHT: f64 = 0.2;
 
+/// Moving averages over the forwards of one batch size.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Cost {
+    /// Forward seconds.
+    pub seconds: f64,
+    /// Agents in the batch.
+    pub agents: f64,
+}
+
+impl Cost {
+    /// Forward seconds per agent (the ratio of the averages, so that a batch counts by its agents).
+    pub fn per_agent(&self) -> f64 {
+        self.seconds / self.agents.max(1.0)
+    }
+}
+
 /// The batch-size chooser of one engine (shared by its workers).
 #[derive(Debug)]
 pub struct Batcher {
-    /// Forward seconds of a batch of `i + 1` scenes, when measured.
-    costs: Vec<Option<f64>>,
+    /// The forwards of a batch of `i + 1` scenes, when measured.
+    costs: Vec<Option<Cost>>,
     /// Batch sizes handed out so far (what the exploration counts).
     asked: u64,
 }
@@ -57,17 +75,17 @@ impl Batcher {
         self.best()
     }
 
-    /// The size to form now: among the measured sizes, the one of least cost per scene, where a
-    /// batch counts only when it measured at least [`PAYS`] cheaper per scene than a single forward
+    /// The size to form now: among the measured sizes, the one of least cost per agent, where a
+    /// batch counts only when it measured at least [`PAYS`] cheaper per agent than a single forward
     /// (the moving averages are noisy on a busy machine); but a larger size not measured yet is
     /// allowed (the largest such: optimism until measured).
     pub fn best(&self) -> usize {
-        let per_scene = |size: usize| self.costs[size - 1].map(|c| c / size as f64);
+        let per_agent = |size: usize| self.costs[size - 1].map(|c| c.per_agent());
         let max = self.costs.len();
-        let single = per_scene(1);
+        let single = per_agent(1);
         let mut best: Option<(usize, f64)> = single.map(|c| (1, c));
         for size in 2..=max {
-            let Some(cost) = per_scene(size) else {
+            let Some(cost) = per_agent(size) else {
                 continue;
             };
             let pays = single.is_none_or(|s| cost < PAYS * s);
@@ -83,20 +101,24 @@ impl Batcher {
             .max(1)
     }
 
-    /// Records a forward of `scenes` that took `elapsed`.
-    pub fn record(&mut self, scenes: usize, elapsed: Duration) {
+    /// Records a forward of `scenes` scenes of `agents` agents in all that took `elapsed`.
+    pub fn record(&mut self, scenes: usize, agents: usize, elapsed: Duration) {
         let seconds = elapsed.as_secs_f64();
+        let agents = agents as f64;
         let Some(slot) = scenes.checked_sub(1).and_then(|i| self.costs.get_mut(i)) else {
             return;
         };
         *slot = Some(match *slot {
-            None => seconds,
-            Some(mean) => mean + WEIGHT * (seconds - mean),
+            None => Cost { seconds, agents },
+            Some(mean) => Cost {
+                seconds: mean.seconds + WEIGHT * (seconds - mean.seconds),
+                agents: mean.agents + WEIGHT * (agents - mean.agents),
+            },
         });
     }
 
-    /// The measured forward seconds per batch size (index 0: one scene), for telemetry and tests.
-    pub fn costs(&self) -> &[Option<f64>] {
+    /// The measured forwards per batch size (index 0: one scene), for telemetry and tests.
+    pub fn costs(&self) -> &[Option<Cost>] {
         &self.costs
     }
 }
@@ -120,44 +142,69 @@ mod tests {
         // Batching pays: 4 scenes in 60 ms against 40 ms alone.
         let mut b = Batcher::new(4);
         for (size, cost) in [(1, 40), (2, 60), (3, 70), (4, 60)] {
-            b.record(size, ms(cost));
+            b.record(size, 20 * size, ms(cost));
         }
         assert_eq!(b.best(), 4);
         // Batching does not pay: every batch costs more than its scenes alone.
         let mut b = Batcher::new(4);
         for (size, cost) in [(1, 40), (2, 90), (3, 130), (4, 170)] {
-            b.record(size, ms(cost));
+            b.record(size, 20 * size, ms(cost));
         }
         assert_eq!(b.best(), 1);
         // Only 2 pays.
         let mut b = Batcher::new(4);
         for (size, cost) in [(1, 40), (2, 50), (3, 130), (4, 170)] {
-            b.record(size, ms(cost));
+            b.record(size, 20 * size, ms(cost));
         }
         assert_eq!(b.best(), 2);
+    }
+
+    #[test]
+    fn batches_are_judged_per_agent_not_per_scene() {
+        // A single forward measured on a large scene (104 agents, 116 ms) against batches of three
+        // small ones (60 agents, 133 ms): per scene the batch looks cheap (44 against 116 ms), per
+        // agent it costs 2.2 against 1.1 ms: alone.
+        let mut b = Batcher::new(3);
+        b.record(1, 104, ms(116));
+        b.record(2, 40, ms(90));
+        b.record(3, 60, ms(133));
+        assert_eq!(b.best(), 1);
+        // The moving averages count agents too: singles of 20 agents at 40 ms (2 ms an agent)
+        // make the batches of three (2.2 ms an agent) no better: still alone.
+        for _ in 0..30 {
+            b.record(1, 20, ms(40));
+        }
+        assert_eq!(b.best(), 1);
+        // Where three scenes of 20 agents cost 80 ms (1.3 ms an agent) they pay.
+        for _ in 0..30 {
+            b.record(3, 60, ms(80));
+        }
+        assert_eq!(b.best(), 3);
+        let single = b.costs()[0].expect("measured");
+        assert!((single.agents - 20.0).abs() < 0.5, "{single:?}");
     }
 
     #[test]
     fn a_measured_batch_must_pay_by_a_margin() {
         let mut b = Batcher::new(4);
         // Before singles: the largest size not measured yet above the best measured one.
-        b.record(2, ms(100));
+        b.record(2, 20 * 2, ms(100));
         assert_eq!(b.best(), 4);
-        b.record(1, ms(40));
+        b.record(1, 20 * 1, ms(40));
         // 2 at 50 ms a scene does not pay against 40 alone; 4 is not measured yet: tried.
         assert_eq!(b.best(), 4);
-        b.record(4, ms(200));
-        b.record(3, ms(150));
+        b.record(4, 20 * 4, ms(200));
+        b.record(3, 20 * 3, ms(150));
         // Neither pays: alone.
         assert_eq!(b.best(), 1);
         let mut close = Batcher::new(2);
-        close.record(1, ms(40));
+        close.record(1, 20 * 1, ms(40));
         // 38 ms a scene in pairs is cheaper, but not by 10 %: still alone.
-        close.record(2, ms(76));
+        close.record(2, 20 * 2, ms(76));
         assert_eq!(close.best(), 1);
         // Batches of two got cheap (the moving average follows): they pay.
         for _ in 0..30 {
-            b.record(2, ms(50));
+            b.record(2, 20 * 2, ms(50));
         }
         assert_eq!(b.best(), 2);
     }
@@ -168,8 +215,8 @@ mod tests {
         let limits: Vec<usize> = (0..8).map(|_| b.limit()).collect();
         // Nothing measured: the largest size, and every fourth the smallest unmeasured one.
         assert_eq!(limits, [4, 4, 4, 1, 4, 4, 4, 1]);
-        b.record(1, ms(40));
-        b.record(4, ms(200));
+        b.record(1, 20 * 1, ms(40));
+        b.record(4, 20 * 4, ms(200));
         let limits: Vec<usize> = (0..4).map(|_| b.limit()).collect();
         assert_eq!(limits, [3, 3, 3, 2]);
     }
@@ -178,7 +225,7 @@ mod tests {
     fn every_explore_th_batch_tries_the_sizes_in_turn() {
         let mut b = Batcher::new(3);
         for (size, cost) in [(1, 40), (2, 100), (3, 150)] {
-            b.record(size, ms(cost));
+            b.record(size, 20 * size, ms(cost));
         }
         let limits: Vec<usize> = (0..EXPLORE * 3).map(|_| b.limit()).collect();
         let tried: Vec<usize> = limits

@@ -371,7 +371,7 @@ impl<B: Backend> Worker<B> {
         // pools (what a batch costs under load); a lone batch is faster.
         if !lone {
             shared.admission.record_batch(scenes, model_seconds);
-            lock(&shared.batcher).record(scenes, started.elapsed());
+            lock(&shared.batcher).record(scenes, agents, started.elapsed());
         }
         shared.telemetry.model_seconds.record(model_seconds);
         shared.telemetry.batches.increment(1);
