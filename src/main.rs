@@ -26,6 +26,23 @@ fn keep_freed_pages() {
     }
 }
 
+/// The purge delay of `lanet serve` (milliseconds): freed pages unused this long go back to the
+/// kernel. A server lives for days on a mix of batch sizes, and every thread's heap (model workers,
+/// the lone pool, the prepare threads) keeps the high-water mark of the largest batch it ever ran:
+/// with purging off, resident memory climbed for minutes until each heap had met the worst batch
+/// (BENCHMARKS.md, Soak). A serving forward is tens of milliseconds, so pages it reuses are reused
+/// long before the delay; only memory a thread has not needed for that long is returned.
+/// `MIMALLOC_PURGE_DELAY` in the environment takes precedence.
+const SERVE_PURGE_DELAY_MS: std::ffi::c_long = 5000;
+
+/// Sets the purge delay of a long-running server ([`SERVE_PURGE_DELAY_MS`]).
+fn purge_unused_pages() {
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        // SAFETY: as in `keep_freed_pages`.
+        unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, SERVE_PURGE_DELAY_MS) };
+    }
+}
+
 /// How long candle's CPU worker threads (only with `CANDLE_NUM_THREADS` > 1, see below) spin for
 /// the next op before parking. candle's default (25 k
 /// spins) parks them between most of the forward's many small ops, and every unpark is a futex
@@ -54,6 +71,9 @@ fn main() -> std::process::ExitCode {
         std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", CANDLE_SPIN_LIMIT);
     }
     let args = cli::Cli::parse();
+    if args.serves() {
+        purge_unused_pages();
+    }
     match cli::run(args) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         // `lanet inspect … | head` closing the pipe early is not an error worth a message.

@@ -28,6 +28,13 @@ pub struct Cli {
     command: Command,
 }
 
+impl Cli {
+    /// Whether the command is `lanet serve` (a long-running process: its allocator returns memory).
+    pub fn serves(&self) -> bool {
+        matches!(self.command, Command::Serve(_))
+    }
+}
+
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Serve forecasts over gRPC (Predict stream, PredictOne, PutMap, GetModelInfo, health,
