@@ -188,23 +188,23 @@ mod tests {
     fn a_measured_batch_must_pay_by_a_margin() {
         let mut b = Batcher::new(4);
         // Before singles: the largest size not measured yet above the best measured one.
-        b.record(2, 20 * 2, ms(100));
+        b.record(2, 40, ms(100));
         assert_eq!(b.best(), 4);
-        b.record(1, 20 * 1, ms(40));
+        b.record(1, 20, ms(40));
         // 2 at 50 ms a scene does not pay against 40 alone; 4 is not measured yet: tried.
         assert_eq!(b.best(), 4);
-        b.record(4, 20 * 4, ms(200));
-        b.record(3, 20 * 3, ms(150));
+        b.record(4, 80, ms(200));
+        b.record(3, 60, ms(150));
         // Neither pays: alone.
         assert_eq!(b.best(), 1);
         let mut close = Batcher::new(2);
-        close.record(1, 20 * 1, ms(40));
+        close.record(1, 20, ms(40));
         // 38 ms a scene in pairs is cheaper, but not by 10 %: still alone.
-        close.record(2, 20 * 2, ms(76));
+        close.record(2, 40, ms(76));
         assert_eq!(close.best(), 1);
         // Batches of two got cheap (the moving average follows): they pay.
         for _ in 0..30 {
-            b.record(2, 20 * 2, ms(50));
+            b.record(2, 40, ms(50));
         }
         assert_eq!(b.best(), 2);
     }
@@ -215,8 +215,8 @@ mod tests {
         let limits: Vec<usize> = (0..8).map(|_| b.limit()).collect();
         // Nothing measured: the largest size, and every fourth the smallest unmeasured one.
         assert_eq!(limits, [4, 4, 4, 1, 4, 4, 4, 1]);
-        b.record(1, 20 * 1, ms(40));
-        b.record(4, 20 * 4, ms(200));
+        b.record(1, 20, ms(40));
+        b.record(4, 80, ms(200));
         let limits: Vec<usize> = (0..4).map(|_| b.limit()).collect();
         assert_eq!(limits, [3, 3, 3, 2]);
     }
