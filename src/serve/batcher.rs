@@ -8,14 +8,23 @@
 //! per agent than a single forward) and the steady state is never worse than unbatched. Per agent,
 //! not per scene: a forward's time follows its agents (7 to 104 in the recorded workload), and a
 //! single forward measured on a large scene would otherwise make any batch of small ones look cheap.
+//! Sizes are handed out in phases of [`PHASE`] batches, the same size to every worker, and a forward
+//! counts only where the other workers ran its size too ([`beside_its_size`]): a single forward
+//! beside a batch of three is slowed by it, and measured there it would make batching look cheap.
 //! Larger sizes not measured yet are allowed (so that they get measured), and every [`EXPLORE`]-th
-//! batch tries the sizes in turn, so that a size that stopped or started paying (load, scene mix)
-//! is noticed; while a size is unmeasured, every fourth batch tries the smallest such size (under
+//! phase tries the sizes in turn, so that a size that stopped or started paying (load, scene mix)
+//! is noticed; while a size is unmeasured, every fourth phase tries the smallest such size (under
 //! steady load the queue never runs short enough to measure it otherwise).
 
 use std::time::Duration;
 
-/// Every this many batches, one batch tries the next size in turn instead of the best one.
+/// Batch sizes are handed out in phases of this many batches: every worker asking within one phase
+/// gets the same size, so that a size is measured while the other workers run that size too (a
+/// single forward beside a batch of three shares the caches with the batch and is slower than
+/// beside another single: measured that way, batching would look cheaper than it is).
+pub const PHASE: u64 = 4;
+
+/// Every this many phases, one phase tries the next size in turn instead of the best one.
 pub const EXPLORE: u64 = 16;
 
 /// A batch pays when its cost per agent is below this share of a single forward's.
@@ -45,7 +54,7 @@ impl Cost {
 pub struct Batcher {
     /// The forwards of a batch of `i + 1` scenes, when measured.
     costs: Vec<Option<Cost>>,
-    /// Batch sizes handed out so far (what the exploration counts).
+    /// Batch sizes handed out so far (what the phases count).
     asked: u64,
 }
 
@@ -60,17 +69,18 @@ impl Batcher {
 
     /// The most scenes the next batch may hold.
     pub fn limit(&mut self) -> usize {
+        let phase = self.asked / PHASE + 1;
         self.asked += 1;
         let max = self.costs.len();
         // Under steady load the queue is always longer than the limit, so a smaller size is
-        // measured only when it is asked for: while one is unmeasured, every fourth batch is.
-        if self.asked % 4 == 0 {
+        // measured only when it is asked for: while one is unmeasured, every fourth phase is.
+        if phase % 4 == 0 {
             if let Some(size) = (1..=max).find(|&size| self.costs[size - 1].is_none()) {
                 return size;
             }
         }
-        if max > 1 && self.asked % EXPLORE == 0 {
-            return 1 + ((self.asked / EXPLORE) as usize % max);
+        if max > 1 && phase % EXPLORE == 0 {
+            return 1 + ((phase / EXPLORE) as usize % max);
         }
         self.best()
     }
@@ -101,7 +111,9 @@ impl Batcher {
             .max(1)
     }
 
-    /// Records a forward of `scenes` scenes of `agents` agents in all that took `elapsed`.
+    /// Records a forward of `scenes` scenes of `agents` agents in all that took `elapsed`. Only
+    /// forwards that ran beside batches of their own size (or alone) should be recorded
+    /// ([`beside_its_size`]).
     pub fn record(&mut self, scenes: usize, agents: usize, elapsed: Duration) {
         let seconds = elapsed.as_secs_f64();
         let agents = agents as f64;
@@ -121,6 +133,16 @@ impl Batcher {
     pub fn costs(&self) -> &[Option<Cost>] {
         &self.costs
     }
+}
+
+/// Whether a forward of `scenes` scenes ran beside batches of its own size only: `before` and
+/// `after` are the batch sizes the other workers were running when it started and when it ended
+/// (0: idle).
+pub fn beside_its_size(scenes: usize, before: &[usize], after: &[usize]) -> bool {
+    before
+        .iter()
+        .chain(after)
+        .all(|&other| other == 0 || other == scenes)
 }
 
 #[cfg(test)]
@@ -209,33 +231,54 @@ mod tests {
         assert_eq!(b.best(), 2);
     }
 
-    #[test]
-    fn unmeasured_smaller_sizes_are_asked_for_every_fourth_batch() {
-        let mut b = Batcher::new(4);
-        let limits: Vec<usize> = (0..8).map(|_| b.limit()).collect();
-        // Nothing measured: the largest size, and every fourth the smallest unmeasured one.
-        assert_eq!(limits, [4, 4, 4, 1, 4, 4, 4, 1]);
-        b.record(1, 20, ms(40));
-        b.record(4, 80, ms(200));
-        let limits: Vec<usize> = (0..4).map(|_| b.limit()).collect();
-        assert_eq!(limits, [3, 3, 3, 2]);
+    /// The sizes of the next `n` phases (every batch of a phase gets the same size).
+    fn phases(b: &mut Batcher, n: u64) -> Vec<usize> {
+        (0..n)
+            .map(|_| {
+                let sizes: Vec<usize> = (0..PHASE).map(|_| b.limit()).collect();
+                assert!(sizes.iter().all(|&s| s == sizes[0]), "{sizes:?}");
+                sizes[0]
+            })
+            .collect()
     }
 
     #[test]
-    fn every_explore_th_batch_tries_the_sizes_in_turn() {
+    fn unmeasured_smaller_sizes_are_asked_for_every_fourth_phase() {
+        let mut b = Batcher::new(4);
+        // Nothing measured: the largest size, and every fourth phase the smallest unmeasured one.
+        assert_eq!(phases(&mut b, 8), [4, 4, 4, 1, 4, 4, 4, 1]);
+        b.record(1, 20, ms(40));
+        b.record(4, 80, ms(200));
+        assert_eq!(phases(&mut b, 4), [3, 3, 3, 2]);
+    }
+
+    #[test]
+    fn every_explore_th_phase_tries_the_sizes_in_turn() {
         let mut b = Batcher::new(3);
         for (size, cost) in [(1, 40), (2, 100), (3, 150)] {
             b.record(size, 20 * size, ms(cost));
         }
-        let limits: Vec<usize> = (0..EXPLORE * 3).map(|_| b.limit()).collect();
-        let tried: Vec<usize> = limits
+        let sizes = phases(&mut b, EXPLORE * 3);
+        let tried: Vec<usize> = sizes
             .iter()
             .enumerate()
             .filter(|(i, _)| (*i as u64 + 1) % EXPLORE == 0)
             .map(|(_, &l)| l)
             .collect();
         assert_eq!(tried, vec![2, 3, 1]);
-        let others = limits.iter().filter(|&&l| l == 1).count() as u64;
+        let others = sizes.iter().filter(|&&l| l == 1).count() as u64;
         assert_eq!(others, EXPLORE * 3 - 2);
+    }
+
+    #[test]
+    fn a_forward_counts_only_beside_batches_of_its_size() {
+        // Alone, or beside idle workers and batches of its own size.
+        assert!(beside_its_size(1, &[], &[]));
+        assert!(beside_its_size(1, &[0, 1], &[1, 0]));
+        assert!(beside_its_size(3, &[3], &[3]));
+        // A single beside a batch of three, at its start or at its end.
+        assert!(!beside_its_size(1, &[3], &[0]));
+        assert!(!beside_its_size(1, &[0], &[3]));
+        assert!(!beside_its_size(3, &[1, 3], &[3, 3]));
     }
 }

@@ -26,7 +26,7 @@ use metrics::Gauge;
 
 use super::admission::{Admission, Ticket};
 use super::backend::{Backend, BatchOutput, Work};
-use super::batcher::Batcher;
+use super::batcher::{beside_its_size, Batcher};
 use super::error::ServeError;
 use super::lru::Lru;
 use super::queue::{BatchPolicy, Done, Entry, Popped, Queue, Reply};
@@ -70,6 +70,9 @@ struct Shared<B: Backend> {
     next_batch: AtomicU64,
     /// Workers running the model now.
     busy: AtomicUsize,
+    /// The size of the batch each worker is running (0: none), so that the batcher learns a size's
+    /// cost only from forwards that ran beside batches of that size.
+    running: Vec<AtomicUsize>,
     /// The pool of lone batches ([`EngineConfig::lone_threads`]); `None` when off.
     lone: Option<rayon::ThreadPool>,
 }
@@ -183,6 +186,7 @@ impl<B: Backend> Engine<B> {
             telemetry: telemetry.clone(),
             next_batch: AtomicU64::new(0),
             busy: AtomicUsize::new(0),
+            running: backends.iter().map(|_| AtomicUsize::new(0)).collect(),
             lone,
         });
         let mut threads = Vec::with_capacity(backends.len());
@@ -352,6 +356,15 @@ impl<B: Backend> Worker<B> {
         // idle: the next scene of a lone client then finds the others idle.
         let busy = shared.busy.fetch_add(1, Ordering::Relaxed) + 1;
         shared.telemetry.workers_busy.set(busy as f64);
+        let id = self.id;
+        let others = || -> Vec<usize> {
+            let running = shared.running.iter().enumerate().filter(|&(w, _)| w != id);
+            running.map(|(_, r)| r.load(Ordering::Relaxed)).collect()
+        };
+        if let Some(mine) = shared.running.get(id) {
+            mine.store(scenes, Ordering::Relaxed);
+        }
+        let before = others();
         let started = Instant::now();
         // A panicking model must fail its batch, not the thread every later request needs.
         let mut run = || catch_unwind(AssertUnwindSafe(|| self.backend.forecast(work)));
@@ -365,13 +378,20 @@ impl<B: Backend> Worker<B> {
             _ => (run(), false),
         };
         let model_seconds = started.elapsed().as_secs_f64();
+        let after = others();
+        if let Some(mine) = shared.running.get(id) {
+            mine.store(0, Ordering::Relaxed);
+        }
         let busy = shared.busy.fetch_sub(1, Ordering::Relaxed) - 1;
         shared.telemetry.workers_busy.set(busy as f64);
         // The costs that batch sizes and admission are chosen by are those of the workers' own
-        // pools (what a batch costs under load); a lone batch is faster.
+        // pools (what a batch costs under load); a lone batch is faster. A size's cost is learnt
+        // only beside batches of the same size (what it costs when every worker runs it).
         if !lone {
             shared.admission.record_batch(scenes, model_seconds);
-            lock(&shared.batcher).record(scenes, agents, started.elapsed());
+            if beside_its_size(scenes, &before, &after) {
+                lock(&shared.batcher).record(scenes, agents, started.elapsed());
+            }
         }
         shared.telemetry.model_seconds.record(model_seconds);
         shared.telemetry.batches.increment(1);
