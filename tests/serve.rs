@@ -196,11 +196,18 @@ fn max_difference(a: &pb::SceneResponse, b: &pb::SceneResponse) -> f64 {
         assert_eq!(x.trajectories.len(), y.trajectories.len());
         for (s, t) in x.trajectories.iter().zip(&y.trajectories) {
             worst = worst.max((s.probability - t.probability).abs());
-            for (u, v) in [(&s.x, &t.x), (&s.y, &t.y), (&s.heading, &t.heading)] {
+            for (u, v) in [(&s.x, &t.x), (&s.y, &t.y)] {
                 assert_eq!(u.len(), v.len());
                 for (p, q) in u.iter().zip(v) {
                     worst = worst.max((p - q).abs());
                 }
+            }
+            // Headings as directions: a heading within rounding of ±π may come back on either
+            // side (a batch's sums round differently), which is the same direction.
+            assert_eq!(s.heading.len(), t.heading.len());
+            for (p, q) in s.heading.iter().zip(&t.heading) {
+                let d = (p - q).abs() % std::f64::consts::TAU;
+                worst = worst.max(d.min(std::f64::consts::TAU - d));
             }
         }
     }
@@ -1079,5 +1086,15 @@ async fn several_workers_answer_as_one_alone_and_share_the_map_cache() {
         );
         assert!(busy > 0.0, "worker {w} ran no batch:\n{text}");
     }
+    // The batcher learnt the cost of some batch size, and says it.
+    let costs: Vec<f64> = text
+        .lines()
+        .filter(|l| l.starts_with("lanet_batcher_seconds_per_agent{scenes=\""))
+        .filter_map(|l| l.rsplit(' ').next()?.parse().ok())
+        .collect();
+    assert!(
+        !costs.is_empty() && costs.iter().all(|&c| c > 0.0 && c < 1.0),
+        "{costs:?}\n{text}"
+    );
     bounded(server.shutdown()).await.unwrap();
 }

@@ -70,6 +70,7 @@ pub mod names {
     pub const WORKERS: &str = "lanet_engine_workers";
     pub const WORKERS_BUSY: &str = "lanet_engine_workers_busy";
     pub const WORKER_BUSY_SECONDS: &str = "lanet_engine_worker_busy_seconds";
+    pub const BATCHER_SECONDS_PER_AGENT: &str = "lanet_batcher_seconds_per_agent";
 }
 
 /// The metrics of one server.
@@ -249,6 +250,16 @@ impl Telemetry {
         self.recorder.register_gauge(&key, &META)
     }
 
+    /// `lanet_batcher_seconds_per_agent{scenes}`: the batcher's moving average of the forward time
+    /// per agent of batches of `scenes` scenes (what it sizes batches by).
+    pub fn batcher_seconds_per_agent(&self, scenes: usize) -> Gauge {
+        let key = Key::from_parts(
+            names::BATCHER_SECONDS_PER_AGENT,
+            vec![Label::new("scenes", scenes.to_string())],
+        );
+        self.recorder.register_gauge(&key, &META)
+    }
+
     /// The Prometheus text exposition of every metric.
     pub fn render(&self) -> String {
         self.handle.render()
@@ -399,6 +410,13 @@ fn describe(recorder: &PrometheusRecorder) {
         Some(Unit::Seconds),
         SharedString::const_str(
             "Seconds each model worker has spent running batches since start (only grows; its rate is the worker's utilisation).",
+        ),
+    );
+    recorder.describe_gauge(
+        KeyName::from_const_str(names::BATCHER_SECONDS_PER_AGENT),
+        Some(Unit::Seconds),
+        SharedString::const_str(
+            "The batcher's moving average of forward seconds per agent, per batch size (it forms the size of least cost per agent; present once that size ran).",
         ),
     );
     recorder.describe_gauge(
