@@ -17,11 +17,16 @@ use super::layers::MlpHead;
 use super::map_encoder::{embed_rel, MapEncoding};
 use super::CaipCounts;
 use super::Mode;
+use crate::graph::EdgeSet;
 use crate::graph::SceneInputs;
+use crate::kernels::gemm::{add_matmul_flops, matmul_flops};
 use crate::scene::HISTORY_STEPS;
 use candle_core::{Device, Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
+use rayon::prelude::*;
+use std::borrow::Cow;
 use std::f64::consts::PI;
+use std::ops::Range;
 
 /// Agent-frame outputs for the target agents, T = number of targets.
 #[derive(Debug)]
@@ -56,11 +61,12 @@ struct Stage {
     m2m: AttentionLayer,
 }
 
-/// Context shared by every layer of both stages.
-struct Context<'a> {
-    x_t: &'a Tensor,
-    x_pl: &'a Tensor,
-    x_a_now: &'a Tensor,
+/// Context shared by every layer of both stages; each source set holds only the rows its edges
+/// read ([`read_rows`]).
+struct Context {
+    x_t: Tensor,
+    x_pl: Tensor,
+    x_a_now: Tensor,
     t2m: (Edges, Option<Tensor>),
     pl2m: (Edges, Option<Tensor>),
     a2m: (Edges, Option<Tensor>),
@@ -104,9 +110,9 @@ impl Stage {
     fn context(&self, m: Tensor, c: &Context, mode: Mode) -> Result<Tensor> {
         let mut m = m;
         for ((t2m, pl2m), a2m) in self.t2m.iter().zip(&self.pl2m).zip(&self.a2m) {
-            m = t2m.forward_bipartite(c.x_t, &m, c.t2m.1.as_ref(), &c.t2m.0, c.modes, mode)?;
-            m = pl2m.forward_bipartite(c.x_pl, &m, c.pl2m.1.as_ref(), &c.pl2m.0, c.modes, mode)?;
-            m = a2m.forward_bipartite(c.x_a_now, &m, c.a2m.1.as_ref(), &c.a2m.0, c.modes, mode)?;
+            m = t2m.forward_bipartite(&c.x_t, &m, c.t2m.1.as_ref(), &c.t2m.0, c.modes, mode)?;
+            m = pl2m.forward_bipartite(&c.x_pl, &m, c.pl2m.1.as_ref(), &c.pl2m.0, c.modes, mode)?;
+            m = a2m.forward_bipartite(&c.x_a_now, &m, c.a2m.1.as_ref(), &c.a2m.0, c.modes, mode)?;
         }
         Ok(m)
     }
@@ -121,9 +127,9 @@ impl Stage {
             .zip(&self.a2m)
             .map(|((t2m, pl2m), a2m)| {
                 Ok([
-                    t2m.keys_values(c.x_t, c.t2m.1.as_ref(), &c.t2m.0, mode)?,
-                    pl2m.keys_values(c.x_pl, c.pl2m.1.as_ref(), &c.pl2m.0, mode)?,
-                    a2m.keys_values(c.x_a_now, c.a2m.1.as_ref(), &c.a2m.0, mode)?,
+                    t2m.keys_values(&c.x_t, c.t2m.1.as_ref(), &c.t2m.0, mode)?,
+                    pl2m.keys_values(&c.x_pl, c.pl2m.1.as_ref(), &c.pl2m.0, mode)?,
+                    a2m.keys_values(&c.x_a_now, c.a2m.1.as_ref(), &c.a2m.0, mode)?,
                 ])
             })
             .collect()
@@ -269,6 +275,12 @@ impl Decoder {
     }
 
     /// `x_a`: [A·H, D] agent-time embeddings.
+    ///
+    /// Targets do not interact in the decoder (every edge set ends at one target, m2m stays
+    /// within one), so in inference with several threads the targets are split into one group
+    /// per thread and the groups run side by side: most of the decoder's ops are too small
+    /// (targets · K rows) to be split over the threads themselves, and would leave all but one
+    /// idle. Each row's arithmetic is the same either way.
     pub fn forward(
         &self,
         inputs: &SceneInputs,
@@ -279,25 +291,92 @@ impl Decoder {
     ) -> Result<DecoderOutput> {
         let a = inputs.features.num_agents();
         let t = inputs.targets.len();
-        let (k, d, f) = (self.modes, self.hidden, self.future_steps);
         if let Some(&bad) = inputs.targets.iter().find(|&&i| i as usize >= a) {
             candle_core::bail!("targets: agent {bad} out of range (< {a})");
         }
-        let p = map.num_polygons()?;
         let x_a_now = x_a
-            .reshape((a, HISTORY_STEPS, d))?
+            .reshape((a, HISTORY_STEPS, self.hidden))?
             .narrow(1, HISTORY_STEPS - 1, 1)?
             .squeeze(1)?
             .contiguous()?;
+        let groups = self.groups(inputs, mode);
+        if groups < 2 {
+            let whole = Targets {
+                count: t,
+                t2m: Cow::Borrowed(&inputs.t2m),
+                pl2m: Cow::Borrowed(&inputs.pl2m),
+                a2m: Cow::Borrowed(&inputs.a2m),
+            };
+            return self.forward_targets(&whole, a, map, x_a, &x_a_now, dev, mode);
+        }
+        let outs = (0..groups)
+            .into_par_iter()
+            .map(|i| {
+                let range = t * i / groups..t * (i + 1) / groups;
+                let group = Targets {
+                    count: range.len(),
+                    t2m: Cow::Owned(edges_to(&inputs.t2m, &range)),
+                    pl2m: Cow::Owned(edges_to(&inputs.pl2m, &range)),
+                    a2m: Cow::Owned(edges_to(&inputs.a2m, &range)),
+                };
+                // The FLOP count is per thread: each group's is handed back to the caller's.
+                let f0 = matmul_flops();
+                let out = self.forward_targets(&group, a, map, x_a, &x_a_now, dev, mode)?;
+                Ok((out, matmul_flops().saturating_sub(f0)))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        add_matmul_flops(outs.iter().map(|(_, f)| f).sum());
+        let outs: Vec<DecoderOutput> = outs.into_iter().map(|(o, _)| o).collect();
+        DecoderOutput::cat(&outs)
+    }
 
-        let (t2m, rel) = upload("t2m", &inputs.t2m, 4, a * HISTORY_STEPS, t, dev)?;
+    /// How many target groups [`Self::forward`] runs side by side: one per thread in inference,
+    /// one (the whole scene) in training, on one thread, or for edge sets that the checks of
+    /// [`upload`] will refuse (so that the error names them as it does for the whole scene).
+    fn groups(&self, inputs: &SceneInputs, mode: Mode) -> usize {
+        let t = inputs.targets.len();
+        let well_formed = |s: &EdgeSet| {
+            s.src.len() == s.dst.len()
+                && s.rel.len() == s.len() * s.width
+                && s.dst.iter().all(|&d| (d as usize) < t)
+        };
+        if mode != Mode::Inference
+            || ![&inputs.t2m, &inputs.pl2m, &inputs.a2m]
+                .into_iter()
+                .all(well_formed)
+        {
+            return 1;
+        }
+        rayon::current_num_threads().min(t)
+    }
+
+    /// The decoder over one group of targets (their edge sets numbered from 0).
+    #[allow(clippy::too_many_arguments)]
+    fn forward_targets(
+        &self,
+        group: &Targets,
+        a: usize,
+        map: &MapEncoding,
+        x_a: &Tensor,
+        x_a_now: &Tensor,
+        dev: &Device,
+        mode: Mode,
+    ) -> Result<DecoderOutput> {
+        let t = group.count;
+        let (k, d, f) = (self.modes, self.hidden, self.future_steps);
+        let p = map.num_polygons()?;
+
+        let (t2m, rel) = upload("t2m", &group.t2m, 4, a * HISTORY_STEPS, t, dev)?;
         let r_t2m = embed_rel(&self.r_t2m_emb, &t2m, &rel, &[], mode)?;
-        let (pl2m, rel) = upload("pl2m", &inputs.pl2m, 3, p, t, dev)?;
+        let (t2m, x_t) = read_rows("t2m", t2m, x_a, a * HISTORY_STEPS, dev)?;
+        let (pl2m, rel) = upload("pl2m", &group.pl2m, 3, p, t, dev)?;
         let (pl2m, rel, caip, caip_mean_weight) =
             prune_optional(self.caip.as_ref(), "pl2m", pl2m, rel, p, mode)?;
         let r_pl2m = embed_rel(&self.r_pl2m_emb, &pl2m, &rel, &[], mode)?;
-        let (a2m, rel) = upload("a2m", &inputs.a2m, 3, a, t, dev)?;
+        let (pl2m, x_pl) = read_rows("pl2m", pl2m, &map.x_pl, p, dev)?;
+        let (a2m, rel) = upload("a2m", &group.a2m, 3, a, t, dev)?;
         let r_a2m = embed_rel(&self.r_a2m_emb, &a2m, &rel, &[], mode)?;
+        let (a2m, x_a_now) = read_rows("a2m", a2m, x_a_now, a, dev)?;
         // m2m: every mode of a target attends to every mode of the same target, itself included.
         let mut src = Vec::with_capacity(t * k * k);
         let mut dst = Vec::with_capacity(t * k * k);
@@ -311,9 +390,9 @@ impl Decoder {
         }
         let m2m = Edges::new("m2m", &src, &dst, t * k, t * k, dev)?;
         let ctx = Context {
-            x_t: x_a,
-            x_pl: &map.x_pl,
-            x_a_now: &x_a_now,
+            x_t,
+            x_pl,
+            x_a_now,
             t2m: (t2m, r_t2m),
             pl2m: (pl2m, r_pl2m),
             a2m: (a2m, r_a2m),
@@ -415,6 +494,94 @@ impl Decoder {
             heading,
             caip,
             caip_mean_weight,
+        })
+    }
+}
+
+/// One group of targets for [`Decoder::forward_targets`]: their count and the edge sets that end
+/// at them, destinations numbered from 0 (the whole scene's sets borrowed).
+struct Targets<'a> {
+    count: usize,
+    t2m: Cow<'a, EdgeSet>,
+    pl2m: Cow<'a, EdgeSet>,
+    a2m: Cow<'a, EdgeSet>,
+}
+
+/// The edges of `set` that end at targets `range`, in their order, destinations renumbered from
+/// `range.start` (the set is well formed: [`Decoder::groups`]).
+fn edges_to(set: &EdgeSet, range: &Range<usize>) -> EdgeSet {
+    let w = set.width;
+    let mut out = EdgeSet {
+        width: w,
+        ..EdgeSet::default()
+    };
+    for (e, (&s, &d)) in set.src.iter().zip(&set.dst).enumerate() {
+        if range.contains(&(d as usize)) {
+            out.src.push(s);
+            out.dst.push(d - range.start as u32);
+            out.rel.extend_from_slice(&set.rel[e * w..(e + 1) * w]);
+        }
+    }
+    out
+}
+
+/// `edges` and their sources `x` [num_src, D] cut to the rows an edge reads
+/// ([`Edges::used_sources`]): the decoder's sets read few of theirs (t2m: the targets' own recent
+/// steps of every agent's history; pl2m after CAIP: the kept edges' polygons), and every layer
+/// projects each source row it gets.
+fn read_rows(
+    name: &str,
+    edges: Edges,
+    x: &Tensor,
+    num_src: usize,
+    dev: &Device,
+) -> Result<(Edges, Tensor)> {
+    match edges.used_sources(name, num_src, dev)? {
+        Some((used, idx)) => Ok((used, x.index_select(&idx, 0)?)),
+        None => Ok((edges, x.clone())),
+    }
+}
+
+impl DecoderOutput {
+    /// The outputs of target groups, in order, as one output (inference: no mean CAIP weight).
+    fn cat(parts: &[DecoderOutput]) -> Result<Self> {
+        let cat = |f: &dyn Fn(&DecoderOutput) -> &Tensor| {
+            Tensor::cat(&parts.iter().map(f).collect::<Vec<_>>(), 0)
+        };
+        let heading = match parts
+            .iter()
+            .map(|p| p.heading.as_ref())
+            .collect::<Option<Vec<_>>>()
+        {
+            Some(hs) => {
+                let cat = |f: &dyn Fn(&HeadingOutput) -> &Tensor| {
+                    Tensor::cat(&hs.iter().map(|h| f(h)).collect::<Vec<_>>(), 0)
+                };
+                Some(HeadingOutput {
+                    loc_propose_head: cat(&|h| &h.loc_propose_head)?,
+                    conc_propose_head: cat(&|h| &h.conc_propose_head)?,
+                    loc_refine_head: cat(&|h| &h.loc_refine_head)?,
+                    conc_refine_head: cat(&|h| &h.conc_refine_head)?,
+                })
+            }
+            None => None,
+        };
+        let caip = parts
+            .iter()
+            .filter_map(|p| p.caip)
+            .reduce(|a, b| CaipCounts {
+                kept: a.kept + b.kept,
+                pruned: a.pruned + b.pruned,
+            });
+        Ok(Self {
+            loc_propose_pos: cat(&|p| &p.loc_propose_pos)?,
+            scale_propose_pos: cat(&|p| &p.scale_propose_pos)?,
+            loc_refine_pos: cat(&|p| &p.loc_refine_pos)?,
+            scale_refine_pos: cat(&|p| &p.scale_refine_pos)?,
+            pi: cat(&|p| &p.pi)?,
+            heading,
+            caip,
+            caip_mean_weight: None,
         })
     }
 }

@@ -66,6 +66,51 @@ impl Edges {
         })
     }
 
+    /// The same edges over only the sources they read, and those sources' indices (ascending):
+    /// `None` when every source is read (or there are no edges). An attention layer projects every
+    /// source row it is given; with the rows selected first it projects only the ones an edge
+    /// reads — the same per-row arithmetic, so the same result.
+    pub fn used_sources(
+        &self,
+        name: &str,
+        num_src: usize,
+        dev: &Device,
+    ) -> Result<Option<(Self, Tensor)>> {
+        if self.is_empty() {
+            return Ok(None);
+        }
+        let mut renumber = vec![u32::MAX; num_src];
+        for &s in self.src_host.iter() {
+            match renumber.get_mut(s as usize) {
+                Some(slot) => *slot = 0,
+                None => candle_core::bail!(
+                    "edge set {name}: source index {s} out of range (< {num_src})"
+                ),
+            }
+        }
+        let mut used = Vec::new();
+        for (s, slot) in renumber.iter_mut().enumerate() {
+            if *slot == 0 {
+                *slot = used.len() as u32;
+                used.push(s as u32);
+            }
+        }
+        if used.len() == num_src {
+            return Ok(None);
+        }
+        let src: Vec<u32> = self
+            .src_host
+            .iter()
+            .map(|&s| renumber[s as usize])
+            .collect();
+        let edges = Self {
+            bias: self.bias.clone(),
+            gate: self.gate.clone(),
+            ..Self::new(name, &src, &self.dst_host, used.len(), self.num_dst, dev)?
+        };
+        Ok(Some((edges, Tensor::from_slice(&used, used.len(), dev)?)))
+    }
+
     /// The edges whose positions are listed in `keep` (in that order).
     pub fn subset(&self, name: &str, keep: &[u32], num_src: usize, dev: &Device) -> Result<Self> {
         let s: Vec<u32> = keep.iter().map(|&e| self.src_host[e as usize]).collect();
