@@ -44,6 +44,10 @@ pub struct Args {
     /// Also time a batch of this many copies of each scene (0: skip).
     #[arg(long, default_value_t = 8)]
     batch: usize,
+    /// Replaces every learned CAIP threshold θ of a trained model folder (2 keeps every edge): to
+    /// time what pruning saves, side by side with the learned θ.
+    #[arg(long)]
+    caip_theta: Option<f32>,
     #[command(flatten)]
     threads: super::args::Threads,
 }
@@ -154,7 +158,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
         };
         let model = match trained {
-            Some(dir) => ModelDir::open(dir, &Overrides::default())?.model,
+            Some(dir) => {
+                let overrides = Overrides {
+                    caip_theta: args.caip_theta,
+                };
+                ModelDir::open(dir, &overrides)?.model
+            }
+            None if args.caip_theta.is_some() => {
+                anyhow::bail!("--caip-theta applies to trained model folders, not to {preset:?}")
+            }
             None => {
                 let varmap = VarMap::new();
                 weights::init(&cfg, &varmap, &dev, 2023)?;

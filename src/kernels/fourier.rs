@@ -185,35 +185,38 @@ pub fn features(u: &Tensor, freqs: &Tensor) -> Result<Tensor> {
     u.contiguous()?.apply_op2(freqs, FourierFeatures)
 }
 
-/// (cos x, sin x) for an f32 argument: reduction by π/2 in f64 (exact enough for |x| < 10⁶), then
-/// Taylor polynomials on [−π/4, π/4] (error < 1e-9, far below f32 resolution). Branch-free (the
-/// quadrant picks and signs are bit operations), so that loops over it vectorise.
+/// (cos x, sin x) for an f32 argument, in f32 (8 lanes under AVX2; the f64 version this replaced
+/// had 4 and converted every lane twice): reduction by π/2 in three parts (Cody–Waite with Cephes'
+/// constants: k·P1 and k·P2 are exact for |k| < 2¹³, so the reduced argument is exact to f32
+/// rounding for |x| < 12,868; beyond, its error stays below the f32 resolution of x itself), then
+/// Taylor polynomials on [−π/4, π/4]; error < 2.5e-7 (`fast_cos_sin_is_accurate`). The quadrant
+/// trick needs |x| < 2²²·π/2 (≈ 6.6e6; an f32 phase that large carries no angle: its ulp is 0.5).
+/// Branch-free (the quadrant picks and signs are bit operations), so that loops over it vectorise.
 #[inline(always)]
-fn cos_sin(x: f32) -> (f32, f32) {
-    // Round to nearest by the 1.5·2⁵² trick: `f64::round` is a libm call on baseline x86-64. The
-    // low mantissa bits of t then hold the quadrant k mod 4 (1.5·2⁵² is a multiple of 4).
-    const MAGIC: f64 = 6_755_399_441_055_744.0;
-    let x = x as f64;
-    let t = x * std::f64::consts::FRAC_2_PI + MAGIC;
+pub(crate) fn cos_sin(x: f32) -> (f32, f32) {
+    // Round to nearest by the 1.5·2²³ trick; the low mantissa bits of t then hold k mod 4.
+    const MAGIC: f32 = 12_582_912.0;
+    const P1: f32 = 1.570_312_5;
+    const P2: f32 = 4.837_512_969_970_703e-4;
+    const P3: f32 = 7.549_789_954_891_882e-8;
+    let t = x * std::f32::consts::FRAC_2_PI + MAGIC;
     let k = t - MAGIC;
     let q = t.to_bits();
-    let r = x - k * std::f64::consts::FRAC_PI_2;
+    let r = ((x - k * P1) - k * P2) - k * P3;
     let r2 = r * r;
     let s = r
         * (1.0
             + r2 * (-1.0 / 6.0
-                + r2 * (1.0 / 120.0
-                    + r2 * (-1.0 / 5040.0 + r2 * (1.0 / 362880.0 - r2 * (1.0 / 39916800.0))))));
+                + r2 * (1.0 / 120.0 + r2 * (-1.0 / 5040.0 + r2 * (1.0 / 362_880.0)))));
     let c = 1.0
         + r2 * (-0.5
             + r2 * (1.0 / 24.0
-                + r2 * (-1.0 / 720.0
-                    + r2 * (1.0 / 40320.0 + r2 * (-1.0 / 3628800.0 + r2 * (1.0 / 479001600.0))))));
+                + r2 * (-1.0 / 720.0 + r2 * (1.0 / 40320.0 - r2 * (1.0 / 3_628_800.0)))));
     // Quadrant k: (cos, sin) = (c, s), (−s, c), (−c, −s), (s, −c) for k mod 4 = 0, 1, 2, 3.
     let (a, b) = if q & 1 == 0 { (c, s) } else { (s, c) };
-    let a = f64::from_bits(a.to_bits() ^ (((q + 1) & 2) << 62));
-    let b = f64::from_bits(b.to_bits() ^ ((q & 2) << 62));
-    (a as f32, b as f32)
+    let a = f32::from_bits(a.to_bits() ^ (((q + 1) & 2) << 30));
+    let b = f32::from_bits(b.to_bits() ^ ((q & 2) << 30));
+    (a, b)
 }
 
 #[inline(always)]
@@ -334,12 +337,24 @@ mod tests {
 
     #[test]
     fn fast_cos_sin_is_accurate() {
-        for i in -20000..20000 {
-            let x = i as f32 * 0.0517;
+        // Up to the exact range (|x| < 12,868) in steps that land in every quadrant, then beyond
+        // it, where the error must stay within the resolution of x (one ulp).
+        for i in -250_000..250_000 {
+            let x = i as f32 * 0.0514;
             let (c, s) = cos_sin(x);
             assert!(
-                (c as f64 - (x as f64).cos()).abs() < 2e-7
-                    && (s as f64 - (x as f64).sin()).abs() < 2e-7,
+                (c as f64 - (x as f64).cos()).abs() < 2.5e-7
+                    && (s as f64 - (x as f64).sin()).abs() < 2.5e-7,
+                "{x}"
+            );
+        }
+        for i in 1..20_000 {
+            let x = 12_868.0 + i as f32 * 97.3;
+            let (c, s) = cos_sin(x);
+            let tol = f32::from_bits(x.to_bits() + 1) as f64 - x as f64 + 2.5e-7;
+            assert!(
+                (c as f64 - (x as f64).cos()).abs() < tol
+                    && (s as f64 - (x as f64).sin()).abs() < tol,
                 "{x}"
             );
         }

@@ -9,6 +9,7 @@
 //! * [`ops`]: the edge-list attention ops with their backward (training);
 //! * [`gru`]: one GRU step's gates in one pass (inference);
 //! * [`attention`]: the fused inference kernels of an attention layer;
+//! * [`caip`]: CAIP's edge scorer (inference);
 //! * [`packed`]: the fused kernels' per-block matmuls against weights packed once;
 //! * [`math`]: exp, sigmoid and tanh that vectorise;
 //! * [`parallel`], [`simd`], [`storage`]: row-parallel loops over candle's thread pool, output
@@ -18,6 +19,7 @@
 //! kernel is tested against its composed counterpart.
 
 pub mod attention;
+pub mod caip;
 pub mod fourier;
 pub mod gemm;
 pub mod gru;

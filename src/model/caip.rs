@@ -18,8 +18,10 @@
 use super::edges::Edges;
 use super::layers::linear;
 use super::Mode;
-use candle_core::{Device, Result, Tensor};
+use crate::kernels::caip::{self as kernel, Scorer};
+use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
+use std::sync::{Arc, OnceLock};
 
 /// Width of the scorer's edge input: [distance / radius, cos/sin bearing, cos/sin heading diff,
 /// heading alignment].
@@ -32,6 +34,18 @@ pub struct Caip {
     theta: Tensor,
     log_tau: Tensor,
     radius: f32,
+    /// Host copies for inference ([`Host`]), made on the first inference call.
+    host: OnceLock<Arc<Host>>,
+}
+
+/// The scorer's weights, θ and τ on the host, for inference: the edges are scored, pruned and
+/// weighted in one pass over their host features ([`kernel::scores`]), and only the kept ones
+/// become tensors.
+#[derive(Debug)]
+struct Host {
+    scorer: Scorer,
+    theta: f32,
+    tau: f32,
 }
 
 /// Result of applying CAIP to one edge set.
@@ -54,7 +68,38 @@ impl Caip {
             theta: vb.get_with_hints(1, "theta", Init::Const(theta as f64))?,
             log_tau: vb.get_with_hints(1, "log_tau", Init::Const((tau as f64).ln()))?,
             radius,
+            host: OnceLock::new(),
         })
+    }
+
+    fn host(&self) -> Result<Arc<Host>> {
+        if let Some(h) = self.host.get() {
+            return Ok(h.clone());
+        }
+        let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+        let (hidden, inputs) = self.fc1.weight().dims2()?;
+        if inputs != SCORE_INPUTS || self.fc2.weight().dims2()? != (1, hidden) {
+            candle_core::bail!("caip: scorer weights of unexpected shapes");
+        }
+        let bias = |l: &Linear| match l.bias() {
+            Some(b) => flat(b),
+            None => candle_core::bail!("caip: scorer Linear without a bias"),
+        };
+        let scalar = |t: &Tensor| -> Result<f32> { Ok(flat(t)?[0]) };
+        let h = Arc::new(Host {
+            scorer: Scorer {
+                hidden,
+                w1t: flat(&self.fc1.weight().t()?.contiguous()?)?,
+                b1: bias(&self.fc1)?,
+                w2: flat(self.fc2.weight())?,
+                b2: bias(&self.fc2)?[0],
+                inv_radius: (1.0 / self.radius as f64) as f32,
+            },
+            theta: scalar(&self.theta)?,
+            // exp in f32, as the composed path's `log_tau.exp()`.
+            tau: scalar(&self.log_tau)?.exp(),
+        });
+        Ok(self.host.get_or_init(|| h).clone())
     }
 
     /// s ∈ (0, 1) for every edge of `rel` = [distance, bearing, heading difference] → [E].
@@ -106,6 +151,9 @@ impl Caip {
                 kept: 0,
                 pruned: 0,
             });
+        }
+        if mode == Mode::Inference && rel.device().is_cpu() && rel.dtype() == DType::F32 {
+            return self.prune_on_host(name, edges, rel, num_src);
         }
         let s = self.scores(&rel)?;
         let log_w = self.log_weight(&s)?;
@@ -170,6 +218,75 @@ impl Caip {
     }
 }
 
+impl Caip {
+    /// [`Self::apply`] in inference: the scores from the host features in one pass, and only
+    /// the kept edges' features, log w and w made into tensors (the composed path scores through
+    /// a dozen [E, ·] ops and gathers the kept rows from tensors).
+    fn prune_on_host(
+        &self,
+        name: &str,
+        edges: Edges,
+        rel: Tensor,
+        num_src: usize,
+    ) -> Result<Pruned> {
+        let total = edges.len();
+        if rel.dims2()? != (total, 3) {
+            candle_core::bail!(
+                "caip: {name} features of shape {:?} for {total} edges",
+                rel.dims()
+            );
+        }
+        let host = self.host()?;
+        let rel_h = rel.flatten_all()?.to_vec1::<f32>()?;
+        let s = kernel::scores(&host.scorer, &rel_h);
+        let keep: Vec<u32> = (0..total as u32)
+            .filter(|&e| s[e as usize] < host.theta)
+            .collect();
+        let kept = keep.len();
+        let dev = rel.device().clone();
+        // log w = log σ(x), x = −(s − θ) / τ, as `log_weight` computes it.
+        let log_w: Vec<f32> = keep
+            .iter()
+            .map(|&e| {
+                let x = -(s[e as usize] - host.theta) / host.tau;
+                x.min(0.0) - ((-x.abs()).exp() + 1.0).ln()
+            })
+            .collect();
+        let w: Vec<f32> = log_w.iter().map(|v| v.exp()).collect();
+        let (edges, rel) = if kept == total {
+            (edges, rel)
+        } else {
+            let rows: Vec<f32> = keep
+                .iter()
+                .flat_map(|&e| rel_h[3 * e as usize..3 * e as usize + 3].iter().copied())
+                .collect();
+            (
+                edges.subset(name, &keep, num_src, &dev)?,
+                Tensor::from_vec(rows, (kept, 3), &dev)?,
+            )
+        };
+        let (bias, gate) = if kept == 0 {
+            (None, None)
+        } else {
+            (
+                Some(Tensor::from_vec(log_w, kept, &dev)?),
+                Some(Tensor::from_vec(w, kept, &dev)?),
+            )
+        };
+        Ok(Pruned {
+            edges: Edges {
+                bias,
+                gate,
+                ..edges
+            },
+            rel,
+            mean_weight: None,
+            kept,
+            pruned: total - kept,
+        })
+    }
+}
+
 /// `caip` applied to an edge set, or the edges unchanged where CAIP is off: the edges, their features,
 /// the kept/pruned counts and the mean soft weight (training), as both the agent encoder (pl2a) and
 /// the decoder (pl2m) consume them.
@@ -191,5 +308,91 @@ pub fn prune_optional(
             Ok((pr.edges, pr.rel, Some(counts), pr.mean_weight))
         }
         None => Ok((edges, rel, None, None)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::DType;
+    use candle_nn::VarMap;
+
+    /// Inference's host scorer and pruning against the composed scorer and `log_weight` (what
+    /// training runs): the same scores to f32 rounding, the same kept edges (away from θ, where
+    /// rounding cannot flip the choice) and the same log w and w on them.
+    #[test]
+    fn host_pruning_matches_the_composed_scorer() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let caip = Caip::new(&vb.pp("c"), 16, 0.5, 0.1, 80.0).unwrap();
+        for (name, var) in vm.data().lock().unwrap().iter() {
+            if name.ends_with("bias") {
+                let t = Tensor::randn(0f32, 0.5, var.shape(), &dev).unwrap();
+                var.set(&t).unwrap();
+            }
+        }
+        let (e, ns, nd) = (3000usize, 40usize, 25usize);
+        let u = |lo: f32, hi: f32| Tensor::rand(lo, hi, (e, 1), &dev).unwrap();
+        let pi = std::f32::consts::PI;
+        let rel = Tensor::cat(&[u(0.0, 80.0), u(-pi, pi), u(-pi, pi)], 1).unwrap();
+        let composed = caip.scores(&rel).unwrap();
+        let s_ref = composed.to_vec1::<f32>().unwrap();
+        // θ in the widest gap between the middle fifth of the scores: no edge within rounding of
+        // it, and about half of them kept.
+        let mut sorted = s_ref.clone();
+        sorted.sort_by(f32::total_cmp);
+        let (lo, hi) = (e * 2 / 5, e * 3 / 5);
+        let i = (lo..hi)
+            .max_by(|&a, &b| (sorted[a + 1] - sorted[a]).total_cmp(&(sorted[b + 1] - sorted[b])))
+            .unwrap();
+        let theta = 0.5 * (sorted[i] + sorted[i + 1]);
+        assert!(
+            sorted[i + 1] - sorted[i] > 1e-5,
+            "scores too close together"
+        );
+        vm.data().lock().unwrap()["c.theta"]
+            .set(&Tensor::new(&[theta], &dev).unwrap())
+            .unwrap();
+        let host = caip.host().unwrap();
+        assert_eq!(host.theta, theta);
+        let s_host = kernel::scores(&host.scorer, &rel.flatten_all().unwrap().to_vec1().unwrap());
+        for (a, b) in s_ref.iter().zip(&s_host) {
+            assert!((a - b).abs() < 1e-6, "score {a} vs {b}");
+        }
+        let log_w_ref = caip
+            .log_weight(&composed)
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let src: Vec<u32> = (0..e as u32).map(|i| i * 7 % ns as u32).collect();
+        let dst: Vec<u32> = (0..e as u32).map(|i| i % nd as u32).collect();
+        let edges = Edges::new("t", &src, &dst, ns, nd, &dev).unwrap();
+        let pr = caip
+            .apply("t", edges, rel.clone(), ns, Mode::Inference)
+            .unwrap();
+        let keep: Vec<usize> = (0..e).filter(|&i| s_ref[i] < theta).collect();
+        assert!(
+            keep.len() > e / 10 && keep.len() < e * 9 / 10,
+            "kept {}",
+            keep.len()
+        );
+        assert_eq!((pr.kept, pr.pruned), (keep.len(), e - keep.len()));
+        let bias = pr.edges.bias.as_ref().unwrap().to_vec1::<f32>().unwrap();
+        let gate = pr.edges.gate.as_ref().unwrap().to_vec1::<f32>().unwrap();
+        let rel_kept = pr.rel.to_vec2::<f32>().unwrap();
+        let rel_all = rel.to_vec2::<f32>().unwrap();
+        for (j, &i) in keep.iter().enumerate() {
+            assert_eq!(pr.edges.src_host[j], src[i]);
+            assert_eq!(pr.edges.dst_host[j], dst[i]);
+            assert_eq!(rel_kept[j], rel_all[i]);
+            assert!(
+                (bias[j] - log_w_ref[i]).abs() < 1e-4,
+                "log w {} vs {}",
+                bias[j],
+                log_w_ref[i]
+            );
+            assert!((gate[j] - log_w_ref[i].exp()).abs() < 1e-4);
+        }
     }
 }

@@ -152,3 +152,24 @@ pub fn upload(
     let rel = Tensor::from_slice(&set.rel, (set.len(), width), dev)?;
     Ok((edges, rel))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn used_sources_renumbers_onto_the_rows_read() {
+        let dev = Device::Cpu;
+        let e = Edges::new("t", &[5, 2, 5, 7], &[0, 0, 1, 1], 9, 2, &dev).unwrap();
+        let (used, idx) = e.used_sources("t", 9, &dev).unwrap().unwrap();
+        assert_eq!(idx.to_vec1::<u32>().unwrap(), vec![2, 5, 7]);
+        assert_eq!(&used.src_host[..], &[1, 0, 1, 2]);
+        assert_eq!(used.dst_host, vec![0, 0, 1, 1]);
+        assert_eq!(used.src.to_vec1::<u32>().unwrap(), vec![1, 0, 1, 2]);
+        // Every source read, or no edges: nothing to cut.
+        let all = Edges::new("t", &[1, 0, 1], &[0, 1, 1], 2, 2, &dev).unwrap();
+        assert!(all.used_sources("t", 2, &dev).unwrap().is_none());
+        let none = Edges::new("t", &[], &[], 4, 2, &dev).unwrap();
+        assert!(none.used_sources("t", 4, &dev).unwrap().is_none());
+    }
+}
