@@ -197,8 +197,8 @@ pub(crate) fn cos_sin(x: f32) -> (f32, f32) {
     // Round to nearest by the 1.5·2²³ trick; the low mantissa bits of t then hold k mod 4.
     const MAGIC: f32 = 12_582_912.0;
     const P1: f32 = 1.570_312_5;
-    const P2: f32 = 4.837_512_969_970_703e-4;
-    const P3: f32 = 7.549_789_954_891_882e-8;
+    const P2: f32 = 4.837_513e-4;
+    const P3: f32 = 7.549_79e-8;
     let t = x * std::f32::consts::FRAC_2_PI + MAGIC;
     let k = t - MAGIC;
     let q = t.to_bits();
