@@ -66,6 +66,51 @@ impl Edges {
         })
     }
 
+    /// The same edges over only the sources they read, and those sources' indices (ascending):
+    /// `None` when every source is read (or there are no edges). An attention layer projects every
+    /// source row it is given; with the rows selected first it projects only the ones an edge
+    /// reads — the same per-row arithmetic, so the same result.
+    pub fn used_sources(
+        &self,
+        name: &str,
+        num_src: usize,
+        dev: &Device,
+    ) -> Result<Option<(Self, Tensor)>> {
+        if self.is_empty() {
+            return Ok(None);
+        }
+        let mut renumber = vec![u32::MAX; num_src];
+        for &s in self.src_host.iter() {
+            match renumber.get_mut(s as usize) {
+                Some(slot) => *slot = 0,
+                None => candle_core::bail!(
+                    "edge set {name}: source index {s} out of range (< {num_src})"
+                ),
+            }
+        }
+        let mut used = Vec::new();
+        for (s, slot) in renumber.iter_mut().enumerate() {
+            if *slot == 0 {
+                *slot = used.len() as u32;
+                used.push(s as u32);
+            }
+        }
+        if used.len() == num_src {
+            return Ok(None);
+        }
+        let src: Vec<u32> = self
+            .src_host
+            .iter()
+            .map(|&s| renumber[s as usize])
+            .collect();
+        let edges = Self {
+            bias: self.bias.clone(),
+            gate: self.gate.clone(),
+            ..Self::new(name, &src, &self.dst_host, used.len(), self.num_dst, dev)?
+        };
+        Ok(Some((edges, Tensor::from_slice(&used, used.len(), dev)?)))
+    }
+
     /// The edges whose positions are listed in `keep` (in that order).
     pub fn subset(&self, name: &str, keep: &[u32], num_src: usize, dev: &Device) -> Result<Self> {
         let s: Vec<u32> = keep.iter().map(|&e| self.src_host[e as usize]).collect();
@@ -106,4 +151,25 @@ pub fn upload(
     let edges = Edges::new(name, &set.src, &set.dst, num_src, num_dst, dev)?;
     let rel = Tensor::from_slice(&set.rel, (set.len(), width), dev)?;
     Ok((edges, rel))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn used_sources_renumbers_onto_the_rows_read() {
+        let dev = Device::Cpu;
+        let e = Edges::new("t", &[5, 2, 5, 7], &[0, 0, 1, 1], 9, 2, &dev).unwrap();
+        let (used, idx) = e.used_sources("t", 9, &dev).unwrap().unwrap();
+        assert_eq!(idx.to_vec1::<u32>().unwrap(), vec![2, 5, 7]);
+        assert_eq!(&used.src_host[..], &[1, 0, 1, 2]);
+        assert_eq!(used.dst_host, vec![0, 0, 1, 1]);
+        assert_eq!(used.src.to_vec1::<u32>().unwrap(), vec![1, 0, 1, 2]);
+        // Every source read, or no edges: nothing to cut.
+        let all = Edges::new("t", &[1, 0, 1], &[0, 1, 1], 2, 2, &dev).unwrap();
+        assert!(all.used_sources("t", 2, &dev).unwrap().is_none());
+        let none = Edges::new("t", &[], &[], 4, 2, &dev).unwrap();
+        assert!(none.used_sources("t", 4, &dev).unwrap().is_none());
+    }
 }
