@@ -111,22 +111,22 @@ impl Batcher {
             .max(1)
     }
 
-    /// Records a forward of `scenes` scenes of `agents` agents in all that took `elapsed`. Only
-    /// forwards that ran beside batches of their own size (or alone) should be recorded
-    /// ([`beside_its_size`]).
-    pub fn record(&mut self, scenes: usize, agents: usize, elapsed: Duration) {
+    /// Records a forward of `scenes` scenes of `agents` agents in all that took `elapsed`; returns
+    /// that size's updated averages (`None` for a size beyond the batcher's). Only forwards that
+    /// ran beside batches of their own size (or alone) should be recorded ([`beside_its_size`]).
+    pub fn record(&mut self, scenes: usize, agents: usize, elapsed: Duration) -> Option<Cost> {
         let seconds = elapsed.as_secs_f64();
         let agents = agents as f64;
-        let Some(slot) = scenes.checked_sub(1).and_then(|i| self.costs.get_mut(i)) else {
-            return;
-        };
-        *slot = Some(match *slot {
+        let slot = scenes.checked_sub(1).and_then(|i| self.costs.get_mut(i))?;
+        let cost = match *slot {
             None => Cost { seconds, agents },
             Some(mean) => Cost {
                 seconds: mean.seconds + WEIGHT * (seconds - mean.seconds),
                 agents: mean.agents + WEIGHT * (agents - mean.agents),
             },
-        });
+        };
+        *slot = Some(cost);
+        Some(cost)
     }
 
     /// The measured forwards per batch size (index 0: one scene), for telemetry and tests.

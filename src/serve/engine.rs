@@ -390,12 +390,7 @@ impl<B: Backend> Worker<B> {
         if !lone {
             shared.admission.record_batch(scenes, model_seconds);
             if beside_its_size(scenes, &before, &after) {
-                let mut batcher = lock(&shared.batcher);
-                batcher.record(scenes, agents, started.elapsed());
-                let cost = scenes
-                    .checked_sub(1)
-                    .and_then(|i| batcher.costs().get(i).copied().flatten());
-                drop(batcher);
+                let cost = lock(&shared.batcher).record(scenes, agents, started.elapsed());
                 if let Some(cost) = cost {
                     let gauge = shared.telemetry.batcher_seconds_per_agent(scenes);
                     gauge.set(cost.per_agent());
