@@ -194,6 +194,71 @@ fn edge_set<const W: usize>(pairs: &[(u32, u32)], rel: impl Fn(u32, u32) -> [f32
     set
 }
 
+/// Steps of one agent whose pl2a searches share one grid query (their positions lie close
+/// together: a few metres apart at most for the agents of a scene).
+const PL2A_STEPS: usize = 10;
+
+/// pl2a from the agents' side, in (dst, src) order as it is built: for each agent-time node `a * H +
+/// t` (`within(a, t)`: its position, `None` when invalid) every polygon of `grid` strictly within
+/// `radius`, with features `rel(polygon, node)`. The same pairs as one [`Grid::within`] per node:
+/// each run of [`PL2A_STEPS`] steps queries the grid once around its first position, with the radius
+/// grown by the run's spread (and a micrometre for rounding), so the polygons within `radius` of
+/// any of its steps are among the candidates; each step then keeps the candidates with the same
+/// strict test on the same f64 squared distance as `Grid::within`. One query and one sort per run
+/// instead of one per step (BENCHMARKS.md §2–7e).
+fn pl2a_from_agents(
+    agents: usize,
+    within: impl Fn(usize, usize) -> Option<[f64; 2]>,
+    grid: &Grid,
+    radius: f64,
+    rel: impl Fn(u32, u32) -> [f32; 3],
+) -> EdgeSet {
+    let mut set = EdgeSet {
+        width: 3,
+        ..EdgeSet::default()
+    };
+    let r2 = radius * radius;
+    let mut candidates: Vec<Hit> = Vec::new();
+    let mut run: Vec<(usize, [f64; 2])> = Vec::with_capacity(PL2A_STEPS);
+    for a in 0..agents {
+        for first in (0..H).step_by(PL2A_STEPS) {
+            run.clear();
+            run.extend(
+                (first..(first + PL2A_STEPS).min(H))
+                    .filter_map(|t| within(a, t).map(|p| (t, p)))
+                    // A non-finite position has no neighbours (as `Grid::within` answers it).
+                    .filter(|(_, p)| p[0].is_finite() && p[1].is_finite()),
+            );
+            let Some(&(_, centre)) = run.first() else {
+                continue;
+            };
+            let spread = run
+                .iter()
+                .map(|(_, p)| super::geometry::dist2(*p, centre).sqrt())
+                .fold(0.0, f64::max);
+            grid.within(
+                centre,
+                radius + spread + 1e-6,
+                None,
+                usize::MAX,
+                &mut candidates,
+            );
+            candidates.sort_unstable_by_key(|h| h.1);
+            for &(t, q) in &run {
+                let node = (a * H + t) as u32;
+                for &(_, p) in &candidates {
+                    if super::geometry::dist2(grid.point(p), q) < r2 {
+                        set.src.push(p);
+                        set.dst.push(node);
+                        set.rel.extend_from_slice(&rel(p, node));
+                    }
+                }
+            }
+        }
+    }
+    set
+}
+
 fn with_time(r: [f32; 3], dt: f32) -> [f32; 4] {
     [r[0], r[1], r[2], dt]
 }
@@ -277,6 +342,23 @@ impl SceneInputs {
             with_time(r, step_of(s) - step_of(d))
         });
 
+        // pl2a from the agents' side when no polygon can have more agents in reach than the cap at
+        // any step (distances are symmetric, so the pairs are the polygons' side's); otherwise per
+        // step from the polygons' side, below.
+        let from_agents =
+            (0..H).all(|t| (0..agents).filter(|&a| valid(a, t)).count() <= cfg.max_neighbours);
+        let mut pl2a = if from_agents {
+            let within = |a: usize, t: usize| valid(a, t).then(|| pos(a, t));
+            pl2a_from_agents(
+                agents,
+                within,
+                &grids.pl2a,
+                radius(cfg.pl2a_radius),
+                |p, n| relative(&polygon_poses[p as usize], &nodes[n as usize], angles),
+            )
+        } else {
+            EdgeSet::default()
+        };
         let mut pl2a_pairs = Vec::new();
         let mut a2a_pairs = Vec::new();
         let mut step_agents: Vec<u32> = Vec::with_capacity(agents);
@@ -292,7 +374,9 @@ impl SceneInputs {
                 continue;
             }
             let grid = Grid::new(&step_pos, radius(cfg.a2a_radius));
-            if step_agents.len() <= cfg.max_neighbours {
+            if from_agents {
+                // Built above.
+            } else if step_agents.len() <= cfg.max_neighbours {
                 // No polygon can have more agents in reach than the cap: searched from the agents'
                 // side, over the map's polygon grid (a few agents against hundreds of polygons),
                 // with the same pairs as from the polygons' side (distances are symmetric).
@@ -339,10 +423,12 @@ impl SceneInputs {
                 }
             }
         }
-        let pl2a_pairs = Pairs(pl2a_pairs).sorted_by_dst(nodes.len());
-        let pl2a = edge_set(&pl2a_pairs, |p, n| {
-            relative(&polygon_poses[p as usize], &nodes[n as usize], angles)
-        });
+        if !from_agents {
+            let pl2a_pairs = Pairs(pl2a_pairs).sorted_by_dst(nodes.len());
+            pl2a = edge_set(&pl2a_pairs, |p, n| {
+                relative(&polygon_poses[p as usize], &nodes[n as usize], angles)
+            });
+        }
         let a2a_pairs = Pairs(a2a_pairs).sorted_by_dst(nodes.len());
         let a2a = edge_set(&a2a_pairs, |s, d| {
             relative(&nodes[s as usize], &nodes[d as usize], angles)

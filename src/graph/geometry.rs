@@ -88,9 +88,81 @@ pub fn wrap_angle_f64(angle: f64) -> f64 {
 /// summed from +0.0, as torch's reduction in the reference does: for a zero `nbr` both products can be
 /// −0, and a plain sum would give dot = −0 and an angle of ±π; from +0.0 it is +0 and the angle 0.
 pub fn angle_between(ctr: [f64; 2], nbr: [f64; 2]) -> f64 {
+    let (cross, dot) = cross_dot(ctr, nbr);
+    cross.atan2(dot)
+}
+
+/// (cross, dot) of [`angle_between`], the dot product summed from +0.0.
+fn cross_dot(ctr: [f64; 2], nbr: [f64; 2]) -> (f64, f64) {
     let cross = ctr[0] * nbr[1] - ctr[1] * nbr[0];
     let dot = 0.0 + ctr[0] * nbr[0] + ctr[1] * nbr[1];
-    cross.atan2(dot)
+    (cross, dot)
+}
+
+/// `y.atan2(x)` to within a few f64 ulps (Cephes' `atan`: a rational function on a reduced
+/// argument), inlined: libm's `atan2` was half of a prepare thread's time (BENCHMARKS.md §2–7e).
+/// The ±π side is libm's: the half turn is formed as `π − atan(|y/x|)` with the reduced `atan`
+/// accurate relative to its argument, so an exact half turn (`y` ±0 or within rounding of 0, `x` < 0)
+/// lands within ~1e-15 rad of ±π on the side of `y`'s sign, which is what [`off_the_cut`] needs.
+/// Zero and non-finite arguments go to libm (their signed-zero cases are its definition).
+pub fn atan2(y: f64, x: f64) -> f64 {
+    use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
+    // tan(3π/8) and the low bits of π/2 that the reduced forms add back (Cephes `atan.c`).
+    const T3P8: f64 = 2.414_213_562_373_095;
+    const MOREBITS: f64 = 6.123_233_995_736_766e-17;
+    let (a, b) = (y.abs(), x.abs());
+    if !(a.is_finite() && b.is_finite()) || (a == 0.0 && b == 0.0) {
+        return y.atan2(x);
+    }
+    // atan(a / b) = base + atan(t), with t = num / den. Selects rather than branches around one
+    // division: the octant of an edge's direction is random, so branches would mispredict.
+    let (big, mid) = (a > T3P8 * b, a > 0.66 * b);
+    let num = if big {
+        -b
+    } else if mid {
+        a - b
+    } else {
+        a
+    };
+    let den = if big {
+        a
+    } else if mid {
+        a + b
+    } else {
+        b
+    };
+    let base = if big {
+        FRAC_PI_2
+    } else if mid {
+        FRAC_PI_4
+    } else {
+        0.0
+    };
+    let more = if big {
+        MOREBITS
+    } else if mid {
+        0.5 * MOREBITS
+    } else {
+        0.0
+    };
+    let t = num / den;
+    let z = t * t;
+    let p = (((-8.750_608_600_031_904e-1 * z - 1.615_753_718_733_365e1) * z
+        - 7.500_855_792_314_705e1)
+        * z
+        - 1.228_866_684_490_136e2)
+        * z
+        - 6.485_021_904_942_025e1;
+    let q = ((((z + 2.485_846_490_142_306e1) * z + 1.650_270_098_316_988_5e2) * z
+        + 4.328_810_604_912_903e2)
+        * z
+        + 4.853_903_996_359_137e2)
+        * z
+        + 1.945_506_571_482_614e2;
+    let r = base + (t + t * (z * p / q) + more);
+    let r = if x.is_sign_negative() { PI - r } else { r };
+    // r ≥ 0: the result takes y's sign, −0 included (atan2(−0, −1) = −π).
+    r.copysign(y)
 }
 
 /// The unit vector of a heading.
@@ -135,7 +207,9 @@ pub fn relative(src: &Pose, dst: &Pose, angles: Angles) -> [f32; 3] {
             let angle = if dist < TINY_OFFSET {
                 0.0
             } else {
-                off_the_cut(angle_between(dst.dir, d))
+                // The inlined `atan2` (the reference's values stay libm's, above).
+                let (cross, dot) = cross_dot(dst.dir, d);
+                off_the_cut(atan2(cross, dot))
             };
             let turn = off_the_cut(wrap_angle_f64(src.heading - dst.heading));
             [dist as f32, angle as f32, turn as f32]
@@ -252,6 +326,87 @@ mod tests {
         }
         assert_eq!(near_minus, 200);
         assert!(plus_reference > 0, "the test must be sensitive");
+    }
+
+    #[test]
+    fn the_inlined_atan2_is_libms_to_a_few_ulps_and_keeps_its_half_turn_sides() {
+        use std::f64::consts::PI;
+        // A deterministic spread of directions and scales: every octant, near the axes, ratios
+        // from 1e-12 to 1e12, and the reduction's thresholds (0.66, tan 3π/8).
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut cases = Vec::new();
+        for _ in 0..200_000 {
+            let angle = (next() * 2.0 - 1.0) * PI;
+            let scale = 10f64.powf(next() * 8.0 - 4.0);
+            cases.push((scale * angle.sin(), scale * angle.cos()));
+        }
+        for r in [
+            1e-12,
+            1e-6,
+            0.5,
+            0.66,
+            0.660_000_1,
+            1.0,
+            2.414_213_562_373_095,
+            3.0,
+            1e6,
+            1e12,
+        ] {
+            for (sy, sx) in [(1.0, 1.0), (-1.0, 1.0), (1.0, -1.0), (-1.0, -1.0)] {
+                cases.push((sy * r, sx * 1.0));
+                cases.push((sy * 1.0, sx * r));
+            }
+        }
+        for &(y, x) in &cases {
+            let (fast, libm) = (atan2(y, x), y.atan2(x));
+            assert!(
+                (fast - libm).abs() <= 4.0 * f64::EPSILON * libm.abs().max(1e-300),
+                "atan2({y:e}, {x:e}): {fast:e} vs {libm:e}"
+            );
+        }
+        // The half turns: on the side of y's sign, within rounding of ±π, the same after the cut.
+        for y in [0.0, -0.0, 1e-300, -1e-300, 1e-17, -1e-17, 3e-16, -3e-16] {
+            for x in [-1.0, -3.7, -1e-3, -250.0] {
+                let (fast, libm) = (atan2(y, x), f64::atan2(y, x));
+                assert_eq!(
+                    fast.is_sign_negative(),
+                    libm.is_sign_negative(),
+                    "({y:e}, {x})"
+                );
+                assert!(
+                    (fast - libm).abs() < 1e-15,
+                    "({y:e}, {x}): {fast} vs {libm}"
+                );
+                let (fast, libm) = (off_the_cut(fast), off_the_cut(libm));
+                assert!(
+                    (fast - libm).abs() < 1e-15,
+                    "({y:e}, {x}): {fast} vs {libm}"
+                );
+            }
+        }
+        // Zeros, axes and non-finite arguments as libm defines them.
+        for (y, x) in [
+            (0.0, 0.0),
+            (-0.0, 0.0),
+            (0.0, -0.0),
+            (-0.0, -0.0),
+            (1.0, 0.0),
+            (-1.0, -0.0),
+        ] {
+            assert_eq!(
+                atan2(y, x).to_bits(),
+                f64::atan2(y, x).to_bits(),
+                "({y}, {x})"
+            );
+        }
+        assert!(atan2(f64::NAN, 1.0).is_nan());
+        assert_eq!(atan2(f64::INFINITY, -1.0), f64::atan2(f64::INFINITY, -1.0));
     }
 
     #[test]

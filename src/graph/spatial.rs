@@ -134,6 +134,11 @@ impl Grid {
         grid
     }
 
+    /// Item `i`'s point, as the queries measure it.
+    pub fn point(&self, i: u32) -> [f64; 2] {
+        self.points[i as usize]
+    }
+
     fn coord(&self, v: f64, d: usize) -> isize {
         ((v - self.min[d]) / self.cell).floor() as isize
     }
