@@ -1336,3 +1336,48 @@ fn polygon_to_agent_edges_are_every_pair_within_the_radius() {
         assert_eq!(got, pl2m, "{id}: pl2m");
     }
 }
+
+#[test]
+fn pl2a_from_the_polygons_side_is_the_agents_side() {
+    // With the cap below the agents of some step, pl2a is searched per step from the polygons' side;
+    // with the cap still at or above the agents any polygon has in reach, it keeps every pair, so it
+    // must give what the agents' side (`pl2a_from_agents`) gives with the default cap.
+    let mut exercised = 0;
+    for id in [SAMPLE, "fff0dc7c-2001-4393-a24e-bdbc4eab4fb0"] {
+        let s = scene(id);
+        let f = SceneFeatures::from_scene(&s, MapStyle::Lanet);
+        let h = HISTORY_STEPS;
+        let r = GraphConfig::lanet().pl2a_radius as f64;
+        let d2 = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2);
+        let fr = &f;
+        let valid_at =
+            move |t: usize| (0..fr.num_agents()).filter(move |&a| fr.agent_valid[a * T + t]);
+        let most_at_a_step = (0..h).map(|t| valid_at(t).count()).max().unwrap();
+        let most_in_reach = (0..h)
+            .flat_map(|t| {
+                (0..fr.num_polygons()).map(move |p| {
+                    valid_at(t)
+                        .filter(|&a| {
+                            d2(fr.polygon_position[p], fr.agent_position[a * T + t]) < r * r
+                        })
+                        .count()
+                })
+            })
+            .max()
+            .unwrap();
+        if most_in_reach >= most_at_a_step {
+            continue;
+        }
+        let cfg = |cap: usize| GraphConfig {
+            targets: Targets::CurrentObserved,
+            max_neighbours: cap,
+            ..GraphConfig::lanet()
+        };
+        let agents_side = SceneInputs::build(f.clone(), &cfg(300)).pl2a;
+        let polygons_side = SceneInputs::build(f.clone(), &cfg(most_in_reach.max(1))).pl2a;
+        assert!(!agents_side.is_empty());
+        assert_eq!(agents_side, polygons_side, "{id}");
+        exercised += 1;
+    }
+    assert!(exercised > 0, "the test must reach the polygons' side");
+}
