@@ -9,7 +9,10 @@
 //! The sums run over k in order, each a fused multiply-add, as gemm's kernel does; the results
 //! agree with it to rounding (`tests`).
 
-use super::gemm::block_matmul_into;
+use super::gemm::{add_matmul_flops, block_matmul_into};
+use super::parallel::par_row_blocks_when;
+use super::storage::f32_contiguous;
+use candle_core::{Result, Storage, Tensor};
 
 /// Output columns per panel: two AVX vectors.
 const NR: usize = 16;
@@ -189,6 +192,88 @@ mod avx {
     }
 }
 
+/// Rows per pass of the weights in [`PackedLinear::forward`]: 48 rows of k = 128 (24 KiB) stay
+/// in L1 while every panel of the weights streams past them once.
+const ROW_CHUNK: usize = 8 * MR;
+
+/// A Linear (weight [n, k], optional bias [n]) packed once, for inference's node projections:
+/// `kernels::gemm::linear_forward` goes through `gemm`, which packs the weights again on every
+/// call and parallelises inside the product; the decoder's projections run on the decoder
+/// groups' own threads over targets · K rows, and the shipped model's are tiny (k = n = 32), so
+/// the re-packing and the call set-up were a large share of them (perf, BENCHMARKS.md §1i).
+#[derive(Debug)]
+pub struct PackedLinear {
+    w: PackedWeights,
+    bias: Vec<f32>,
+}
+
+impl PackedLinear {
+    /// From a Linear's weight [n, k] and bias [n] (none: zeros).
+    pub fn new(weight: &Tensor, bias: Option<&Tensor>) -> Result<Self> {
+        let (n, k) = weight.dims2()?;
+        let bias = match bias {
+            Some(b) => b.to_vec1::<f32>()?,
+            None => vec![0.0; n],
+        };
+        if bias.len() != n {
+            candle_core::bail!("packed linear: bias of {} for {n} outputs", bias.len());
+        }
+        let w = weight.flatten_all()?.to_vec1::<f32>()?;
+        Ok(Self {
+            w: PackedWeights::new(w, n, k),
+            bias,
+        })
+    }
+
+    /// x · wᵀ + b (then max(·, 0) with `relu`) for x [m, k]: each output row starts as the bias
+    /// and the product accumulates into it, as `linear_forward` does; counted in the same matmul
+    /// FLOPs (2·m·n·k). Rows are independent (each row's sums run over k in order whatever the
+    /// block), so a row's result does not depend on the other rows.
+    pub fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
+        let (n, k) = (self.w.n(), self.w.k());
+        let (m, kx) = x.dims2()?;
+        if kx != k {
+            candle_core::bail!("packed linear: input of width {kx} for weights [{n}, {k}]");
+        }
+        let x = x.contiguous()?;
+        let mut out = Box::<[f32]>::new_uninit_slice(m * n);
+        if m * n > 0 {
+            let (storage, layout) = x.storage_and_layout();
+            let Storage::Cpu(cpu) = &*storage else {
+                candle_core::bail!("packed linear: the input must be on the CPU");
+            };
+            let data = f32_contiguous(cpu, layout, "packed linear", "input")?;
+            let big = m * n * k >= 1 << 20;
+            par_row_blocks_when(&mut out, n, big, |first, block| {
+                for (c, chunk) in block.chunks_mut(ROW_CHUNK * n).enumerate() {
+                    let rows = chunk.len() / n;
+                    let r0 = first + c * ROW_CHUNK;
+                    for row in chunk.chunks_exact_mut(n) {
+                        for (o, &b) in row.iter_mut().zip(&self.bias) {
+                            o.write(b);
+                        }
+                    }
+                    let y = chunk.as_mut_ptr() as *mut f32;
+                    // SAFETY: `chunk` holds rows × n values, all written above (`MaybeUninit<f32>`
+                    // has f32's layout); x's rows r0.. hold rows × k.
+                    unsafe { self.w.matmul(rows, &data[r0 * k..(r0 + rows) * k], y, true) };
+                    if relu {
+                        for o in chunk.iter_mut() {
+                            // SAFETY: initialised by the bias fill and the product above.
+                            let v = unsafe { o.assume_init() };
+                            o.write(v.max(0.0));
+                        }
+                    }
+                }
+            });
+        }
+        add_matmul_flops(2 * (m * n * k) as u64);
+        // SAFETY: every block of rows was filled (bias, then the product) above.
+        let out = unsafe { out.assume_init() }.into_vec();
+        Tensor::from_vec(out, (m, n), x.device())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -238,6 +323,49 @@ mod tests {
                         }
                     }
                 }
+            }
+        }
+    }
+
+    /// The packed Linear against `linear_forward` (gemm) and its ReLU variant, at sizes below
+    /// and above the row chunk and the threads' split, with and without a bias.
+    #[test]
+    fn packed_linear_matches_linear_forward() {
+        use crate::kernels::gemm::{linear_forward, linear_relu_forward};
+        use crate::kernels::testing::max_abs_diff;
+        let dev = candle_core::Device::Cpu;
+        for &(m, n, k, with_bias) in &[
+            (1, 32, 32, true),
+            (7, 40, 33, false),
+            (49, 96, 32, true),
+            (150, 384, 128, true),
+            (2000, 128, 129, true),
+            (0, 16, 8, true),
+        ] {
+            let w = Tensor::randn(0f32, 1.0, (n, k), &dev).unwrap();
+            let b = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
+            let x = Tensor::randn(0f32, 1.0, (m, k), &dev).unwrap();
+            let bias = with_bias.then_some(b);
+            let lin = candle_nn::Linear::new(w.clone(), bias.clone());
+            let p = PackedLinear::new(&w, bias.as_ref()).unwrap();
+            for relu in [false, true] {
+                let reference = if relu {
+                    linear_relu_forward(&lin, &x).unwrap()
+                } else {
+                    linear_forward(&lin, &x).unwrap()
+                };
+                let ours = p.forward(&x, relu).unwrap();
+                assert_eq!(ours.dims(), &[m, n]);
+                if m > 0 {
+                    let d = max_abs_diff(&ours, &reference);
+                    assert!(d < 1e-4, "m {m} n {n} k {k} relu {relu}: differs by {d}");
+                }
+            }
+            // A row's result does not depend on the rows beside it.
+            if m > 1 {
+                let one = p.forward(&x.narrow(0, m - 1, 1).unwrap(), false).unwrap();
+                let all = p.forward(&x, false).unwrap().narrow(0, m - 1, 1).unwrap();
+                assert_eq!(max_abs_diff(&one, &all), 0.0);
             }
         }
     }

@@ -21,11 +21,11 @@ use super::edges::Edges;
 use super::layers::{dropout, linear, LayerNorm};
 use super::Mode;
 use crate::kernels::attention::{self as fused, Core, EdgeProjection};
-use crate::kernels::gemm::{linear_forward, linear_relu_forward, matmul};
+use crate::kernels::gemm::{linear_forward, matmul};
 use crate::kernels::ops::{
     EdgeScores, GatherAdd, HeadShape, SegmentAggregate, SegmentSoftmax, Segments,
 };
-use crate::kernels::packed::PackedWeights;
+use crate::kernels::packed::{PackedLinear, PackedWeights};
 use candle_core::{DType, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use std::sync::{Arc, OnceLock};
@@ -73,6 +73,20 @@ struct Joined {
     kv: Linear,
     r: Option<Linear>,
     fused_r: Option<EdgeProjection>,
+    /// Inference's node projections packed once ([`PackedLinear`]), with the host copies.
+    packed: Option<NodeProjections>,
+}
+
+/// The per-node projections of a layer for inference: [q | s | g_dn], W_g,a, [k | v], to_out and
+/// the feed-forward pair.
+#[derive(Debug)]
+struct NodeProjections {
+    qsg: PackedLinear,
+    g_agg: PackedLinear,
+    kv: PackedLinear,
+    to_out: PackedLinear,
+    ff1: PackedLinear,
+    ff2: PackedLinear,
 }
 
 /// A layer's keys and values over one source set and edge list ([`AttentionLayer::keys_values`]),
@@ -195,12 +209,29 @@ impl AttentionLayer {
             }
             _ => None,
         };
+        let qsg = Linear::new(w, Some(b));
+        let g_agg = wg.narrow(1, 0, inner)?;
+        let kv = Linear::new(kv_w, Some(kv_b));
+        let packed = if host_copies {
+            let p = |l: &Linear| PackedLinear::new(l.weight(), l.bias());
+            Some(NodeProjections {
+                qsg: p(&qsg)?,
+                g_agg: PackedLinear::new(&g_agg, None)?,
+                kv: p(&kv)?,
+                to_out: p(&self.to_out)?,
+                ff1: p(&self.ff1)?,
+                ff2: p(&self.ff2)?,
+            })
+        } else {
+            None
+        };
         Ok(Joined {
-            qsg: Linear::new(w, Some(b)),
-            g_agg: wg.narrow(1, 0, inner)?,
-            kv: Linear::new(kv_w, Some(kv_b)),
+            qsg,
+            g_agg,
+            kv,
             r,
             fused_r,
+            packed,
         })
     }
 
@@ -278,7 +309,10 @@ impl AttentionLayer {
             });
         }
         let sn = x_src.apply(&self.prenorm_src)?;
-        let node = linear_forward(&joined.kv, &sn)?;
+        let node = match (&joined.packed, self.fused_runs(&sn, mode)) {
+            (Some(p), true) => p.kv.forward(&sn, false)?,
+            _ => linear_forward(&joined.kv, &sn)?,
+        };
         match (r, &joined.r, &self.prenorm_r) {
             (Some(r), Some(to_r), Some(norm)) => {
                 let edge = linear_forward(to_r, &r.apply(norm)?)?;
@@ -351,7 +385,14 @@ impl AttentionLayer {
             );
         }
         let joined = self.joined(mode)?;
-        let qsg = linear_forward(&joined.qsg, dn)?;
+        let packed = match &joined.packed {
+            Some(p) if self.fused_runs(dn, mode) => Some(p),
+            _ => None,
+        };
+        let qsg = match packed {
+            Some(p) => p.qsg.forward(dn, false)?,
+            None => linear_forward(&joined.qsg, dn)?,
+        };
         let (q, s, g_dn) = (
             qsg.narrow(1, 0, inner)?,
             qsg.narrow(1, inner, inner)?,
@@ -363,21 +404,22 @@ impl AttentionLayer {
         } else {
             self.aggregate(&joined, sources, &q, edges, modes, mode)?
         };
-        let g_agg = matmul(&agg, &joined.g_agg.t()?)?;
+        let g_agg = match packed {
+            Some(p) => p.g_agg.forward(&agg, false)?,
+            None => matmul(&agg, &joined.g_agg.t()?)?,
+        };
         let u = if self.fused_runs(&agg, mode) {
             fused::gated_update(&agg, &g_agg, &qsg)?
         } else {
             let g = candle_nn::ops::sigmoid(&(g_agg + g_dn)?)?;
             (&agg + g.mul(&(s - &agg)?)?)?
         };
-        if self.fused_runs(&agg, mode) {
+        if let Some(p) = packed {
             // The residual adds and the ReLU fused into the ops before them (one pool of
             // threads for the whole forward: candle's elementwise ops run on one thread).
-            let y = self
-                .postnorm
-                .add_to(x_dst, &linear_forward(&self.to_out, &u)?)?;
-            let h = linear_relu_forward(&self.ff1, &y.apply(&self.ff_prenorm)?)?;
-            let h = linear_forward(&self.ff2, &h)?;
+            let y = self.postnorm.add_to(x_dst, &p.to_out.forward(&u, false)?)?;
+            let h = p.ff1.forward(&y.apply(&self.ff_prenorm)?, true)?;
+            let h = p.ff2.forward(&h, false)?;
             return self.ff_postnorm.add_to(&y, &h);
         }
         let y = (x_dst + linear_forward(&self.to_out, &u)?.apply(&self.postnorm)?)?;
@@ -415,7 +457,10 @@ impl AttentionLayer {
             let fresh;
             let (kv, src, edge) = match sources {
                 Sources::Fresh { sn, r } => {
-                    fresh = linear_forward(&joined.kv, sn)?;
+                    fresh = match &joined.packed {
+                        Some(p) => p.kv.forward(sn, false)?,
+                        None => linear_forward(&joined.kv, sn)?,
+                    };
                     let edge = match (r, &joined.fused_r) {
                         (Some(r), Some(proj)) => Some((r, proj)),
                         (None, None) => None,

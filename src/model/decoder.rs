@@ -309,10 +309,11 @@ impl Decoder {
             };
             return self.forward_targets(&whole, a, map, x_a, &x_a_now, dev, mode);
         }
+        let bounds = self.group_bounds(inputs, groups);
         let outs = (0..groups)
             .into_par_iter()
             .map(|i| {
-                let range = t * i / groups..t * (i + 1) / groups;
+                let range = bounds[i]..bounds[i + 1];
                 let group = Targets {
                     count: range.len(),
                     t2m: Cow::Owned(edges_to(&inputs.t2m, &range)),
@@ -348,6 +349,53 @@ impl Decoder {
             return 1;
         }
         rayon::current_num_threads().min(t)
+    }
+
+    /// Where the target groups of [`Self::forward`] start and end (`groups + 1` bounds, every group
+    /// non-empty): consecutive targets in groups of about equal work, each target weighing
+    /// [`Self::target_work`] plus its t2m, pl2m and a2m edges. Equal target counts left the group
+    /// with more edges, or the odd target, finishing alone (4–5 % more FLOPs in one of two groups
+    /// at qcnet size, BENCHMARKS.md §1i).
+    fn group_bounds(&self, inputs: &SceneInputs, groups: usize) -> Vec<usize> {
+        let t = inputs.targets.len();
+        let mut work = vec![self.target_work(); t];
+        for set in [&inputs.t2m, &inputs.pl2m, &inputs.a2m] {
+            for &d in &set.dst {
+                work[d as usize] += 1;
+            }
+        }
+        let total: usize = work.iter().sum();
+        let mut bounds = vec![0; groups + 1];
+        let (mut i, mut done) = (0, 0);
+        for g in 1..groups {
+            // Targets up to the one nearest this group's share of the work, leaving at least one
+            // target to every group after it.
+            let share = total * g / groups;
+            while i < t - (groups - g) && done + work[i] / 2 < share {
+                done += work[i];
+                i += 1;
+            }
+            if i <= bounds[g - 1] {
+                done += work[i];
+                i += 1;
+            }
+            bounds[g] = i;
+        }
+        bounds[groups] = t;
+        bounds
+    }
+
+    /// A target's own work in the decoder, in units of one context edge's: per edge a Fourier
+    /// embedding of its 3–4 features (≈ 7 D² multiply-adds) and its [k_r | v_r] projection in
+    /// each context layer that computes it (2 D² in each of 2·L: propose once, refine once); per
+    /// target K query rows through every attention layer (≈ 13 D² each: [q | s | g], the gate,
+    /// the output and the 4·D feed-forward; (steps + 1)·(3·L + 1) layers) and through the
+    /// trajectory embedding and GRU (≈ 11 D² per future step). At qcnet size this is 409 edges,
+    /// against 424 fitted to `lanet bench`'s decoder FLOPs of the two scenes.
+    fn target_work(&self) -> usize {
+        let layers = self.propose.t2m.len();
+        let rows = 11 * self.future_steps + 13 * (self.recurrent_steps + 1) * (3 * layers + 1);
+        (self.modes * rows / (7 + 4 * layers)).max(1)
     }
 
     /// The decoder over one group of targets (their edge sets numbered from 0).

@@ -2,11 +2,10 @@
 //! W_hn h + b_hn), names `weight_ih_l0`, `weight_hh_l0`, `bias_ih_l0`, `bias_hh_l0`.
 
 use super::Mode;
-use crate::kernels::gemm::linear_forward;
 use crate::kernels::gru::{gru_run, Recurrent};
-use crate::kernels::packed::PackedWeights;
+use crate::kernels::packed::{PackedLinear, PackedWeights};
 use candle_core::{DType, Result, Tensor, D};
-use candle_nn::{Init, Linear, VarBuilder};
+use candle_nn::{Init, VarBuilder};
 use std::sync::{Arc, OnceLock};
 
 #[derive(Clone, Debug)]
@@ -16,9 +15,16 @@ pub struct Gru {
     b_ih: Tensor,
     b_hh: Tensor,
     hidden: usize,
-    /// Host copies of the recurrent weights for the inference kernel, made on the first inference
-    /// call (in inference the weights do not change, see [`Mode::Inference`]).
-    recurrent: OnceLock<Arc<Recurrent>>,
+    /// Host copies of the weights for the inference kernel, made on the first inference call (in
+    /// inference the weights do not change, see [`Mode::Inference`]).
+    packed: OnceLock<Arc<Packed>>,
+}
+
+/// The input projection (W_ih, b_ih) packed once, and the recurrent weights of [`gru_run`].
+#[derive(Debug)]
+struct Packed {
+    input: PackedLinear,
+    recurrent: Recurrent,
 }
 
 impl Gru {
@@ -49,21 +55,24 @@ impl Gru {
             b_ih: vb.get_with_hints(3 * hidden, "bias_ih_l0", Init::Const(0.0))?,
             b_hh: vb.get_with_hints(3 * hidden, "bias_hh_l0", Init::Const(0.0))?,
             hidden,
-            recurrent: OnceLock::new(),
+            packed: OnceLock::new(),
         })
     }
 
-    fn recurrent(&self) -> Result<Arc<Recurrent>> {
-        if let Some(r) = self.recurrent.get() {
-            return Ok(r.clone());
+    fn packed(&self) -> Result<Arc<Packed>> {
+        if let Some(p) = self.packed.get() {
+            return Ok(p.clone());
         }
         let (n, k) = self.w_hh.dims2()?;
-        let r = Arc::new(Recurrent {
-            w_hh: PackedWeights::new(self.w_hh.flatten_all()?.to_vec1::<f32>()?, n, k),
-            b_hh: self.b_hh.to_vec1::<f32>()?,
+        let p = Arc::new(Packed {
+            input: PackedLinear::new(&self.w_ih, Some(&self.b_ih))?,
+            recurrent: Recurrent {
+                w_hh: PackedWeights::new(self.w_hh.flatten_all()?.to_vec1::<f32>()?, n, k),
+                b_hh: self.b_hh.to_vec1::<f32>()?,
+            },
         });
         // A concurrent first call may have won the race; either copy is the same.
-        Ok(self.recurrent.get_or_init(|| r).clone())
+        Ok(self.packed.get_or_init(|| p).clone())
     }
 
     /// Runs over `x` [N, T, input] from `h0` [N, hidden]; returns the final hidden state [N, hidden].
@@ -73,12 +82,13 @@ impl Gru {
         let (n, t, inp) = x.dims3()?;
         let hd = self.hidden;
         if mode == Mode::Inference && x.device().is_cpu() && x.dtype() == DType::F32 {
-            let w_ih = Linear::new(self.w_ih.clone(), Some(self.b_ih.clone()));
+            let p = self.packed()?;
             // [N, T·3H]: step s of row i at columns s·3H..
-            let gi = linear_forward(&w_ih, &x.reshape((n * t, inp))?.contiguous()?)?
+            let gi = p
+                .input
+                .forward(&x.reshape((n * t, inp))?, false)?
                 .reshape((n, t * 3 * hd))?;
-            let rec = self.recurrent()?;
-            return gru_run(&gi, &rec, &h0.contiguous()?);
+            return gru_run(&gi, &p.recurrent, &h0.contiguous()?);
         }
         // All input projections in one matmul.
         let gi = x
