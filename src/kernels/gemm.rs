@@ -11,7 +11,7 @@
 //!
 //! Every matmul the model runs is counted here ([`take_matmul_flops`]), for `lanet bench`.
 
-use super::parallel::{par_rows, uninit_rows};
+use super::parallel::uninit_rows;
 use super::storage::f32_from_offset;
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, D};
 use std::cell::Cell;
@@ -191,11 +191,8 @@ impl CustomOp2 for MatMul {
 }
 
 /// `x · wᵀ + bias` for x [N, in], w [out, in], bias [out]: the output starts as the bias rows and
-/// gemm accumulates the product into it; with `relu`, then max(·, 0) in place (inference only:
-/// no backward).
-struct Affine {
-    relu: bool,
-}
+/// gemm accumulates the product into it.
+struct Affine;
 
 impl CustomOp3 for Affine {
     fn name(&self) -> &'static str {
@@ -251,15 +248,6 @@ impl CustomOp3 for Affine {
             // offsets their layouts describe.
             unsafe { gemm_into(out.as_mut_ptr(), true, xs.as_ptr(), x, ws.as_ptr(), wt) };
         }
-        if self.relu {
-            // In parallel like the fill: a feed-forward block's [N, 4·D] is the largest
-            // activation of an attention layer.
-            par_rows(&mut out, wt.cols, |_, row| {
-                for v in row {
-                    *v = v.max(0.0);
-                }
-            });
-        }
         Ok((CpuStorage::F32(out), (x.rows, wt.cols).into()))
     }
 
@@ -271,9 +259,6 @@ impl CustomOp3 for Affine {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        if self.relu {
-            candle_core::bail!("lanet affine: the fused ReLU is for inference only");
-        }
         let gx = grad.matmul(w)?;
         let gw = grad.t()?.matmul(x)?;
         let gb = grad.sum(0)?;
@@ -341,21 +326,15 @@ fn matmul_uncounted(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     }
 }
 
-/// `x · wᵀ (+ bias)` for a 2-D x (then ReLU with `relu`), falling back to candle's Linear
-/// elsewhere.
-fn linear_uncounted(l: &candle_nn::Linear, x: &Tensor, relu: bool) -> Result<Tensor> {
+/// `x · wᵀ (+ bias)` for a 2-D x, falling back to candle's Linear elsewhere.
+fn linear_uncounted(l: &candle_nn::Linear, x: &Tensor) -> Result<Tensor> {
     use candle_core::Module;
-    let y = match l.bias() {
+    match l.bias() {
         Some(b) if x.rank() == 2 && on_cpu_f32(&[x, l.weight(), b]) => {
-            return x.apply_op3(l.weight(), b, Affine { relu })
+            x.apply_op3(l.weight(), b, Affine)
         }
-        None if x.rank() == 2 => matmul_uncounted(x, &l.weight().t()?)?,
-        _ => l.forward(x)?,
-    };
-    if relu {
-        y.relu()
-    } else {
-        Ok(y)
+        None if x.rank() == 2 => matmul_uncounted(x, &l.weight().t()?),
+        _ => l.forward(x),
     }
 }
 
@@ -392,15 +371,7 @@ pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
 /// [`take_matmul_flops`]. `x` should be 2-D (rows × features): candle's 3-D Linear runs a slow
 /// batched loop.
 pub fn linear_forward(l: &candle_nn::Linear, x: &Tensor) -> Result<Tensor> {
-    let out = linear_uncounted(l, x, false)?;
-    count_matmul(&out, x.dim(D::Minus1)?);
-    Ok(out)
-}
-
-/// `relu(l.forward(x))` as [`linear_forward`], the ReLU applied in place on the matmul's output:
-/// for inference (no backward).
-pub fn linear_relu_forward(l: &candle_nn::Linear, x: &Tensor) -> Result<Tensor> {
-    let out = linear_uncounted(l, x, true)?;
+    let out = linear_uncounted(l, x)?;
     count_matmul(&out, x.dim(D::Minus1)?);
     Ok(out)
 }
@@ -486,31 +457,6 @@ mod tests {
                 assert!(max_abs_diff(g1.get(v).unwrap(), g2.get(v).unwrap()) < 1e-4);
             }
         }
-    }
-}
-
-#[cfg(test)]
-mod relu_tests {
-    use super::*;
-    use crate::kernels::testing::max_abs_diff;
-    use candle_core::{Device, Module};
-
-    /// The in-place ReLU after the matmul equals Linear then `relu`, and refuses a backward.
-    #[test]
-    fn linear_relu_matches_linear_then_relu() {
-        let dev = Device::Cpu;
-        // Large enough for the parallel ReLU pass on two threads.
-        let x = Tensor::randn(0f32, 1.0, (600, 24), &dev).unwrap();
-        let w = Tensor::randn(0f32, 1.0, (128, 24), &dev).unwrap();
-        let b = Tensor::randn(0f32, 1.0, 128, &dev).unwrap();
-        let l = candle_nn::Linear::new(w, Some(b));
-        let ours = linear_relu_forward(&l, &x).unwrap();
-        let theirs = l.forward(&x).unwrap().relu().unwrap();
-        assert!(max_abs_diff(&ours, &theirs) < 1e-5);
-        assert!(ours.min_all().unwrap().to_scalar::<f32>().unwrap() == 0.0);
-        let v = candle_core::Var::from_tensor(&x).unwrap();
-        let y = linear_relu_forward(&l, v.as_tensor()).unwrap();
-        assert!(y.sum_all().unwrap().backward().is_err());
     }
 }
 

@@ -327,11 +327,11 @@ mod tests {
         }
     }
 
-    /// The packed Linear against `linear_forward` (gemm) and its ReLU variant, at sizes below
+    /// The packed Linear against `linear_forward` (gemm), and then ReLU, at sizes below
     /// and above the row chunk and the threads' split, with and without a bias.
     #[test]
     fn packed_linear_matches_linear_forward() {
-        use crate::kernels::gemm::{linear_forward, linear_relu_forward};
+        use crate::kernels::gemm::linear_forward;
         use crate::kernels::testing::max_abs_diff;
         let dev = candle_core::Device::Cpu;
         for &(m, n, k, with_bias) in &[
@@ -349,10 +349,11 @@ mod tests {
             let lin = candle_nn::Linear::new(w.clone(), bias.clone());
             let p = PackedLinear::new(&w, bias.as_ref()).unwrap();
             for relu in [false, true] {
+                let reference = linear_forward(&lin, &x).unwrap();
                 let reference = if relu {
-                    linear_relu_forward(&lin, &x).unwrap()
+                    reference.relu().unwrap()
                 } else {
-                    linear_forward(&lin, &x).unwrap()
+                    reference
                 };
                 let ours = p.forward(&x, relu).unwrap();
                 assert_eq!(ours.dims(), &[m, n]);
