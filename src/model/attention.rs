@@ -309,10 +309,7 @@ impl AttentionLayer {
             });
         }
         let sn = x_src.apply(&self.prenorm_src)?;
-        let node = match (&joined.packed, self.fused_runs(&sn, mode)) {
-            (Some(p), true) => p.kv.forward(&sn, false)?,
-            _ => linear_forward(&joined.kv, &sn)?,
-        };
+        let node = self.project_kv(&joined, &sn, mode)?;
         match (r, &joined.r, &self.prenorm_r) {
             (Some(r), Some(to_r), Some(norm)) => {
                 let edge = linear_forward(to_r, &r.apply(norm)?)?;
@@ -385,10 +382,7 @@ impl AttentionLayer {
             );
         }
         let joined = self.joined(mode)?;
-        let packed = match &joined.packed {
-            Some(p) if self.fused_runs(dn, mode) => Some(p),
-            _ => None,
-        };
+        let packed = self.packed(&joined, dn, mode);
         let qsg = match packed {
             Some(p) => p.qsg.forward(dn, false)?,
             None => linear_forward(&joined.qsg, dn)?,
@@ -457,10 +451,7 @@ impl AttentionLayer {
             let fresh;
             let (kv, src, edge) = match sources {
                 Sources::Fresh { sn, r } => {
-                    fresh = match &joined.packed {
-                        Some(p) => p.kv.forward(sn, false)?,
-                        None => linear_forward(&joined.kv, sn)?,
-                    };
+                    fresh = self.project_kv(joined, sn, mode)?;
                     let edge = match (r, &joined.fused_r) {
                         (Some(r), Some(proj)) => Some((r, proj)),
                         (None, None) => None,
@@ -531,6 +522,24 @@ impl AttentionLayer {
     /// written); training needs the composed ops' backward.
     fn fused_runs(&self, q: &Tensor, mode: Mode) -> bool {
         mode == Mode::Inference && q.device().is_cpu() && q.dtype() == DType::F32
+    }
+
+    /// The packed node projections of `joined`, where the fused kernels run on `x`.
+    fn packed<'a>(
+        &self,
+        joined: &'a Joined,
+        x: &Tensor,
+        mode: Mode,
+    ) -> Option<&'a NodeProjections> {
+        joined.packed.as_ref().filter(|_| self.fused_runs(x, mode))
+    }
+
+    /// [k | v] of the normalised sources `sn`: packed in inference, `linear_forward` otherwise.
+    fn project_kv(&self, joined: &Joined, sn: &Tensor, mode: Mode) -> Result<Tensor> {
+        match self.packed(joined, sn, mode) {
+            Some(p) => p.kv.forward(sn, false),
+            None => linear_forward(&joined.kv, sn),
+        }
     }
 }
 
