@@ -2,7 +2,7 @@
 //! then per layer temporal (t2t), map → agent (pl2a) and agent → agent (a2a) attention.
 
 use super::attention::{AttentionLayer, Flavour};
-use super::caip::{prune_optional, Caip};
+use super::caip::{upload_pruned, Caip};
 use super::config::Config;
 use super::edges::upload;
 use super::fourier::FourierEmbedding;
@@ -173,9 +173,8 @@ impl AgentEncoder {
 
         let (t2t, rel) = upload("t2t", &inputs.t2t, 4, n, n, dev)?;
         let r_t = embed_rel(&self.r_t_emb, &t2t, &rel, &[], mode)?;
-        let (pl2a, rel) = upload("pl2a", &inputs.pl2a, 3, p, n, dev)?;
         let (pl2a, rel, caip, caip_mean_weight) =
-            prune_optional(self.caip.as_ref(), "pl2a", pl2a, rel, p, mode)?;
+            upload_pruned(self.caip.as_ref(), "pl2a", &inputs.pl2a, p, n, dev, mode)?;
         let r_pl2a = embed_rel(&self.r_pl2a_emb, &pl2a, &rel, &[], mode)?;
         let (a2a, rel) = upload("a2a", &inputs.a2a, 3, n, n, dev)?;
         let r_a2a = embed_rel(&self.r_a2a_emb, &a2a, &rel, &[], mode)?;

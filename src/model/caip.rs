@@ -15,17 +15,21 @@
 //! is pruned, so the forward is bit-identical to the model without CAIP (tested). τ is stored as
 //! log τ so that it stays positive under gradient steps.
 
-use super::edges::Edges;
+use super::edges::{check, upload, Edges};
 use super::layers::linear;
 use super::Mode;
+use crate::graph::EdgeSet;
 use crate::kernels::caip::{self as kernel, Scorer};
-use candle_core::{DType, Device, Result, Tensor};
+use candle_core::{Device, Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
 use std::sync::{Arc, OnceLock};
 
 /// Width of the scorer's edge input: [distance / radius, cos/sin bearing, cos/sin heading diff,
 /// heading alignment].
 const SCORE_INPUTS: usize = 6;
+
+/// Width of the scored edge sets' features: [distance, bearing, heading difference].
+const SCORED_FEATURES: usize = 3;
 
 #[derive(Clone, Debug)]
 pub struct Caip {
@@ -152,9 +156,6 @@ impl Caip {
                 pruned: 0,
             });
         }
-        if mode == Mode::Inference && rel.device().is_cpu() && rel.dtype() == DType::F32 {
-            return self.prune_on_host(name, edges, rel, num_src);
-        }
         let s = self.scores(&rel)?;
         let log_w = self.log_weight(&s)?;
         let s_host = s.to_vec1::<f32>()?;
@@ -219,58 +220,46 @@ impl Caip {
 }
 
 impl Caip {
-    /// [`Self::apply`] in inference: the scores from the host features in one pass, and only
-    /// the kept edges' features, log w and w made into tensors (the composed path scores through
-    /// a dozen [E, ·] ops and gathers the kept rows from tensors).
-    fn prune_on_host(
+    /// [`Self::apply`] in inference on the host, from the candidate edge set itself: the scores
+    /// in one pass over its host features, and only the kept edges (indices, features, log w and
+    /// w) made into tensors. The pruned edges cost their checks and their scoring, nothing else:
+    /// no upload, no copy back of the features (`apply` takes uploaded tensors, as training and
+    /// the composed scorer need, and gathers the kept rows from them).
+    fn prune_set(
         &self,
         name: &str,
-        edges: Edges,
-        rel: Tensor,
+        set: &EdgeSet,
         num_src: usize,
+        num_dst: usize,
+        dev: &Device,
     ) -> Result<Pruned> {
-        let total = edges.len();
-        if rel.dims2()? != (total, 3) {
-            candle_core::bail!(
-                "caip: {name} features of shape {:?} for {total} edges",
-                rel.dims()
-            );
-        }
+        // What `upload` would refuse, refused for the whole candidate set.
+        check(name, set, SCORED_FEATURES, num_src, num_dst)?;
+        let total = set.len();
         let host = self.host()?;
-        let rel_h = rel.flatten_all()?.to_vec1::<f32>()?;
-        let s = kernel::scores(&host.scorer, &rel_h);
-        let keep: Vec<u32> = (0..total as u32)
-            .filter(|&e| s[e as usize] < host.theta)
-            .collect();
-        let kept = keep.len();
-        let dev = rel.device().clone();
-        // log w = log σ(x), x = −(s − θ) / τ, as `log_weight` computes it.
-        let log_w: Vec<f32> = keep
-            .iter()
-            .map(|&e| {
-                let x = -(s[e as usize] - host.theta) / host.tau;
-                x.min(0.0) - ((-x.abs()).exp() + 1.0).ln()
-            })
-            .collect();
-        let w: Vec<f32> = log_w.iter().map(|v| v.exp()).collect();
-        let (edges, rel) = if kept == total {
-            (edges, rel)
-        } else {
-            let rows: Vec<f32> = keep
-                .iter()
-                .flat_map(|&e| rel_h[3 * e as usize..3 * e as usize + 3].iter().copied())
-                .collect();
-            (
-                edges.subset(name, &keep, num_src, &dev)?,
-                Tensor::from_vec(rows, (kept, 3), &dev)?,
-            )
-        };
+        let s = kernel::scores(&host.scorer, &set.rel);
+        let (mut src, mut dst, mut rows, mut log_w) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for (e, &se) in s.iter().enumerate() {
+            if se < host.theta {
+                src.push(set.src[e]);
+                dst.push(set.dst[e]);
+                rows.extend_from_slice(&set.rel[3 * e..3 * e + 3]);
+                // log w = log σ(x), x = −(s − θ) / τ, as `log_weight` computes it.
+                let x = -(se - host.theta) / host.tau;
+                log_w.push(x.min(0.0) - ((-x.abs()).exp() + 1.0).ln());
+            }
+        }
+        let kept = src.len();
+        let edges = Edges::new(name, &src, &dst, num_src, num_dst, dev)?;
+        let rel = Tensor::from_vec(rows, (kept, SCORED_FEATURES), dev)?;
         let (bias, gate) = if kept == 0 {
             (None, None)
         } else {
+            let w: Vec<f32> = log_w.iter().map(|v| v.exp()).collect();
             (
-                Some(Tensor::from_vec(log_w, kept, &dev)?),
-                Some(Tensor::from_vec(w, kept, &dev)?),
+                Some(Tensor::from_vec(log_w, kept, dev)?),
+                Some(Tensor::from_vec(w, kept, dev)?),
             )
         };
         Ok(Pruned {
@@ -287,28 +276,38 @@ impl Caip {
     }
 }
 
-/// `caip` applied to an edge set, or the edges unchanged where CAIP is off: the edges, their features,
-/// the kept/pruned counts and the mean soft weight (training), as both the agent encoder (pl2a) and
-/// the decoder (pl2m) consume them.
-pub fn prune_optional(
+/// The edge set `set` ([distance, bearing, heading difference] per edge) uploaded and, where
+/// `caip` is given, pruned (inference) or re-weighted (training) by it: the edges, their
+/// features, the kept/pruned counts and the mean soft weight (training), as both the agent
+/// encoder (pl2a) and the decoder (pl2m) consume them. In inference on the CPU the candidates are
+/// scored on the host and only the kept edges are uploaded ([`Caip::prune_set`]).
+pub fn upload_pruned(
     caip: Option<&Caip>,
     name: &str,
-    edges: Edges,
-    rel: Tensor,
+    set: &EdgeSet,
     num_src: usize,
+    num_dst: usize,
+    dev: &Device,
     mode: Mode,
 ) -> Result<(Edges, Tensor, Option<super::CaipCounts>, Option<Tensor>)> {
-    match caip {
-        Some(c) => {
-            let pr = c.apply(name, edges, rel, num_src, mode)?;
-            let counts = super::CaipCounts {
-                kept: pr.kept,
-                pruned: pr.pruned,
-            };
-            Ok((pr.edges, pr.rel, Some(counts), pr.mean_weight))
+    let pr = match caip {
+        Some(c) if mode == Mode::Inference && dev.is_cpu() && !set.is_empty() => {
+            c.prune_set(name, set, num_src, num_dst, dev)?
         }
-        None => Ok((edges, rel, None, None)),
-    }
+        Some(c) => {
+            let (edges, rel) = upload(name, set, SCORED_FEATURES, num_src, num_dst, dev)?;
+            c.apply(name, edges, rel, num_src, mode)?
+        }
+        None => {
+            let (edges, rel) = upload(name, set, SCORED_FEATURES, num_src, num_dst, dev)?;
+            return Ok((edges, rel, None, None));
+        }
+    };
+    let counts = super::CaipCounts {
+        kept: pr.kept,
+        pruned: pr.pruned,
+    };
+    Ok((pr.edges, pr.rel, Some(counts), pr.mean_weight))
 }
 
 #[cfg(test)]
@@ -367,24 +366,41 @@ mod tests {
             .unwrap();
         let src: Vec<u32> = (0..e as u32).map(|i| i * 7 % ns as u32).collect();
         let dst: Vec<u32> = (0..e as u32).map(|i| i % nd as u32).collect();
-        let edges = Edges::new("t", &src, &dst, ns, nd, &dev).unwrap();
-        let pr = caip
-            .apply("t", edges, rel.clone(), ns, Mode::Inference)
-            .unwrap();
+        let set = EdgeSet {
+            src: src.clone(),
+            dst: dst.clone(),
+            rel: rel.flatten_all().unwrap().to_vec1().unwrap(),
+            width: 3,
+        };
+        // The host path (inference on the CPU: only the kept edges uploaded) …
+        let (edges, rel_kept, counts, mean) =
+            upload_pruned(Some(&caip), "t", &set, ns, nd, &dev, Mode::Inference).unwrap();
+        assert!(mean.is_none());
         let keep: Vec<usize> = (0..e).filter(|&i| s_ref[i] < theta).collect();
         assert!(
             keep.len() > e / 10 && keep.len() < e * 9 / 10,
             "kept {}",
             keep.len()
         );
-        assert_eq!((pr.kept, pr.pruned), (keep.len(), e - keep.len()));
-        let bias = pr.edges.bias.as_ref().unwrap().to_vec1::<f32>().unwrap();
-        let gate = pr.edges.gate.as_ref().unwrap().to_vec1::<f32>().unwrap();
-        let rel_kept = pr.rel.to_vec2::<f32>().unwrap();
+        let counts = counts.unwrap();
+        assert_eq!((counts.kept, counts.pruned), (keep.len(), e - keep.len()));
+        // … keeps the edges that the composed path (`apply` on the uploaded set) keeps.
+        let (all, _) = upload("t", &set, 3, ns, nd, &dev).unwrap();
+        let composed_pr = caip
+            .apply("t", all, rel.clone(), ns, Mode::Inference)
+            .unwrap();
+        assert_eq!(composed_pr.edges.dst_host, edges.dst_host);
+        assert_eq!(&composed_pr.edges.src_host[..], &edges.src_host[..]);
+        assert_eq!(edges.src.to_vec1::<u32>().unwrap()[..], edges.src_host[..]);
+        assert_eq!(edges.dst.to_vec1::<u32>().unwrap(), edges.dst_host);
+        let bias = edges.bias.as_ref().unwrap().to_vec1::<f32>().unwrap();
+        let gate = edges.gate.as_ref().unwrap().to_vec1::<f32>().unwrap();
+        let rel_kept = rel_kept.to_vec2::<f32>().unwrap();
         let rel_all = rel.to_vec2::<f32>().unwrap();
+        assert_eq!(rel_kept.len(), keep.len());
         for (j, &i) in keep.iter().enumerate() {
-            assert_eq!(pr.edges.src_host[j], src[i]);
-            assert_eq!(pr.edges.dst_host[j], dst[i]);
+            assert_eq!(edges.src_host[j], src[i]);
+            assert_eq!(edges.dst_host[j], dst[i]);
             assert_eq!(rel_kept[j], rel_all[i]);
             assert!(
                 (bias[j] - log_w_ref[i]).abs() < 1e-4,
@@ -394,5 +410,38 @@ mod tests {
             );
             assert!((gate[j] - log_w_ref[i].exp()).abs() < 1e-4);
         }
+    }
+
+    /// The host path refuses what `upload` refuses, for pruned candidates too: an index out of
+    /// range or a non-finite feature anywhere in the set.
+    #[test]
+    fn host_pruning_checks_every_candidate() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let caip = Caip::new(&vb.pp("c"), 16, 0.5, 0.1, 80.0).unwrap();
+        let good = EdgeSet {
+            src: vec![0, 1, 2],
+            dst: vec![0, 0, 1],
+            rel: vec![1.0, 0.1, 0.2, 5.0, -0.3, 0.4, 9.0, 1.0, -1.0],
+            width: 3,
+        };
+        let run = |set: &EdgeSet| {
+            upload_pruned(Some(&caip), "t", set, 3, 2, &dev, Mode::Inference).map(|r| r.2)
+        };
+        let counts = run(&good).unwrap().unwrap();
+        assert_eq!(counts.kept + counts.pruned, 3);
+        let mut bad_src = good.clone();
+        bad_src.src[2] = 3;
+        assert!(run(&bad_src).is_err());
+        let mut bad_dst = good.clone();
+        bad_dst.dst[1] = 2;
+        assert!(run(&bad_dst).is_err());
+        let mut bad_rel = good.clone();
+        bad_rel.rel[7] = f32::NAN;
+        assert!(run(&bad_rel).is_err());
+        let mut bad_width = good;
+        bad_width.width = 4;
+        assert!(run(&bad_width).is_err());
     }
 }

@@ -8,7 +8,7 @@
 //! broadcast over the K modes inside the attention layer).
 
 use super::attention::{AttentionLayer, Flavour, KeysValues};
-use super::caip::{prune_optional, Caip};
+use super::caip::{upload_pruned, Caip};
 use super::config::Config;
 use super::edges::{upload, Edges};
 use super::fourier::FourierEmbedding;
@@ -417,9 +417,8 @@ impl Decoder {
         let (t2m, rel) = upload("t2m", &group.t2m, 4, a * HISTORY_STEPS, t, dev)?;
         let r_t2m = embed_rel(&self.r_t2m_emb, &t2m, &rel, &[], mode)?;
         let (t2m, x_t) = read_rows("t2m", t2m, x_a, a * HISTORY_STEPS, dev)?;
-        let (pl2m, rel) = upload("pl2m", &group.pl2m, 3, p, t, dev)?;
         let (pl2m, rel, caip, caip_mean_weight) =
-            prune_optional(self.caip.as_ref(), "pl2m", pl2m, rel, p, mode)?;
+            upload_pruned(self.caip.as_ref(), "pl2m", &group.pl2m, p, t, dev, mode)?;
         let r_pl2m = embed_rel(&self.r_pl2m_emb, &pl2m, &rel, &[], mode)?;
         let (pl2m, x_pl) = read_rows("pl2m", pl2m, &map.x_pl, p, dev)?;
         let (a2m, rel) = upload("a2m", &group.a2m, 3, a, t, dev)?;

@@ -42,19 +42,7 @@ impl Edges {
         num_dst: usize,
         dev: &Device,
     ) -> Result<Self> {
-        if src.len() != dst.len() {
-            candle_core::bail!(
-                "edge set {name}: {} sources but {} destinations",
-                src.len(),
-                dst.len()
-            );
-        }
-        if let Some(&s) = src.iter().find(|&&s| s as usize >= num_src) {
-            candle_core::bail!("edge set {name}: source index {s} out of range (< {num_src})");
-        }
-        if let Some(&d) = dst.iter().find(|&&d| d as usize >= num_dst) {
-            candle_core::bail!("edge set {name}: destination index {d} out of range (< {num_dst})");
-        }
+        check_indices(name, src, dst, num_src, num_dst)?;
         Ok(Self {
             src: Tensor::from_slice(src, src.len(), dev)?,
             dst: Tensor::from_slice(dst, dst.len(), dev)?,
@@ -119,16 +107,22 @@ impl Edges {
     }
 }
 
-/// Checks an [`EdgeSet`] against its node counts and expected feature width and uploads it:
-/// (edges, rel [E, width]).
-pub fn upload(
+/// Checks an [`EdgeSet`] against its node counts and expected feature width without uploading
+/// it: what [`upload`] refuses, this refuses with the same message (CAIP checks a whole candidate
+/// set so, then uploads only the edges it keeps).
+pub fn check(
     name: &str,
     set: &EdgeSet,
     width: usize,
     num_src: usize,
     num_dst: usize,
-    dev: &Device,
-) -> Result<(Edges, Tensor)> {
+) -> Result<()> {
+    check_features(name, set, width)?;
+    check_indices(name, &set.src, &set.dst, num_src, num_dst)
+}
+
+/// The feature checks of [`upload`]: the width, the length, every value finite.
+fn check_features(name: &str, set: &EdgeSet, width: usize) -> Result<()> {
     if set.width != width && !set.is_empty() {
         candle_core::bail!(
             "edge set {name}: feature width {} (expected {width})",
@@ -148,6 +142,44 @@ pub fn upload(
             i / width.max(1)
         );
     }
+    Ok(())
+}
+
+/// The index checks of [`Edges::new`].
+fn check_indices(
+    name: &str,
+    src: &[u32],
+    dst: &[u32],
+    num_src: usize,
+    num_dst: usize,
+) -> Result<()> {
+    if src.len() != dst.len() {
+        candle_core::bail!(
+            "edge set {name}: {} sources but {} destinations",
+            src.len(),
+            dst.len()
+        );
+    }
+    if let Some(&s) = src.iter().find(|&&s| s as usize >= num_src) {
+        candle_core::bail!("edge set {name}: source index {s} out of range (< {num_src})");
+    }
+    if let Some(&d) = dst.iter().find(|&&d| d as usize >= num_dst) {
+        candle_core::bail!("edge set {name}: destination index {d} out of range (< {num_dst})");
+    }
+    Ok(())
+}
+
+/// Checks an [`EdgeSet`] against its node counts and expected feature width ([`check`]) and uploads
+/// it: (edges, rel [E, width]).
+pub fn upload(
+    name: &str,
+    set: &EdgeSet,
+    width: usize,
+    num_src: usize,
+    num_dst: usize,
+    dev: &Device,
+) -> Result<(Edges, Tensor)> {
+    check_features(name, set, width)?;
     let edges = Edges::new(name, &set.src, &set.dst, num_src, num_dst, dev)?;
     let rel = Tensor::from_slice(&set.rel, (set.len(), width), dev)?;
     Ok((edges, rel))
