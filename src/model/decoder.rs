@@ -21,7 +21,7 @@ use crate::graph::EdgeSet;
 use crate::graph::SceneInputs;
 use crate::kernels::gemm::{add_matmul_flops, matmul_flops};
 use crate::scene::HISTORY_STEPS;
-use candle_core::{Device, Module, Result, Tensor, D};
+use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 use rayon::prelude::*;
 use std::borrow::Cow;
@@ -475,13 +475,16 @@ impl Decoder {
             }
         }
         // Chunks along time, then per-step displacements → positions.
-        let loc_propose = Tensor::cat(&locs, 1)?.reshape((t * k, f, 2))?.cumsum(1)?;
-        let scale_propose =
-            ((Tensor::cat(&scales, 1)?.reshape((t * k, f, 2))?.elu(1.0)? + 1.0)?.cumsum(1)? + 0.1)?;
+        let loc_propose = cumsum(&Tensor::cat(&locs, 1)?.reshape((t * k, f, 2))?, 1, mode)?;
+        let scale_propose = (cumsum(
+            &(Tensor::cat(&scales, 1)?.reshape((t * k, f, 2))?.elu(1.0)? + 1.0)?,
+            1,
+            mode,
+        )? + 0.1)?;
         let head_propose = if self.heading.is_some() {
-            let loc = (Tensor::cat(&heads, 1)?.tanh()? * PI)?.cumsum(D::Minus1)?;
+            let loc = cumsum(&(Tensor::cat(&heads, 1)?.tanh()? * PI)?, 1, mode)?;
             let conc =
-                ((Tensor::cat(&concs, 1)?.elu(1.0)? + 1.0)?.cumsum(D::Minus1)? + 0.02)?.recip()?;
+                (cumsum(&(Tensor::cat(&concs, 1)?.elu(1.0)? + 1.0)?, 1, mode)? + 0.02)?.recip()?;
             Some((loc, conc))
         } else {
             None
@@ -543,6 +546,33 @@ impl Decoder {
             caip_mean_weight,
         })
     }
+}
+
+/// Running sums of `x` along `dim` (the propose stage's displacements → positions, its scales and
+/// headings). In inference on the CPU a host prefix sum, each sum in step order as torch's
+/// `cumsum`; candle's `cumsum`, which training keeps for its gradient, builds an [n, n] triangle
+/// and runs a batched matmul against it, one small product per row: ≈ 5 % of the shipped model's
+/// decoder (perf, BENCHMARKS.md §1k).
+fn cumsum(x: &Tensor, dim: usize, mode: Mode) -> Result<Tensor> {
+    if mode != Mode::Inference || !x.device().is_cpu() || x.dtype() != DType::F32 {
+        return x.cumsum(dim);
+    }
+    let dims = x.dims();
+    let steps = dims[dim];
+    let inner: usize = dims[dim + 1..].iter().product();
+    if x.elem_count() == 0 {
+        return Ok(x.clone());
+    }
+    let mut v = x.flatten_all()?.to_vec1::<f32>()?;
+    for block in v.chunks_exact_mut(steps * inner) {
+        for i in 1..steps {
+            let (done, rest) = block.split_at_mut(i * inner);
+            for (o, &p) in rest[..inner].iter_mut().zip(&done[(i - 1) * inner..]) {
+                *o += p;
+            }
+        }
+    }
+    Tensor::from_vec(v, dims, x.device())
 }
 
 /// One group of targets for [`Decoder::forward_targets`]: their count and the edge sets that end
@@ -630,5 +660,39 @@ impl DecoderOutput {
             caip,
             caip_mean_weight: None,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The inference prefix sum against candle's `cumsum` (what training runs), along a middle
+    /// and the last dimension, and exactly the step-order sums.
+    #[test]
+    fn cumsum_matches_candle() {
+        let dev = Device::Cpu;
+        for shape in [vec![7usize, 60, 2], vec![5, 20], vec![3, 1, 4], vec![0, 6]] {
+            let x = Tensor::randn(0f32, 2.0, shape.as_slice(), &dev).unwrap();
+            let ours = cumsum(&x, 1, Mode::Inference).unwrap();
+            let theirs = x.cumsum(1).unwrap();
+            assert_eq!(ours.dims(), theirs.dims());
+            let diff = (ours - &theirs)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .map(|m| m.to_scalar::<f32>().unwrap())
+                .unwrap_or(0.0);
+            assert!(diff < 1e-4, "{shape:?}: differs by {diff}");
+        }
+        let x = Tensor::new(&[[1f32, 10.0], [2.0, 20.0], [3.0, 30.0]], &dev).unwrap();
+        let y = cumsum(&x.unsqueeze(0).unwrap(), 1, Mode::Inference).unwrap();
+        assert_eq!(
+            y.squeeze(0).unwrap().to_vec2::<f32>().unwrap(),
+            vec![vec![1.0, 10.0], vec![3.0, 30.0], vec![6.0, 60.0]]
+        );
     }
 }
