@@ -202,7 +202,39 @@ avx2_dispatch! {
     fn ln_block(p: &LnParams, first: usize, block: &mut [MaybeUninit<f32>]) {
         let (n, d) = (p.n, p.d);
         let g = p.w.len() / d;
-        for (i, yr) in block.chunks_exact_mut(g * d + usize::from(p.ones)).enumerate() {
+        let width = g * d + usize::from(p.ones);
+        let rows = block.len() / width.max(1);
+        // Eight rows at a time where AVX2 and the width allow ([`norm_rows`]'s path, the same
+        // bits as the row-by-row loop below), then the rest row by row.
+        let mut done = 0;
+        #[cfg(target_arch = "x86_64")]
+        if d % 8 == 0 && rows >= 8 && std::arch::is_x86_feature_detected!("avx2") {
+            while done + 8 <= rows {
+                for (gi, (w, b)) in p.w.chunks_exact(d).zip(p.b.chunks_exact(d)).enumerate() {
+                    // SAFETY: AVX2 present (checked); rows first + done.. of group gi hold 8·d
+                    // values of x; their outputs (d slots from gi·d, stride `width`) lie in
+                    // `block`'s rows done..done + 8; writing through the raw pointer initialises
+                    // the slots.
+                    unsafe {
+                        avx::norm8(
+                            p.x.as_ptr().add((gi * n + first + done) * d),
+                            w,
+                            b,
+                            p.relu,
+                            block.as_mut_ptr().add(done * width + gi * d) as *mut f32,
+                            width,
+                        )
+                    };
+                }
+                if p.ones {
+                    for r in done..done + 8 {
+                        block[r * width + g * d].write(1.0);
+                    }
+                }
+                done += 8;
+            }
+        }
+        for (i, yr) in block.chunks_exact_mut(width).enumerate().skip(done) {
             let row = first + i;
             if p.ones {
                 yr[g * d].write(1.0);
@@ -257,7 +289,8 @@ pub fn add_to_residual(res: &Tensor, x: &Tensor, w: &Tensor, b: &Tensor) -> Resu
 }
 
 /// Sum of a row with 8 independent accumulators (lets the compiler vectorise a float reduction,
-/// which it may not reorder on its own).
+/// which it may not reorder on its own), the accumulators added pairwise ([`tree8`]) as
+/// [`avx::norm8`] adds them for eight rows at once.
 #[inline(always)]
 fn sum8(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
     let mut acc = [0f32; 8];
@@ -268,7 +301,14 @@ fn sum8(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
             acc[i] += f(c[i]);
         }
     }
-    acc.iter().sum::<f32>() + tail.iter().map(|&v| f(v)).sum::<f32>()
+    tree8(&acc) + tail.iter().map(|&v| f(v)).sum::<f32>()
+}
+
+/// ((a0 + a1) + (a2 + a3)) + ((a4 + a5) + (a6 + a7)): the order of two rounds of `hadd` and one
+/// add across the 128-bit halves.
+#[inline(always)]
+fn tree8(a: &[f32; 8]) -> f32 {
+    ((a[0] + a[1]) + (a[2] + a[3])) + ((a[4] + a[5]) + (a[6] + a[7]))
 }
 
 /// Mean and 1/sqrt(biased variance + eps) of one row, two-pass (mean, then centred squares) as
@@ -300,6 +340,34 @@ pub(crate) fn norm_rows(
 ) {
     let d = w.len();
     let m = x.len() / d;
+    let mut start = 0;
+    #[cfg(target_arch = "x86_64")]
+    if d % 8 == 0 && m >= 8 && b.len() == d && std::arch::is_x86_feature_detected!("avx2") {
+        assert!(
+            out.len() >= (m - 1) * stride + offset + d && stride >= d,
+            "norm_rows: output too short"
+        );
+        while start + 8 <= m {
+            // SAFETY: AVX2 present (checked); rows start.. of x hold 8·d values, and their output
+            // rows (stride `stride` ≥ d, d slots from `offset`) lie inside `out` (asserted).
+            unsafe {
+                avx::norm8(
+                    x.as_ptr().add(start * d),
+                    w,
+                    b,
+                    relu,
+                    out.as_mut_ptr().add(start * stride + offset),
+                    stride,
+                )
+            };
+            start += 8;
+        }
+    }
+    if start == m {
+        return;
+    }
+    let (x, out) = (&x[start * d..], &mut out[start * stride..]);
+    let m = m - start;
     stats.resize(2 * m, 0.0);
     let (mean, rstd) = stats.split_at_mut(m);
     let n = d as f32;
@@ -322,6 +390,92 @@ pub(crate) fn norm_rows(
         for (((o, &xv), &wv), &bv) in o.iter_mut().zip(xr).zip(w).zip(b) {
             let v = (xv - mu) * rs * wv + bv;
             *o = if relu { v.max(0.0) } else { v };
+        }
+    }
+}
+
+/// [`norm_rows`] eight rows at a time with the rows' reductions side by side: the scalar path
+/// ends each row's two sums with a chain of horizontal adds, which at D = 32 left the shipped
+/// model's LayerNorms latency-bound (a quarter of the fused Fourier embedding's time, perf,
+/// BENCHMARKS.md §1k). The arithmetic is the scalar path's, operation for operation (the same
+/// lane accumulators, [`tree8`]'s order, the same divisions and square root, no FMA), so both give
+/// the same bits (`tests::norm_rows_equals_the_op`).
+#[cfg(target_arch = "x86_64")]
+mod avx {
+    use super::LN_EPS;
+    use std::arch::x86_64::*;
+
+    /// Lane r: row r's eight accumulators summed in [`super::tree8`]'s order.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn hsum8(v: &[__m256; 8]) -> __m256 {
+        let h01 = _mm256_hadd_ps(v[0], v[1]);
+        let h23 = _mm256_hadd_ps(v[2], v[3]);
+        let h45 = _mm256_hadd_ps(v[4], v[5]);
+        let h67 = _mm256_hadd_ps(v[6], v[7]);
+        // [r0..r3 (a0+a1)+(a2+a3) | r0..r3 (a4+a5)+(a6+a7)], and for rows 4..7.
+        let g0 = _mm256_hadd_ps(h01, h23);
+        let g1 = _mm256_hadd_ps(h45, h67);
+        let lo = _mm256_permute2f128_ps(g0, g1, 0x20);
+        let hi = _mm256_permute2f128_ps(g0, g1, 0x31);
+        _mm256_add_ps(lo, hi)
+    }
+
+    /// Eight rows of width D = `w.len()` (a multiple of 8) from `x` (contiguous), each written
+    /// to `out` + r·`stride`.
+    ///
+    /// # Safety
+    /// AVX2 present; x holds 8·D values; out + r·stride .. + D is writable for r < 8; b.len() = D.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn norm8(
+        x: *const f32,
+        w: &[f32],
+        b: &[f32],
+        relu: bool,
+        out: *mut f32,
+        stride: usize,
+    ) {
+        let d = w.len();
+        // SAFETY: (every load and store below) inside x's 8·D values, w, b (D each) and the
+        // output rows, as the caller guarantees.
+        unsafe {
+            let n = _mm256_set1_ps(d as f32);
+            let zero = _mm256_setzero_ps();
+            let mut acc = [zero; 8];
+            for (r, a) in acc.iter_mut().enumerate() {
+                for c in (0..d).step_by(8) {
+                    *a = _mm256_add_ps(*a, _mm256_loadu_ps(x.add(r * d + c)));
+                }
+            }
+            let mut mean = [0f32; 8];
+            _mm256_storeu_ps(mean.as_mut_ptr(), _mm256_div_ps(hsum8(&acc), n));
+            for (r, a) in acc.iter_mut().enumerate() {
+                let mu = _mm256_set1_ps(mean[r]);
+                *a = zero;
+                for c in (0..d).step_by(8) {
+                    let t = _mm256_sub_ps(_mm256_loadu_ps(x.add(r * d + c)), mu);
+                    *a = _mm256_add_ps(*a, _mm256_mul_ps(t, t));
+                }
+            }
+            let var = _mm256_div_ps(hsum8(&acc), n);
+            let rstd = _mm256_div_ps(
+                _mm256_set1_ps(1.0),
+                _mm256_sqrt_ps(_mm256_add_ps(var, _mm256_set1_ps(LN_EPS))),
+            );
+            let mut rs = [0f32; 8];
+            _mm256_storeu_ps(rs.as_mut_ptr(), rstd);
+            for r in 0..8 {
+                let (mu, s) = (_mm256_set1_ps(mean[r]), _mm256_set1_ps(rs[r]));
+                for c in (0..d).step_by(8) {
+                    let t = _mm256_mul_ps(_mm256_sub_ps(_mm256_loadu_ps(x.add(r * d + c)), mu), s);
+                    let v = _mm256_add_ps(
+                        _mm256_mul_ps(t, _mm256_loadu_ps(w.as_ptr().add(c))),
+                        _mm256_loadu_ps(b.as_ptr().add(c)),
+                    );
+                    let v = if relu { _mm256_max_ps(v, zero) } else { v };
+                    _mm256_storeu_ps(out.add(r * stride + c), v);
+                }
+            }
         }
     }
 }
@@ -420,12 +574,84 @@ mod tests {
         }
     }
 
+    /// The op's eight-row AVX2 groups give the bits of the row-by-row formula (`row_stats`, then
+    /// (x − mean) · rstd · w + b, ReLU), plain and for stacked groups with the column of 1s, with
+    /// row counts that leave rows after the last group.
+    #[test]
+    fn layer_norm_op_rows_in_groups_equal_row_by_row() {
+        let dev = Device::Cpu;
+        let reference = |xr: &[f32], w: &[f32], b: &[f32], relu: bool| -> Vec<f32> {
+            let (mean, rstd) = row_stats(xr);
+            xr.iter()
+                .zip(w)
+                .zip(b)
+                .map(|((&xv, &wv), &bv)| {
+                    let v = (xv - mean) * rstd * wv + bv;
+                    if relu {
+                        v.max(0.0)
+                    } else {
+                        v
+                    }
+                })
+                .collect()
+        };
+        for (n, d) in [(21usize, 32usize), (16, 128), (9, 16)] {
+            let x = (Tensor::randn(0f32, 2.0, (n, d), &dev).unwrap() + 0.7).unwrap();
+            let w = Tensor::randn(1f32, 0.3, d, &dev).unwrap();
+            let b = Tensor::randn(0f32, 0.3, d, &dev).unwrap();
+            let (xs, wv, bv) = (
+                x.to_vec2::<f32>().unwrap(),
+                w.to_vec1::<f32>().unwrap(),
+                b.to_vec1::<f32>().unwrap(),
+            );
+            for relu in [false, true] {
+                let ours = forward(&x, &w, &b, relu).unwrap().to_vec2::<f32>().unwrap();
+                for (o, xr) in ours.iter().zip(&xs) {
+                    assert_eq!(o, &reference(xr, &wv, &bv, relu), "n {n} d {d}");
+                }
+            }
+            // Three stacked groups with the column of 1s.
+            let g = 3;
+            let xg = Tensor::randn(0f32, 1.5, (g, n, d), &dev).unwrap();
+            let wg = Tensor::randn(1f32, 0.3, g * d, &dev).unwrap();
+            let bg = Tensor::randn(0f32, 0.3, g * d, &dev).unwrap();
+            let ours = relu_groups_with_ones(&xg, &wg, &bg)
+                .unwrap()
+                .to_vec2::<f32>()
+                .unwrap();
+            let (xgv, wgv, bgv) = (
+                xg.to_vec3::<f32>().unwrap(),
+                wg.to_vec1::<f32>().unwrap(),
+                bg.to_vec1::<f32>().unwrap(),
+            );
+            for (r, row) in ours.iter().enumerate() {
+                assert_eq!(row[g * d], 1.0);
+                for gi in 0..g {
+                    let want = reference(
+                        &xgv[gi][r],
+                        &wgv[gi * d..(gi + 1) * d],
+                        &bgv[gi * d..(gi + 1) * d],
+                        true,
+                    );
+                    assert_eq!(&row[gi * d..(gi + 1) * d], &want[..], "group {gi} row {r}");
+                }
+            }
+        }
+    }
+
     /// The fused kernels' block LayerNorm gives the op's bits, with and without ReLU, into a
     /// strided output.
     #[test]
     fn norm_rows_equals_the_op() {
+        // Eight-row AVX2 groups and the rows after them (13, 40 at D = 32, 128, 16), rows of a
+        // width the groups do not take (12), and fewer rows than a group (7).
+        for (m, d) in [(13, 32), (40, 128), (17, 16), (11, 12), (7, 32)] {
+            norm_rows_case(m, d);
+        }
+    }
+
+    fn norm_rows_case(m: usize, d: usize) {
         let dev = Device::Cpu;
-        let (m, d) = (13, 32);
         let x = (Tensor::randn(0f32, 2.0, (m, d), &dev).unwrap() + 1.5).unwrap();
         let w = Tensor::randn(1f32, 0.3, d, &dev).unwrap();
         let b = Tensor::randn(0f32, 0.3, d, &dev).unwrap();
