@@ -9,7 +9,9 @@
 //!   The value gate makes w's level matter — a destination whose edges all have small w receives
 //!   little — so the loss now pushes w up on the edges it needs while λ·mean(w) pushes it down.
 //! * Inference: edges with s ≥ θ (w ≤ ½) are removed *before* their relative embedding is computed
-//!   (that is where the compute goes); kept edges keep their log(w) bias and value gate.
+//!   (that is where the compute goes); kept edges keep their log(w) bias and value gate. On the
+//!   CPU the candidates are scored from the host edge set and only the kept ones are uploaded
+//!   ([`upload_pruned`]).
 //!
 //! Keeping everything: when (θ − s)/τ ≥ 17 for every edge, w == 1.0 in f32, log(w) == 0 and nothing
 //! is pruned, so the forward is bit-identical to the model without CAIP (tested). τ is stored as
