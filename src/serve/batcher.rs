@@ -1,39 +1,50 @@
-//! How many scenes a batch may hold, chosen from what batches measurably cost.
+//! How many scenes a batch may hold, chosen from what the limits measurably cost.
 //!
 //! A batched forward is not linear in its size on a CPU: depending on the model and the machine a
 //! batch of 4 can cost less than four single forwards (fixed per-forward costs shared) or more (a
-//! larger working set out of cache). The batcher keeps, for each batch size it has run, moving
-//! averages of the forward time and of the agents in the batch, and lets the engine form the size
-//! with the lowest cost **per agent**, so a batch is formed only where it pays (measurably cheaper
-//! per agent than a single forward) and the steady state is never worse than unbatched. Per agent,
-//! not per scene: a forward's time follows its agents (7 to 104 in the recorded workload), and a
-//! single forward measured on a large scene would otherwise make any batch of small ones look cheap.
-//! Sizes are handed out in phases of [`PHASE`] batches, the same size to every worker, and a forward
-//! counts only where the other workers ran its size too ([`beside_its_size`]): a single forward
-//! beside a batch of three is slowed by it, and measured there it would make batching look cheap.
-//! Larger sizes not measured yet are allowed (so that they get measured), and every [`EXPLORE`]-th
-//! phase tries the sizes in turn, so that a size that stopped or started paying (load, scene mix)
-//! is noticed; while a size is unmeasured, every fourth phase tries the smallest such size (under
-//! steady load the queue never runs short enough to measure it otherwise).
+//! larger working set out of cache, the other worker's batch beside it). The batcher hands out a
+//! **limit** (the most scenes the next batch may hold) and keeps, for each limit, moving averages of
+//! the forward time and of the agents of the batches formed under it, whatever size the queue let
+//! them have. It forms batches only under a limit measured cheaper **per agent** than single scenes
+//! by a margin ([`PAYS`]); until then, and wherever none pays, every batch is a single scene, so the
+//! steady state is never worse than unbatched (the exploration below costs a few per cent of the
+//! batches at most).
+//!
+//! Why the limit and not the size formed: the batcher controls the limit, so every limit can be
+//! measured; a size is what the queue happens to hold. Judged by size, a size the queue never forms
+//! (4 at 8 closed-loop clients on two workers: at most 6 scenes are queued, shared by the free
+//! workers) stays unmeasured for good, and an unmeasured size was allowed "until measured", so
+//! every batch took all the queue held (BENCHMARKS.md §2–7g: batches of 2.5 at 8 clients, 0.96 × the
+//! throughput of batching off).
+//!
+//! Per agent, not per scene: a forward's time follows its agents (7 to 104 in the recorded workload),
+//! and a single forward measured on a large scene would otherwise make any batch of small ones look
+//! cheap. Limits are handed out in phases of [`PHASE`] batches, the same limit to every worker, and a
+//! forward counts only where the other workers ran batches of its limit too ([`beside_its_limit`]): a
+//! single forward beside a batch of three is slowed by it, and measured there it would make batching
+//! look cheap. While a limit is unmeasured, every second phase tries the smallest such limit; every
+//! [`EXPLORE`]-th phase tries another limit than the best, in turn, so that a limit that stopped or
+//! started paying (load, scene mix) is noticed, and while batches form, single scenes (the
+//! reference) are tried every `EXPLORE / 2`-th phase too.
 
 use std::time::Duration;
 
-/// Batch sizes are handed out in phases of this many batches: every worker asking within one phase
-/// gets the same size, so that a size is measured while the other workers run that size too (a
-/// single forward beside a batch of three shares the caches with the batch and is slower than
-/// beside another single: measured that way, batching would look cheaper than it is).
+/// Limits are handed out in phases of this many batches: every worker asking within one phase gets
+/// the same limit, so that a limit is measured while the other workers run under it too (a single
+/// forward beside a batch of three shares the caches with the batch and is slower than beside
+/// another single: measured that way, batching would look cheaper than it is).
 pub const PHASE: u64 = 4;
 
-/// Every this many phases, one phase tries the next size in turn instead of the best one.
+/// Every this many phases, one phase tries another limit than the best, in turn.
 pub const EXPLORE: u64 = 16;
 
-/// A batch pays when its cost per agent is below this share of a single forward's.
+/// A limit pays when its cost per agent is below this share of single scenes'.
 pub const PAYS: f64 = 0.9;
 
-/// Weight of the newest forward time of a size: about the last ten count.
+/// Weight of the newest forward of a limit: about the last ten count.
 const WEIGHT: f64 = 0.2;
 
-/// Moving averages over the forwards of one batch size.
+/// Moving averages over the forwards of one limit.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Cost {
     /// Forward seconds.
@@ -49,12 +60,12 @@ impl Cost {
     }
 }
 
-/// The batch-size chooser of one engine (shared by its workers).
+/// The batch-limit chooser of one engine (shared by its workers).
 #[derive(Debug)]
 pub struct Batcher {
-    /// The forwards of a batch of `i + 1` scenes, when measured.
+    /// The forwards of the batches formed under a limit of `i + 1` scenes, when measured.
     costs: Vec<Option<Cost>>,
-    /// Batch sizes handed out so far (what the phases count).
+    /// Limits handed out so far (what the phases count).
     asked: u64,
 }
 
@@ -67,57 +78,59 @@ impl Batcher {
         }
     }
 
-    /// The most scenes the next batch may hold.
+    /// The most scenes the next batch may hold; the forward of the batch formed under it is
+    /// [`record`](Batcher::record)ed under this limit.
     pub fn limit(&mut self) -> usize {
         let phase = self.asked / PHASE + 1;
         self.asked += 1;
         let max = self.costs.len();
-        // Under steady load the queue is always longer than the limit, so a smaller size is
-        // measured only when it is asked for: while one is unmeasured, every fourth phase is.
-        if phase % 4 == 0 {
-            if let Some(size) = (1..=max).find(|&size| self.costs[size - 1].is_none()) {
-                return size;
+        if phase % 2 == 0 {
+            if let Some(limit) = (1..=max).find(|&limit| self.costs[limit - 1].is_none()) {
+                return limit;
             }
         }
+        let best = self.best();
         if max > 1 && phase % EXPLORE == 0 {
-            return 1 + ((phase / EXPLORE) as usize % max);
+            // The limits other than the best, in turn.
+            let turn = (phase / EXPLORE - 1) as usize % (max - 1);
+            return (1..=max).filter(|&l| l != best).nth(turn).unwrap_or(best);
         }
-        self.best()
+        if phase % (EXPLORE / 2) == 0 {
+            // Single scenes, the reference every batch is judged against, are measured twice as
+            // often: measured under a load that has passed, they would keep the batches forming.
+            return 1;
+        }
+        best
     }
 
-    /// The size to form now: among the measured sizes, the one of least cost per agent, where a
-    /// batch counts only when it measured at least [`PAYS`] cheaper per agent than a single forward
-    /// (the moving averages are noisy on a busy machine); but a larger size not measured yet is
-    /// allowed (the largest such: optimism until measured).
+    /// The limit to form batches under now: 1 (single scenes) unless a measured larger limit costs
+    /// at least [`PAYS`] less per agent than single scenes measured (the moving averages are noisy
+    /// on a busy machine); among those, the one of least cost per agent. Nothing unmeasured is
+    /// assumed to pay: [`limit`](Batcher::limit) measures it.
     pub fn best(&self) -> usize {
-        let per_agent = |size: usize| self.costs[size - 1].map(|c| c.per_agent());
-        let max = self.costs.len();
-        let single = per_agent(1);
-        let mut best: Option<(usize, f64)> = single.map(|c| (1, c));
-        for size in 2..=max {
-            let Some(cost) = per_agent(size) else {
+        let Some(single) = self.costs[0].map(|c| c.per_agent()) else {
+            return 1;
+        };
+        let mut best = (1, single);
+        for (i, cost) in self.costs.iter().enumerate().skip(1) {
+            let Some(cost) = cost.map(|c| c.per_agent()) else {
                 continue;
             };
-            let pays = single.is_none_or(|s| cost < PAYS * s);
-            if pays && best.is_none_or(|(_, b)| cost < b) {
-                best = Some((size, cost));
+            if cost < PAYS * single && cost < best.1 {
+                best = (i + 1, cost);
             }
         }
-        let measured = best.map_or(0, |(size, _)| size);
-        (measured + 1..=max)
-            .rev()
-            .find(|&size| self.costs[size - 1].is_none())
-            .unwrap_or(measured)
-            .max(1)
+        best.0
     }
 
-    /// Records a forward of `scenes` scenes of `agents` agents in all that took `elapsed`; returns
-    /// that size's updated averages (`None` for a size beyond the batcher's). Only forwards that
-    /// ran beside batches of their own size (or alone) should be recorded ([`beside_its_size`]).
-    pub fn record(&mut self, scenes: usize, agents: usize, elapsed: Duration) -> Option<Cost> {
+    /// Records the forward of a batch formed under `limit` (of `agents` agents in all) that took
+    /// `elapsed`; returns that limit's updated averages (`None` for a limit beyond the batcher's).
+    /// Only forwards that ran beside batches of their own limit (or alone) should be recorded
+    /// ([`beside_its_limit`]).
+    pub fn record(&mut self, limit: usize, agents: usize, elapsed: Duration) -> Option<Cost> {
         let seconds = elapsed.as_secs_f64();
         let agents = agents as f64;
-        let slot = scenes.checked_sub(1).and_then(|i| self.costs.get_mut(i))?;
+        let slot = limit.checked_sub(1).and_then(|i| self.costs.get_mut(i))?;
         let cost = match *slot {
             None => Cost { seconds, agents },
             Some(mean) => Cost {
@@ -129,20 +142,20 @@ impl Batcher {
         Some(cost)
     }
 
-    /// The measured forwards per batch size (index 0: one scene), for telemetry and tests.
+    /// The measured forwards per limit (index 0: single scenes), for telemetry and tests.
     pub fn costs(&self) -> &[Option<Cost>] {
         &self.costs
     }
 }
 
-/// Whether a forward of `scenes` scenes ran beside batches of its own size only: `before` and
-/// `after` are the batch sizes the other workers were running when it started and when it ended
-/// (0: idle).
-pub fn beside_its_size(scenes: usize, before: &[usize], after: &[usize]) -> bool {
+/// Whether a forward of a batch formed under `limit` ran beside batches of that limit only:
+/// `before` and `after` are the limits of the batches the other workers were running when it
+/// started and when it ended (0: idle).
+pub fn beside_its_limit(limit: usize, before: &[usize], after: &[usize]) -> bool {
     before
         .iter()
         .chain(after)
-        .all(|&other| other == 0 || other == scenes)
+        .all(|&other| other == 0 || other == limit)
 }
 
 #[cfg(test)]
@@ -154,29 +167,29 @@ mod tests {
     }
 
     #[test]
-    fn nothing_measured_allows_the_largest_batch() {
-        assert_eq!(Batcher::new(4).best(), 4);
+    fn nothing_measured_forms_no_batch() {
+        assert_eq!(Batcher::new(4).best(), 1);
         assert_eq!(Batcher::new(0).best(), 1);
     }
 
     #[test]
-    fn a_batch_is_formed_only_where_it_costs_less_per_scene() {
+    fn a_batch_is_formed_only_where_it_costs_less_per_agent() {
         // Batching pays: 4 scenes in 60 ms against 40 ms alone.
         let mut b = Batcher::new(4);
-        for (size, cost) in [(1, 40), (2, 60), (3, 70), (4, 60)] {
-            b.record(size, 20 * size, ms(cost));
+        for (limit, cost) in [(1, 40), (2, 60), (3, 70), (4, 60)] {
+            b.record(limit, 20 * limit, ms(cost));
         }
         assert_eq!(b.best(), 4);
         // Batching does not pay: every batch costs more than its scenes alone.
         let mut b = Batcher::new(4);
-        for (size, cost) in [(1, 40), (2, 90), (3, 130), (4, 170)] {
-            b.record(size, 20 * size, ms(cost));
+        for (limit, cost) in [(1, 40), (2, 90), (3, 130), (4, 170)] {
+            b.record(limit, 20 * limit, ms(cost));
         }
         assert_eq!(b.best(), 1);
         // Only 2 pays.
         let mut b = Batcher::new(4);
-        for (size, cost) in [(1, 40), (2, 50), (3, 130), (4, 170)] {
-            b.record(size, 20 * size, ms(cost));
+        for (limit, cost) in [(1, 40), (2, 50), (3, 130), (4, 170)] {
+            b.record(limit, 20 * limit, ms(cost));
         }
         assert_eq!(b.best(), 2);
     }
@@ -209,76 +222,154 @@ mod tests {
     #[test]
     fn a_measured_batch_must_pay_by_a_margin() {
         let mut b = Batcher::new(4);
-        // Before singles: the largest size not measured yet above the best measured one.
-        b.record(2, 40, ms(100));
-        assert_eq!(b.best(), 4);
-        b.record(1, 20, ms(40));
-        // 2 at 50 ms a scene does not pay against 40 alone; 4 is not measured yet: tried.
-        assert_eq!(b.best(), 4);
-        b.record(4, 80, ms(200));
-        b.record(3, 60, ms(150));
-        // Neither pays: alone.
+        // Before single scenes are measured nothing is known to pay.
+        b.record(2, 40, ms(40));
         assert_eq!(b.best(), 1);
+        b.record(1, 20, ms(40));
+        // Pairs at 20 ms a scene against 40 alone: they pay.
+        assert_eq!(b.best(), 2);
         let mut close = Batcher::new(2);
         close.record(1, 20, ms(40));
         // 38 ms a scene in pairs is cheaper, but not by 10 %: still alone.
         close.record(2, 40, ms(76));
         assert_eq!(close.best(), 1);
-        // Batches of two got cheap (the moving average follows): they pay.
+        // Pairs got dear (the moving average follows): alone.
         for _ in 0..30 {
-            b.record(2, 40, ms(50));
+            b.record(2, 40, ms(100));
         }
-        assert_eq!(b.best(), 2);
+        assert_eq!(b.best(), 1);
     }
 
-    /// The sizes of the next `n` phases (every batch of a phase gets the same size).
+    /// The limits of the next `n` phases (every batch of a phase gets the same limit).
     fn phases(b: &mut Batcher, n: u64) -> Vec<usize> {
         (0..n)
             .map(|_| {
-                let sizes: Vec<usize> = (0..PHASE).map(|_| b.limit()).collect();
-                assert!(sizes.iter().all(|&s| s == sizes[0]), "{sizes:?}");
-                sizes[0]
+                let limits: Vec<usize> = (0..PHASE).map(|_| b.limit()).collect();
+                assert!(limits.iter().all(|&l| l == limits[0]), "{limits:?}");
+                limits[0]
             })
             .collect()
     }
 
     #[test]
-    fn unmeasured_smaller_sizes_are_asked_for_every_fourth_phase() {
-        let mut b = Batcher::new(4);
-        // Nothing measured: the largest size, and every fourth phase the smallest unmeasured one.
-        assert_eq!(phases(&mut b, 8), [4, 4, 4, 1, 4, 4, 4, 1]);
+    fn unmeasured_limits_are_tried_every_second_phase() {
+        let mut b = Batcher::new(3);
+        // Nothing measured: single scenes, and every second phase the smallest unmeasured limit.
+        assert_eq!(phases(&mut b, 2), [1, 1]);
         b.record(1, 20, ms(40));
-        b.record(4, 80, ms(200));
-        assert_eq!(phases(&mut b, 4), [3, 3, 3, 2]);
+        assert_eq!(phases(&mut b, 2), [1, 2]);
+        b.record(2, 40, ms(100));
+        assert_eq!(phases(&mut b, 2), [1, 3]);
+        b.record(3, 60, ms(150));
+        // All measured, none pays: single scenes until the first exploring phase.
+        assert_eq!(phases(&mut b, EXPLORE - 7), vec![1; EXPLORE as usize - 7]);
+        assert_eq!(phases(&mut b, 1), [2]);
     }
 
     #[test]
-    fn every_explore_th_phase_tries_the_sizes_in_turn() {
+    fn every_explore_th_phase_tries_another_limit_in_turn() {
         let mut b = Batcher::new(3);
-        for (size, cost) in [(1, 40), (2, 100), (3, 150)] {
-            b.record(size, 20 * size, ms(cost));
+        for (limit, cost) in [(1, 40), (2, 100), (3, 150)] {
+            b.record(limit, 20 * limit, ms(cost));
         }
-        let sizes = phases(&mut b, EXPLORE * 3);
-        let tried: Vec<usize> = sizes
+        let limits = phases(&mut b, EXPLORE * 3);
+        let tried: Vec<usize> = limits
             .iter()
             .enumerate()
             .filter(|(i, _)| (*i as u64 + 1) % EXPLORE == 0)
             .map(|(_, &l)| l)
             .collect();
-        assert_eq!(tried, vec![2, 3, 1]);
-        let others = sizes.iter().filter(|&&l| l == 1).count() as u64;
-        assert_eq!(others, EXPLORE * 3 - 2);
+        assert_eq!(tried, vec![2, 3, 2]);
+        let single = limits.iter().filter(|&&l| l == 1).count() as u64;
+        assert_eq!(single, EXPLORE * 3 - 3);
+        // Where batches of 3 are the best, the exploring phases try 1 and 2 in turn.
+        for _ in 0..30 {
+            b.record(3, 60, ms(60));
+        }
+        let limits = phases(&mut b, EXPLORE * 2);
+        let tried: Vec<usize> = limits
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| (*i as u64 + 1) % EXPLORE == 0)
+            .map(|(_, &l)| l)
+            .collect();
+        assert_eq!(tried, vec![2, 1]);
+        // And single scenes, the reference, every `EXPLORE / 2`-th phase besides.
+        let single: Vec<usize> = (0..limits.len())
+            .filter(|&i| limits[i] == 1)
+            .map(|i| i + 1)
+            .collect();
+        let half = EXPLORE as usize / 2;
+        assert_eq!(single, vec![half, 3 * half, 4 * half]);
     }
 
     #[test]
-    fn a_forward_counts_only_beside_batches_of_its_size() {
-        // Alone, or beside idle workers and batches of its own size.
-        assert!(beside_its_size(1, &[], &[]));
-        assert!(beside_its_size(1, &[0, 1], &[1, 0]));
-        assert!(beside_its_size(3, &[3], &[3]));
-        // A single beside a batch of three, at its start or at its end.
-        assert!(!beside_its_size(1, &[3], &[0]));
-        assert!(!beside_its_size(1, &[0], &[3]));
-        assert!(!beside_its_size(3, &[1, 3], &[3, 3]));
+    fn a_forward_counts_only_beside_batches_of_its_limit() {
+        // Alone, or beside idle workers and batches of its own limit.
+        assert!(beside_its_limit(1, &[], &[]));
+        assert!(beside_its_limit(1, &[0, 1], &[1, 0]));
+        assert!(beside_its_limit(3, &[3], &[3]));
+        // A single beside a batch formed under 3, at its start or at its end.
+        assert!(!beside_its_limit(1, &[3], &[0]));
+        assert!(!beside_its_limit(1, &[0], &[3]));
+        assert!(!beside_its_limit(3, &[1, 3], &[3, 3]));
+    }
+
+    /// Drives the batcher as the engine does, on a queue that never holds more than `queued`
+    /// scenes of 20 agents: each batch takes what its limit and the queue allow, costs
+    /// `per_agent_ms(size)` an agent and is recorded under its limit. Returns the sizes formed.
+    fn serve(
+        b: &mut Batcher,
+        batches: usize,
+        queued: usize,
+        per_agent_ms: impl Fn(usize) -> f64,
+    ) -> Vec<usize> {
+        (0..batches)
+            .map(|_| {
+                let limit = b.limit();
+                let size = limit.min(queued);
+                let agents = 20 * size;
+                let seconds = per_agent_ms(size) * agents as f64 / 1e3;
+                b.record(limit, agents, Duration::from_secs_f64(seconds));
+                size
+            })
+            .collect()
+    }
+
+    /// The share of `sizes` that were batches of more than one scene.
+    fn batched(sizes: &[usize]) -> f64 {
+        sizes.iter().filter(|&&s| s > 1).count() as f64 / sizes.len() as f64
+    }
+
+    #[test]
+    fn no_batch_forms_where_none_pays_even_where_the_largest_limit_never_fills() {
+        // The 8-client case of BENCHMARKS.md §2–7f: at most 3 scenes queued, so a batch of 4 never
+        // forms, and batches cost 5 % more per agent than single scenes. Judged by the size formed,
+        // 4 stayed unmeasured, was allowed until measured, and every batch took the whole queue.
+        let mut b = Batcher::new(4);
+        let cost = |size: usize| if size == 1 { 2.0 } else { 2.1 };
+        serve(&mut b, 1000, 3, cost);
+        assert_eq!(b.best(), 1, "{:?}", b.costs());
+        let sizes = serve(&mut b, 1024, 3, cost);
+        // Only the exploring phases form batches.
+        assert!(batched(&sizes) <= 1.0 / EXPLORE as f64, "{sizes:?}");
+    }
+
+    #[test]
+    fn batches_form_where_they_pay_and_stop_where_they_stop_paying() {
+        let mut b = Batcher::new(4);
+        // Batches of 2 and 3 cost 25 and 40 % less per agent than single scenes.
+        let pays = |size: usize| [2.0, 1.5, 1.2, 1.2][size - 1];
+        serve(&mut b, 1000, 3, pays);
+        assert!(b.best() >= 3, "{:?}", b.costs());
+        let sizes = serve(&mut b, 1024, 3, pays);
+        assert!(batched(&sizes) > 0.85, "{sizes:?}");
+        // The machine changes (another load beside): batches now cost 30 % more per agent.
+        let dear = |size: usize| if size == 1 { 2.0 } else { 2.6 };
+        serve(&mut b, 200, 3, dear);
+        assert_eq!(b.best(), 1, "{:?}", b.costs());
+        // And back: the exploring phases notice that batches pay again.
+        serve(&mut b, 2000, 3, pays);
+        assert!(b.best() >= 3, "{:?}", b.costs());
     }
 }

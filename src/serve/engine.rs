@@ -13,8 +13,8 @@
 //!
 //! Batching and compute share a worker's thread on purpose: a batch is formed at the moment a worker
 //! becomes free, from everything that queued meanwhile (from all clients), so batches grow exactly
-//! while the workers are busy; its size is bounded by what batching measurably pays
-//! ([`Batcher`]) and by the free workers sharing the queue.
+//! while the workers are busy; its size is bounded by the batcher's limit (single scenes unless a
+//! larger limit measurably pays, [`Batcher`]) and by the free workers sharing the queue.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
@@ -26,7 +26,7 @@ use metrics::Gauge;
 
 use super::admission::{Admission, Ticket};
 use super::backend::{Backend, BatchOutput, Work};
-use super::batcher::{beside_its_size, Batcher};
+use super::batcher::{beside_its_limit, Batcher};
 use super::error::ServeError;
 use super::lru::Lru;
 use super::queue::{BatchPolicy, Done, Entry, Popped, Queue, Reply};
@@ -70,8 +70,8 @@ struct Shared<B: Backend> {
     next_batch: AtomicU64,
     /// Workers running the model now.
     busy: AtomicUsize,
-    /// The size of the batch each worker is running (0: none), so that the batcher learns a size's
-    /// cost only from forwards that ran beside batches of that size.
+    /// The limit of the batch each worker is running (0: none), so that the batcher learns a
+    /// limit's cost only from forwards that ran beside batches of that limit.
     running: Vec<AtomicUsize>,
     /// The pool of lone batches ([`EngineConfig::lone_threads`]); `None` when off.
     lone: Option<rayon::ThreadPool>,
@@ -242,8 +242,9 @@ impl<B: Backend> Worker<B> {
     /// Pops and runs batches until the queue is closed and drained.
     fn serve(mut self) {
         loop {
+            let limit = lock(&self.shared.batcher).limit();
             let policy = BatchPolicy {
-                max_scenes: lock(&self.shared.batcher).limit(),
+                max_scenes: limit,
                 ..self.shared.policy
             };
             let margin = self.shared.admission.batch_estimate();
@@ -271,14 +272,15 @@ impl<B: Backend> Worker<B> {
             }
             if !batch.is_empty() {
                 let started = Instant::now();
-                self.run_batch(batch);
+                self.run_batch(batch, limit);
                 self.busy_seconds.increment(started.elapsed().as_secs_f64());
             }
         }
         tracing::info!(worker = self.id, "worker stopped: queue closed and drained");
     }
 
-    fn run_batch(&mut self, batch: Vec<Entry<B::Input>>) {
+    /// Runs a batch formed under the batcher's `limit`.
+    fn run_batch(&mut self, batch: Vec<Entry<B::Input>>, limit: usize) {
         let id = self.shared.next_batch.fetch_add(1, Ordering::Relaxed);
         let scenes = batch.len();
         let agents: usize = batch.iter().map(|e| e.agents).sum();
@@ -313,7 +315,7 @@ impl<B: Backend> Worker<B> {
         let hits = waiting.iter().filter(|w| w.cache_hit).count();
         telemetry.map_cache_hits.increment(hits as u64);
         telemetry.map_cache_misses.increment((scenes - hits) as u64);
-        match self.forward(&work, agents) {
+        match self.forward(&work, agents, Some(limit)) {
             Ok((output, model_seconds)) => {
                 tracing::debug!(model_seconds, hits, "batch done");
                 self.deliver(output, waiting, started, model_seconds, agents);
@@ -331,7 +333,8 @@ impl<B: Backend> Worker<B> {
                         continue;
                     }
                     let started = Instant::now();
-                    match self.forward(std::slice::from_ref(one), agents) {
+                    // Not the limit's cost: these reruns are recorded for admission only.
+                    match self.forward(std::slice::from_ref(one), agents, None) {
                         Ok((output, seconds)) => {
                             self.deliver(output, vec![w], started, seconds, agents)
                         }
@@ -343,12 +346,14 @@ impl<B: Backend> Worker<B> {
         }
     }
 
-    /// Runs the backend on `work` (`agents` in all), counting the run; the output has one entry per
-    /// scene, and the time it took.
+    /// Runs the backend on `work` (`agents` in all), counting the run, and teaches the batcher its
+    /// cost under `limit` (the batch's, `None` for a scene rerun alone); the output has one entry
+    /// per scene, and the time it took.
     fn forward(
         &mut self,
         work: &[Work<B::Input, B::MapEncoding>],
         agents: usize,
+        limit: Option<usize>,
     ) -> Result<(BatchOutput<B::MapEncoding>, f64), Failure> {
         let scenes = work.len();
         let shared = self.shared.clone();
@@ -362,7 +367,7 @@ impl<B: Backend> Worker<B> {
             running.map(|(_, r)| r.load(Ordering::Relaxed)).collect()
         };
         if let Some(mine) = shared.running.get(id) {
-            mine.store(scenes, Ordering::Relaxed);
+            mine.store(limit.unwrap_or(0), Ordering::Relaxed);
         }
         let before = others();
         let started = Instant::now();
@@ -385,14 +390,14 @@ impl<B: Backend> Worker<B> {
         let busy = shared.busy.fetch_sub(1, Ordering::Relaxed) - 1;
         shared.telemetry.workers_busy.set(busy as f64);
         // The costs that batch sizes and admission are chosen by are those of the workers' own
-        // pools (what a batch costs under load); a lone batch is faster. A size's cost is learnt
-        // only beside batches of the same size (what it costs when every worker runs it).
+        // pools (what a batch costs under load); a lone batch is faster. A limit's cost is learnt
+        // only beside batches of the same limit (what it costs when every worker runs under it).
         if !lone {
             shared.admission.record_batch(scenes, model_seconds);
-            if beside_its_size(scenes, &before, &after) {
-                let cost = lock(&shared.batcher).record(scenes, agents, started.elapsed());
+            if let Some(limit) = limit.filter(|&l| beside_its_limit(l, &before, &after)) {
+                let cost = lock(&shared.batcher).record(limit, agents, started.elapsed());
                 if let Some(cost) = cost {
-                    let gauge = shared.telemetry.batcher_seconds_per_agent(scenes);
+                    let gauge = shared.telemetry.batcher_seconds_per_agent(limit);
                     gauge.set(cost.per_agent());
                 }
             }

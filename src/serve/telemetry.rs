@@ -251,7 +251,7 @@ impl Telemetry {
     }
 
     /// `lanet_batcher_seconds_per_agent{scenes}`: the batcher's moving average of the forward time
-    /// per agent of batches of `scenes` scenes (what it sizes batches by).
+    /// per agent of the batches formed under a limit of `scenes` scenes (what it sizes batches by).
     pub fn batcher_seconds_per_agent(&self, scenes: usize) -> Gauge {
         let key = Key::from_parts(
             names::BATCHER_SECONDS_PER_AGENT,
@@ -416,7 +416,7 @@ fn describe(recorder: &PrometheusRecorder) {
         KeyName::from_const_str(names::BATCHER_SECONDS_PER_AGENT),
         Some(Unit::Seconds),
         SharedString::const_str(
-            "The batcher's moving average of forward seconds per agent, per batch size (it forms the size of least cost per agent; present once that size ran).",
+            "The batcher's moving average of forward seconds per agent of the batches formed under each limit of `scenes` scenes (single scenes unless a larger limit costs 10 % less per agent; present once that limit ran).",
         ),
     );
     recorder.describe_gauge(
