@@ -26,14 +26,17 @@ fn keep_freed_pages() {
     }
 }
 
-/// The purge delay of `lanet serve` (milliseconds): freed pages unused this long go back to the
-/// kernel. A server lives for days on a mix of batch sizes, and every thread's heap (model workers,
-/// the lone pool, the prepare threads) keeps the high-water mark of the largest batch it ever ran:
-/// with purging off, resident memory climbed for minutes until each heap had met the worst batch
-/// (BENCHMARKS.md, Soak). A serving forward is tens of milliseconds, so pages it reuses are reused
-/// long before the delay; only memory a thread has not needed for that long is returned.
+/// The purge delay of `lanet serve` (milliseconds): freed pages a thread has not reused for this
+/// long go back to the kernel. Every serving thread's heap (model workers, the lone pool, the
+/// prepare threads) grows to the largest batch or scene it has run; with a short delay (5 s before
+/// BENCHMARKS.md §2–7g) resident memory followed the last seconds' batch mix under load and every
+/// forward re-faulted purged pages (1,700 faults a second), with no delay it never came back. So
+/// while the server serves, freed pages are kept (10 minutes: only a heap unused that long under
+/// load shrinks), and a thread that has had no work for 2 s returns its free pages at once
+/// (`lanet::serve::idle`): flat while busy, small when idle. Purging must stay allowed (a delay ≥
+/// 0): mimalloc fixes whether a segment may ever be purged when it allocates the segment.
 /// `MIMALLOC_PURGE_DELAY` in the environment takes precedence.
-const SERVE_PURGE_DELAY_MS: std::ffi::c_long = 5000;
+const SERVE_PURGE_DELAY_MS: std::ffi::c_long = 600_000;
 
 /// Sets the purge delay of a long-running server ([`SERVE_PURGE_DELAY_MS`]).
 fn purge_unused_pages() {

@@ -17,7 +17,7 @@
 //! larger limit measurably pays, [`Batcher`]) and by the free workers sharing the queue.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::Instant;
 
@@ -28,6 +28,7 @@ use super::admission::{Admission, Ticket};
 use super::backend::{Backend, BatchOutput, Work};
 use super::batcher::{beside_its_limit, Batcher};
 use super::error::ServeError;
+use super::idle::{release_free_pages, IDLE};
 use super::lru::Lru;
 use super::queue::{BatchPolicy, Done, Entry, Popped, Queue, Reply};
 use super::telemetry::Telemetry;
@@ -75,6 +76,8 @@ struct Shared<B: Backend> {
     running: Vec<AtomicUsize>,
     /// The pool of lone batches ([`EngineConfig::lone_threads`]); `None` when off.
     lone: Option<rayon::ThreadPool>,
+    /// Whether the pool of lone batches ran one since its threads last returned their memory.
+    lone_ran: AtomicBool,
 }
 
 // Every change under these locks is one call that leaves the value consistent, so a poisoned lock
@@ -90,6 +93,8 @@ struct Worker<B: Backend> {
     shared: Arc<Shared<B>>,
     /// Seconds this worker spent running the model (only grows).
     busy_seconds: Gauge,
+    /// Whether this worker ran a batch since it last returned its memory.
+    ran: bool,
 }
 
 /// The running workers of an engine.
@@ -188,6 +193,7 @@ impl<B: Backend> Engine<B> {
             busy: AtomicUsize::new(0),
             running: backends.iter().map(|_| AtomicUsize::new(0)).collect(),
             lone,
+            lone_ran: AtomicBool::new(false),
         });
         let mut threads = Vec::with_capacity(backends.len());
         for (id, backend) in backends.into_iter().enumerate() {
@@ -196,6 +202,7 @@ impl<B: Backend> Engine<B> {
                 backend,
                 shared: shared.clone(),
                 busy_seconds: telemetry.worker_busy_seconds(id),
+                ran: false,
             };
             let thread = std::thread::Builder::new()
                 .name(format!("lanet-worker-{id}"))
@@ -248,7 +255,7 @@ impl<B: Backend> Worker<B> {
                 ..self.shared.policy
             };
             let margin = self.shared.admission.batch_estimate();
-            let Some(popped) = self.shared.queue.pop(&policy, margin) else {
+            let Some(popped) = self.shared.queue.pop(&policy, margin, Some(IDLE)) else {
                 break;
             };
             self.shared
@@ -260,6 +267,8 @@ impl<B: Backend> Worker<B> {
                 expired,
                 cancelled,
             } = popped;
+            // Nothing queued for `IDLE`: an empty batch, nothing dropped.
+            let idle = batch.is_empty() && expired.is_empty() && cancelled == 0;
             let telemetry = &self.shared.telemetry;
             telemetry.dropped_cancelled.increment(cancelled as u64);
             telemetry.dropped_deadline.increment(expired.len() as u64);
@@ -274,9 +283,27 @@ impl<B: Backend> Worker<B> {
                 let started = Instant::now();
                 self.run_batch(batch, limit);
                 self.busy_seconds.increment(started.elapsed().as_secs_f64());
+                self.ran = true;
+            } else if idle {
+                self.rest();
             }
         }
         tracing::info!(worker = self.id, "worker stopped: queue closed and drained");
+    }
+
+    /// Returns the memory of this worker's heap, and of the lone pool's threads when no worker
+    /// runs the model (the pool is then free): the server has gone idle (`super::idle`).
+    fn rest(&mut self) {
+        if std::mem::take(&mut self.ran) {
+            release_free_pages();
+        }
+        if let Some(pool) = &self.shared.lone {
+            if self.shared.busy.load(Ordering::Relaxed) == 0
+                && self.shared.lone_ran.swap(false, Ordering::Relaxed)
+            {
+                pool.broadcast(|_| release_free_pages());
+            }
+        }
     }
 
     /// Runs a batch formed under the batcher's `limit`.
@@ -378,6 +405,7 @@ impl<B: Backend> Worker<B> {
         let (result, lone) = match &shared.lone {
             Some(pool) if busy == 1 && shared.queue.is_empty() => {
                 shared.telemetry.lone_batches.increment(1);
+                shared.lone_ran.store(true, Ordering::Relaxed);
                 (pool.install(run), true)
             }
             _ => (run(), false),

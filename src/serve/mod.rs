@@ -29,6 +29,7 @@ pub mod convert;
 pub mod engine;
 pub mod error;
 pub mod health;
+pub mod idle;
 pub mod lanet_backend;
 pub mod listener;
 pub mod lru;

@@ -8,10 +8,12 @@
 //! before this pool, by the service's permits (one per thread).
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::mpsc::{self, Receiver, Sender};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
 use std::sync::{Arc, Mutex, PoisonError};
 
 use tokio::sync::oneshot;
+
+use super::idle::{release_free_pages, IDLE};
 
 type Job = Box<dyn FnOnce() + Send>;
 
@@ -72,14 +74,27 @@ impl PreparePool {
     }
 }
 
-/// One thread's loop: the next job, until the pool is dropped.
+/// One thread's loop: the next job, until the pool is dropped; after [`IDLE`] without one, the
+/// thread returns its heap's free pages (`super::idle`).
 fn run(jobs: &Mutex<Receiver<Job>>) {
+    let mut ran = false;
     loop {
-        let next = jobs.lock().unwrap_or_else(PoisonError::into_inner).recv();
+        let next = jobs
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .recv_timeout(IDLE);
         match next {
             // A job catches its own panics (`PreparePool::run`): the thread survives them.
-            Ok(job) => job(),
-            Err(_) => return,
+            Ok(job) => {
+                job();
+                ran = true;
+            }
+            Err(RecvTimeoutError::Timeout) => {
+                if std::mem::take(&mut ran) {
+                    release_free_pages();
+                }
+            }
+            Err(RecvTimeoutError::Disconnected) => return,
         }
     }
 }

@@ -139,9 +139,16 @@ impl<I> Queue<I> {
     }
 
     /// Waits for the next batch. Dead entries (client gone, or a deadline that passes within
-    /// `margin`, the time a batch takes) are removed first and reported, never computed. Returns
-    /// `None` once the queue is closed and empty.
-    pub fn pop(&self, policy: &BatchPolicy, margin: Duration) -> Option<Popped<I>> {
+    /// `margin`, the time a batch takes) are removed first and reported, never computed. With
+    /// `idle`, an empty batch (nothing dropped either) comes back once nothing was queued for that
+    /// long, so that the worker can return its memory (`super::idle`). Returns `None` once the
+    /// queue is closed and empty.
+    pub fn pop(
+        &self,
+        policy: &BatchPolicy,
+        margin: Duration,
+        idle: Option<Duration>,
+    ) -> Option<Popped<I>> {
         let mut state = self.lock();
         let mut popped = Popped {
             batch: Vec::new(),
@@ -180,11 +187,27 @@ impl<I> Queue<I> {
                 return Some(popped);
             }
             state.waiting += 1;
-            state = self
-                .changed
-                .wait(state)
-                .unwrap_or_else(PoisonError::into_inner);
+            let timed_out = match idle {
+                None => {
+                    state = self
+                        .changed
+                        .wait(state)
+                        .unwrap_or_else(PoisonError::into_inner);
+                    false
+                }
+                Some(idle) => {
+                    let (s, timeout) = self
+                        .changed
+                        .wait_timeout(state, idle)
+                        .unwrap_or_else(PoisonError::into_inner);
+                    state = s;
+                    timeout.timed_out()
+                }
+            };
             state.waiting -= 1;
+            if timed_out && state.entries.is_empty() && !state.closed {
+                return Some(popped);
+            }
         }
         // Free workers share what is queued: a batch on one worker while another idles would run
         // its scenes one after the other instead of side by side.
@@ -292,9 +315,9 @@ mod tests {
         q.close();
         let (e, _rx) = entry(10, 1);
         assert_eq!(q.push(e).err(), Some(Closed));
-        let p = q.pop(&policy(8, 100), Duration::ZERO).unwrap();
+        let p = q.pop(&policy(8, 100), Duration::ZERO, None).unwrap();
         assert_eq!(ids(&p), vec![0, 1]);
-        assert!(q.pop(&policy(8, 100), Duration::ZERO).is_none());
+        assert!(q.pop(&policy(8, 100), Duration::ZERO, None).is_none());
     }
 
     #[test]
@@ -307,10 +330,10 @@ mod tests {
             keep.push(rx);
         }
         let p = policy(2, 7);
-        assert_eq!(ids(&q.pop(&p, Duration::ZERO).unwrap()), vec![0, 1]); // max_scenes
-        assert_eq!(ids(&q.pop(&p, Duration::ZERO).unwrap()), vec![2]); // 3 + 10 > 7
-        assert_eq!(ids(&q.pop(&p, Duration::ZERO).unwrap()), vec![3]); // alone over the limit still runs
-        assert_eq!(ids(&q.pop(&p, Duration::ZERO).unwrap()), vec![4]);
+        assert_eq!(ids(&q.pop(&p, Duration::ZERO, None).unwrap()), vec![0, 1]); // max_scenes
+        assert_eq!(ids(&q.pop(&p, Duration::ZERO, None).unwrap()), vec![2]); // 3 + 10 > 7
+        assert_eq!(ids(&q.pop(&p, Duration::ZERO, None).unwrap()), vec![3]); // alone over the limit still runs
+        assert_eq!(ids(&q.pop(&p, Duration::ZERO, None).unwrap()), vec![4]);
         assert!(q.is_empty());
     }
 
@@ -325,13 +348,45 @@ mod tests {
         for e in [late, gone, live] {
             assert!(q.push(e).is_ok());
         }
-        let p = q.pop(&policy(8, 100), Duration::ZERO).unwrap();
+        let p = q.pop(&policy(8, 100), Duration::ZERO, None).unwrap();
         assert_eq!(ids(&p), vec![2]);
         assert_eq!(
             p.expired.iter().map(|e| e.input).collect::<Vec<_>>(),
             vec![0]
         );
         assert_eq!(p.cancelled, 1);
+    }
+
+    #[test]
+    fn a_pop_with_an_idle_time_comes_back_empty_once_nothing_was_queued_that_long() {
+        let q = std::sync::Arc::new(Queue::default());
+        let idle = Duration::from_millis(50);
+        let started = Instant::now();
+        let p = q.pop(&policy(8, 100), Duration::ZERO, Some(idle)).unwrap();
+        assert!(p.batch.is_empty() && p.expired.is_empty() && p.cancelled == 0);
+        assert!(started.elapsed() >= idle);
+        // A scene pushed within the idle time is popped as usual.
+        let pusher = {
+            let q = q.clone();
+            std::thread::spawn(move || {
+                std::thread::sleep(Duration::from_millis(10));
+                let (e, rx) = entry(7, 1);
+                assert!(q.push(e).is_ok());
+                rx
+            })
+        };
+        let p = q
+            .pop(
+                &policy(8, 100),
+                Duration::ZERO,
+                Some(Duration::from_secs(10)),
+            )
+            .unwrap();
+        assert_eq!(ids(&p), vec![7]);
+        drop(pusher.join().unwrap());
+        // Closed and empty: `None`, not an idle batch.
+        q.close();
+        assert!(q.pop(&policy(8, 100), Duration::ZERO, Some(idle)).is_none());
     }
 
     #[test]
@@ -344,7 +399,9 @@ mod tests {
         for e in [tight, loose] {
             assert!(q.push(e).is_ok());
         }
-        let p = q.pop(&policy(8, 100), Duration::from_secs(1)).unwrap();
+        let p = q
+            .pop(&policy(8, 100), Duration::from_secs(1), None)
+            .unwrap();
         assert_eq!(ids(&p), vec![1]);
         assert_eq!(p.expired.len(), 1);
         assert_eq!(p.expired[0].input, 0);
@@ -370,7 +427,7 @@ mod tests {
             })
         };
         let started = Instant::now();
-        let popped = q.pop(&p, Duration::ZERO).unwrap();
+        let popped = q.pop(&p, Duration::ZERO, None).unwrap();
         let _rx1 = pusher.join().unwrap();
         // The second scene joined, and the full batch left without waiting out max_wait.
         assert_eq!(ids(&popped), vec![0, 1]);
@@ -383,7 +440,7 @@ mod tests {
         let (e, _rx2) = entry(2, 1);
         assert!(q.push(e).is_ok());
         let started = Instant::now();
-        assert_eq!(ids(&q.pop(&p, Duration::ZERO).unwrap()), vec![2]);
+        assert_eq!(ids(&q.pop(&p, Duration::ZERO, None).unwrap()), vec![2]);
         assert!(
             started.elapsed() >= Duration::from_millis(250),
             "{:?}",
@@ -402,7 +459,7 @@ mod tests {
         // One free worker waits for work (it gets the second scene below).
         let other = {
             let q = q.clone();
-            std::thread::spawn(move || ids(&q.pop(&p, Duration::ZERO).unwrap()))
+            std::thread::spawn(move || ids(&q.pop(&p, Duration::ZERO, None).unwrap()))
         };
         let deadline = Instant::now() + Duration::from_secs(10);
         while q.lock().waiting < 1 {
@@ -415,7 +472,7 @@ mod tests {
             // Queued without a wake-up, so that this thread's pop sees it first.
             q.lock().entries.push_back(e);
         }
-        assert_eq!(ids(&q.pop(&p, Duration::ZERO).unwrap()), vec![0]);
+        assert_eq!(ids(&q.pop(&p, Duration::ZERO, None).unwrap()), vec![0]);
         assert!(
             started.elapsed() < Duration::from_millis(150),
             "{:?}",
@@ -434,7 +491,7 @@ mod tests {
         let consumers: Vec<_> = (0..2)
             .map(|_| {
                 let q = q.clone();
-                std::thread::spawn(move || ids(&q.pop(&p, Duration::ZERO).unwrap()))
+                std::thread::spawn(move || ids(&q.pop(&p, Duration::ZERO, None).unwrap()))
             })
             .collect();
         let deadline = Instant::now() + Duration::from_secs(10);
@@ -465,6 +522,9 @@ mod tests {
             assert!(q.push(e).is_ok());
             keep.push(rx);
         }
-        assert_eq!(ids(&q.pop(&p, Duration::ZERO).unwrap()), vec![4, 5, 6, 7]);
+        assert_eq!(
+            ids(&q.pop(&p, Duration::ZERO, None).unwrap()),
+            vec![4, 5, 6, 7]
+        );
     }
 }
