@@ -24,8 +24,8 @@
 //! single forward beside a batch of three is slowed by it, and measured there it would make batching
 //! look cheap. While a limit is unmeasured, every second phase tries the smallest such limit; every
 //! [`EXPLORE`]-th phase tries another limit than the best, in turn, so that a limit that stopped or
-//! started paying (load, scene mix) is noticed, and while batches form, single scenes (the
-//! reference) are tried every `EXPLORE / 2`-th phase too.
+//! started paying (load, scene mix) is noticed, and while batches form but pay by less than
+//! [`CLOSE`], single scenes (the reference) are tried every `EXPLORE / 2`-th phase too.
 
 use std::time::Duration;
 
@@ -40,6 +40,13 @@ pub const EXPLORE: u64 = 16;
 
 /// A limit pays when its cost per agent is below this share of single scenes'.
 pub const PAYS: f64 = 0.9;
+
+/// While the best limit's cost per agent is above this share of single scenes' (it pays, but not by
+/// much), single scenes are re-measured every `EXPLORE / 2`-th phase: a change of the load since
+/// they were measured could flip the choice. Below it batches pay too clearly for that, and phases
+/// of single scenes would only cost throughput (a backend whose batches cost what one scene does
+/// runs such a phase at a quarter of its rate, and the scenes admitted meanwhile miss deadlines).
+pub const CLOSE: f64 = 0.7;
 
 /// Weight of the newest forward of a limit: about the last ten count.
 const WEIGHT: f64 = 0.2;
@@ -95,7 +102,7 @@ impl Batcher {
             let turn = (phase / EXPLORE - 1) as usize % (max - 1);
             return (1..=max).filter(|&l| l != best).nth(turn).unwrap_or(best);
         }
-        if phase % (EXPLORE / 2) == 0 {
+        if phase % (EXPLORE / 2) == 0 && self.close(best) {
             // Single scenes, the reference every batch is judged against, are measured twice as
             // often: measured under a load that has passed, they would keep the batches forming.
             return 1;
@@ -121,6 +128,21 @@ impl Batcher {
             }
         }
         best.0
+    }
+
+    /// Whether `limit` pays against single scenes by less than [`CLOSE`] (see there).
+    fn close(&self, limit: usize) -> bool {
+        let per_agent = |l: usize| {
+            self.costs
+                .get(l - 1)
+                .copied()
+                .flatten()
+                .map(|c| c.per_agent())
+        };
+        match (per_agent(limit), per_agent(1)) {
+            (Some(cost), Some(single)) => limit > 1 && cost >= CLOSE * single,
+            _ => false,
+        }
     }
 
     /// Records the forward of a batch formed under `limit` (of `agents` agents in all) that took
@@ -282,9 +304,10 @@ mod tests {
         assert_eq!(tried, vec![2, 3, 2]);
         let single = limits.iter().filter(|&&l| l == 1).count() as u64;
         assert_eq!(single, EXPLORE * 3 - 3);
-        // Where batches of 3 are the best, the exploring phases try 1 and 2 in turn.
+        // Where batches of 3 are the best by a little (1.6 against 2 ms an agent), the exploring
+        // phases try 1 and 2 in turn.
         for _ in 0..30 {
-            b.record(3, 60, ms(60));
+            b.record(3, 60, ms(96));
         }
         let limits = phases(&mut b, EXPLORE * 2);
         let tried: Vec<usize> = limits
@@ -301,6 +324,16 @@ mod tests {
             .collect();
         let half = EXPLORE as usize / 2;
         assert_eq!(single, vec![half, 3 * half, 4 * half]);
+        // Where they pay by far (1 against 2 ms an agent), single scenes only in their turn.
+        for _ in 0..30 {
+            b.record(3, 60, ms(60));
+        }
+        let limits = phases(&mut b, EXPLORE * 2);
+        let single: Vec<usize> = (0..limits.len())
+            .filter(|&i| limits[i] == 1)
+            .map(|i| i + 1)
+            .collect();
+        assert_eq!(single, vec![2 * EXPLORE as usize]);
     }
 
     #[test]
