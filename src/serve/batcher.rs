@@ -6,7 +6,7 @@
 //! **limit** (the most scenes the next batch may hold) and keeps, for each limit, moving averages of
 //! the forward time and of the agents of the batches formed under it, whatever size the queue let
 //! them have. It forms batches only under a limit measured cheaper **per agent** than single scenes
-//! by a margin ([`PAYS`]); until then, and wherever none pays, every batch is a single scene, so the
+//! by a margin ([`PAYS`]); otherwise, and wherever none pays, every batch is a single scene, so the
 //! steady state is never worse than unbatched (the exploration below costs a few per cent of the
 //! batches at most).
 //!
@@ -22,7 +22,8 @@
 //! cheap. Limits are handed out in phases of [`PHASE`] batches, the same limit to every worker, and a
 //! forward counts only where the other workers ran batches of its limit too ([`beside_its_limit`]): a
 //! single forward beside a batch of three is slowed by it, and measured there it would make batching
-//! look cheap. While a limit is unmeasured, every second phase tries the smallest such limit; every
+//! look cheap. The first batches take the largest limit; then, while a limit is unmeasured, every
+//! second phase tries the smallest such limit; every
 //! [`EXPLORE`]-th phase tries another limit than the best, in turn, so that a limit that stopped or
 //! started paying (load, scene mix) is noticed, and while batches form but pay by less than
 //! [`CLOSE`], single scenes (the reference) are tried every `EXPLORE / 2`-th phase too.
@@ -91,6 +92,10 @@ impl Batcher {
         let phase = self.asked / PHASE + 1;
         self.asked += 1;
         let max = self.costs.len();
+        if phase == 1 || self.costs.iter().all(Option::is_none) {
+            // The first phase measures the largest limit (a burst at start-up is batched).
+            return max;
+        }
         if phase % 2 == 0 {
             if let Some(limit) = (1..=max).find(|&limit| self.costs[limit - 1].is_none()) {
                 return limit;
@@ -276,15 +281,16 @@ mod tests {
     #[test]
     fn unmeasured_limits_are_tried_every_second_phase() {
         let mut b = Batcher::new(3);
-        // Nothing measured: single scenes, and every second phase the smallest unmeasured limit.
-        assert_eq!(phases(&mut b, 2), [1, 1]);
-        b.record(1, 20, ms(40));
-        assert_eq!(phases(&mut b, 2), [1, 2]);
-        b.record(2, 40, ms(100));
-        assert_eq!(phases(&mut b, 2), [1, 3]);
+        // Nothing measured: the largest limit, until it is.
+        assert_eq!(phases(&mut b, 2), [3, 3]);
         b.record(3, 60, ms(150));
+        // Then single scenes, and every second phase the smallest unmeasured limit.
+        assert_eq!(phases(&mut b, 1), [1]);
+        b.record(1, 20, ms(40));
+        assert_eq!(phases(&mut b, 2), [2, 1]);
+        b.record(2, 40, ms(100));
         // All measured, none pays: single scenes until the first exploring phase.
-        assert_eq!(phases(&mut b, EXPLORE - 7), vec![1; EXPLORE as usize - 7]);
+        assert_eq!(phases(&mut b, EXPLORE - 6), vec![1; EXPLORE as usize - 6]);
         assert_eq!(phases(&mut b, 1), [2]);
     }
 

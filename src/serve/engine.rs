@@ -248,8 +248,9 @@ impl<B: Backend> Worker<B> {
 
     /// Pops and runs batches until the queue is closed and drained.
     fn serve(mut self) {
+        // A limit is asked for per batch: an idle wait keeps it (it is not a batch of the phase).
+        let mut limit = lock(&self.shared.batcher).limit();
         loop {
-            let limit = lock(&self.shared.batcher).limit();
             let policy = BatchPolicy {
                 max_scenes: limit,
                 ..self.shared.policy
@@ -284,6 +285,7 @@ impl<B: Backend> Worker<B> {
                 self.run_batch(batch, limit);
                 self.busy_seconds.increment(started.elapsed().as_secs_f64());
                 self.ran = true;
+                limit = lock(&self.shared.batcher).limit();
             } else if idle {
                 self.rest();
             }
