@@ -308,8 +308,10 @@ mod tests {
             .map(|(_, &l)| l)
             .collect();
         assert_eq!(tried, vec![2, 3, 2]);
+        // Single scenes but for the three exploring phases and the first (the largest limit).
+        assert_eq!(limits[0], 3);
         let single = limits.iter().filter(|&&l| l == 1).count() as u64;
-        assert_eq!(single, EXPLORE * 3 - 3);
+        assert_eq!(single, EXPLORE * 3 - 4);
         // Where batches of 3 are the best by a little (1.6 against 2 ms an agent), the exploring
         // phases try 1 and 2 in turn.
         for _ in 0..30 {
