@@ -13,11 +13,11 @@
 //!
 //! Batching and compute share a worker's thread on purpose: a batch is formed at the moment a worker
 //! becomes free, from everything that queued meanwhile (from all clients), so batches grow exactly
-//! while the workers are busy; its size is bounded by what batching measurably pays
-//! ([`Batcher`]) and by the free workers sharing the queue.
+//! while the workers are busy; its size is bounded by the batcher's limit (single scenes unless a
+//! larger limit measurably pays, [`Batcher`]) and by the free workers sharing the queue.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::Instant;
 
@@ -26,8 +26,9 @@ use metrics::Gauge;
 
 use super::admission::{Admission, Ticket};
 use super::backend::{Backend, BatchOutput, Work};
-use super::batcher::{beside_its_size, Batcher};
+use super::batcher::{beside_its_limit, Batcher};
 use super::error::ServeError;
+use super::idle::{release_free_pages, IDLE};
 use super::lru::Lru;
 use super::queue::{BatchPolicy, Done, Entry, Popped, Queue, Reply};
 use super::telemetry::Telemetry;
@@ -70,11 +71,13 @@ struct Shared<B: Backend> {
     next_batch: AtomicU64,
     /// Workers running the model now.
     busy: AtomicUsize,
-    /// The size of the batch each worker is running (0: none), so that the batcher learns a size's
-    /// cost only from forwards that ran beside batches of that size.
+    /// The limit of the batch each worker is running (0: none), so that the batcher learns a
+    /// limit's cost only from forwards that ran beside batches of that limit.
     running: Vec<AtomicUsize>,
     /// The pool of lone batches ([`EngineConfig::lone_threads`]); `None` when off.
     lone: Option<rayon::ThreadPool>,
+    /// Whether the pool of lone batches ran one since its threads last returned their memory.
+    lone_ran: AtomicBool,
 }
 
 // Every change under these locks is one call that leaves the value consistent, so a poisoned lock
@@ -90,6 +93,8 @@ struct Worker<B: Backend> {
     shared: Arc<Shared<B>>,
     /// Seconds this worker spent running the model (only grows).
     busy_seconds: Gauge,
+    /// Whether this worker ran a batch since it last returned its memory.
+    ran: bool,
 }
 
 /// The running workers of an engine.
@@ -188,6 +193,7 @@ impl<B: Backend> Engine<B> {
             busy: AtomicUsize::new(0),
             running: backends.iter().map(|_| AtomicUsize::new(0)).collect(),
             lone,
+            lone_ran: AtomicBool::new(false),
         });
         let mut threads = Vec::with_capacity(backends.len());
         for (id, backend) in backends.into_iter().enumerate() {
@@ -196,6 +202,7 @@ impl<B: Backend> Engine<B> {
                 backend,
                 shared: shared.clone(),
                 busy_seconds: telemetry.worker_busy_seconds(id),
+                ran: false,
             };
             let thread = std::thread::Builder::new()
                 .name(format!("lanet-worker-{id}"))
@@ -241,13 +248,15 @@ impl<B: Backend> Worker<B> {
 
     /// Pops and runs batches until the queue is closed and drained.
     fn serve(mut self) {
+        // A limit is asked for per batch: an idle wait keeps it (it is not a batch of the phase).
+        let mut limit = lock(&self.shared.batcher).limit();
         loop {
             let policy = BatchPolicy {
-                max_scenes: lock(&self.shared.batcher).limit(),
+                max_scenes: limit,
                 ..self.shared.policy
             };
             let margin = self.shared.admission.batch_estimate();
-            let Some(popped) = self.shared.queue.pop(&policy, margin) else {
+            let Some(popped) = self.shared.queue.pop(&policy, margin, Some(IDLE)) else {
                 break;
             };
             self.shared
@@ -259,6 +268,8 @@ impl<B: Backend> Worker<B> {
                 expired,
                 cancelled,
             } = popped;
+            // Nothing queued for `IDLE`: an empty batch, nothing dropped.
+            let idle = batch.is_empty() && expired.is_empty() && cancelled == 0;
             let telemetry = &self.shared.telemetry;
             telemetry.dropped_cancelled.increment(cancelled as u64);
             telemetry.dropped_deadline.increment(expired.len() as u64);
@@ -271,14 +282,34 @@ impl<B: Backend> Worker<B> {
             }
             if !batch.is_empty() {
                 let started = Instant::now();
-                self.run_batch(batch);
+                self.run_batch(batch, limit);
                 self.busy_seconds.increment(started.elapsed().as_secs_f64());
+                self.ran = true;
+                limit = lock(&self.shared.batcher).limit();
+            } else if idle {
+                self.rest();
             }
         }
         tracing::info!(worker = self.id, "worker stopped: queue closed and drained");
     }
 
-    fn run_batch(&mut self, batch: Vec<Entry<B::Input>>) {
+    /// Returns the memory of this worker's heap, and of the lone pool's threads when no worker
+    /// runs the model (the pool is then free): the server has gone idle (`super::idle`).
+    fn rest(&mut self) {
+        if std::mem::take(&mut self.ran) {
+            release_free_pages();
+        }
+        if let Some(pool) = &self.shared.lone {
+            if self.shared.busy.load(Ordering::Relaxed) == 0
+                && self.shared.lone_ran.swap(false, Ordering::Relaxed)
+            {
+                pool.broadcast(|_| release_free_pages());
+            }
+        }
+    }
+
+    /// Runs a batch formed under the batcher's `limit`.
+    fn run_batch(&mut self, batch: Vec<Entry<B::Input>>, limit: usize) {
         let id = self.shared.next_batch.fetch_add(1, Ordering::Relaxed);
         let scenes = batch.len();
         let agents: usize = batch.iter().map(|e| e.agents).sum();
@@ -313,7 +344,7 @@ impl<B: Backend> Worker<B> {
         let hits = waiting.iter().filter(|w| w.cache_hit).count();
         telemetry.map_cache_hits.increment(hits as u64);
         telemetry.map_cache_misses.increment((scenes - hits) as u64);
-        match self.forward(&work, agents) {
+        match self.forward(&work, agents, Some(limit)) {
             Ok((output, model_seconds)) => {
                 tracing::debug!(model_seconds, hits, "batch done");
                 self.deliver(output, waiting, started, model_seconds, agents);
@@ -331,7 +362,8 @@ impl<B: Backend> Worker<B> {
                         continue;
                     }
                     let started = Instant::now();
-                    match self.forward(std::slice::from_ref(one), agents) {
+                    // Not the limit's cost: these reruns are recorded for admission only.
+                    match self.forward(std::slice::from_ref(one), agents, None) {
                         Ok((output, seconds)) => {
                             self.deliver(output, vec![w], started, seconds, agents)
                         }
@@ -343,12 +375,14 @@ impl<B: Backend> Worker<B> {
         }
     }
 
-    /// Runs the backend on `work` (`agents` in all), counting the run; the output has one entry per
-    /// scene, and the time it took.
+    /// Runs the backend on `work` (`agents` in all), counting the run, and teaches the batcher its
+    /// cost under `limit` (the batch's, `None` for a scene rerun alone); the output has one entry
+    /// per scene, and the time it took.
     fn forward(
         &mut self,
         work: &[Work<B::Input, B::MapEncoding>],
         agents: usize,
+        limit: Option<usize>,
     ) -> Result<(BatchOutput<B::MapEncoding>, f64), Failure> {
         let scenes = work.len();
         let shared = self.shared.clone();
@@ -362,7 +396,7 @@ impl<B: Backend> Worker<B> {
             running.map(|(_, r)| r.load(Ordering::Relaxed)).collect()
         };
         if let Some(mine) = shared.running.get(id) {
-            mine.store(scenes, Ordering::Relaxed);
+            mine.store(limit.unwrap_or(0), Ordering::Relaxed);
         }
         let before = others();
         let started = Instant::now();
@@ -373,6 +407,7 @@ impl<B: Backend> Worker<B> {
         let (result, lone) = match &shared.lone {
             Some(pool) if busy == 1 && shared.queue.is_empty() => {
                 shared.telemetry.lone_batches.increment(1);
+                shared.lone_ran.store(true, Ordering::Relaxed);
                 (pool.install(run), true)
             }
             _ => (run(), false),
@@ -385,14 +420,14 @@ impl<B: Backend> Worker<B> {
         let busy = shared.busy.fetch_sub(1, Ordering::Relaxed) - 1;
         shared.telemetry.workers_busy.set(busy as f64);
         // The costs that batch sizes and admission are chosen by are those of the workers' own
-        // pools (what a batch costs under load); a lone batch is faster. A size's cost is learnt
-        // only beside batches of the same size (what it costs when every worker runs it).
+        // pools (what a batch costs under load); a lone batch is faster. A limit's cost is learnt
+        // only beside batches of the same limit (what it costs when every worker runs under it).
         if !lone {
             shared.admission.record_batch(scenes, model_seconds);
-            if beside_its_size(scenes, &before, &after) {
-                let cost = lock(&shared.batcher).record(scenes, agents, started.elapsed());
+            if let Some(limit) = limit.filter(|&l| beside_its_limit(l, &before, &after)) {
+                let cost = lock(&shared.batcher).record(limit, agents, started.elapsed());
                 if let Some(cost) = cost {
-                    let gauge = shared.telemetry.batcher_seconds_per_agent(scenes);
+                    let gauge = shared.telemetry.batcher_seconds_per_agent(limit);
                     gauge.set(cost.per_agent());
                 }
             }
