@@ -278,6 +278,16 @@ mod tests {
             .collect()
     }
 
+    /// The limits of the exploring phases (every `EXPLORE`-th) among `limits`, one per phase.
+    fn exploring(limits: &[usize]) -> Vec<usize> {
+        limits
+            .iter()
+            .skip(EXPLORE as usize - 1)
+            .step_by(EXPLORE as usize)
+            .copied()
+            .collect()
+    }
+
     #[test]
     fn unmeasured_limits_are_tried_every_second_phase() {
         let mut b = Batcher::new(3);
@@ -301,13 +311,7 @@ mod tests {
             b.record(limit, 20 * limit, ms(cost));
         }
         let limits = phases(&mut b, EXPLORE * 3);
-        let tried: Vec<usize> = limits
-            .iter()
-            .enumerate()
-            .filter(|(i, _)| (*i as u64 + 1) % EXPLORE == 0)
-            .map(|(_, &l)| l)
-            .collect();
-        assert_eq!(tried, vec![2, 3, 2]);
+        assert_eq!(exploring(&limits), [2, 3, 2]);
         // Single scenes but for the three exploring phases and the first (the largest limit).
         assert_eq!(limits[0], 3);
         let single = limits.iter().filter(|&&l| l == 1).count() as u64;
@@ -318,13 +322,7 @@ mod tests {
             b.record(3, 60, ms(96));
         }
         let limits = phases(&mut b, EXPLORE * 2);
-        let tried: Vec<usize> = limits
-            .iter()
-            .enumerate()
-            .filter(|(i, _)| (*i as u64 + 1) % EXPLORE == 0)
-            .map(|(_, &l)| l)
-            .collect();
-        assert_eq!(tried, vec![2, 1]);
+        assert_eq!(exploring(&limits), [2, 1]);
         // And single scenes, the reference, every `EXPLORE / 2`-th phase besides.
         let single: Vec<usize> = (0..limits.len())
             .filter(|&i| limits[i] == 1)
