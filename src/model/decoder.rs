@@ -666,6 +666,7 @@ impl DecoderOutput {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kernels::testing::max_abs_diff;
 
     /// The inference prefix sum against candle's `cumsum` (what training runs), along a middle
     /// and the last dimension, and exactly the step-order sums.
@@ -677,16 +678,11 @@ mod tests {
             let ours = cumsum(&x, 1, Mode::Inference).unwrap();
             let theirs = x.cumsum(1).unwrap();
             assert_eq!(ours.dims(), theirs.dims());
-            let diff = (ours - &theirs)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .map(|m| m.to_scalar::<f32>().unwrap())
-                .unwrap_or(0.0);
-            assert!(diff < 1e-4, "{shape:?}: differs by {diff}");
+            // An empty tensor has no maximum: its shape is all there is to compare.
+            if x.elem_count() > 0 {
+                let diff = max_abs_diff(&ours, &theirs);
+                assert!(diff < 1e-4, "{shape:?}: differs by {diff}");
+            }
         }
         let x = Tensor::new(&[[1f32, 10.0], [2.0, 20.0], [3.0, 30.0]], &dev).unwrap();
         let y = cumsum(&x.unsqueeze(0).unwrap(), 1, Mode::Inference).unwrap();
