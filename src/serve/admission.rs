@@ -8,16 +8,27 @@
 //! be answered comes from measured costs, each a moving average: prepare seconds per scene, model
 //! seconds per scene (batch time over batch size, so batching's saving is in it), model seconds
 //! per batch, and the estimate's own error on the scenes answered (what the model leaves out: thread
-//! scheduling on a busy machine, building and sending the answer).
+//! scheduling on a busy machine, building and sending the answer); a scene is admitted when that
+//! estimate plus a margin for its spread ([`SPREADS`]) meets its deadline. Once the batcher has
+//! measured the limits it will hand out next, the model's part follows its plan instead of the
+//! averages ([`Batcher::schedule`]): a phase of a smaller limit passes fewer scenes a second than
+//! the average, and scenes admitted by the average miss their deadlines in it.
 
-use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
+use std::sync::{Arc, Mutex, MutexGuard, OnceLock, PoisonError};
 use std::time::{Duration, Instant};
 
+use super::batcher::{Batcher, Planned};
 use super::error::ServeError;
 use metrics::Gauge;
 
 /// Weight of the newest sample in each moving average: about the last ten samples count.
 const WEIGHT: f64 = 0.2;
+
+/// A scene is admitted only if its estimate, plus this many times the estimate's recent spread
+/// (the mean absolute deviation of its error), meets the deadline. The estimate is an average: a
+/// scene admitted right at its deadline misses it about half the time, and under overload that
+/// is where the queue's last scenes are. Three deviations cover about 99 % of a normal error.
+const SPREADS: f64 = 3.0;
 
 /// What admission bounds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -63,8 +74,20 @@ struct State {
     batch_seconds: Ewma,
     /// Answered minus estimated seconds, over the scenes answered.
     error_seconds: SignedEwma,
+    /// How far from `error_seconds` those samples lie (the mean absolute deviation).
+    error_spread: Ewma,
     /// Model workers running batches side by side (at least 1).
     workers: usize,
+    /// The batch each worker is running, by worker.
+    in_model: Vec<Option<InModel>>,
+}
+
+/// A batch in the model: its scenes are held but no longer wait for a batch, and its worker is
+/// free again when it ends.
+#[derive(Clone, Copy, Debug)]
+struct InModel {
+    scenes: usize,
+    ends: Instant,
 }
 
 /// A moving average of samples of either sign; 0 before the first.
@@ -110,6 +133,8 @@ impl Refusal {
 pub struct Admission {
     limits: AdmissionLimits,
     state: Mutex<State>,
+    /// The engine's batcher, once it runs (its lock is taken under the state's, never the reverse).
+    batcher: OnceLock<Arc<Mutex<Batcher>>>,
     /// Report the held scenes and bytes at every change.
     held_scenes: Gauge,
     held_bytes: Gauge,
@@ -180,11 +205,20 @@ impl Admission {
                 scene_seconds: Ewma::default(),
                 batch_seconds: Ewma::default(),
                 error_seconds: SignedEwma::default(),
+                error_spread: Ewma::default(),
                 workers: 1,
+                in_model: vec![None],
             }),
+            batcher: OnceLock::new(),
             held_scenes,
             held_bytes,
         })
+    }
+
+    /// Estimates follow `batcher`'s plan from now on (the engine says so once, when it starts).
+    pub fn follow(&self, batcher: Arc<Mutex<Batcher>>) {
+        // A second engine on one admission would be a wiring error; the first plan stays.
+        let _ = self.batcher.set(batcher);
     }
 
     pub fn limits(&self) -> AdmissionLimits {
@@ -193,7 +227,30 @@ impl Admission {
 
     /// How many model workers run batches side by side (the engine says once it has started them).
     pub fn set_workers(&self, workers: usize) {
-        self.lock().workers = workers.max(1);
+        let mut s = self.lock();
+        s.workers = workers.max(1);
+        s.in_model = vec![None; s.workers];
+    }
+
+    /// Worker `worker` starts a batch of `scenes` formed under `limit`.
+    pub fn batch_started(&self, worker: usize, scenes: usize, limit: usize) {
+        let mut s = self.lock();
+        let planned = self.batcher.get().and_then(|batcher| {
+            let batcher = batcher.lock().unwrap_or_else(PoisonError::into_inner);
+            batcher.expected_seconds(limit, scenes)
+        });
+        let seconds = planned.unwrap_or(s.batch_seconds.get());
+        let ends = Instant::now() + Duration::try_from_secs_f64(seconds).unwrap_or_default();
+        if let Some(slot) = s.in_model.get_mut(worker) {
+            *slot = Some(InModel { scenes, ends });
+        }
+    }
+
+    /// Worker `worker`'s batch has ended (answered, or failed).
+    pub fn batch_ended(&self, worker: usize) {
+        if let Some(slot) = self.lock().in_model.get_mut(worker) {
+            *slot = None;
+        }
     }
 
     // Every change under the lock is a few integer updates that cannot panic half-way, so a
@@ -274,7 +331,9 @@ impl Admission {
                 )),
             ));
         }
-        let estimate = self.estimate(s);
+        // What the refusal is judged by: the estimate with its margin.
+        let margin = SPREADS * s.error_spread.get();
+        let estimate = self.estimate(s) + Duration::try_from_secs_f64(margin).unwrap_or_default();
         if let Some(deadline) = deadline {
             let left = deadline.saturating_duration_since(now);
             if estimate > left && s.scenes == 0 {
@@ -309,12 +368,31 @@ impl Admission {
 
     /// When a scene admitted now would be answered: its prepare (after those ahead of it in the
     /// prepare pool) runs while the workers work through the scenes ahead of it side by side, then
-    /// its batch runs.
+    /// its batch runs. The model's part is the batcher's plan where it has one, else the averages.
     fn estimate(&self, s: &State) -> Duration {
         let rounds = 1 + s.preparing / self.limits.prepare_workers;
         let prepared = s.prepare_seconds.get() * rounds as f64;
-        let ahead = s.scene_seconds.get() * s.scenes as f64 / s.workers as f64;
-        let seconds = prepared.max(ahead) + s.batch_seconds.get() + s.error_seconds.get();
+        let planned = self.batcher.get().and_then(|batcher| {
+            // The batches in the model hold their workers until they end; the scenes in them
+            // wait for no batch.
+            let now = Instant::now();
+            let in_model = s.in_model.iter().flatten();
+            let running: usize = in_model.clone().map(|b| b.scenes).sum();
+            let busy: Vec<f64> = (s.in_model.iter())
+                .map(|b| b.map_or(0.0, |b| b.ends.saturating_duration_since(now).as_secs_f64()))
+                .collect();
+            let waiting = s.scenes.saturating_sub(running);
+            let batcher = batcher.lock().unwrap_or_else(PoisonError::into_inner);
+            batcher.schedule(waiting + 1, &busy)
+        });
+        let Planned { start, end } = planned.unwrap_or_else(|| {
+            let ahead = s.scene_seconds.get() * s.scenes as f64 / s.workers as f64;
+            Planned {
+                start: ahead,
+                end: ahead + s.batch_seconds.get(),
+            }
+        });
+        let seconds = prepared.max(start) + (end - start) + s.error_seconds.get();
         Duration::try_from_secs_f64(seconds.max(0.0)).unwrap_or(Duration::MAX)
     }
 
@@ -367,7 +445,10 @@ impl Admission {
     /// Records that a scene admitted at `admitted` with `estimate` was answered now.
     pub fn answered(&self, admitted: Instant, estimate: Duration) {
         let error = admitted.elapsed().as_secs_f64() - estimate.as_secs_f64();
-        self.lock().error_seconds.record(error);
+        let mut s = self.lock();
+        let spread = (error - s.error_seconds.get()).abs();
+        s.error_spread.record(spread);
+        s.error_seconds.record(error);
     }
 
     /// The measured time of one model batch (0 before the first).
@@ -497,6 +578,59 @@ mod tests {
         let t = a.admit(1, None).unwrap();
         let ms = t.estimate.as_secs_f64() * 1e3;
         assert!((59.0..70.0).contains(&ms), "{ms} ms");
+    }
+
+    #[test]
+    fn admission_keeps_a_margin_for_the_spread_of_its_error() {
+        let a = admission(64, usize::MAX);
+        a.record_batch(1, 0.01);
+        let due = || Some(Instant::now() + Duration::from_millis(50));
+        assert!(a.admit(1, due()).is_ok());
+        // Answers 20 ms early and 20 ms late in turn: right on average, 20 ms off each time.
+        for i in 0..40 {
+            let (ago, estimate) = if i % 2 == 0 { (30, 10) } else { (0, 20) };
+            a.answered(
+                Instant::now() - Duration::from_millis(ago),
+                Duration::from_millis(estimate),
+            );
+        }
+        // The estimate alone (about 10 ms) meets a 50 ms deadline; with three spreads it does not.
+        let t = a.admit(1, None).unwrap();
+        assert!(t.estimate < Duration::from_millis(20), "{:?}", t.estimate);
+        drop(t);
+        let (why, _) = refusal(a.admit(1, due()));
+        assert_eq!(why, Refusal::Deadline);
+        // Steady answers again: the margin shrinks and the same deadline is met.
+        for _ in 0..40 {
+            a.answered(
+                Instant::now() - Duration::from_millis(10),
+                Duration::from_millis(10),
+            );
+        }
+        assert!(a.admit(1, due()).is_ok());
+    }
+
+    #[test]
+    fn the_estimate_follows_the_batchers_plan_and_the_batches_in_the_model() {
+        let a = admission(64, usize::MAX);
+        let batcher = Arc::new(Mutex::new(
+            super::super::batcher::tests::before_an_exploring_phase(),
+        ));
+        a.follow(batcher);
+        // Twelve held, none in the model: this scene is the 13th, after four pairs and the four
+        // single scenes of the exploring phase (batcher tests): 320 ms, and its own pair, 360 ms.
+        let held: Vec<Ticket> = (0..12).map(|_| a.admit(1, None).unwrap()).collect();
+        let ms = |d: Duration| d.as_secs_f64() * 1e3;
+        assert!((ms(a.estimate(&a.lock())) - 360.0).abs() < 1e-6);
+        let (why, _) = refusal(a.admit(1, Some(Instant::now() + Duration::from_millis(300))));
+        assert_eq!(why, Refusal::Deadline);
+        // Two of them in a pair in the model (40 ms): ten wait, this scene is the 11th of the
+        // plan, in the third single of the exploring phase, after the pair in the model.
+        a.batch_started(0, 2, 2);
+        let estimate = ms(a.estimate(&a.lock()));
+        assert!((estimate - 320.0).abs() < 1.0, "{estimate} ms");
+        a.batch_ended(0);
+        drop(held);
     }
 
     #[test]

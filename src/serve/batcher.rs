@@ -57,6 +57,8 @@ const WEIGHT: f64 = 0.2;
 pub struct Cost {
     /// Forward seconds.
     pub seconds: f64,
+    /// Scenes in the batch.
+    pub scenes: f64,
     /// Agents in the batch.
     pub agents: f64,
 }
@@ -66,6 +68,20 @@ impl Cost {
     pub fn per_agent(&self) -> f64 {
         self.seconds / self.agents.max(1.0)
     }
+
+    /// The expected forward of a batch of `scenes` under this limit: the average batch's, scaled up
+    /// for a fuller one. Never less: a batch's fixed costs do not shrink with it, and an estimate
+    /// too low admits scenes that then miss their deadlines.
+    fn batch_seconds(&self, scenes: usize) -> f64 {
+        self.seconds * (scenes as f64 / self.scenes.max(1.0)).max(1.0)
+    }
+}
+
+/// When a scene's batch is expected to start and to end, in seconds from now.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Planned {
+    pub start: f64,
+    pub end: f64,
 }
 
 /// The batch-limit chooser of one engine (shared by its workers).
@@ -89,8 +105,14 @@ impl Batcher {
     /// The most scenes the next batch may hold; the forward of the batch formed under it is
     /// [`record`](Batcher::record)ed under this limit.
     pub fn limit(&mut self) -> usize {
-        let phase = self.asked / PHASE + 1;
+        let limit = self.limit_at(self.asked);
         self.asked += 1;
+        limit
+    }
+
+    /// The limit handed out as the `asked`-th (from 0), with the costs measured now.
+    fn limit_at(&self, asked: u64) -> usize {
+        let phase = asked / PHASE + 1;
         let max = self.costs.len();
         if phase == 1 || self.costs.iter().all(Option::is_none) {
             // The first phase measures the largest limit (a burst at start-up is batched).
@@ -150,18 +172,74 @@ impl Batcher {
         }
     }
 
-    /// Records the forward of a batch formed under `limit` (of `agents` agents in all) that took
-    /// `elapsed`; returns that limit's updated averages (`None` for a limit beyond the batcher's).
+    /// When the `nth` scene from now (1: the first in line) is expected to go through the model: the
+    /// batches ahead of it follow the limits [`limit`](Batcher::limit) will hand out next, each
+    /// taking as many scenes as its limit allows and costing what its limit measured, on workers
+    /// side by side that are free `busy` seconds from now (one entry a worker). `None` while a limit
+    /// on the way is unmeasured.
+    ///
+    /// Admission's estimate follows this plan rather than the average cost per scene: under
+    /// overload the queue holds just what the deadlines allow, and a phase of a smaller limit (the
+    /// exploration) passes fewer scenes per second than the average says; scenes admitted by the
+    /// average then miss their deadlines in it.
+    pub fn schedule(&self, nth: usize, busy: &[f64]) -> Option<Planned> {
+        let mut free = if busy.is_empty() {
+            vec![0.0]
+        } else {
+            busy.to_vec()
+        };
+        let mut left = nth.max(1);
+        let mut asked = self.asked;
+        loop {
+            let limit = self.limit_at(asked);
+            asked += 1;
+            let scenes = limit.min(left);
+            let seconds = self.expected_seconds(limit, scenes)?;
+            // The worker free first takes the next batch.
+            let (worker, start) = free
+                .iter()
+                .copied()
+                .enumerate()
+                .min_by(|a, b| a.1.total_cmp(&b.1))
+                .unwrap_or((0, 0.0));
+            let end = start + seconds;
+            free[worker] = end;
+            left -= scenes;
+            if left == 0 {
+                return Some(Planned { start, end });
+            }
+        }
+    }
+
+    /// The expected forward of a batch of `scenes` formed under `limit`, once that limit is measured.
+    pub fn expected_seconds(&self, limit: usize, scenes: usize) -> Option<f64> {
+        let cost = limit.checked_sub(1).and_then(|i| self.costs.get(i))?;
+        cost.map(|c| c.batch_seconds(scenes))
+    }
+
+    /// Records the forward of a batch formed under `limit` (of `scenes` scenes and `agents` agents
+    /// in all) that took `elapsed`; returns that limit's updated averages (`None` for a limit beyond the batcher's).
     /// Only forwards that ran beside batches of their own limit (or alone) should be recorded
     /// ([`beside_its_limit`]).
-    pub fn record(&mut self, limit: usize, agents: usize, elapsed: Duration) -> Option<Cost> {
+    pub fn record(
+        &mut self,
+        limit: usize,
+        scenes: usize,
+        agents: usize,
+        elapsed: Duration,
+    ) -> Option<Cost> {
         let seconds = elapsed.as_secs_f64();
-        let agents = agents as f64;
+        let (scenes, agents) = (scenes as f64, agents as f64);
         let slot = limit.checked_sub(1).and_then(|i| self.costs.get_mut(i))?;
         let cost = match *slot {
-            None => Cost { seconds, agents },
+            None => Cost {
+                seconds,
+                scenes,
+                agents,
+            },
             Some(mean) => Cost {
                 seconds: mean.seconds + WEIGHT * (seconds - mean.seconds),
+                scenes: mean.scenes + WEIGHT * (scenes - mean.scenes),
                 agents: mean.agents + WEIGHT * (agents - mean.agents),
             },
         };
@@ -186,7 +264,7 @@ pub fn beside_its_limit(limit: usize, before: &[usize], after: &[usize]) -> bool
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     fn ms(n: u64) -> Duration {
@@ -204,19 +282,19 @@ mod tests {
         // Batching pays: 4 scenes in 60 ms against 40 ms alone.
         let mut b = Batcher::new(4);
         for (limit, cost) in [(1, 40), (2, 60), (3, 70), (4, 60)] {
-            b.record(limit, 20 * limit, ms(cost));
+            b.record(limit, limit, 20 * limit, ms(cost));
         }
         assert_eq!(b.best(), 4);
         // Batching does not pay: every batch costs more than its scenes alone.
         let mut b = Batcher::new(4);
         for (limit, cost) in [(1, 40), (2, 90), (3, 130), (4, 170)] {
-            b.record(limit, 20 * limit, ms(cost));
+            b.record(limit, limit, 20 * limit, ms(cost));
         }
         assert_eq!(b.best(), 1);
         // Only 2 pays.
         let mut b = Batcher::new(4);
         for (limit, cost) in [(1, 40), (2, 50), (3, 130), (4, 170)] {
-            b.record(limit, 20 * limit, ms(cost));
+            b.record(limit, limit, 20 * limit, ms(cost));
         }
         assert_eq!(b.best(), 2);
     }
@@ -227,19 +305,19 @@ mod tests {
         // small ones (60 agents, 133 ms): per scene the batch looks cheap (44 against 116 ms), per
         // agent it costs 2.2 against 1.1 ms: alone.
         let mut b = Batcher::new(3);
-        b.record(1, 104, ms(116));
-        b.record(2, 40, ms(90));
-        b.record(3, 60, ms(133));
+        b.record(1, 1, 104, ms(116));
+        b.record(2, 2, 40, ms(90));
+        b.record(3, 3, 60, ms(133));
         assert_eq!(b.best(), 1);
         // The moving averages count agents too: singles of 20 agents at 40 ms (2 ms an agent)
         // make the batches of three (2.2 ms an agent) no better: still alone.
         for _ in 0..30 {
-            b.record(1, 20, ms(40));
+            b.record(1, 1, 20, ms(40));
         }
         assert_eq!(b.best(), 1);
         // Where three scenes of 20 agents cost 80 ms (1.3 ms an agent) they pay.
         for _ in 0..30 {
-            b.record(3, 60, ms(80));
+            b.record(3, 3, 60, ms(80));
         }
         assert_eq!(b.best(), 3);
         let single = b.costs()[0].expect("measured");
@@ -250,19 +328,19 @@ mod tests {
     fn a_measured_batch_must_pay_by_a_margin() {
         let mut b = Batcher::new(4);
         // Before single scenes are measured nothing is known to pay.
-        b.record(2, 40, ms(40));
+        b.record(2, 2, 40, ms(40));
         assert_eq!(b.best(), 1);
-        b.record(1, 20, ms(40));
+        b.record(1, 1, 20, ms(40));
         // Pairs at 20 ms a scene against 40 alone: they pay.
         assert_eq!(b.best(), 2);
         let mut close = Batcher::new(2);
-        close.record(1, 20, ms(40));
+        close.record(1, 1, 20, ms(40));
         // 38 ms a scene in pairs is cheaper, but not by 10 %: still alone.
-        close.record(2, 40, ms(76));
+        close.record(2, 2, 40, ms(76));
         assert_eq!(close.best(), 1);
         // Pairs got dear (the moving average follows): alone.
         for _ in 0..30 {
-            b.record(2, 40, ms(100));
+            b.record(2, 2, 40, ms(100));
         }
         assert_eq!(b.best(), 1);
     }
@@ -293,12 +371,12 @@ mod tests {
         let mut b = Batcher::new(3);
         // Nothing measured: the largest limit, until it is.
         assert_eq!(phases(&mut b, 2), [3, 3]);
-        b.record(3, 60, ms(150));
+        b.record(3, 3, 60, ms(150));
         // Then single scenes, and every second phase the smallest unmeasured limit.
         assert_eq!(phases(&mut b, 1), [1]);
-        b.record(1, 20, ms(40));
+        b.record(1, 1, 20, ms(40));
         assert_eq!(phases(&mut b, 2), [2, 1]);
-        b.record(2, 40, ms(100));
+        b.record(2, 2, 40, ms(100));
         // All measured, none pays: single scenes until the first exploring phase.
         assert_eq!(phases(&mut b, EXPLORE - 6), vec![1; EXPLORE as usize - 6]);
         assert_eq!(phases(&mut b, 1), [2]);
@@ -308,7 +386,7 @@ mod tests {
     fn every_explore_th_phase_tries_another_limit_in_turn() {
         let mut b = Batcher::new(3);
         for (limit, cost) in [(1, 40), (2, 100), (3, 150)] {
-            b.record(limit, 20 * limit, ms(cost));
+            b.record(limit, limit, 20 * limit, ms(cost));
         }
         let limits = phases(&mut b, EXPLORE * 3);
         assert_eq!(exploring(&limits), [2, 3, 2]);
@@ -319,7 +397,7 @@ mod tests {
         // Where batches of 3 are the best by a little (1.6 against 2 ms an agent), the exploring
         // phases try 1 and 2 in turn.
         for _ in 0..30 {
-            b.record(3, 60, ms(96));
+            b.record(3, 3, 60, ms(96));
         }
         let limits = phases(&mut b, EXPLORE * 2);
         assert_eq!(exploring(&limits), [2, 1]);
@@ -332,7 +410,7 @@ mod tests {
         assert_eq!(single, vec![half, 3 * half, 4 * half]);
         // Where they pay by far (1 against 2 ms an agent), single scenes only in their turn.
         for _ in 0..30 {
-            b.record(3, 60, ms(60));
+            b.record(3, 3, 60, ms(60));
         }
         let limits = phases(&mut b, EXPLORE * 2);
         let single: Vec<usize> = (0..limits.len())
@@ -340,6 +418,53 @@ mod tests {
             .map(|i| i + 1)
             .collect();
         assert_eq!(single, vec![2 * EXPLORE as usize]);
+    }
+
+    /// Pairs at 40 ms (best), single scenes at 40 ms; asked up to the start of phase 15, so that
+    /// phase 15 runs pairs, the exploring phase 16 single scenes and phase 17 pairs again.
+    pub(crate) fn before_an_exploring_phase() -> Batcher {
+        let mut b = Batcher::new(2);
+        b.record(1, 1, 20, ms(40));
+        b.record(2, 2, 40, ms(40));
+        for _ in 0..(EXPLORE - 2) * PHASE {
+            b.limit();
+        }
+        assert_eq!(b.limit_at(b.asked + 3), 2);
+        assert_eq!(b.limit_at(b.asked + 4), 1);
+        b
+    }
+
+    fn assert_planned(planned: Option<Planned>, start: f64, end: f64) {
+        let p = planned.expect("every limit measured");
+        assert!(
+            (p.start - start).abs() < 1e-9 && (p.end - end).abs() < 1e-9,
+            "{p:?}, not {start}..{end}"
+        );
+    }
+
+    #[test]
+    fn the_schedule_follows_the_limits_planned_next() {
+        let b = before_an_exploring_phase();
+        // Four pairs: the 8th scene is in the 4th batch.
+        assert_planned(b.schedule(8, &[0.0]), 0.12, 0.16);
+        // Then the exploring phase passes one scene a batch: the 12th ends 160 ms later, where the
+        // average of pairs (20 ms a scene) would say 80.
+        assert_planned(b.schedule(12, &[0.0]), 0.28, 0.32);
+        assert_planned(b.schedule(13, &[0.0]), 0.32, 0.36);
+        // A worker busy for 30 ms more delays it all.
+        assert_planned(b.schedule(13, &[0.03]), 0.35, 0.39);
+        // Two workers take the batches in turn, each when it is free.
+        assert_planned(b.schedule(3, &[0.0, 0.02]), 0.02, 0.06);
+        assert_planned(b.schedule(5, &[0.0, 0.02]), 0.04, 0.08);
+        // A batch fuller than its limit's average costs more, never less.
+        let mut partial = Batcher::new(2);
+        partial.record(2, 1, 20, ms(30));
+        assert_eq!(partial.expected_seconds(2, 1), Some(0.03));
+        assert_eq!(partial.expected_seconds(2, 2), Some(0.06));
+        // Nothing is planned through an unmeasured limit (the first phase takes the largest).
+        let mut unmeasured = Batcher::new(3);
+        unmeasured.record(1, 1, 20, ms(40));
+        assert_eq!(unmeasured.schedule(1, &[0.0]), None);
     }
 
     #[test]
@@ -369,7 +494,7 @@ mod tests {
                 let size = limit.min(queued);
                 let agents = 20 * size;
                 let seconds = per_agent_ms(size) * agents as f64 / 1e3;
-                b.record(limit, agents, Duration::from_secs_f64(seconds));
+                b.record(limit, size, agents, Duration::from_secs_f64(seconds));
                 size
             })
             .collect()

@@ -64,7 +64,8 @@ struct Shared<B: Backend> {
     /// batch takes (a scene that would miss its deadline by then is not computed).
     admission: Arc<Admission>,
     policy: BatchPolicy,
-    batcher: Mutex<Batcher>,
+    /// Shared with admission, whose estimates follow its plan.
+    batcher: Arc<Mutex<Batcher>>,
     /// Map encodings by map content hash.
     cache: Mutex<Lru<String, B::MapEncoding>>,
     telemetry: Arc<Telemetry>,
@@ -182,11 +183,13 @@ impl<B: Backend> Engine<B> {
         } else {
             None
         };
+        let batcher = Arc::new(Mutex::new(Batcher::new(config.policy.max_scenes)));
+        admission.follow(batcher.clone());
         let shared = Arc::new(Shared {
             queue,
             admission,
             policy: config.policy,
-            batcher: Mutex::new(Batcher::new(config.policy.max_scenes)),
+            batcher,
             cache: Mutex::new(Lru::new(config.cache_capacity)),
             telemetry: telemetry.clone(),
             next_batch: AtomicU64::new(0),
@@ -342,6 +345,7 @@ impl<B: Backend> Worker<B> {
         }
         drop(cache);
         let hits = waiting.iter().filter(|w| w.cache_hit).count();
+        self.shared.admission.batch_started(self.id, scenes, limit);
         telemetry.map_cache_hits.increment(hits as u64);
         telemetry.map_cache_misses.increment((scenes - hits) as u64);
         match self.forward(&work, agents, Some(limit)) {
@@ -373,6 +377,7 @@ impl<B: Backend> Worker<B> {
             }
             Err(failure) => failure.fail(waiting),
         }
+        self.shared.admission.batch_ended(self.id);
     }
 
     /// Runs the backend on `work` (`agents` in all), counting the run, and teaches the batcher its
@@ -425,7 +430,7 @@ impl<B: Backend> Worker<B> {
         if !lone {
             shared.admission.record_batch(scenes, model_seconds);
             if let Some(limit) = limit.filter(|&l| beside_its_limit(l, &before, &after)) {
-                let cost = lock(&shared.batcher).record(limit, agents, started.elapsed());
+                let cost = lock(&shared.batcher).record(limit, scenes, agents, started.elapsed());
                 if let Some(cost) = cost {
                     let gauge = shared.telemetry.batcher_seconds_per_agent(limit);
                     gauge.set(cost.per_agent());
