@@ -201,10 +201,18 @@ pub fn set_caip_theta(tensors: &mut HashMap<String, Tensor>, theta: f32) -> Resu
 
 /// A freshly initialised model whose parameters live in `varmap` (for training), with the
 /// reference initialisation: xavier-uniform Linear weights, zero biases, N(0, 0.02²) embeddings and
-/// frequencies, LayerNorm 1/0, GRU recurrent weights orthogonal per gate block (seeded by `seed`).
+/// frequencies, LayerNorm 1/0, GRU recurrent weights orthogonal per gate block. Every value is
+/// drawn from `seed` and the parameter's name ([`Seeded`]): the same seed gives the same model, bit
+/// for bit, on every run.
 pub fn init(cfg: &Config, varmap: &VarMap, dev: &Device, seed: u64) -> Result<LaNet> {
-    let model = LaNet::new(cfg, VarBuilder::from_varmap(varmap, DType::F32, dev))?;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let seeded = Seeded {
+        varmap: varmap.clone(),
+        seed,
+    };
+    let model = LaNet::new(
+        cfg,
+        VarBuilder::from_backend(Box::new(seeded), DType::F32, dev.clone()),
+    )?;
     let data = varmap
         .data()
         .lock()
@@ -212,6 +220,7 @@ pub fn init(cfg: &Config, varmap: &VarMap, dev: &Device, seed: u64) -> Result<La
     for (name, var) in data.iter() {
         if name.ends_with(Gru::RECURRENT_WEIGHT) {
             let (rows, cols) = var.dims2()?;
+            let mut rng = generator(seed, name);
             let mut blocks = Vec::with_capacity(rows * cols);
             for _ in 0..rows / cols {
                 blocks.extend(orthogonal(cols, &mut rng));
@@ -220,6 +229,94 @@ pub fn init(cfg: &Config, varmap: &VarMap, dev: &Device, seed: u64) -> Result<La
         }
     }
     Ok(model)
+}
+
+/// The variables of a [`VarMap`], each created on first use with values drawn by its `Init` from a
+/// generator seeded by `seed` and the variable's name. candle's own `Init` draws from the CPU's
+/// thread generator, which cannot be seeded (`Device::set_seed` fails on the CPU): a model
+/// initialised through it differed on every run whatever the seed said, so a training run could
+/// not be repeated and a test on a "seeded" random model saw a different model each time. Seeded
+/// by name, a variable does not depend on the order the model creates them in.
+struct Seeded {
+    varmap: VarMap,
+    seed: u64,
+}
+
+impl SimpleBackend for Seeded {
+    fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> Result<Tensor> {
+        let mut data = self
+            .varmap
+            .data()
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("varmap lock poisoned".into()))?;
+        if let Some(var) = data.get(name) {
+            if var.shape() != &s {
+                candle_core::bail!("shape mismatch on {name}: {s:?} <> {:?}", var.shape());
+            }
+            return Ok(var.as_tensor().clone());
+        }
+        let values = draw(&s, h, &mut generator(self.seed, name))?;
+        let tensor = Tensor::from_vec(values, s, dev)?.to_dtype(dtype)?;
+        let var = candle_core::Var::from_tensor(&tensor)?;
+        let tensor = var.as_tensor().clone();
+        data.insert(name.to_string(), var);
+        Ok(tensor)
+    }
+
+    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> Result<Tensor> {
+        candle_core::bail!("{name}: a fresh model's variables need a shape and an init")
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.varmap
+            .data()
+            .lock()
+            .is_ok_and(|data| data.contains_key(name))
+    }
+}
+
+/// The generator of the variable `name` under `seed` (FNV-1a of the name, mixed with the seed).
+fn generator(seed: u64, name: &str) -> rand_chacha::ChaCha8Rng {
+    let hash = name.bytes().fold(0xcbf2_9ce4_8422_2325_u64, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3)
+    });
+    rand_chacha::ChaCha8Rng::seed_from_u64(hash ^ seed.wrapping_mul(0x9e37_79b9_7f4a_7c15))
+}
+
+/// `shape`'s values as `init` distributes them (candle's `Init::var`, drawn from `rng`).
+fn draw(shape: &Shape, init: Init, rng: &mut rand_chacha::ChaCha8Rng) -> Result<Vec<f32>> {
+    let n = shape.elem_count();
+    let uniform = |lo: f64, up: f64, rng: &mut rand_chacha::ChaCha8Rng| -> Result<Vec<f32>> {
+        let dist = rand::distr::Uniform::new(lo, up).map_err(candle_core::Error::wrap)?;
+        Ok((0..n).map(|_| dist.sample(rng) as f32).collect())
+    };
+    let normal = |mean: f64, std: f64, rng: &mut rand_chacha::ChaCha8Rng| -> Vec<f32> {
+        (0..n)
+            .map(|_| {
+                let z: f64 = StandardNormal.sample(rng);
+                (mean + std * z) as f32
+            })
+            .collect()
+    };
+    match init {
+        Init::Const(v) => Ok(vec![v as f32; n]),
+        Init::Uniform { lo, up } => uniform(lo, up, rng),
+        Init::Randn { mean, stdev } => Ok(normal(mean, stdev, rng)),
+        Init::Kaiming {
+            dist,
+            fan,
+            non_linearity,
+        } => {
+            let std = non_linearity.gain() / (fan.for_shape(shape) as f64).sqrt();
+            match dist {
+                candle_nn::init::NormalOrUniform::Uniform => {
+                    let bound = 3f64.sqrt() * std;
+                    uniform(-bound, bound, rng)
+                }
+                candle_nn::init::NormalOrUniform::Normal => Ok(normal(0.0, std, rng)),
+            }
+        }
+    }
 }
 
 /// An inference copy of a model whose parameters live in `varmap`: plain (detached) tensors sharing
@@ -268,5 +365,46 @@ pub fn count_parameters(varmap: &VarMap, prefix: &str) -> usize {
             .sum(),
         // A poisoned lock means a panic elsewhere already; report nothing rather than panic again.
         Err(_) => 0,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn values(seed: u64) -> Vec<(String, Vec<f32>)> {
+        let varmap = VarMap::new();
+        init(&Config::small(), &varmap, &Device::Cpu, seed).unwrap();
+        let data = varmap.data().lock().unwrap();
+        let mut out: Vec<(String, Vec<f32>)> = data
+            .iter()
+            .map(|(name, var)| {
+                let flat = var.as_tensor().flatten_all().unwrap();
+                (name.clone(), flat.to_vec1::<f32>().unwrap())
+            })
+            .collect();
+        out.sort_by(|a, b| a.0.cmp(&b.0));
+        out
+    }
+
+    #[test]
+    fn the_same_seed_gives_the_same_model_and_another_seed_another() {
+        let (a, b, c) = (values(7), values(7), values(8));
+        assert_eq!(a, b, "two models of seed 7 differ");
+        // Every random parameter differs under another seed (the constant ones cannot).
+        let random = |v: &[f32]| v.iter().any(|&x| x != v[0]);
+        let differ = a
+            .iter()
+            .zip(&c)
+            .filter(|((_, x), _)| random(x))
+            .all(|((_, x), (_, y))| x != y);
+        assert!(differ, "seeds 7 and 8 share a parameter");
+        // The draws keep their distributions: xavier-uniform weights within their bound.
+        let (name, w) = a
+            .iter()
+            .find(|(n, v)| n.ends_with(".weight") && random(v) && v.len() > 1000)
+            .unwrap();
+        let std = (w.iter().map(|x| x * x).sum::<f32>() / w.len() as f32).sqrt();
+        assert!(std > 0.0 && std < 1.0, "{name}: rms {std}");
     }
 }
