@@ -4,11 +4,13 @@
 //! batch of 4 can cost less than four single forwards (fixed per-forward costs shared) or more (a
 //! larger working set out of cache, the other worker's batch beside it). The batcher hands out a
 //! **limit** (the most scenes the next batch may hold) and keeps, for each limit, moving averages of
-//! the forward time and of the agents of the batches formed under it, whatever size the queue let
-//! them have. It forms batches only under a limit measured cheaper **per agent** than single scenes
-//! by a margin ([`PAYS`]); otherwise, and wherever none pays, every batch is a single scene, so the
-//! steady state is never worse than unbatched (the exploration below costs a few per cent of the
-//! batches at most).
+//! the forward time, scenes and agents of the batches formed under it, whatever size the queue let
+//! them have. It forms batches only under a limit whose batches cost less, by a margin ([`PAYS`]),
+//! than **their own scenes would have cost alone**: single forwards are fitted as a line in their
+//! agents ([`SingleFit`]), and a limit is judged by its average batch against that line at the
+//! batch's average scenes and agents. Otherwise, and wherever none pays, every batch is a single
+//! scene, so the steady state is never worse than unbatched (the exploration below costs a few per
+//! cent of the batches at most).
 //!
 //! Why the limit and not the size formed: the batcher controls the limit, so every limit can be
 //! measured; a size is what the queue happens to hold. Judged by size, a size the queue never forms
@@ -17,9 +19,11 @@
 //! every batch took all the queue held (BENCHMARKS.md §2–7g: batches of 2.5 at 8 clients, 0.96 × the
 //! throughput of batching off).
 //!
-//! Per agent, not per scene: a forward's time follows its agents (7 to 104 in the recorded workload),
-//! and a single forward measured on a large scene would otherwise make any batch of small ones look
-//! cheap. Limits are handed out in phases of [`PHASE`] batches, the same limit to every worker, and a
+//! Against the scenes' own cost alone, not per scene or per agent: a forward's time follows its
+//! agents (7 to 104 in the recorded workload) plus a fixed part, so a single forward measured on a
+//! large scene would make any batch of small ones look cheap per scene, and singles measured on
+//! small scenes can make batches of large ones look cheap per agent (BENCHMARKS.md §2–7h). Limits are
+//! handed out in phases of [`PHASE`] batches, the same limit to every worker, and a
 //! forward counts only where the other workers ran batches of its limit too ([`beside_its_limit`]): a
 //! single forward beside a batch of three is slowed by it, and measured there it would make batching
 //! look cheap. The first batches take the largest limit; then, while a limit is unmeasured, every
@@ -39,11 +43,11 @@ pub const PHASE: u64 = 4;
 /// Every this many phases, one phase tries another limit than the best, in turn.
 pub const EXPLORE: u64 = 16;
 
-/// A limit pays when its cost per agent is below this share of single scenes'.
+/// A limit pays when its batches cost less than this share of what their scenes cost alone.
 pub const PAYS: f64 = 0.9;
 
-/// While the best limit's cost per agent is above this share of single scenes' (it pays, but not by
-/// much), single scenes are re-measured every `EXPLORE / 2`-th phase: a change of the load since
+/// While the best limit's batches cost more than this share of their scenes alone (it pays, but not
+/// by much), single scenes are re-measured every `EXPLORE / 2`-th phase: a change of the load since
 /// they were measured could flip the choice. Below it batches pay too clearly for that, and phases
 /// of single scenes would only cost throughput (a backend whose batches cost what one scene does
 /// runs such a phase at a quarter of its rate, and the scenes admitted meanwhile miss deadlines).
@@ -84,11 +88,70 @@ pub struct Planned {
     pub end: f64,
 }
 
+/// Weight of the newest single forward in the single-scene line: about the last forty count, four
+/// times as many as a limit's averages, so that the reference every batch is judged by is the
+/// steadiest number the batcher has.
+const FIT_WEIGHT: f64 = 0.05;
+
+/// Single forwards' seconds as a line in their agents, `fixed + per_agent · agents`, fitted by
+/// exponentially weighted least squares.
+///
+/// Why a line and not the singles' cost per agent: a forward has a fixed part, so a small scene
+/// costs more per agent than a large one (7 to 104 agents in the recorded workload), and the
+/// singles measured in a few short phases are a different mix from the batches judged against
+/// them. Measured per agent, the reference read 15–30 % dearer than single scenes in steady state
+/// and batches that paid nothing looked as if they did (BENCHMARKS.md §2–7h; the mix was the
+/// likeliest cause). The line says what *the batch's own scenes* would have cost alone.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+struct SingleFit {
+    /// Decayed sums of 1, agents, seconds, agents² and agents · seconds.
+    w: f64,
+    x: f64,
+    y: f64,
+    xx: f64,
+    xy: f64,
+}
+
+impl SingleFit {
+    fn record(&mut self, agents: f64, seconds: f64) {
+        if !(seconds.is_finite() && seconds >= 0.0) {
+            return;
+        }
+        let keep = 1.0 - FIT_WEIGHT;
+        self.w = keep * self.w + 1.0;
+        self.x = keep * self.x + agents;
+        self.y = keep * self.y + seconds;
+        self.xx = keep * self.xx + agents * agents;
+        self.xy = keep * self.xy + agents * seconds;
+    }
+
+    /// What `scenes` scenes of `agents` agents in all cost run one by one (`None` before the first
+    /// single). Where the singles do not determine a line with a positive slope and a non-negative
+    /// fixed part (all of one size, or noise), the cost is taken as proportional to the agents.
+    fn seconds(&self, scenes: f64, agents: f64) -> Option<f64> {
+        if self.w <= 0.0 {
+            return None;
+        }
+        let (mx, my) = (self.x / self.w, self.y / self.w);
+        let var = self.xx / self.w - mx * mx;
+        if var > 1e-6 * mx * mx {
+            let slope = (self.xy / self.w - mx * my) / var;
+            let fixed = my - slope * mx;
+            if slope > 0.0 && fixed >= 0.0 {
+                return Some(scenes * fixed + slope * agents);
+            }
+        }
+        Some(my / mx.max(1.0) * agents)
+    }
+}
+
 /// The batch-limit chooser of one engine (shared by its workers).
 #[derive(Debug)]
 pub struct Batcher {
     /// The forwards of the batches formed under a limit of `i + 1` scenes, when measured.
     costs: Vec<Option<Cost>>,
+    /// Single forwards' seconds as a line in their agents: the reference batches are judged by.
+    singles: SingleFit,
     /// Limits handed out so far (what the phases count).
     asked: u64,
 }
@@ -98,6 +161,7 @@ impl Batcher {
     pub fn new(max_scenes: usize) -> Self {
         Batcher {
             costs: vec![None; max_scenes.max(1)],
+            singles: SingleFit::default(),
             asked: 0,
         }
     }
@@ -138,38 +202,35 @@ impl Batcher {
     }
 
     /// The limit to form batches under now: 1 (single scenes) unless a measured larger limit costs
-    /// at least [`PAYS`] less per agent than single scenes measured (the moving averages are noisy
-    /// on a busy machine); among those, the one of least cost per agent. Nothing unmeasured is
-    /// assumed to pay: [`limit`](Batcher::limit) measures it.
+    /// at least [`PAYS`] less than its scenes would alone ([`vs_single`](Batcher::vs_single): the
+    /// moving averages are noisy on a busy machine); among those, the one that saves the most.
+    /// Nothing unmeasured is assumed to pay: [`limit`](Batcher::limit) measures it.
     pub fn best(&self) -> usize {
-        let Some(single) = self.costs[0].map(|c| c.per_agent()) else {
-            return 1;
-        };
-        let mut best = (1, single);
-        for (i, cost) in self.costs.iter().enumerate().skip(1) {
-            let Some(cost) = cost.map(|c| c.per_agent()) else {
+        let mut best = (1, 1.0);
+        for limit in 2..=self.costs.len() {
+            let Some(ratio) = self.vs_single(limit) else {
                 continue;
             };
-            if cost < PAYS * single && cost < best.1 {
-                best = (i + 1, cost);
+            if ratio < PAYS && ratio < best.1 {
+                best = (limit, ratio);
             }
         }
         best.0
     }
 
+    /// What the batches formed under `limit` cost against the same scenes run one by one: their
+    /// average forward over what the single-scene line ([`SingleFit`]) says their average scenes
+    /// and agents would cost alone (the line is linear, so this is also the ratio of the sums).
+    /// `None` until both are measured.
+    pub fn vs_single(&self, limit: usize) -> Option<f64> {
+        let cost = self.costs.get(limit.checked_sub(1)?).copied().flatten()?;
+        let alone = self.singles.seconds(cost.scenes, cost.agents)?;
+        (alone > 0.0).then(|| cost.seconds / alone)
+    }
+
     /// Whether `limit` pays against single scenes by less than [`CLOSE`] (see there).
     fn close(&self, limit: usize) -> bool {
-        let per_agent = |l: usize| {
-            self.costs
-                .get(l - 1)
-                .copied()
-                .flatten()
-                .map(|c| c.per_agent())
-        };
-        match (per_agent(limit), per_agent(1)) {
-            (Some(cost), Some(single)) => limit > 1 && cost >= CLOSE * single,
-            _ => false,
-        }
+        limit > 1 && self.vs_single(limit).is_some_and(|ratio| ratio >= CLOSE)
     }
 
     /// When the `nth` scene from now (1: the first in line) is expected to go through the model: the
@@ -231,6 +292,9 @@ impl Batcher {
         let seconds = elapsed.as_secs_f64();
         let (scenes, agents) = (scenes as f64, agents as f64);
         let slot = limit.checked_sub(1).and_then(|i| self.costs.get_mut(i))?;
+        if limit == 1 {
+            self.singles.record(agents, seconds);
+        }
         let cost = match *slot {
             None => Cost {
                 seconds,
@@ -322,6 +386,37 @@ pub(crate) mod tests {
         assert_eq!(b.best(), 3);
         let single = b.costs()[0].expect("measured");
         assert!((single.agents - 20.0).abs() < 0.5, "{single:?}");
+    }
+
+    #[test]
+    fn batches_are_judged_against_what_their_own_scenes_would_cost_alone() {
+        // A single forward costs 10 ms plus 0.5 ms an agent. The singles measured are small scenes
+        // (10 and 30 agents: 1.5 and 0.83 ms an agent), the batches hold three large ones (150
+        // agents in all, 105 ms alone) and cost 5 % more than that: per agent (0.74 ms) they
+        // would look 35 % cheaper than the singles; against their own scenes alone they do not pay.
+        let single = |agents: usize| 10.0 + 0.5 * agents as f64;
+        let mut b = Batcher::new(3);
+        for i in 0..40 {
+            let agents = [10, 30][i % 2];
+            b.record(1, 1, agents, Duration::from_secs_f64(single(agents) / 1e3));
+        }
+        let alone = 3.0 * 10.0 + 0.5 * 150.0;
+        b.record(3, 3, 150, Duration::from_secs_f64(1.05 * alone / 1e3));
+        let ratio = b.vs_single(3).expect("measured");
+        assert!((ratio - 1.05).abs() < 1e-9, "{ratio}");
+        let per_agent = |l: usize| b.costs()[l - 1].unwrap().per_agent();
+        assert!(per_agent(3) < PAYS * per_agent(1));
+        assert_eq!(b.best(), 1);
+        // Where the same batches cost 20 % less than alone, they pay.
+        for _ in 0..30 {
+            b.record(3, 3, 150, Duration::from_secs_f64(0.8 * alone / 1e3));
+        }
+        assert_eq!(b.best(), 3);
+        // Singles of one size determine no line: cost proportional to agents (20 ms for 20).
+        let mut flat = Batcher::new(2);
+        flat.record(1, 1, 20, ms(20));
+        flat.record(2, 2, 40, ms(30));
+        assert!((flat.vs_single(2).unwrap() - 0.75).abs() < 1e-9);
     }
 
     #[test]

@@ -430,10 +430,19 @@ impl<B: Backend> Worker<B> {
         if !lone {
             shared.admission.record_batch(scenes, model_seconds);
             if let Some(limit) = limit.filter(|&l| beside_its_limit(l, &before, &after)) {
-                let cost = lock(&shared.batcher).record(limit, scenes, agents, started.elapsed());
+                let mut batcher = lock(&shared.batcher);
+                let cost = batcher.record(limit, scenes, agents, started.elapsed());
+                // Every limit's ratio moves with the single-scene line, not only this one's.
+                let ratios: Vec<(usize, f64)> = (2..=batcher.costs().len())
+                    .filter_map(|l| batcher.vs_single(l).map(|r| (l, r)))
+                    .collect();
+                drop(batcher);
                 if let Some(cost) = cost {
                     let gauge = shared.telemetry.batcher_seconds_per_agent(limit);
                     gauge.set(cost.per_agent());
+                }
+                for (l, ratio) in ratios {
+                    shared.telemetry.batcher_cost_vs_single(l).set(ratio);
                 }
             }
         }

@@ -71,6 +71,7 @@ pub mod names {
     pub const WORKERS_BUSY: &str = "lanet_engine_workers_busy";
     pub const WORKER_BUSY_SECONDS: &str = "lanet_engine_worker_busy_seconds";
     pub const BATCHER_SECONDS_PER_AGENT: &str = "lanet_batcher_seconds_per_agent";
+    pub const BATCHER_COST_VS_SINGLE: &str = "lanet_batcher_cost_vs_single";
 }
 
 /// The metrics of one server.
@@ -260,6 +261,17 @@ impl Telemetry {
         self.recorder.register_gauge(&key, &META)
     }
 
+    /// `lanet_batcher_cost_vs_single{scenes}`: what the batches formed under a limit of `scenes`
+    /// scenes cost against their scenes run one by one (what the batcher judges by: below 0.9 the
+    /// limit pays).
+    pub fn batcher_cost_vs_single(&self, scenes: usize) -> Gauge {
+        let key = Key::from_parts(
+            names::BATCHER_COST_VS_SINGLE,
+            vec![Label::new("scenes", scenes.to_string())],
+        );
+        self.recorder.register_gauge(&key, &META)
+    }
+
     /// The Prometheus text exposition of every metric.
     pub fn render(&self) -> String {
         self.handle.render()
@@ -417,6 +429,13 @@ fn describe(recorder: &PrometheusRecorder) {
         Some(Unit::Seconds),
         SharedString::const_str(
             "The batcher's moving average of forward seconds per agent of the batches formed under each limit of `scenes` scenes (single scenes unless a larger limit costs 10 % less per agent; present once that limit ran).",
+        ),
+    );
+    recorder.describe_gauge(
+        KeyName::from_const_str(names::BATCHER_COST_VS_SINGLE),
+        None,
+        SharedString::const_str(
+            "What the batches formed under each limit of `scenes` scenes cost against the same scenes run one by one, by the batcher's fitted single-scene cost (batches form under a limit below 0.9; present once that limit and single scenes ran).",
         ),
     );
     recorder.describe_gauge(
