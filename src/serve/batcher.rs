@@ -28,8 +28,10 @@
 //! single forward beside a batch of three is slowed by it, and measured there it would make batching
 //! look cheap. The first batches take the largest limit; then, while a limit is unmeasured, every
 //! second phase tries the smallest such limit; every
-//! [`EXPLORE`]-th phase tries another limit than the best, in turn, so that a limit that stopped or
-//! started paying (load, scene mix) is noticed, and while batches form but pay by less than
+//! [`EXPLORE`]-th phase tries another limit than the best, in turn (a limit `f` times the best's in
+//! one round out of `f`, so that each takes about the same share of the scenes), so that a limit
+//! that stopped or started paying (load, scene mix) is noticed, and while batches form but pay by
+//! less than
 //! [`CLOSE`], single scenes (the reference) are tried every `EXPLORE / 2`-th phase too.
 
 use std::time::Duration;
@@ -189,9 +191,22 @@ impl Batcher {
         }
         let best = self.best();
         if max > 1 && phase % EXPLORE == 0 {
-            // The limits other than the best, in turn.
-            let turn = (phase / EXPLORE - 1) as usize % (max - 1);
-            return (1..=max).filter(|&l| l != best).nth(turn).unwrap_or(best);
+            // The limits other than the best, in turn; a limit `f` times the best's is tried in
+            // one round of turns out of `f`. A phase is a number of batches, and a phase of
+            // batches four times larger holds four times the scenes: tried as often as the others,
+            // a larger limit that does not pay took a fifth of the scenes at 32 clients, and the
+            // engine ran 3–4 % behind batching off (BENCHMARKS.md §2–7i).
+            let round = (phase / EXPLORE - 1) as usize;
+            let limit = (1..=max)
+                .filter(|&l| l != best)
+                .nth(round % (max - 1))
+                .unwrap_or(best);
+            let share = limit.div_ceil(best);
+            return if (round / (max - 1)) % share == 0 {
+                limit
+            } else {
+                best
+            };
         }
         if phase % (EXPLORE / 2) == 0 && self.close(best) {
             // Single scenes, the reference every batch is judged against, are measured twice as
@@ -483,12 +498,22 @@ pub(crate) mod tests {
         for (limit, cost) in [(1, 40), (2, 100), (3, 150)] {
             b.record(limit, limit, 20 * limit, ms(cost));
         }
-        let limits = phases(&mut b, EXPLORE * 3);
-        assert_eq!(exploring(&limits), [2, 3, 2]);
-        // Single scenes but for the three exploring phases and the first (the largest limit).
+        let limits = phases(&mut b, EXPLORE * 12);
+        // 2 and 3 in turn, 2 in one round of turns out of two and 3 in one out of three (their
+        // phases hold two and three times the scenes of single scenes'): singles in between.
+        assert_eq!(
+            exploring(&limits),
+            [2, 3, 1, 1, 2, 1, 1, 3, 2, 1, 1, 1]
+        );
+        // Single scenes but for those five exploring phases and the first (the largest limit).
         assert_eq!(limits[0], 3);
         let single = limits.iter().filter(|&&l| l == 1).count() as u64;
-        assert_eq!(single, EXPLORE * 3 - 4);
+        assert_eq!(single, EXPLORE * 12 - 6);
+        let mut b = Batcher::new(3);
+        for (limit, cost) in [(1, 40), (2, 100), (3, 150)] {
+            b.record(limit, limit, 20 * limit, ms(cost));
+        }
+        phases(&mut b, EXPLORE * 3);
         // Where batches of 3 are the best by a little (1.6 against 2 ms an agent), the exploring
         // phases try 1 and 2 in turn.
         for _ in 0..30 {
