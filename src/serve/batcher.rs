@@ -501,10 +501,7 @@ pub(crate) mod tests {
         let limits = phases(&mut b, EXPLORE * 12);
         // 2 and 3 in turn, 2 in one round of turns out of two and 3 in one out of three (their
         // phases hold two and three times the scenes of single scenes'): singles in between.
-        assert_eq!(
-            exploring(&limits),
-            [2, 3, 1, 1, 2, 1, 1, 3, 2, 1, 1, 1]
-        );
+        assert_eq!(exploring(&limits), [2, 3, 1, 1, 2, 1, 1, 3, 2, 1, 1, 1]);
         // Single scenes but for those five exploring phases and the first (the largest limit).
         assert_eq!(limits[0], 3);
         let single = limits.iter().filter(|&&l| l == 1).count() as u64;
