@@ -331,9 +331,16 @@ impl Admission {
                 )),
             ));
         }
-        // What the refusal is judged by: the estimate with its margin.
-        let margin = SPREADS * s.error_spread.get();
-        let estimate = self.estimate(s) + Duration::try_from_secs_f64(margin).unwrap_or_default();
+        // What the refusal is judged by: the estimate with its margin. With nothing held, the cost
+        // of the scene alone: the error and its spread are learnt only from answered scenes, so
+        // after one answer far off (a stall) they would refuse every call with a short deadline,
+        // and nothing answered would ever correct them. An idle server tries.
+        let estimate = if s.scenes == 0 {
+            self.estimate_without_error(s)
+        } else {
+            let margin = SPREADS * s.error_spread.get();
+            self.estimate(s) + Duration::try_from_secs_f64(margin).unwrap_or_default()
+        };
         if let Some(deadline) = deadline {
             let left = deadline.saturating_duration_since(now);
             if estimate > left && s.scenes == 0 {
@@ -368,8 +375,16 @@ impl Admission {
 
     /// When a scene admitted now would be answered: its prepare (after those ahead of it in the
     /// prepare pool) runs while the workers work through the scenes ahead of it side by side, then
-    /// its batch runs. The model's part is the batcher's plan where it has one, else the averages.
+    /// its batch runs, plus the estimate's learnt error.
     fn estimate(&self, s: &State) -> Duration {
+        let error = s.error_seconds.get();
+        let seconds = self.estimate_without_error(s).as_secs_f64() + error;
+        Duration::try_from_secs_f64(seconds.max(0.0)).unwrap_or(Duration::MAX)
+    }
+
+    /// [`Admission::estimate`] without the learnt error. The model's part is the batcher's plan
+    /// where it has one, else the averages.
+    fn estimate_without_error(&self, s: &State) -> Duration {
         let rounds = 1 + s.preparing / self.limits.prepare_workers;
         let prepared = s.prepare_seconds.get() * rounds as f64;
         let planned = self.batcher.get().and_then(|batcher| {
@@ -392,7 +407,7 @@ impl Admission {
                 end: ahead + s.batch_seconds.get(),
             }
         });
-        let seconds = prepared.max(start) + (end - start) + s.error_seconds.get();
+        let seconds = prepared.max(start) + (end - start);
         Duration::try_from_secs_f64(seconds.max(0.0)).unwrap_or(Duration::MAX)
     }
 
@@ -594,10 +609,14 @@ mod tests {
                 Duration::from_millis(estimate),
             );
         }
-        // The estimate alone (about 10 ms) meets a 50 ms deadline; with three spreads it does not.
-        let t = a.admit(1, None).unwrap();
-        assert!(t.estimate < Duration::from_millis(20), "{:?}", t.estimate);
-        drop(t);
+        // The estimate alone (about 10 ms, one scene ahead) meets a 50 ms deadline; with three
+        // spreads it does not.
+        let ahead = a.admit(1, None).unwrap();
+        assert!(
+            ahead.estimate < Duration::from_millis(20),
+            "{:?}",
+            ahead.estimate
+        );
         let (why, _) = refusal(a.admit(1, due()));
         assert_eq!(why, Refusal::Deadline);
         // Steady answers again: the margin shrinks and the same deadline is met.
@@ -608,6 +627,32 @@ mod tests {
             );
         }
         assert!(a.admit(1, due()).is_ok());
+        drop(ahead);
+    }
+
+    #[test]
+    fn an_idle_server_tries_whatever_its_learnt_error_says() {
+        let a = admission(64, usize::MAX);
+        a.record_batch(1, 0.01);
+        // One answer 2 s late (a stall): the learnt error and its spread are 2 s.
+        a.answered(
+            Instant::now() - Duration::from_millis(2010),
+            Duration::from_millis(10),
+        );
+        let due = || Some(Instant::now() + Duration::from_millis(50));
+        // Behind another scene, a 50-ms deadline is refused; alone it is tried (answered, it
+        // corrects the error), else nothing would ever be answered to correct it.
+        let ahead = a.admit(1, None).unwrap();
+        let (why, _) = refusal(a.admit(1, due()));
+        assert_eq!(why, Refusal::Deadline);
+        drop(ahead);
+        assert!(a.admit(1, due()).is_ok());
+        // A deadline shorter than the scene's own cost alone is still refused.
+        let (why, e) = refusal(a.admit(1, Some(Instant::now() + Duration::from_millis(5))));
+        assert_eq!(
+            (why, e.code()),
+            (Refusal::Deadline, tonic::Code::DeadlineExceeded)
+        );
     }
 
     #[test]
