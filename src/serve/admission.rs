@@ -72,6 +72,9 @@ struct State {
     prepare_seconds: Ewma,
     scene_seconds: Ewma,
     batch_seconds: Ewma,
+    /// Model seconds of lone batches (one worker, nothing else running or queued: what a scene
+    /// costs a server that holds nothing, on the pool of lone batches).
+    alone_seconds: Ewma,
     /// Answered minus estimated seconds, over the scenes answered.
     error_seconds: SignedEwma,
     /// How far from `error_seconds` those samples lie (the mean absolute deviation).
@@ -204,6 +207,7 @@ impl Admission {
                 prepare_seconds: Ewma::default(),
                 scene_seconds: Ewma::default(),
                 batch_seconds: Ewma::default(),
+                alone_seconds: Ewma::default(),
                 error_seconds: SignedEwma::default(),
                 error_spread: Ewma::default(),
                 workers: 1,
@@ -336,7 +340,7 @@ impl Admission {
         // after one answer far off (a stall) they would refuse every call with a short deadline,
         // and nothing answered would ever correct them. An idle server tries.
         let estimate = if s.scenes == 0 {
-            self.estimate_without_error(s)
+            self.estimate_alone(s)
         } else {
             let margin = SPREADS * s.error_spread.get();
             self.estimate(s) + Duration::try_from_secs_f64(margin).unwrap_or_default()
@@ -379,6 +383,16 @@ impl Admission {
     fn estimate(&self, s: &State) -> Duration {
         let error = s.error_seconds.get();
         let seconds = self.estimate_without_error(s).as_secs_f64() + error;
+        Duration::try_from_secs_f64(seconds.max(0.0)).unwrap_or(Duration::MAX)
+    }
+
+    /// What a scene costs a server that holds nothing: its prepare and a lone batch, as measured
+    /// ([`Admission::record_alone`]), else [`Admission::estimate_without_error`].
+    fn estimate_alone(&self, s: &State) -> Duration {
+        let Some(alone) = s.alone_seconds.0 else {
+            return self.estimate_without_error(s);
+        };
+        let seconds = s.prepare_seconds.get() + alone;
         Duration::try_from_secs_f64(seconds.max(0.0)).unwrap_or(Duration::MAX)
     }
 
@@ -455,6 +469,11 @@ impl Admission {
         let mut s = self.lock();
         s.batch_seconds.record(seconds);
         s.scene_seconds.record(seconds / scenes as f64);
+    }
+
+    /// Records a lone batch (nothing else running or queued) that took `seconds`.
+    pub fn record_alone(&self, seconds: f64) {
+        self.lock().alone_seconds.record(seconds);
     }
 
     /// Records that a scene admitted at `admitted` with `estimate` was answered now.
@@ -653,6 +672,13 @@ mod tests {
             (why, e.code()),
             (Refusal::Deadline, tonic::Code::DeadlineExceeded)
         );
+        // Where lone batches ran (30 ms), that is what a scene costs alone.
+        a.record_alone(0.03);
+        let (why, _) = refusal(a.admit(1, Some(Instant::now() + Duration::from_millis(20))));
+        assert_eq!(why, Refusal::Deadline);
+        assert!(a
+            .admit(1, Some(Instant::now() + Duration::from_millis(50)))
+            .is_ok());
     }
 
     #[test]

@@ -427,7 +427,9 @@ impl<B: Backend> Worker<B> {
         // The costs that batch sizes and admission are chosen by are those of the workers' own
         // pools (what a batch costs under load); a lone batch is faster. A limit's cost is learnt
         // only beside batches of the same limit (what it costs when every worker runs under it).
-        if !lone {
+        if lone {
+            shared.admission.record_alone(model_seconds);
+        } else {
             shared.admission.record_batch(scenes, model_seconds);
             if let Some(limit) = limit.filter(|&l| beside_its_limit(l, &before, &after)) {
                 let mut batcher = lock(&shared.batcher);
