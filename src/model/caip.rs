@@ -319,15 +319,21 @@ mod tests {
     use candle_core::DType;
     use candle_nn::VarMap;
 
+    /// A CAIP scorer of hidden width 16 (θ 0.5, τ 0.1, radius 80 m), with the map of its variables.
+    fn scorer(dev: &Device) -> (VarMap, Caip) {
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, dev);
+        let caip = Caip::new(&vb.pp("c"), 16, 0.5, 0.1, 80.0).unwrap();
+        (vm, caip)
+    }
+
     /// Inference's host scorer and pruning against the composed scorer and `log_weight` (what
     /// training runs): the same scores to f32 rounding, the same kept edges (away from θ, where
     /// rounding cannot flip the choice) and the same log w and w on them.
     #[test]
     fn host_pruning_matches_the_composed_scorer() {
         let dev = Device::Cpu;
-        let vm = VarMap::new();
-        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
-        let caip = Caip::new(&vb.pp("c"), 16, 0.5, 0.1, 80.0).unwrap();
+        let (vm, caip) = scorer(&dev);
         for (name, var) in vm.data().lock().unwrap().iter() {
             if name.ends_with("bias") {
                 let t = Tensor::randn(0f32, 0.5, var.shape(), &dev).unwrap();
@@ -420,9 +426,7 @@ mod tests {
     #[test]
     fn host_pruning_checks_every_candidate() {
         let dev = Device::Cpu;
-        let vm = VarMap::new();
-        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
-        let caip = Caip::new(&vb.pp("c"), 16, 0.5, 0.1, 80.0).unwrap();
+        let (_vm, caip) = scorer(&dev);
         let good = EdgeSet {
             src: vec![0, 1, 2],
             dst: vec![0, 0, 1],

@@ -79,9 +79,8 @@ struct State {
     error_seconds: SignedEwma,
     /// How far from `error_seconds` those samples lie (the mean absolute deviation).
     error_spread: Ewma,
-    /// Model workers running batches side by side (at least 1).
-    workers: usize,
-    /// The batch each worker is running, by worker.
+    /// The batch each model worker is running, one entry a worker (so its length is how many run
+    /// batches side by side, at least 1).
     in_model: Vec<Option<InModel>>,
 }
 
@@ -210,7 +209,6 @@ impl Admission {
                 alone_seconds: Ewma::default(),
                 error_seconds: SignedEwma::default(),
                 error_spread: Ewma::default(),
-                workers: 1,
                 in_model: vec![None],
             }),
             batcher: OnceLock::new(),
@@ -231,9 +229,7 @@ impl Admission {
 
     /// How many model workers run batches side by side (the engine says once it has started them).
     pub fn set_workers(&self, workers: usize) {
-        let mut s = self.lock();
-        s.workers = workers.max(1);
-        s.in_model = vec![None; s.workers];
+        self.lock().in_model = vec![None; workers.max(1)];
     }
 
     /// Worker `worker` starts a batch of `scenes` formed under `limit`.
@@ -383,7 +379,7 @@ impl Admission {
     fn estimate(&self, s: &State) -> Duration {
         let error = s.error_seconds.get();
         let seconds = self.estimate_without_error(s).as_secs_f64() + error;
-        Duration::try_from_secs_f64(seconds.max(0.0)).unwrap_or(Duration::MAX)
+        seconds_to_duration(seconds)
     }
 
     /// What a scene costs a server that holds nothing: its prepare and a lone batch, as measured
@@ -393,7 +389,7 @@ impl Admission {
             return self.estimate_without_error(s);
         };
         let seconds = s.prepare_seconds.get() + alone;
-        Duration::try_from_secs_f64(seconds.max(0.0)).unwrap_or(Duration::MAX)
+        seconds_to_duration(seconds)
     }
 
     /// [`Admission::estimate`] without the learnt error. The model's part is the batcher's plan
@@ -412,17 +408,17 @@ impl Admission {
                 .collect();
             let waiting = s.scenes.saturating_sub(running);
             let batcher = batcher.lock().unwrap_or_else(PoisonError::into_inner);
-            batcher.schedule(waiting + 1, &busy)
+            batcher.schedule(waiting + 1, busy)
         });
         let Planned { start, end } = planned.unwrap_or_else(|| {
-            let ahead = s.scene_seconds.get() * s.scenes as f64 / s.workers as f64;
+            let ahead = s.scene_seconds.get() * s.scenes as f64 / s.in_model.len() as f64;
             Planned {
                 start: ahead,
                 end: ahead + s.batch_seconds.get(),
             }
         });
         let seconds = prepared.max(start) + (end - start);
-        Duration::try_from_secs_f64(seconds.max(0.0)).unwrap_or(Duration::MAX)
+        seconds_to_duration(seconds)
     }
 
     /// Records that `ticket`'s scene was prepared in `seconds` and now holds `bytes` (its prepared
@@ -496,6 +492,11 @@ impl Admission {
         let s = self.lock();
         (s.scenes, s.bytes)
     }
+}
+
+/// `seconds` as a duration (negative: zero; too long: the longest).
+fn seconds_to_duration(seconds: f64) -> Duration {
+    Duration::try_from_secs_f64(seconds.max(0.0)).unwrap_or(Duration::MAX)
 }
 
 fn mib(bytes: usize) -> f64 {

@@ -147,6 +147,22 @@ impl SingleFit {
     }
 }
 
+/// The best limit and whether it pays by less than [`CLOSE`], judged from the costs measured now.
+struct Judged {
+    best: usize,
+    close: bool,
+}
+
+impl Judged {
+    fn of(batcher: &Batcher) -> Self {
+        let best = batcher.best();
+        Judged {
+            best,
+            close: batcher.close(best),
+        }
+    }
+}
+
 /// The batch-limit chooser of one engine (shared by its workers).
 #[derive(Debug)]
 pub struct Batcher {
@@ -178,6 +194,12 @@ impl Batcher {
 
     /// The limit handed out as the `asked`-th (from 0), with the costs measured now.
     fn limit_at(&self, asked: u64) -> usize {
+        self.limit_given(asked, &Judged::of(self))
+    }
+
+    /// As [`limit_at`](Batcher::limit_at), with the judgement of the costs made once (a plan asks
+    /// for many limits under the same costs).
+    fn limit_given(&self, asked: u64, judged: &Judged) -> usize {
         let phase = asked / PHASE + 1;
         let max = self.costs.len();
         if phase == 1 || self.costs.iter().all(Option::is_none) {
@@ -189,7 +211,7 @@ impl Batcher {
                 return limit;
             }
         }
-        let best = self.best();
+        let best = judged.best;
         if max > 1 && phase % EXPLORE == 0 {
             // The limits other than the best, in turn; a limit `f` times the best's is tried in
             // one round of turns out of `f`. A phase is a number of batches, and a phase of
@@ -208,7 +230,7 @@ impl Batcher {
                 best
             };
         }
-        if phase % (EXPLORE / 2) == 0 && self.close(best) {
+        if phase % (EXPLORE / 2) == 0 && judged.close {
             // Single scenes, the reference every batch is judged against, are measured twice as
             // often: measured under a load that has passed, they would keep the batches forming.
             return 1;
@@ -238,7 +260,7 @@ impl Batcher {
     /// and agents would cost alone (the line is linear, so this is also the ratio of the sums).
     /// `None` until both are measured.
     pub fn vs_single(&self, limit: usize) -> Option<f64> {
-        let cost = self.costs.get(limit.checked_sub(1)?).copied().flatten()?;
+        let cost = self.cost(limit)?;
         let alone = self.singles.seconds(cost.scenes, cost.agents)?;
         (alone > 0.0).then(|| cost.seconds / alone)
     }
@@ -258,16 +280,13 @@ impl Batcher {
     /// overload the queue holds just what the deadlines allow, and a phase of a smaller limit (the
     /// exploration) passes fewer scenes per second than the average says; scenes admitted by the
     /// average then miss their deadlines in it.
-    pub fn schedule(&self, nth: usize, busy: &[f64]) -> Option<Planned> {
-        let mut free = if busy.is_empty() {
-            vec![0.0]
-        } else {
-            busy.to_vec()
-        };
+    pub fn schedule(&self, nth: usize, busy: Vec<f64>) -> Option<Planned> {
+        let mut free = if busy.is_empty() { vec![0.0] } else { busy };
         let mut left = nth.max(1);
         let mut asked = self.asked;
+        let judged = Judged::of(self);
         loop {
-            let limit = self.limit_at(asked);
+            let limit = self.limit_given(asked, &judged);
             asked += 1;
             let scenes = limit.min(left);
             let seconds = self.expected_seconds(limit, scenes)?;
@@ -289,8 +308,12 @@ impl Batcher {
 
     /// The expected forward of a batch of `scenes` formed under `limit`, once that limit is measured.
     pub fn expected_seconds(&self, limit: usize, scenes: usize) -> Option<f64> {
-        let cost = limit.checked_sub(1).and_then(|i| self.costs.get(i))?;
-        cost.map(|c| c.batch_seconds(scenes))
+        Some(self.cost(limit)?.batch_seconds(scenes))
+    }
+
+    /// The measured forwards of `limit`, if any.
+    fn cost(&self, limit: usize) -> Option<Cost> {
+        self.costs.get(limit.checked_sub(1)?).copied().flatten()
     }
 
     /// Records the forward of a batch formed under `limit` (of `scenes` scenes and `agents` agents
@@ -563,16 +586,16 @@ pub(crate) mod tests {
     fn the_schedule_follows_the_limits_planned_next() {
         let b = before_an_exploring_phase();
         // Four pairs: the 8th scene is in the 4th batch.
-        assert_planned(b.schedule(8, &[0.0]), 0.12, 0.16);
+        assert_planned(b.schedule(8, vec![0.0]), 0.12, 0.16);
         // Then the exploring phase passes one scene a batch: the 12th ends 160 ms later, where the
         // average of pairs (20 ms a scene) would say 80.
-        assert_planned(b.schedule(12, &[0.0]), 0.28, 0.32);
-        assert_planned(b.schedule(13, &[0.0]), 0.32, 0.36);
+        assert_planned(b.schedule(12, vec![0.0]), 0.28, 0.32);
+        assert_planned(b.schedule(13, vec![0.0]), 0.32, 0.36);
         // A worker busy for 30 ms more delays it all.
-        assert_planned(b.schedule(13, &[0.03]), 0.35, 0.39);
+        assert_planned(b.schedule(13, vec![0.03]), 0.35, 0.39);
         // Two workers take the batches in turn, each when it is free.
-        assert_planned(b.schedule(3, &[0.0, 0.02]), 0.02, 0.06);
-        assert_planned(b.schedule(5, &[0.0, 0.02]), 0.04, 0.08);
+        assert_planned(b.schedule(3, vec![0.0, 0.02]), 0.02, 0.06);
+        assert_planned(b.schedule(5, vec![0.0, 0.02]), 0.04, 0.08);
         // A batch fuller than its limit's average costs more, never less.
         let mut partial = Batcher::new(2);
         partial.record(2, 1, 20, ms(30));
@@ -581,7 +604,7 @@ pub(crate) mod tests {
         // Nothing is planned through an unmeasured limit (the first phase takes the largest).
         let mut unmeasured = Batcher::new(3);
         unmeasured.record(1, 1, 20, ms(40));
-        assert_eq!(unmeasured.schedule(1, &[0.0]), None);
+        assert_eq!(unmeasured.schedule(1, vec![0.0]), None);
     }
 
     #[test]

@@ -254,21 +254,19 @@ impl Telemetry {
     /// `lanet_batcher_seconds_per_agent{scenes}`: the batcher's moving average of the forward time
     /// per agent of the batches formed under a limit of `scenes` scenes (what it sizes batches by).
     pub fn batcher_seconds_per_agent(&self, scenes: usize) -> Gauge {
-        let key = Key::from_parts(
-            names::BATCHER_SECONDS_PER_AGENT,
-            vec![Label::new("scenes", scenes.to_string())],
-        );
-        self.recorder.register_gauge(&key, &META)
+        self.per_limit_gauge(names::BATCHER_SECONDS_PER_AGENT, scenes)
     }
 
     /// `lanet_batcher_cost_vs_single{scenes}`: what the batches formed under a limit of `scenes`
     /// scenes cost against their scenes run one by one (what the batcher judges by: below 0.9 the
     /// limit pays).
     pub fn batcher_cost_vs_single(&self, scenes: usize) -> Gauge {
-        let key = Key::from_parts(
-            names::BATCHER_COST_VS_SINGLE,
-            vec![Label::new("scenes", scenes.to_string())],
-        );
+        self.per_limit_gauge(names::BATCHER_COST_VS_SINGLE, scenes)
+    }
+
+    /// The gauge `name{scenes}` of one batch limit.
+    fn per_limit_gauge(&self, name: &'static str, scenes: usize) -> Gauge {
+        let key = Key::from_parts(name, vec![Label::new("scenes", scenes.to_string())]);
         self.recorder.register_gauge(&key, &META)
     }
 
@@ -428,7 +426,7 @@ fn describe(recorder: &PrometheusRecorder) {
         KeyName::from_const_str(names::BATCHER_SECONDS_PER_AGENT),
         Some(Unit::Seconds),
         SharedString::const_str(
-            "The batcher's moving average of forward seconds per agent of the batches formed under each limit of `scenes` scenes (single scenes unless a larger limit costs 10 % less per agent; present once that limit ran).",
+            "The batcher's moving average of forward seconds per agent of the batches formed under each limit of `scenes` scenes (present once that limit ran; batch sizes follow lanet_batcher_cost_vs_single).",
         ),
     );
     recorder.describe_gauge(
