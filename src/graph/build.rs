@@ -22,7 +22,7 @@
 //! - The features must have the lengths [`SceneFeatures`] documents (as `from_scene` makes them).
 
 use super::agents::HeadingRepair;
-use super::geometry::{relative, Angles, Pose};
+use super::geometry::{relatives, Angles, Pose};
 use super::spatial::{Grid, Hit};
 use super::{EdgeSet, SceneFeatures, SceneInputs};
 use crate::scene::{CURRENT_STEP, HISTORY_STEPS, TOTAL_STEPS};
@@ -178,19 +178,45 @@ impl Pairs {
     }
 }
 
-/// The edge set of `pairs` with features `rel(src, dst)`.
-fn edge_set<const W: usize>(pairs: &[(u32, u32)], rel: impl Fn(u32, u32) -> [f32; W]) -> EdgeSet {
-    let mut set = EdgeSet {
-        src: Vec::with_capacity(pairs.len()),
-        dst: Vec::with_capacity(pairs.len()),
-        rel: Vec::with_capacity(pairs.len() * W),
-        width: W,
-    };
-    for &(d, s) in pairs {
-        set.src.push(s);
-        set.dst.push(d);
-        set.rel.extend_from_slice(&rel(s, d));
+/// The edge set of `pairs`, (dst, src) each, with the relative features ([`relatives`]) of the poses
+/// `pose(src, dst)`.
+fn edge_set(
+    pairs: &[(u32, u32)],
+    pose: impl Fn(u32, u32) -> (Pose, Pose),
+    angles: Angles,
+) -> EdgeSet {
+    let rel = relatives(
+        pairs.len(),
+        |i| {
+            let (d, s) = pairs[i];
+            pose(s, d)
+        },
+        angles,
+    );
+    EdgeSet {
+        src: pairs.iter().map(|p| p.1).collect(),
+        dst: pairs.iter().map(|p| p.0).collect(),
+        rel: rel.into_flattened(),
+        width: 3,
     }
+}
+
+/// [`edge_set`] with a fourth feature per edge, `dt(src, dst)` (the time edges' step offset).
+fn timed_edge_set(
+    pairs: &[(u32, u32)],
+    pose: impl Fn(u32, u32) -> (Pose, Pose),
+    dt: impl Fn(u32, u32) -> f32,
+    angles: Angles,
+) -> EdgeSet {
+    let mut set = edge_set(pairs, pose, angles);
+    set.rel = set
+        .rel
+        .chunks_exact(3)
+        .zip(&set.src)
+        .zip(&set.dst)
+        .flat_map(|((r, &s), &d)| [r[0], r[1], r[2], dt(s, d)])
+        .collect();
+    set.width = 4;
     set
 }
 
@@ -198,9 +224,9 @@ fn edge_set<const W: usize>(pairs: &[(u32, u32)], rel: impl Fn(u32, u32) -> [f32
 /// together: a few metres apart at most for the agents of a scene).
 const PL2A_STEPS: usize = 10;
 
-/// pl2a from the agents' side, in (dst, src) order as it is built: for each agent-time node `a * H +
-/// t` (`within(a, t)`: its position, `None` when invalid) every polygon of `grid` strictly within
-/// `radius`, with features `rel(polygon, node)`. The same pairs as one [`Grid::within`] per node:
+/// pl2a's (node, polygon) pairs from the agents' side, in the order they are built: for each
+/// agent-time node `a * H + t` (`within(a, t)`: its position, `None` when invalid) every polygon of
+/// `grid` strictly within `radius`. The same pairs as one [`Grid::within`] per node:
 /// each run of [`PL2A_STEPS`] steps queries the grid once around its first position, with the radius
 /// grown by the run's spread (and a micrometre for rounding), so the polygons within `radius` of
 /// any of its steps are among the candidates; each step then keeps the candidates with the same
@@ -211,12 +237,8 @@ fn pl2a_from_agents(
     within: impl Fn(usize, usize) -> Option<[f64; 2]>,
     grid: &Grid,
     radius: f64,
-    rel: impl Fn(u32, u32) -> [f32; 3],
-) -> EdgeSet {
-    let mut set = EdgeSet {
-        width: 3,
-        ..EdgeSet::default()
-    };
+) -> Vec<(u32, u32)> {
+    let mut pairs = Vec::new();
     let r2 = radius * radius;
     let mut candidates: Vec<Hit> = Vec::new();
     let mut run: Vec<(usize, [f64; 2])> = Vec::with_capacity(PL2A_STEPS);
@@ -248,19 +270,13 @@ fn pl2a_from_agents(
                 let node = (a * H + t) as u32;
                 for &(_, p) in &candidates {
                     if super::geometry::dist2(grid.point(p), q) < r2 {
-                        set.src.push(p);
-                        set.dst.push(node);
-                        set.rel.extend_from_slice(&rel(p, node));
+                        pairs.push((node, p));
                     }
                 }
             }
         }
     }
-    set
-}
-
-fn with_time(r: [f32; 3], dt: f32) -> [f32; 4] {
-    [r[0], r[1], r[2], dt]
+    pairs
 }
 
 impl SceneInputs {
@@ -337,29 +353,24 @@ impl SceneInputs {
             }
         }
         let step_of = |n: u32| (n as usize % H) as f32;
-        let t2t = edge_set(&t2t_pairs, |s, d| {
-            let r = relative(&nodes[s as usize], &nodes[d as usize], angles);
-            with_time(r, step_of(s) - step_of(d))
-        });
+        let t2t = timed_edge_set(
+            &t2t_pairs,
+            |s, d| (nodes[s as usize], nodes[d as usize]),
+            |s, d| step_of(s) - step_of(d),
+            angles,
+        );
 
         // pl2a from the agents' side when no polygon can have more agents in reach than the cap at
         // any step (distances are symmetric, so the pairs are the polygons' side's); otherwise per
         // step from the polygons' side, below.
         let from_agents =
             (0..H).all(|t| (0..agents).filter(|&a| valid(a, t)).count() <= cfg.max_neighbours);
-        let mut pl2a = if from_agents {
+        let mut pl2a_pairs = if from_agents {
             let within = |a: usize, t: usize| valid(a, t).then(|| pos(a, t));
-            pl2a_from_agents(
-                agents,
-                within,
-                &grids.pl2a,
-                radius(cfg.pl2a_radius),
-                |p, n| relative(&polygon_poses[p as usize], &nodes[n as usize], angles),
-            )
+            pl2a_from_agents(agents, within, &grids.pl2a, radius(cfg.pl2a_radius))
         } else {
-            EdgeSet::default()
+            Vec::new()
         };
-        let mut pl2a_pairs = Vec::new();
         let mut a2a_pairs = Vec::new();
         let mut step_agents: Vec<u32> = Vec::with_capacity(agents);
         let mut step_pos: Vec<[f64; 2]> = Vec::with_capacity(agents);
@@ -424,19 +435,23 @@ impl SceneInputs {
             }
         }
         if !from_agents {
-            let pl2a_pairs = Pairs(pl2a_pairs).sorted_by_dst(nodes.len());
-            pl2a = edge_set(&pl2a_pairs, |p, n| {
-                relative(&polygon_poses[p as usize], &nodes[n as usize], angles)
-            });
+            pl2a_pairs = Pairs(pl2a_pairs).sorted_by_dst(nodes.len());
         }
+        let pl2a = edge_set(
+            &pl2a_pairs,
+            |p, n| (polygon_poses[p as usize], nodes[n as usize]),
+            angles,
+        );
         let a2a_pairs = Pairs(a2a_pairs).sorted_by_dst(nodes.len());
-        let a2a = edge_set(&a2a_pairs, |s, d| {
-            relative(&nodes[s as usize], &nodes[d as usize], angles)
-        });
+        let a2a = edge_set(
+            &a2a_pairs,
+            |s, d| (nodes[s as usize], nodes[d as usize]),
+            angles,
+        );
 
         // ---- decoder context, per target agent (the model broadcasts over the K modes) ----
         let c = CURRENT_STEP;
-        let anchor = |k: u32| &nodes[targets[k as usize] as usize * H + c];
+        let anchor = |k: u32| nodes[targets[k as usize] as usize * H + c];
         let mut t2m_pairs = Vec::new();
         for (k, &a) in targets.iter().enumerate() {
             for t in H.saturating_sub(cfg.num_t2m_steps)..H {
@@ -445,10 +460,12 @@ impl SceneInputs {
                 }
             }
         }
-        let t2m = edge_set(&t2m_pairs, |n, k| {
-            let r = relative(&nodes[n as usize], anchor(k), angles);
-            with_time(r, step_of(n) - c as f32)
-        });
+        let t2m = timed_edge_set(
+            &t2m_pairs,
+            |n, k| (nodes[n as usize], anchor(k)),
+            |n, _| step_of(n) - c as f32,
+            angles,
+        );
 
         let target_pos: Vec<[f64; 2]> = targets.iter().map(|&a| pos(a as usize, c)).collect();
         let mut pl2m_pairs = Vec::new();
@@ -475,9 +492,11 @@ impl SceneInputs {
             }
         }
         let pl2m_pairs = Pairs(pl2m_pairs).sorted_by_dst(targets.len());
-        let pl2m = edge_set(&pl2m_pairs, |p, k| {
-            relative(&polygon_poses[p as usize], anchor(k), angles)
-        });
+        let pl2m = edge_set(
+            &pl2m_pairs,
+            |p, k| (polygon_poses[p as usize], anchor(k)),
+            angles,
+        );
 
         // a2m sources: agents valid at the current step under the vector rule.
         let sources: Vec<u32> = (0..agents)
@@ -499,9 +518,11 @@ impl SceneInputs {
             hits.sort_unstable_by_key(|h| h.1);
             a2m_pairs.extend(hits.iter().map(|h| (k as u32, sources[h.1 as usize])));
         }
-        let a2m = edge_set(&a2m_pairs, |j, k| {
-            relative(&nodes[j as usize * H + c], anchor(k), angles)
-        });
+        let a2m = edge_set(
+            &a2m_pairs,
+            |j, k| (nodes[j as usize * H + c], anchor(k)),
+            angles,
+        );
 
         SceneInputs {
             targets,
@@ -548,9 +569,11 @@ impl MapInputs {
             .map(|q| (f.point_polygon[q], q as u32))
             .collect();
         pt2pl_pairs.sort_unstable();
-        let pt2pl = edge_set(&pt2pl_pairs, |q, p| {
-            relative(&point_poses[q as usize], &polygon_poses[p as usize], angles)
-        });
+        let pt2pl = edge_set(
+            &pt2pl_pairs,
+            |q, p| (point_poses[q as usize], polygon_poses[p as usize]),
+            angles,
+        );
 
         let polygon_grid = Grid::new(&f.polygon_position, radius(cfg.pl2pl_radius));
         let mut typed: Vec<(u32, u32, u8)> = Vec::new();
@@ -582,13 +605,11 @@ impl MapInputs {
                 pl2pl_type.push(k);
             }
         }
-        let pl2pl = edge_set(&pl2pl_pairs, |s, d| {
-            relative(
-                &polygon_poses[s as usize],
-                &polygon_poses[d as usize],
-                angles,
-            )
-        });
+        let pl2pl = edge_set(
+            &pl2pl_pairs,
+            |s, d| (polygon_poses[s as usize], polygon_poses[d as usize]),
+            angles,
+        );
 
         let pt2pt = match cfg.pt2pt_k {
             Some(k) if k > 0 && points > 1 => {
@@ -598,9 +619,11 @@ impl MapInputs {
                     grid.nearest(f.point_position[q], k, Some(q as u32), &mut hits);
                     pairs.extend(hits.iter().map(|h| (q as u32, h.1)));
                 }
-                edge_set(&pairs, |s, d| {
-                    relative(&point_poses[s as usize], &point_poses[d as usize], angles)
-                })
+                edge_set(
+                    &pairs,
+                    |s, d| (point_poses[s as usize], point_poses[d as usize]),
+                    angles,
+                )
             }
             _ => EdgeSet {
                 width: 3,

@@ -9,6 +9,7 @@
 //! offset of two f32 positions is the exact difference, which is what torch's f32 subtraction gives
 //! for nearby points.
 
+use crate::kernels::simd::avx2_dispatch;
 use std::f32::consts::PI;
 
 /// How an edge's two angle features (the offset's direction in the destination's frame, the heading
@@ -217,6 +218,128 @@ pub fn relative(src: &Pose, dst: &Pose, angles: Angles) -> [f32; 3] {
     }
 }
 
+/// Edges per pass of [`relatives`]' vector kernel (two AVX2 vectors of f64).
+const LANES: usize = 8;
+
+/// [`relative`] of `n` edges, edge `i` from `edge(i) = (src, dst)`, bit for bit. Under
+/// [`Angles::Invariant`] the edges go [`LANES`] at a time through one branch-free pass (the square
+/// root, [`atan2`]'s reduced form and the heading wrap as vector selects): one edge at a time, the
+/// square root and the two divisions of each edge ran back to back and were 40 % of a serving
+/// prepare (perf, BENCHMARKS.md §2–7j). The pass computes the same operations in the same order as
+/// the scalar path (Rust never contracts them into FMAs), and any edge off its regular case (an offset
+/// under [`TINY_OFFSET`], a non-finite value, a heading difference outside (−3π, 3π)) is redone by
+/// [`relative`] itself.
+pub fn relatives(n: usize, edge: impl Fn(usize) -> (Pose, Pose), angles: Angles) -> Vec<[f32; 3]> {
+    if angles == Angles::Reference {
+        return (0..n)
+            .map(|i| {
+                let (s, d) = edge(i);
+                relative(&s, &d, angles)
+            })
+            .collect();
+    }
+    let mut out = Vec::with_capacity(n);
+    let mut lanes = Lanes::default();
+    let mut res = LaneResults::default();
+    for first in (0..n).step_by(LANES) {
+        let len = LANES.min(n - first);
+        for l in 0..LANES {
+            // Lanes past the end repeat the chunk's first edge (computed, not read).
+            let (s, d) = edge(first + if l < len { l } else { 0 });
+            lanes.dx[l] = s.pos[0] - d.pos[0];
+            lanes.dy[l] = s.pos[1] - d.pos[1];
+            lanes.ux[l] = d.dir[0];
+            lanes.uy[l] = d.dir[1];
+            lanes.turn[l] = s.heading - d.heading;
+        }
+        relative_lanes(&lanes, &mut res);
+        for l in 0..len {
+            out.push(if res.regular[l] {
+                [res.dist[l], res.angle[l], res.turn[l]]
+            } else {
+                let (s, d) = edge(first + l);
+                relative(&s, &d, angles)
+            });
+        }
+    }
+    out
+}
+
+/// One pass of [`relatives`]: the offset (dx, dy), the destination's heading vector (ux, uy) and the
+/// heading difference, per lane.
+#[derive(Default)]
+struct Lanes {
+    dx: [f64; LANES],
+    dy: [f64; LANES],
+    ux: [f64; LANES],
+    uy: [f64; LANES],
+    turn: [f64; LANES],
+}
+
+#[derive(Default)]
+struct LaneResults {
+    dist: [f32; LANES],
+    angle: [f32; LANES],
+    turn: [f32; LANES],
+    /// Whether the lane is in the case the pass computes exactly as [`relative`] does.
+    regular: [bool; LANES],
+}
+
+avx2_dispatch! {
+    /// [`relative`]'s [`Angles::Invariant`] features for every lane with an offset of at least
+    /// [`TINY_OFFSET`] and finite values: [`atan2`]'s regular path and [`wrap_angle_f64`] with its
+    /// `rem_euclid` written out for x = a + π in (−2π, 3π) (x + 2π, exact x − 2π), each as selects.
+    fn relative_lanes(l: &Lanes, out: &mut LaneResults) {
+        use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI, TAU};
+        const T3P8: f64 = 2.414_213_562_373_095;
+        const MOREBITS: f64 = 6.123_233_995_736_766e-17;
+        for i in 0..LANES {
+            let (dx, dy, ux, uy) = (l.dx[i], l.dy[i], l.ux[i], l.uy[i]);
+            let dist = (dx * dx + dy * dy).sqrt();
+            let y = ux * dy - uy * dx;
+            let x = 0.0 + ux * dx + uy * dy;
+            let (a, b) = (y.abs(), x.abs());
+            let (big, mid) = (a > T3P8 * b, a > 0.66 * b);
+            let num = if big { -b } else if mid { a - b } else { a };
+            let den = if big { a } else if mid { a + b } else { b };
+            let base = if big { FRAC_PI_2 } else if mid { FRAC_PI_4 } else { 0.0 };
+            let more = if big { MOREBITS } else if mid { 0.5 * MOREBITS } else { 0.0 };
+            let t = num / den;
+            let z = t * t;
+            let p = (((-8.750_608_600_031_904e-1 * z - 1.615_753_718_733_365e1) * z
+                - 7.500_855_792_314_705e1)
+                * z
+                - 1.228_866_684_490_136e2)
+                * z
+                - 6.485_021_904_942_025e1;
+            let q = ((((z + 2.485_846_490_142_306e1) * z + 1.650_270_098_316_988_5e2) * z
+                + 4.328_810_604_912_903e2)
+                * z
+                + 4.853_903_996_359_137e2)
+                * z
+                + 1.945_506_571_482_614e2;
+            let r = base + (t + t * (z * p / q) + more);
+            let r = if x.is_sign_negative() { PI - r } else { r };
+            let angle = off_the_cut(r.copysign(y));
+            let h = l.turn[i] + PI;
+            let m = if h < 0.0 {
+                h + TAU
+            } else if h >= TAU {
+                h - TAU
+            } else {
+                h
+            };
+            let turn = off_the_cut(-PI + m);
+            out.dist[i] = dist as f32;
+            out.angle[i] = angle as f32;
+            out.turn[i] = turn as f32;
+            // NaN fails every comparison, so a non-finite lane is irregular.
+            out.regular[i] =
+                dist >= TINY_OFFSET && a < f64::INFINITY && b < f64::INFINITY && h > -TAU && h < 2.0 * TAU;
+        }
+    }
+}
+
 /// Squared 2-D distance (the radius tests compare it with r², strictly, like the reference).
 pub fn dist2(a: [f64; 2], b: [f64; 2]) -> f64 {
     let dx = a[0] - b[0];
@@ -416,5 +539,78 @@ mod tests {
             assert_eq!(off_the_cut(a), a);
         }
         assert_eq!(off_the_cut(PI), -PI);
+    }
+
+    /// The vector pass gives `relative`'s bits on every edge: random poses at city scale, and the
+    /// cases it hands back to `relative` or that sit on its selects' boundaries (a zero and a
+    /// sub-micrometre offset, exact half turns, the octant boundaries of the reduced atan, heading
+    /// differences near ±π and ±3π and past them, non-finite values), at every position in a chunk.
+    #[test]
+    fn the_vector_pass_gives_relatives_bits() {
+        use rand::{Rng, SeedableRng};
+        use std::f64::consts::{FRAC_PI_2, PI};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let mut edges: Vec<(Pose, Pose)> = (0..5000)
+            .map(|_| {
+                let centre = [rng.random_range(-5e3..5e3), rng.random_range(-5e3..5e3)];
+                let at = |rng: &mut rand_chacha::ChaCha8Rng| {
+                    [
+                        centre[0] + rng.random_range(-60.0..60.0),
+                        centre[1] + rng.random_range(-60.0..60.0),
+                    ]
+                };
+                let (p, q) = (at(&mut rng), at(&mut rng));
+                (
+                    Pose::new(p, rng.random_range(-PI..PI)),
+                    Pose::new(q, rng.random_range(-PI..PI)),
+                )
+            })
+            .collect();
+        let o = Pose::new([100.0, 200.0], 0.3);
+        let at = |dx: f64, dy: f64, h: f64| Pose::new([100.0 + dx, 200.0 + dy], h);
+        let dst_east = Pose::new([100.0, 200.0], 0.0);
+        for (s, d) in [
+            (o, o),
+            (at(1e-7, 0.0, 0.3), o),
+            (at(-2.0, 0.0, 0.0), dst_east),
+            (at(-2.0, -0.0, PI), dst_east),
+            (at(-2.0, 1e-300, 0.0), dst_east),
+            (at(1.0, (3.0 * PI / 8.0).tan(), 0.0), dst_east),
+            (at(1.0, 0.66, 0.0), dst_east),
+            (at(0.0, 1.0, FRAC_PI_2), dst_east),
+            (Pose::new([1.0, 2.0], PI), Pose::new([3.0, 4.0], -PI)),
+            (Pose::new([1.0, 2.0], -PI), Pose::new([3.0, 4.0], PI)),
+            (Pose::new([1.0, 2.0], 2.0 * PI), Pose::new([3.0, 4.0], -PI)),
+            (Pose::new([1.0, 2.0], -2.0 * PI), Pose::new([3.0, 4.0], PI)),
+            (Pose::new([1.0, 2.0], 9.0), Pose::new([3.0, 4.0], -9.0)),
+            (Pose::new([1.0, 2.0], -9.0), Pose::new([3.0, 4.0], 9.0)),
+            (Pose::new([1.0, 2.0], -4.0), Pose::new([3.0, 4.0], 3.0)),
+            (Pose::new([1.0, 2.0], 4.0), Pose::new([3.0, 4.0], -3.0)),
+            (Pose::new([f64::NAN, 2.0], 0.0), o),
+            (Pose::new([f64::INFINITY, 2.0], 0.0), o),
+            (Pose::new([1.0, 2.0], f64::NAN), o),
+        ] {
+            edges.push((s, d));
+        }
+        // Each special case at every lane of a chunk: shifted through eight positions.
+        let specials = edges.len() - 5000;
+        for shift in 1..LANES {
+            let tail: Vec<_> = edges[edges.len() - specials..].to_vec();
+            edges.extend(std::iter::repeat_n(edges[0], shift));
+            edges.extend(tail);
+        }
+        for angles in [Angles::Invariant, Angles::Reference] {
+            let ours = relatives(edges.len(), |i| edges[i], angles);
+            assert_eq!(ours.len(), edges.len());
+            for (i, ((s, d), r)) in edges.iter().zip(&ours).enumerate() {
+                let want = relative(s, d, angles);
+                let bits = |v: &[f32; 3]| v.map(f32::to_bits);
+                assert_eq!(
+                    bits(r),
+                    bits(&want),
+                    "edge {i} ({angles:?}): {r:?} vs {want:?}"
+                );
+            }
+        }
     }
 }
