@@ -1339,9 +1339,10 @@ fn polygon_to_agent_edges_are_every_pair_within_the_radius() {
 
 #[test]
 fn pl2a_from_the_polygons_side_is_the_agents_side() {
-    // With the cap below the agents of some step, pl2a is searched per step from the polygons' side;
+    // With the cap below the agents of some step, pl2a is searched per step and capped per polygon;
     // with the cap still at or above the agents any polygon has in reach, it keeps every pair, so it
-    // must give what the agents' side (`pl2a_from_agents`) gives with the default cap.
+    // must give what the agents' side over runs of steps (`pl2a_from_agents`) gives with the default
+    // cap.
     let mut exercised = 0;
     for id in [SAMPLE, "fff0dc7c-2001-4393-a24e-bdbc4eab4fb0"] {
         let s = scene(id);
@@ -1380,4 +1381,52 @@ fn pl2a_from_the_polygons_side_is_the_agents_side() {
         exercised += 1;
     }
     assert!(exercised > 0, "the test must reach the polygons' side");
+}
+
+/// With a cap that binds, each polygon keeps, per step, its `cap` nearest agents in reach (ties by
+/// agent), as a brute-force search from the polygon's side finds them; pairs in (dst, src) order.
+#[test]
+fn a_binding_cap_keeps_each_polygons_nearest_agents_per_step() {
+    let mut bound = 0;
+    for id in [SAMPLE, "fff0dc7c-2001-4393-a24e-bdbc4eab4fb0"] {
+        let s = scene(id);
+        let f = SceneFeatures::from_scene(&s, MapStyle::Lanet);
+        let h = HISTORY_STEPS;
+        let cap = 3;
+        let cfg = GraphConfig {
+            targets: Targets::CurrentObserved,
+            max_neighbours: cap,
+            ..GraphConfig::lanet()
+        };
+        let r = cfg.pl2a_radius as f64;
+        let d2 = |a: [f64; 2], b: [f64; 2]| {
+            let (dx, dy) = (a[0] - b[0], a[1] - b[1]);
+            dx * dx + dy * dy
+        };
+        let mut want = Vec::new();
+        for t in 0..h {
+            let step: Vec<usize> = (0..f.num_agents())
+                .filter(|&a| f.agent_valid[a * T + t])
+                .collect();
+            for p in 0..f.num_polygons() {
+                let mut reach: Vec<(f64, usize)> = step
+                    .iter()
+                    .map(|&a| (d2(f.agent_position[a * T + t], f.polygon_position[p]), a))
+                    .filter(|&(d, _)| d < r * r)
+                    .collect();
+                if step.len() > cap && reach.len() > cap {
+                    bound += 1;
+                    reach.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
+                    reach.truncate(cap);
+                }
+                want.extend(reach.iter().map(|&(_, a)| ((a * h + t) as u32, p as u32)));
+            }
+        }
+        want.sort_unstable();
+        let x = SceneInputs::build(f.clone(), &cfg);
+        let got: Vec<(u32, u32)> = x.pl2a.dst.iter().copied().zip(x.pl2a.src.clone()).collect();
+        assert!(!got.is_empty());
+        assert_eq!(got, want, "{id}: pl2a with a cap of {cap}");
+    }
+    assert!(bound > 0, "the cap must bind somewhere");
 }

@@ -23,7 +23,7 @@
 
 use super::agents::HeadingRepair;
 use super::geometry::{relatives, Angles, Pose};
-use super::spatial::{Grid, Hit};
+use super::spatial::{keep_nearest, Grid, Hit};
 use super::{EdgeSet, SceneFeatures, SceneInputs};
 use crate::scene::{CURRENT_STEP, HISTORY_STEPS, TOTAL_STEPS};
 
@@ -232,6 +232,46 @@ const PL2A_STEPS: usize = 10;
 /// any of its steps are among the candidates; each step then keeps the candidates with the same
 /// strict test on the same f64 squared distance as `Grid::within`. One query and one sort per run
 /// instead of one per step (BENCHMARKS.md §2–7e).
+/// One step's pl2a hit from the agents' side: (agent, polygon, squared distance, the agent's index
+/// among the step's agents).
+type StepHit = (u32, u32, f64, u32);
+
+/// Drops from one step's pl2a `hits` (in any order) every hit of a polygon with more than `cap`
+/// agents in reach except its `cap` nearest: what [`Grid::within`] with `max = cap` keeps from the
+/// polygon's side over a grid of the step's agents, distances and ties (by the agent's index among
+/// the step's agents) alike, since the squared distance is the same either way round. `in_reach`
+/// (one zero per polygon) is left zeroed.
+fn capped_by_polygon(hits: &mut Vec<StepHit>, in_reach: &mut [u32], cap: usize) {
+    for h in hits.iter() {
+        in_reach[h.1 as usize] += 1;
+    }
+    let mut crowded: Vec<u32> = hits
+        .iter()
+        .map(|h| h.1)
+        .filter(|&p| in_reach[p as usize] as usize > cap)
+        .collect();
+    crowded.sort_unstable();
+    crowded.dedup();
+    let mut kept: Vec<(u32, u32)> = Vec::new();
+    let mut nearest: Vec<Hit> = Vec::new();
+    for &p in &crowded {
+        nearest.clear();
+        nearest.extend(hits.iter().filter(|h| h.1 == p).map(|h| (h.2, h.3)));
+        keep_nearest(&mut nearest, cap);
+        kept.extend(nearest.iter().map(|n| (p, n.1)));
+    }
+    kept.sort_unstable();
+    hits.retain(|h| {
+        in_reach[h.1 as usize] as usize <= cap || kept.binary_search(&(h.1, h.3)).is_ok()
+    });
+    for h in hits.iter() {
+        in_reach[h.1 as usize] = 0;
+    }
+    for &p in &crowded {
+        in_reach[p as usize] = 0;
+    }
+}
+
 fn pl2a_from_agents(
     agents: usize,
     within: impl Fn(usize, usize) -> Option<[f64; 2]>,
@@ -374,6 +414,8 @@ impl SceneInputs {
         let mut a2a_pairs = Vec::new();
         let mut step_agents: Vec<u32> = Vec::with_capacity(agents);
         let mut step_pos: Vec<[f64; 2]> = Vec::with_capacity(agents);
+        let mut step_pl2a: Vec<StepHit> = Vec::new();
+        let mut in_reach: Vec<u32> = vec![0; polygons];
         for t in 0..H {
             step_agents.clear();
             step_pos.clear();
@@ -403,19 +445,28 @@ impl SceneInputs {
                     pl2a_pairs.extend(hits.iter().map(|h| (node(a as usize, t), h.1)));
                 }
             } else {
-                let grid = Grid::new(&step_pos, radius(cfg.pl2a_radius));
-                for p in 0..polygons {
-                    grid.within(
-                        f.polygon_position[p],
+                // More agents than the cap at this step: still searched from the agents' side (one
+                // query an agent instead of one a polygon, most of which reach no agent), then each
+                // polygon with more agents in reach than the cap keeps its nearest, as the
+                // polygons' side ranks them (`capped_by_polygon`).
+                step_pl2a.clear();
+                for (local, &a) in step_agents.iter().enumerate() {
+                    grids.pl2a.within(
+                        step_pos[local],
                         radius(cfg.pl2a_radius),
                         None,
-                        cfg.max_neighbours,
+                        usize::MAX,
                         &mut hits,
                     );
-                    for h in &hits {
-                        pl2a_pairs.push((node(step_agents[h.1 as usize] as usize, t), p as u32));
-                    }
+                    hits.sort_unstable_by_key(|h| h.1);
+                    step_pl2a.extend(hits.iter().map(|h| (a, h.1, h.0, local as u32)));
                 }
+                capped_by_polygon(&mut step_pl2a, &mut in_reach, cfg.max_neighbours);
+                pl2a_pairs.extend(
+                    step_pl2a
+                        .iter()
+                        .map(|&(a, p, _, _)| (node(a as usize, t), p)),
+                );
             }
             for (local, &a) in step_agents.iter().enumerate() {
                 grid.within(

@@ -37,7 +37,7 @@ fn kth_distance(hits: &mut [Hit], k: usize) -> f64 {
 
 /// Keeps the `k` nearest of `hits` (any order in, any order out): every hit more than [`TIE`] closer
 /// than the k-th distance, then the lowest indices among those within [`TIE`] of it.
-fn keep_nearest(hits: &mut Vec<Hit>, k: usize) {
+pub(super) fn keep_nearest(hits: &mut Vec<Hit>, k: usize) {
     if hits.len() <= k {
         return;
     }
