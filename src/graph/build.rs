@@ -224,14 +224,6 @@ fn timed_edge_set(
 /// together: a few metres apart at most for the agents of a scene).
 const PL2A_STEPS: usize = 10;
 
-/// pl2a's (node, polygon) pairs from the agents' side, in the order they are built: for each
-/// agent-time node `a * H + t` (`within(a, t)`: its position, `None` when invalid) every polygon of
-/// `grid` strictly within `radius`. The same pairs as one [`Grid::within`] per node:
-/// each run of [`PL2A_STEPS`] steps queries the grid once around its first position, with the radius
-/// grown by the run's spread (and a micrometre for rounding), so the polygons within `radius` of
-/// any of its steps are among the candidates; each step then keeps the candidates with the same
-/// strict test on the same f64 squared distance as `Grid::within`. One query and one sort per run
-/// instead of one per step (BENCHMARKS.md §2–7e).
 /// One step's pl2a hit from the agents' side: (agent, polygon, squared distance, the agent's index
 /// among the step's agents).
 type StepHit = (u32, u32, f64, u32);
@@ -272,6 +264,14 @@ fn capped_by_polygon(hits: &mut Vec<StepHit>, in_reach: &mut [u32], cap: usize) 
     }
 }
 
+/// pl2a's (node, polygon) pairs from the agents' side, in the order they are built: for each
+/// agent-time node `a * H + t` (`within(a, t)`: its position, `None` when invalid) every polygon of
+/// `grid` strictly within `radius`. The same pairs as one [`Grid::within`] per node:
+/// each run of [`PL2A_STEPS`] steps queries the grid once around its first position, with the radius
+/// grown by the run's spread (and a micrometre for rounding), so the polygons within `radius` of
+/// any of its steps are among the candidates; each step then keeps the candidates with the same
+/// strict test on the same f64 squared distance as `Grid::within`. One query and one sort per run
+/// instead of one per step (BENCHMARKS.md §2–7e).
 fn pl2a_from_agents(
     agents: usize,
     within: impl Fn(usize, usize) -> Option<[f64; 2]>,
