@@ -6,6 +6,13 @@
 #
 #   cargo build --release && benches/serving.sh              # about 12 minutes with the defaults
 #   MODEL=models/lanet-small DURATION=10s WARMUP=3s benches/serving.sh
+#   ROUNDS=4 SECTIONS=2 CONCURRENCY="8 32" DURATION=6s WARMUP=2s benches/serving.sh  # ~8 minutes
+#
+# This machine's speed drifts by ±10–15 % from one window to the next (BENCHMARKS.md §2–7i), so one
+# window per engine cannot tell engines a few per cent apart. With ROUNDS > 1, §2 runs every engine
+# once per round, in turn, each on a fresh server, and ends with the default's throughput against
+# each other engine's in the same round, per round and as a geometric mean. SECTIONS picks the
+# sections to run (§7 reports what §2 measured).
 #
 # Server and client share the machine. The server runs its default engine (one single-threaded model
 # worker per core, a lone batch on every core) unless a row says otherwise; §2 and §3 compare it with
@@ -24,6 +31,8 @@ OUT=${OUT:-target/bench-serving}
 CONCURRENCY=${CONCURRENCY:-"1 8 32 64"}
 RATES=${RATES:-"10 20"}
 THETAS=${THETAS:-"0.5 0.6 0.7 0.8"}
+ROUNDS=${ROUNDS:-1}
+SECTIONS=${SECTIONS:-"2 3 4 5 6 7"}
 # What `lanet bench` and the tests use; `lanet serve` sets its own from --threads.
 export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
 ADDR=127.0.0.1:50071
@@ -121,23 +130,50 @@ engine_label() {
   esac
 }
 
+section() { [[ " $SECTIONS " == *" $1 "* ]]; }
+
+if section 2; then
 echo
 echo "## 2. Workers and batching: closed loop, throughput and latency vs concurrency (interleaved)"
-echo "| engine | clients | scenes/s | agents/s | p50 ms | p99 ms | mean batch | queue ms | forward ms | errors | load |"
-echo "|---|---|---|---|---|---|---|---|---|---|---|"
+echo "| engine | clients | round | scenes/s | agents/s | p50 ms | p99 ms | mean batch | queue ms | forward ms | errors | load |"
+echo "|---|---|---|---|---|---|---|---|---|---|---|---|"
 heavy_hwm=0
 for c in $CONCURRENCY; do
-  for e in workers one-worker one-thread unbatched; do
-    # shellcheck disable=SC2046
-    start_server "$e-c$c" $(engine_flags "$e")
-    [ -n "${idle_rss:-}" ] || idle_rss=$(rss_kib "$server_pid" VmRSS)
-    load "$e-c$c" -c "$c"
-    hwm=$(rss_kib "$server_pid" VmHWM)
-    [ "$e" != workers ] || [ "$hwm" -le "$heavy_hwm" ] || heavy_hwm=$hwm
-    row "$OUT/$e-c$c.json" "$(engine_label "$e") | $c" rate agents p50 p99 batch queue model errors | sed "s/ |\$/ | $(cut -d' ' -f1 /proc/loadavg) |/"
+  for round in $(seq "$ROUNDS"); do
+    for e in workers one-worker one-thread unbatched; do
+      name="$e-c$c-r$round"
+      # shellcheck disable=SC2046
+      start_server "$name" $(engine_flags "$e")
+      [ -n "${idle_rss:-}" ] || idle_rss=$(rss_kib "$server_pid" VmRSS)
+      load "$name" -c "$c"
+      hwm=$(rss_kib "$server_pid" VmHWM)
+      [ "$e" != workers ] || [ "$hwm" -le "$heavy_hwm" ] || heavy_hwm=$hwm
+      row "$OUT/$name.json" "$(engine_label "$e") | $c | $round" rate agents p50 p99 batch queue model errors | sed "s/ |\$/ | $(cut -d' ' -f1 /proc/loadavg) |/"
+    done
   done
 done
 
+if [ "$ROUNDS" -gt 1 ]; then
+  echo
+  echo "### 2, paired: the default's scenes/s over each engine's in the same round"
+  echo "| clients | default over | per round | geometric mean | min | max |"
+  echo "|---|---|---|---|---|---|"
+  python3 - "$OUT" "$ROUNDS" $CONCURRENCY <<'EOF'
+import json, math, sys
+out, rounds, clients = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
+rate = lambda e, c, r: json.load(open(f"{out}/{e}-c{c}-r{r}.json"))["scenes_per_s"]
+for c in clients:
+    for e, label in [("unbatched", "batching off"), ("one-thread", "1 worker × 1 thread"),
+                     ("one-worker", "1 worker × 2 threads")]:
+        ratios = [rate("workers", c, r) / max(rate(e, c, r), 1e-9) for r in range(1, rounds + 1)]
+        geo = math.exp(sum(math.log(max(x, 1e-9)) for x in ratios) / len(ratios))
+        per = " ".join(f"{x:.3f}" for x in ratios)
+        print(f"| {c} | {label} | {per} | **{geo:.3f}** | {min(ratios):.3f} | {max(ratios):.3f} |")
+EOF
+fi
+fi
+
+if section 3; then
 echo
 echo "## 3. Latency under load: open loop (64 clients) at fixed rates (interleaved)"
 echo "| engine | target scenes/s | achieved | p50 ms | p90 ms | p99 ms | max ms | not sent in time | mean batch | errors |"
@@ -151,6 +187,9 @@ for r in $RATES; do
   done
 done
 
+fi
+
+if section 4; then
 echo
 echo "## 4. Serving overhead at low load: one client, closed loop"
 echo "| server | end-to-end mean ms | p50 ms | server-side mean ms | prepare ms | queue ms | forward ms | overhead % |"
@@ -167,6 +206,9 @@ start_server overhead-no-cache --map-cache-capacity 0
 load overhead-no-cache -c 1
 row "$OUT/overhead-no-cache.json" "map cache off (capacity 0)" mean p50 server prepare queue model overhead
 
+fi
+
+if section 5; then
 echo
 echo "## 5. CAIP: one client, closed loop, thresholds replaced at load time"
 echo "| θ | kept edges | end-to-end p50 ms | p99 ms | forward ms | scenes/s |"
@@ -177,6 +219,9 @@ for t in learned $THETAS 2.0; do
   row "$OUT/caip-$t.json" "$t" kept p50 p99 model rate
 done
 
+fi
+
+if section 6; then
 echo
 echo "## 6. Map cache: 4 streaming clients (PutMap once, then ticks), closed loop"
 echo "| map cache | scenes/s | p50 ms | p99 ms | hit rate | forward ms |"
@@ -189,9 +234,13 @@ load cache-off -c 4 --stream --tick-hz 0
 row "$OUT/cache-off.json" "off (capacity 0)" rate p50 p99 hit model
 stop_server
 
+fi
+
+if section 7 && section 2; then
 echo
 echo "## 7. Memory (server RSS, KiB)"
 echo "| state | KiB |"
 echo "|---|---|"
 echo "| idle, after start-up | $idle_rss |"
 echo "| peak of the default engine over §2 (up to ${CONCURRENCY##* } clients) | $heavy_hwm |"
+fi
