@@ -22,6 +22,11 @@ pub struct Grid {
     points: Vec<[f64; 2]>,
 }
 
+/// A grid of at most this many points has one cell. A step's agents (tens) are found faster by one
+/// pass over all of them than by visiting cells, and the hits come out in index order, which the
+/// callers' sort then only checks.
+const SCAN: usize = 64;
+
 /// A neighbour: squared distance and item index.
 pub type Hit = (f64, u32);
 
@@ -68,7 +73,7 @@ fn tie_band(kth: f64) -> (f64, f64) {
 }
 
 impl Grid {
-    /// Builds the index with cells of about `cell` metres. The cell grows when the points spread so far
+    /// Builds the index with cells of about `cell` metres (one cell for at most [`SCAN`] points). The cell grows when the points spread so far
     /// that the grid would have more than ~4 cells per point (outliers must not blow up memory).
     /// Non-finite points are never returned by a query.
     pub fn new(points: &[[f64; 2]], cell: f64) -> Grid {
@@ -87,7 +92,10 @@ impl Grid {
         }
         let extent = [max[0] - min[0], max[1] - min[1]];
         let budget = (4 * points.len()).max(16) as f64;
-        let mut cell = if cell.is_finite() && cell > 0.0 {
+        let mut cell = if points.len() <= SCAN {
+            // One cell holding every point: a query scans them all, in index order.
+            extent[0].max(extent[1]) + 1.0
+        } else if cell.is_finite() && cell > 0.0 {
             cell
         } else {
             1.0
