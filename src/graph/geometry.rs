@@ -107,16 +107,23 @@ fn cross_dot(ctr: [f64; 2], nbr: [f64; 2]) -> (f64, f64) {
 /// lands within ~1e-15 rad of ±π on the side of `y`'s sign, which is what [`off_the_cut`] needs.
 /// Zero and non-finite arguments go to libm (their signed-zero cases are its definition).
 pub fn atan2(y: f64, x: f64) -> f64 {
+    if !(y.is_finite() && x.is_finite()) || (y == 0.0 && x == 0.0) {
+        return y.atan2(x);
+    }
+    atan2_finite(y, x)
+}
+
+/// [`atan2`] for finite arguments, not both zero: branch-free (selects rather than branches around
+/// one division: the octant of an edge's direction is random, so branches would mispredict), so
+/// that [`relatives`]' pass vectorises it.
+#[inline(always)]
+fn atan2_finite(y: f64, x: f64) -> f64 {
     use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
     // tan(3π/8) and the low bits of π/2 that the reduced forms add back (Cephes `atan.c`).
     const T3P8: f64 = 2.414_213_562_373_095;
     const MOREBITS: f64 = 6.123_233_995_736_766e-17;
     let (a, b) = (y.abs(), x.abs());
-    if !(a.is_finite() && b.is_finite()) || (a == 0.0 && b == 0.0) {
-        return y.atan2(x);
-    }
-    // atan(a / b) = base + atan(t), with t = num / den. Selects rather than branches around one
-    // division: the octant of an edge's direction is random, so branches would mispredict.
+    // atan(a / b) = base + atan(t), with t = num / den.
     let (big, mid) = (a > T3P8 * b, a > 0.66 * b);
     let num = if big {
         -b
@@ -287,40 +294,15 @@ struct LaneResults {
 
 avx2_dispatch! {
     /// [`relative`]'s [`Angles::Invariant`] features for every lane with an offset of at least
-    /// [`TINY_OFFSET`] and finite values: [`atan2`]'s regular path and [`wrap_angle_f64`] with its
-    /// `rem_euclid` written out for x = a + π in (−2π, 3π) (x + 2π, exact x − 2π), each as selects.
+    /// [`TINY_OFFSET`] and finite values: [`atan2_finite`], and [`wrap_angle_f64`] with its
+    /// `rem_euclid` written out for x = a + π in (−2π, 4π) (x + 2π, or x − 2π, exact there).
     fn relative_lanes(l: &Lanes, out: &mut LaneResults) {
-        use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI, TAU};
-        const T3P8: f64 = 2.414_213_562_373_095;
-        const MOREBITS: f64 = 6.123_233_995_736_766e-17;
+        use std::f64::consts::{PI, TAU};
         for i in 0..LANES {
             let (dx, dy, ux, uy) = (l.dx[i], l.dy[i], l.ux[i], l.uy[i]);
             let dist = (dx * dx + dy * dy).sqrt();
-            let y = ux * dy - uy * dx;
-            let x = 0.0 + ux * dx + uy * dy;
-            let (a, b) = (y.abs(), x.abs());
-            let (big, mid) = (a > T3P8 * b, a > 0.66 * b);
-            let num = if big { -b } else if mid { a - b } else { a };
-            let den = if big { a } else if mid { a + b } else { b };
-            let base = if big { FRAC_PI_2 } else if mid { FRAC_PI_4 } else { 0.0 };
-            let more = if big { MOREBITS } else if mid { 0.5 * MOREBITS } else { 0.0 };
-            let t = num / den;
-            let z = t * t;
-            let p = (((-8.750_608_600_031_904e-1 * z - 1.615_753_718_733_365e1) * z
-                - 7.500_855_792_314_705e1)
-                * z
-                - 1.228_866_684_490_136e2)
-                * z
-                - 6.485_021_904_942_025e1;
-            let q = ((((z + 2.485_846_490_142_306e1) * z + 1.650_270_098_316_988_5e2) * z
-                + 4.328_810_604_912_903e2)
-                * z
-                + 4.853_903_996_359_137e2)
-                * z
-                + 1.945_506_571_482_614e2;
-            let r = base + (t + t * (z * p / q) + more);
-            let r = if x.is_sign_negative() { PI - r } else { r };
-            let angle = off_the_cut(r.copysign(y));
+            let (y, x) = cross_dot([ux, uy], [dx, dy]);
+            let angle = off_the_cut(atan2_finite(y, x));
             let h = l.turn[i] + PI;
             let m = if h < 0.0 {
                 h + TAU
@@ -335,7 +317,7 @@ avx2_dispatch! {
             out.turn[i] = turn as f32;
             // NaN fails every comparison, so a non-finite lane is irregular.
             out.regular[i] =
-                dist >= TINY_OFFSET && a < f64::INFINITY && b < f64::INFINITY && h > -TAU && h < 2.0 * TAU;
+                dist >= TINY_OFFSET && y.abs() < f64::INFINITY && x.abs() < f64::INFINITY && h > -TAU && h < 2.0 * TAU;
         }
     }
 }
