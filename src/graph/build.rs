@@ -178,27 +178,41 @@ impl Pairs {
     }
 }
 
-/// The edge set of `pairs`, (dst, src) each, with the relative features ([`relatives`]) of the poses
-/// `pose(src, dst)`.
-fn edge_set(
+/// The relative features ([`relatives`]) of `pairs`, (dst, src) each, from the poses `pose(src, dst)`.
+fn pair_relatives(
     pairs: &[(u32, u32)],
     pose: impl Fn(u32, u32) -> (Pose, Pose),
     angles: Angles,
-) -> EdgeSet {
-    let rel = relatives(
+) -> Vec<[f32; 3]> {
+    relatives(
         pairs.len(),
         |i| {
             let (d, s) = pairs[i];
             pose(s, d)
         },
         angles,
-    );
+    )
+}
+
+/// The edge set of `pairs`, (dst, src) each, with `rel` (`width` values an edge) as its features.
+fn with_features(pairs: &[(u32, u32)], rel: Vec<f32>, width: usize) -> EdgeSet {
     EdgeSet {
         src: pairs.iter().map(|p| p.1).collect(),
         dst: pairs.iter().map(|p| p.0).collect(),
-        rel: rel.into_flattened(),
-        width: 3,
+        rel,
+        width,
     }
+}
+
+/// The edge set of `pairs`, (dst, src) each, with the relative features of the poses
+/// `pose(src, dst)`.
+fn edge_set(
+    pairs: &[(u32, u32)],
+    pose: impl Fn(u32, u32) -> (Pose, Pose),
+    angles: Angles,
+) -> EdgeSet {
+    let rel = pair_relatives(pairs, pose, angles).into_flattened();
+    with_features(pairs, rel, 3)
 }
 
 /// [`edge_set`] with a fourth feature per edge, `dt(src, dst)` (the time edges' step offset).
@@ -208,16 +222,12 @@ fn timed_edge_set(
     dt: impl Fn(u32, u32) -> f32,
     angles: Angles,
 ) -> EdgeSet {
-    let mut set = edge_set(pairs, pose, angles);
-    set.rel = set
-        .rel
-        .chunks_exact(3)
-        .zip(&set.src)
-        .zip(&set.dst)
-        .flat_map(|((r, &s), &d)| [r[0], r[1], r[2], dt(s, d)])
+    let rel = pair_relatives(pairs, pose, angles)
+        .into_iter()
+        .zip(pairs)
+        .flat_map(|(r, &(d, s))| [r[0], r[1], r[2], dt(s, d)])
         .collect();
-    set.width = 4;
-    set
+    with_features(pairs, rel, 4)
 }
 
 /// Steps of one agent whose pl2a searches share one grid query (their positions lie close

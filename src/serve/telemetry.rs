@@ -252,7 +252,8 @@ impl Telemetry {
     }
 
     /// `lanet_batcher_seconds_per_agent{scenes}`: the batcher's moving average of the forward time
-    /// per agent of the batches formed under a limit of `scenes` scenes (what it sizes batches by).
+    /// per agent of the batches formed under a limit of `scenes` scenes (shown; batch sizes follow
+    /// [`Telemetry::batcher_cost_vs_single`]).
     pub fn batcher_seconds_per_agent(&self, scenes: usize) -> Gauge {
         self.per_limit_gauge(names::BATCHER_SECONDS_PER_AGENT, scenes)
     }
