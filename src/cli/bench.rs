@@ -79,14 +79,15 @@ fn ms(d: Duration) -> f64 {
 }
 
 /// The f32 matmul peak of this CPU at the current thread count, measured now (GFLOP/s): the best
-/// of 10 products [2048, 512] · [512, 512] through the model's matmul. Measured rather than quoted
-/// because the rate depends on the CPU (AVX2 or AVX-512, clock) and on what else runs.
+/// of 30 products [2048, 512] · [512, 512] through the model's matmul (≈ 0.2 s at 2 threads).
+/// Measured rather than quoted because the rate depends on the CPU (AVX2 or AVX-512, clock) and on
+/// what else runs.
 fn matmul_peak() -> anyhow::Result<f64> {
     let dev = Device::Cpu;
     let a = candle_core::Tensor::randn(0f32, 1.0, (2048, 512), &dev)?;
     let b = candle_core::Tensor::randn(0f32, 1.0, (512, 512), &dev)?;
     let mut best = f64::MAX;
-    for _ in 0..10 {
+    for _ in 0..30 {
         let t = Instant::now();
         gemm::matmul(&a, &b)?;
         best = best.min(t.elapsed().as_secs_f64());
@@ -120,10 +121,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "lanet bench — release build, RAYON_NUM_THREADS={threads}, median of {} runs",
         args.runs
     );
-    let peak = matmul_peak()?;
     println!(
-        "matmul peak measured now: {peak:.1} GFLOP/s (% peak below is against it; per stage: \
-         that stage's matmul GFLOP and their rate over its wall time)"
+        "% peak: the matmul rate against this CPU's matmul peak, measured beside each row (the \
+         better of just before and just after its runs); per stage: that stage's matmul GFLOP \
+         and their rate over its wall time"
     );
     println!(
         "{:<8} {:<20} {:>5} {:>5} {:>6} {:>7} {:>8} {:>8} {:>8} {:>8} {:>9} {:>17} {:>7} {:>8} {:>6}",
@@ -175,7 +176,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         };
         for case in &cases {
             for batch in [1, args.batch].into_iter().filter(|&b| b > 0) {
-                time_case(&model, &cfg, case, batch, args.runs, preset, peak)?;
+                time_case(&model, &cfg, case, batch, args.runs, preset)?;
             }
         }
     }
@@ -194,8 +195,13 @@ fn time_case(
     batch: usize,
     runs: usize,
     preset: &str,
-    peak: f64,
 ) -> anyhow::Result<()> {
+    // The peak beside the runs, not once at start-up: this project's 2-core VM runs at full rate
+    // and at two thirds of it in phases of seconds, so one start-up measurement read 110–127
+    // GFLOP/s in some processes (≈ 185 in others) and their stages then showed over 100 %
+    // (BENCHMARKS.md §1m). Before and after, the better of the two, against the phase the runs
+    // were in.
+    let before = matmul_peak()?;
     let (mut graph, mut map, mut agent, mut dec, mut total) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut last = None;
@@ -231,6 +237,7 @@ fn time_case(
     let Some((inputs, caip)) = last else {
         return Ok(());
     };
+    let peak = before.max(matmul_peak()?);
     let f = &inputs.features;
     // Medians per column; the total is the median of whole runs (not the sum of the medians).
     let (g, m, a, d, t) = (
@@ -278,7 +285,7 @@ fn time_case(
         )
     };
     println!(
-        "         per stage: {} | {} | {}",
+        "         per stage (matmul peak {peak:.1} GFLOP/s): {} | {} | {}",
         stage("map", map_flops, m),
         stage("agent", stage_flops.0, a),
         stage("decoder", stage_flops.1, d)

@@ -17,7 +17,7 @@ use candle_core::{Result, Storage, Tensor};
 /// Output columns per panel: two AVX vectors.
 const NR: usize = 16;
 /// Rows per micro-kernel tile: 6 × 2 accumulators + 2 weight vectors + 1 broadcast ≤ 16 registers.
-const MR: usize = 6;
+pub(super) const MR: usize = 6;
 
 /// A weight matrix w [n, k] (row-major, y = x · wᵀ) with its packed copy: panel p holds columns
 /// 16·p.. of wᵀ, k-major (16 values per k, zeros past n).

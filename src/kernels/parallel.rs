@@ -1,5 +1,6 @@
 //! Row-parallel loops on rayon's current pool, and output buffers filled without a zero-fill first.
 
+use super::packed::MR;
 use std::mem::MaybeUninit;
 
 /// Fills `out` (rows of `width`) in parallel: row `i` is `f(i, row)`. Spread over candle's thread
@@ -42,8 +43,14 @@ pub fn par_row_blocks_when<T: Send>(
     // RAYON_NUM_THREADS), not candle's barrier pool: with two forwards running at once (model
     // workers sharing one model, or tests in parallel threads) the barrier pool gave batched
     // forecasts metres away from the same scene alone in about one run of five
-    // (`tests/properties.rs`), never on rayon. ~8 blocks per thread keep the tail balanced.
-    let block_rows = rows.div_ceil(threads * 8).max(1);
+    // (`tests/properties.rs`), never on rayon. ~8 blocks per thread keep the tail balanced, in
+    // whole tiles of the packed matmul's rows (`packed::MR`): the kernels that multiply inside a
+    // block (node projections, the GRU's recurrence, the Fourier embedding) ran a 111-row
+    // decoder group as 16 blocks of 7 rows, each a 6-row tile and a 1-row tile, and a 1-row tile
+    // runs at a fraction of the FMA rate (its two accumulators wait on each FMA's latency): the
+    // QCNet decoder at 2 threads took 0.92–0.99 × the time in whole tiles (BENCHMARKS.md §1m).
+    // Each row's result is the same whatever the block.
+    let block_rows = rows.div_ceil(threads * 8).next_multiple_of(MR);
     out.par_chunks_mut(block_rows * width)
         .enumerate()
         .for_each(|(i, block)| f(i * block_rows, block));
