@@ -1430,3 +1430,62 @@ fn a_binding_cap_keeps_each_polygons_nearest_agents_per_step() {
     }
     assert!(bound > 0, "the cap must bind somewhere");
 }
+
+/// Graph building splits its edge sets into blocks when it runs on a thread of a rayon pool (the
+/// serving prepare pool, `graph::build`): the sets must be those built in sequence, bit for bit,
+/// for real scenes (tens of agents, thousands of points: several blocks), a crowded one and
+/// synthetic ones, fresh and on a cached map graph.
+#[test]
+fn graph_building_on_a_pool_builds_what_one_thread_builds() {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(3)
+        .build()
+        .unwrap();
+    let mut ids: Vec<String> = std::fs::read_dir(data("av2/scenarios"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    ids.sort();
+    let mut scenes: Vec<Scene> = ids.iter().map(|id| scene(id)).collect();
+    scenes.push(dense_scene());
+    scenes.extend(lanet::scene::synth::generate_batch(
+        7,
+        3,
+        &lanet::scene::synth::SynthConfig::default(),
+    ));
+    let shipped = lanet::model::Config::load(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("models/lanet-small/config.json"),
+    )
+    .unwrap()
+    .graph_config(Targets::CurrentObserved);
+    let mut blocks = 0;
+    for s in &scenes {
+        for (style, cfg) in [
+            (MapStyle::Qcnet, GraphConfig::qcnet()),
+            (MapStyle::Lanet, shipped.clone()),
+        ] {
+            let fresh = || SceneInputs::build(SceneFeatures::from_scene(s, style), &cfg);
+            let alone = fresh();
+            assert!(
+                pool.install(fresh) == alone,
+                "{}: built on the pool, {style:?} differs",
+                s.scenario_id
+            );
+            let graph = MapGraph::new(&s.map, style, &cfg).unwrap();
+            let on_pool = pool.install(|| {
+                MapGraph::new(&s.map, style, &cfg)
+                    .unwrap()
+                    .scene_inputs(s, style, &cfg)
+            });
+            assert!(
+                on_pool == graph.scene_inputs(s, style, &cfg) && on_pool == alone,
+                "{}: on a cached map graph built on the pool, {style:?} differs",
+                s.scenario_id
+            );
+            blocks += usize::from(alone.features.num_agents() > 16)
+                + usize::from(alone.features.num_points() > 1024);
+        }
+    }
+    // Scenes large enough to be split (several blocks of agents and of points).
+    assert!(blocks >= 8, "{blocks}");
+}

@@ -21,6 +21,8 @@
 //!   writes) it is the same, to f32 rounding, wherever the scene lies.
 //! - The features must have the lengths [`SceneFeatures`] documents (as `from_scene` makes them).
 
+use rayon::prelude::*;
+
 use super::agents::HeadingRepair;
 use super::geometry::{relatives, Angles, Pose};
 use super::spatial::{keep_nearest, Grid, Hit};
@@ -274,8 +276,8 @@ fn capped_by_polygon(hits: &mut Vec<StepHit>, in_reach: &mut [u32], cap: usize) 
     }
 }
 
-/// pl2a's (node, polygon) pairs from the agents' side, in the order they are built: for each
-/// agent-time node `a * H + t` (`within(a, t)`: its position, `None` when invalid) every polygon of
+/// pl2a's (node, polygon) pairs from the agents' side of the agents `agents`, in the order they
+/// are built: for each agent-time node `a * H + t` (`within(a, t)`: its position, `None` when invalid) every polygon of
 /// `grid` strictly within `radius`. The same pairs as one [`Grid::within`] per node:
 /// each run of [`PL2A_STEPS`] steps queries the grid once around its first position, with the radius
 /// grown by the run's spread (and a micrometre for rounding), so the polygons within `radius` of
@@ -283,7 +285,7 @@ fn capped_by_polygon(hits: &mut Vec<StepHit>, in_reach: &mut [u32], cap: usize) 
 /// strict test on the same f64 squared distance as `Grid::within`. One query and one sort per run
 /// instead of one per step (BENCHMARKS.md §2–7e).
 fn pl2a_from_agents(
-    agents: usize,
+    agents: std::ops::Range<usize>,
     within: impl Fn(usize, usize) -> Option<[f64; 2]>,
     grid: &Grid,
     radius: f64,
@@ -292,7 +294,7 @@ fn pl2a_from_agents(
     let r2 = radius * radius;
     let mut candidates: Vec<Hit> = Vec::new();
     let mut run: Vec<(usize, [f64; 2])> = Vec::with_capacity(PL2A_STEPS);
-    for a in 0..agents {
+    for a in agents {
         for first in (0..H).step_by(PL2A_STEPS) {
             run.clear();
             run.extend(
@@ -367,224 +369,34 @@ impl SceneInputs {
             repair.apply(&mut features);
         }
         let f = &features;
-        let agents = f.num_agents();
-        let polygons = f.num_polygons();
         let targets = cfg.targets.select(f);
-        let pos = |a: usize, t: usize| f.agent_position[a * T + t];
-        let head = |a: usize, t: usize| f.agent_heading[a * T + t];
-        let valid = |a: usize, t: usize| f.agent_valid[a * T + t];
-        let mut hits: Vec<Hit> = Vec::new();
-        let polygon_poses = poses(&f.polygon_position, &f.polygon_orientation);
-        // Agent-time nodes (a * H + t).
-        let nodes: Vec<Pose> = (0..agents)
-            .flat_map(|a| (0..H).map(move |t| (a, t)))
-            .map(|(a, t)| Pose::new(pos(a, t), head(a, t)))
-            .collect();
-        let radius = |r: f32| r as f64;
+        let scene = AgentSide {
+            f,
+            cfg,
+            angles,
+            grids,
+            // Agent-time nodes (a * H + t).
+            nodes: (0..f.num_agents())
+                .flat_map(|a| (0..H).map(move |t| (a, t)))
+                .map(|(a, t)| Pose::new(f.agent_position[a * T + t], f.agent_heading[a * T + t]))
+                .collect(),
+            polygon_poses: poses(&f.polygon_position, &f.polygon_orientation),
+            targets: &targets,
+        };
+        // The edge sets are independent of each other, and pl2a and a2a (the largest) are built in
+        // blocks of agents: on a thread of a rayon pool, the pool's idle threads take some of them
+        // (a prepare at low load, `serve::prepare_pool`); elsewhere, and on a busy pool, they run
+        // in sequence. Every set is the same either way.
+        let ((t2t, a2a), (pl2a, (t2m, pl2m, a2m))) = join(
+            || join(|| scene.t2t(), || scene.a2a()),
+            || join(|| scene.pl2a(), || scene.decoder()),
+        );
         let MapInputs {
             pt2pl,
             pl2pl,
             pl2pl_type,
             pt2pt,
         } = map;
-        // ---- agent encoder ----
-        let node = |a: usize, t: usize| (a * H + t) as u32;
-        let mut t2t_pairs = Vec::new();
-        for a in 0..agents {
-            for t in 0..H {
-                if !valid(a, t) {
-                    continue;
-                }
-                for s in t.saturating_sub(cfg.time_span)..t {
-                    if valid(a, s) {
-                        t2t_pairs.push((node(a, t), node(a, s)));
-                    }
-                }
-            }
-        }
-        let step_of = |n: u32| (n as usize % H) as f32;
-        let t2t = timed_edge_set(
-            &t2t_pairs,
-            |s, d| (nodes[s as usize], nodes[d as usize]),
-            |s, d| step_of(s) - step_of(d),
-            angles,
-        );
-
-        // pl2a from the agents' side when no polygon can have more agents in reach than the cap at
-        // any step (distances are symmetric, so the pairs are the polygons' side's); otherwise per
-        // step from the polygons' side, below.
-        let from_agents =
-            (0..H).all(|t| (0..agents).filter(|&a| valid(a, t)).count() <= cfg.max_neighbours);
-        let mut pl2a_pairs = if from_agents {
-            let within = |a: usize, t: usize| valid(a, t).then(|| pos(a, t));
-            pl2a_from_agents(agents, within, &grids.pl2a, radius(cfg.pl2a_radius))
-        } else {
-            Vec::new()
-        };
-        let mut a2a_pairs = Vec::new();
-        let mut step_agents: Vec<u32> = Vec::with_capacity(agents);
-        let mut step_pos: Vec<[f64; 2]> = Vec::with_capacity(agents);
-        let mut step_pl2a: Vec<StepHit> = Vec::new();
-        let mut in_reach: Vec<u32> = vec![0; polygons];
-        for t in 0..H {
-            step_agents.clear();
-            step_pos.clear();
-            for a in (0..agents).filter(|&a| valid(a, t)) {
-                step_agents.push(a as u32);
-                step_pos.push(pos(a, t));
-            }
-            if step_agents.is_empty() {
-                continue;
-            }
-            let grid = Grid::new(&step_pos, radius(cfg.a2a_radius));
-            if from_agents {
-                // Built above.
-            } else if step_agents.len() <= cfg.max_neighbours {
-                // No polygon can have more agents in reach than the cap: searched from the agents'
-                // side, over the map's polygon grid (a few agents against hundreds of polygons),
-                // with the same pairs as from the polygons' side (distances are symmetric).
-                for (local, &a) in step_agents.iter().enumerate() {
-                    grids.pl2a.within(
-                        step_pos[local],
-                        radius(cfg.pl2a_radius),
-                        None,
-                        usize::MAX,
-                        &mut hits,
-                    );
-                    hits.sort_unstable_by_key(|h| h.1);
-                    pl2a_pairs.extend(hits.iter().map(|h| (node(a as usize, t), h.1)));
-                }
-            } else {
-                // More agents than the cap at this step: still searched from the agents' side (one
-                // query an agent instead of one a polygon, most of which reach no agent), then each
-                // polygon with more agents in reach than the cap keeps its nearest, as the
-                // polygons' side ranks them (`capped_by_polygon`).
-                step_pl2a.clear();
-                for (local, &a) in step_agents.iter().enumerate() {
-                    grids.pl2a.within(
-                        step_pos[local],
-                        radius(cfg.pl2a_radius),
-                        None,
-                        usize::MAX,
-                        &mut hits,
-                    );
-                    hits.sort_unstable_by_key(|h| h.1);
-                    step_pl2a.extend(hits.iter().map(|h| (a, h.1, h.0, local as u32)));
-                }
-                capped_by_polygon(&mut step_pl2a, &mut in_reach, cfg.max_neighbours);
-                pl2a_pairs.extend(
-                    step_pl2a
-                        .iter()
-                        .map(|&(a, p, _, _)| (node(a as usize, t), p)),
-                );
-            }
-            for (local, &a) in step_agents.iter().enumerate() {
-                grid.within(
-                    step_pos[local],
-                    radius(cfg.a2a_radius),
-                    Some(local as u32),
-                    cfg.max_neighbours,
-                    &mut hits,
-                );
-                hits.sort_unstable_by_key(|h| h.1);
-                for h in &hits {
-                    a2a_pairs.push((
-                        node(a as usize, t),
-                        node(step_agents[h.1 as usize] as usize, t),
-                    ));
-                }
-            }
-        }
-        if !from_agents {
-            pl2a_pairs = Pairs(pl2a_pairs).sorted_by_dst(nodes.len());
-        }
-        let pl2a = edge_set(
-            &pl2a_pairs,
-            |p, n| (polygon_poses[p as usize], nodes[n as usize]),
-            angles,
-        );
-        let a2a_pairs = Pairs(a2a_pairs).sorted_by_dst(nodes.len());
-        let a2a = edge_set(
-            &a2a_pairs,
-            |s, d| (nodes[s as usize], nodes[d as usize]),
-            angles,
-        );
-
-        // ---- decoder context, per target agent (the model broadcasts over the K modes) ----
-        let c = CURRENT_STEP;
-        let anchor = |k: u32| nodes[targets[k as usize] as usize * H + c];
-        let mut t2m_pairs = Vec::new();
-        for (k, &a) in targets.iter().enumerate() {
-            for t in H.saturating_sub(cfg.num_t2m_steps)..H {
-                if valid(a as usize, t) {
-                    t2m_pairs.push((k as u32, node(a as usize, t)));
-                }
-            }
-        }
-        let t2m = timed_edge_set(
-            &t2m_pairs,
-            |n, k| (nodes[n as usize], anchor(k)),
-            |n, _| step_of(n) - c as f32,
-            angles,
-        );
-
-        let target_pos: Vec<[f64; 2]> = targets.iter().map(|&a| pos(a as usize, c)).collect();
-        let mut pl2m_pairs = Vec::new();
-        if targets.len() <= cfg.max_neighbours {
-            // As pl2a: from the targets' side when no polygon can reach past the cap.
-            for (k, &q) in target_pos.iter().enumerate() {
-                grids
-                    .pl2m
-                    .within(q, radius(cfg.pl2m_radius), None, usize::MAX, &mut hits);
-                hits.sort_unstable_by_key(|h| h.1);
-                pl2m_pairs.extend(hits.iter().map(|h| (k as u32, h.1)));
-            }
-        } else {
-            let target_grid = Grid::new(&target_pos, radius(cfg.pl2m_radius));
-            for p in 0..polygons {
-                target_grid.within(
-                    f.polygon_position[p],
-                    radius(cfg.pl2m_radius),
-                    None,
-                    cfg.max_neighbours,
-                    &mut hits,
-                );
-                pl2m_pairs.extend(hits.iter().map(|h| (h.1, p as u32)));
-            }
-        }
-        let pl2m_pairs = Pairs(pl2m_pairs).sorted_by_dst(targets.len());
-        let pl2m = edge_set(
-            &pl2m_pairs,
-            |p, k| (polygon_poses[p as usize], anchor(k)),
-            angles,
-        );
-
-        // a2m sources: agents valid at the current step under the vector rule.
-        let sources: Vec<u32> = (0..agents)
-            .filter(|&a| valid(a, c))
-            .map(|a| a as u32)
-            .collect();
-        let source_pos: Vec<[f64; 2]> = sources.iter().map(|&a| pos(a as usize, c)).collect();
-        let source_grid = Grid::new(&source_pos, radius(cfg.a2m_radius));
-        let mut a2m_pairs = Vec::new();
-        for (k, &a) in targets.iter().enumerate() {
-            let own = sources.binary_search(&a).ok().map(|i| i as u32);
-            source_grid.within(
-                pos(a as usize, c),
-                radius(cfg.a2m_radius),
-                own,
-                cfg.max_neighbours,
-                &mut hits,
-            );
-            hits.sort_unstable_by_key(|h| h.1);
-            a2m_pairs.extend(hits.iter().map(|h| (k as u32, sources[h.1 as usize])));
-        }
-        let a2m = edge_set(
-            &a2m_pairs,
-            |j, k| (nodes[j as usize * H + c], anchor(k)),
-            angles,
-        );
-
         SceneInputs {
             targets,
             pt2pl,
@@ -599,6 +411,302 @@ impl SceneInputs {
             a2m,
             features,
         }
+    }
+}
+
+/// Agents in one block of pl2a's and a2a's searches and features (a few blocks per scene, so that
+/// the threads of a pool share them evenly).
+const AGENT_BLOCK: usize = 16;
+
+/// Whether the calling thread is a rayon pool's: only then do [`join`] and [`in_blocks`] hand work
+/// to other threads. From any other thread rayon would send the whole call to its global pool and
+/// wait for it there, which costs more than it saves (a serving prepare thread, `lanet eval`'s
+/// callers) and would queue it behind a training step's compute.
+fn in_pool() -> bool {
+    rayon::current_thread_index().is_some()
+}
+
+/// `(a(), b())`, the two side by side when [`in_pool`].
+fn join<A: Send, B: Send>(a: impl FnOnce() -> A + Send, b: impl FnOnce() -> B + Send) -> (A, B) {
+    if in_pool() {
+        rayon::join(a, b)
+    } else {
+        (a(), b())
+    }
+}
+
+/// `f` of each block of `block` items of `0..n`, in order; the blocks side by side when
+/// [`in_pool`].
+fn in_blocks<T: Send>(
+    n: usize,
+    block: usize,
+    f: impl Fn(std::ops::Range<usize>) -> T + Sync + Send,
+) -> Vec<T> {
+    let range = |b: usize| b * block..((b + 1) * block).min(n);
+    let blocks = n.div_ceil(block);
+    if in_pool() {
+        (0..blocks).into_par_iter().map(|b| f(range(b))).collect()
+    } else {
+        (0..blocks).map(|b| f(range(b))).collect()
+    }
+}
+
+/// What the agent encoder's and decoder's edge sets of one scene are built from.
+struct AgentSide<'a> {
+    f: &'a SceneFeatures,
+    cfg: &'a GraphConfig,
+    angles: Angles,
+    grids: &'a PolygonGrids,
+    /// Agent-time nodes, `a * H + t`.
+    nodes: Vec<Pose>,
+    polygon_poses: Vec<Pose>,
+    targets: &'a [u32],
+}
+
+fn node(a: usize, t: usize) -> u32 {
+    (a * H + t) as u32
+}
+
+fn step_of(n: u32) -> f32 {
+    (n as usize % H) as f32
+}
+
+impl AgentSide<'_> {
+    fn pos(&self, a: usize, t: usize) -> [f64; 2] {
+        self.f.agent_position[a * T + t]
+    }
+
+    fn valid(&self, a: usize, t: usize) -> bool {
+        self.f.agent_valid[a * T + t]
+    }
+
+    /// The agents valid at step `t`, with their positions.
+    fn at_step(&self, t: usize, agents: &mut Vec<u32>, positions: &mut Vec<[f64; 2]>) {
+        agents.clear();
+        positions.clear();
+        for a in (0..self.f.num_agents()).filter(|&a| self.valid(a, t)) {
+            agents.push(a as u32);
+            positions.push(self.pos(a, t));
+        }
+    }
+
+    fn t2t(&self) -> EdgeSet {
+        let mut pairs = Vec::new();
+        for a in 0..self.f.num_agents() {
+            for t in 0..H {
+                if !self.valid(a, t) {
+                    continue;
+                }
+                for s in t.saturating_sub(self.cfg.time_span)..t {
+                    if self.valid(a, s) {
+                        pairs.push((node(a, t), node(a, s)));
+                    }
+                }
+            }
+        }
+        let nodes = &self.nodes;
+        timed_edge_set(
+            &pairs,
+            |s, d| (nodes[s as usize], nodes[d as usize]),
+            |s, d| step_of(s) - step_of(d),
+            self.angles,
+        )
+    }
+
+    fn pl2a(&self) -> EdgeSet {
+        let (f, cfg) = (self.f, self.cfg);
+        let agents = f.num_agents();
+        let radius = cfg.pl2a_radius as f64;
+        let set = |pairs: &[(u32, u32)]| {
+            edge_set(
+                pairs,
+                |p, n| (self.polygon_poses[p as usize], self.nodes[n as usize]),
+                self.angles,
+            )
+        };
+        // From the agents' side when no polygon can have more agents in reach than the cap at any
+        // step (distances are symmetric, so the pairs are the polygons' side's), in blocks of agents
+        // whose pairs follow each other in (node, polygon) order; otherwise per step, below.
+        if (0..H).all(|t| (0..agents).filter(|&a| self.valid(a, t)).count() <= cfg.max_neighbours) {
+            let within = |a: usize, t: usize| self.valid(a, t).then(|| self.pos(a, t));
+            let blocks = in_blocks(agents, AGENT_BLOCK, |block| {
+                set(&pl2a_from_agents(block, within, &self.grids.pl2a, radius))
+            });
+            return EdgeSet::concat(blocks, 3);
+        }
+        let mut hits: Vec<Hit> = Vec::new();
+        let mut pairs = Vec::new();
+        let (mut step_agents, mut step_pos) = (Vec::with_capacity(agents), Vec::new());
+        let mut step_pl2a: Vec<StepHit> = Vec::new();
+        let mut in_reach: Vec<u32> = vec![0; f.num_polygons()];
+        for t in 0..H {
+            self.at_step(t, &mut step_agents, &mut step_pos);
+            if step_agents.len() <= cfg.max_neighbours {
+                // No polygon can have more agents in reach than the cap at this step: the same
+                // pairs as from the polygons' side.
+                for (local, &a) in step_agents.iter().enumerate() {
+                    self.grids
+                        .pl2a
+                        .within(step_pos[local], radius, None, usize::MAX, &mut hits);
+                    hits.sort_unstable_by_key(|h| h.1);
+                    pairs.extend(hits.iter().map(|h| (node(a as usize, t), h.1)));
+                }
+            } else {
+                // More agents than the cap at this step: still searched from the agents' side (one
+                // query an agent instead of one a polygon, most of which reach no agent), then each
+                // polygon with more agents in reach than the cap keeps its nearest, as the
+                // polygons' side ranks them (`capped_by_polygon`).
+                step_pl2a.clear();
+                for (local, &a) in step_agents.iter().enumerate() {
+                    self.grids
+                        .pl2a
+                        .within(step_pos[local], radius, None, usize::MAX, &mut hits);
+                    hits.sort_unstable_by_key(|h| h.1);
+                    step_pl2a.extend(hits.iter().map(|h| (a, h.1, h.0, local as u32)));
+                }
+                capped_by_polygon(&mut step_pl2a, &mut in_reach, cfg.max_neighbours);
+                pairs.extend(
+                    step_pl2a
+                        .iter()
+                        .map(|&(a, p, _, _)| (node(a as usize, t), p)),
+                );
+            }
+        }
+        set(&Pairs(pairs).sorted_by_dst(self.nodes.len()))
+    }
+
+    /// a2a per destination node, in blocks of agents: each step's valid agents and their grid
+    /// first, then each agent's steps (so the pairs come in (dst, src) order as they are found).
+    fn a2a(&self) -> EdgeSet {
+        let (f, cfg) = (self.f, self.cfg);
+        let agents = f.num_agents();
+        let radius = cfg.a2a_radius as f64;
+        // Per step: its valid agents and their grid; per node: its index among its step's agents.
+        let mut local = vec![0u32; agents * H];
+        let (mut step_pos, mut steps) = (Vec::new(), Vec::with_capacity(H));
+        for t in 0..H {
+            let mut step_agents = Vec::new();
+            self.at_step(t, &mut step_agents, &mut step_pos);
+            for (i, &a) in step_agents.iter().enumerate() {
+                local[node(a as usize, t) as usize] = i as u32;
+            }
+            let grid = Grid::new(&step_pos, radius);
+            steps.push((step_agents, grid));
+        }
+        let nodes = &self.nodes;
+        let blocks = in_blocks(agents, AGENT_BLOCK, |block| {
+            let mut hits: Vec<Hit> = Vec::new();
+            let mut pairs = Vec::new();
+            for a in block {
+                for (t, (step_agents, grid)) in steps.iter().enumerate() {
+                    if !self.valid(a, t) {
+                        continue;
+                    }
+                    let n = node(a, t);
+                    grid.within(
+                        self.pos(a, t),
+                        radius,
+                        Some(local[n as usize]),
+                        cfg.max_neighbours,
+                        &mut hits,
+                    );
+                    hits.sort_unstable_by_key(|h| h.1);
+                    pairs.extend(
+                        hits.iter()
+                            .map(|h| (n, node(step_agents[h.1 as usize] as usize, t))),
+                    );
+                }
+            }
+            edge_set(
+                &pairs,
+                |s, d| (nodes[s as usize], nodes[d as usize]),
+                self.angles,
+            )
+        });
+        EdgeSet::concat(blocks, 3)
+    }
+
+    /// The decoder's context per target agent (the model broadcasts over the K modes): t2m, pl2m,
+    /// a2m.
+    fn decoder(&self) -> (EdgeSet, EdgeSet, EdgeSet) {
+        let (f, cfg, angles, targets) = (self.f, self.cfg, self.angles, self.targets);
+        let nodes = &self.nodes;
+        let mut hits: Vec<Hit> = Vec::new();
+        let c = CURRENT_STEP;
+        let anchor = |k: u32| nodes[targets[k as usize] as usize * H + c];
+        let mut t2m_pairs = Vec::new();
+        for (k, &a) in targets.iter().enumerate() {
+            for t in H.saturating_sub(cfg.num_t2m_steps)..H {
+                if self.valid(a as usize, t) {
+                    t2m_pairs.push((k as u32, node(a as usize, t)));
+                }
+            }
+        }
+        let t2m = timed_edge_set(
+            &t2m_pairs,
+            |n, k| (nodes[n as usize], anchor(k)),
+            |n, _| step_of(n) - c as f32,
+            angles,
+        );
+
+        let radius = |r: f32| r as f64;
+        let target_pos: Vec<[f64; 2]> = targets.iter().map(|&a| self.pos(a as usize, c)).collect();
+        let mut pl2m_pairs = Vec::new();
+        if targets.len() <= cfg.max_neighbours {
+            // As pl2a: from the targets' side when no polygon can reach past the cap.
+            for (k, &q) in target_pos.iter().enumerate() {
+                self.grids
+                    .pl2m
+                    .within(q, radius(cfg.pl2m_radius), None, usize::MAX, &mut hits);
+                hits.sort_unstable_by_key(|h| h.1);
+                pl2m_pairs.extend(hits.iter().map(|h| (k as u32, h.1)));
+            }
+        } else {
+            let target_grid = Grid::new(&target_pos, radius(cfg.pl2m_radius));
+            for p in 0..f.num_polygons() {
+                target_grid.within(
+                    f.polygon_position[p],
+                    radius(cfg.pl2m_radius),
+                    None,
+                    cfg.max_neighbours,
+                    &mut hits,
+                );
+                pl2m_pairs.extend(hits.iter().map(|h| (h.1, p as u32)));
+            }
+        }
+        let pl2m_pairs = Pairs(pl2m_pairs).sorted_by_dst(targets.len());
+        let pl2m = edge_set(
+            &pl2m_pairs,
+            |p, k| (self.polygon_poses[p as usize], anchor(k)),
+            angles,
+        );
+
+        // a2m sources: agents valid at the current step under the vector rule.
+        let sources: Vec<u32> = (0..f.num_agents())
+            .filter(|&a| self.valid(a, c))
+            .map(|a| a as u32)
+            .collect();
+        let source_pos: Vec<[f64; 2]> = sources.iter().map(|&a| self.pos(a as usize, c)).collect();
+        let source_grid = Grid::new(&source_pos, radius(cfg.a2m_radius));
+        let mut a2m_pairs = Vec::new();
+        for (k, &a) in targets.iter().enumerate() {
+            let own = sources.binary_search(&a).ok().map(|i| i as u32);
+            source_grid.within(
+                self.pos(a as usize, c),
+                radius(cfg.a2m_radius),
+                own,
+                cfg.max_neighbours,
+                &mut hits,
+            );
+            hits.sort_unstable_by_key(|h| h.1);
+            a2m_pairs.extend(hits.iter().map(|h| (k as u32, sources[h.1 as usize])));
+        }
+        let a2m = edge_set(
+            &a2m_pairs,
+            |j, k| (nodes[j as usize * H + c], anchor(k)),
+            angles,
+        );
+        (t2m, pl2m, a2m)
     }
 }
 
@@ -618,80 +726,18 @@ pub struct MapInputs {
 impl MapInputs {
     /// The map edge sets of `features` (only its polygon and point arrays are read).
     pub fn build(features: &SceneFeatures, cfg: &GraphConfig, angles: Angles) -> MapInputs {
-        let f = features;
-        let polygons = f.num_polygons();
-        let points = f.num_points();
-        let mut hits: Vec<Hit> = Vec::new();
-        let point_poses = poses(&f.point_position, &f.point_orientation);
-        let polygon_poses = poses(&f.polygon_position, &f.polygon_orientation);
-        let radius = |r: f32| r as f64;
-        let mut pt2pl_pairs: Vec<(u32, u32)> = (0..points)
-            .filter(|&q| (f.point_polygon[q] as usize) < polygons)
-            .map(|q| (f.point_polygon[q], q as u32))
-            .collect();
-        pt2pl_pairs.sort_unstable();
-        let pt2pl = edge_set(
-            &pt2pl_pairs,
-            |q, p| (point_poses[q as usize], polygon_poses[p as usize]),
+        let point_poses = poses(&features.point_position, &features.point_orientation);
+        let polygon_poses = poses(&features.polygon_position, &features.polygon_orientation);
+        let map = MapSide {
+            f: features,
+            cfg,
             angles,
-        );
-
-        let polygon_grid = Grid::new(&f.polygon_position, radius(cfg.pl2pl_radius));
-        let mut typed: Vec<(u32, u32, u8)> = Vec::new();
-        for i in 0..polygons {
-            polygon_grid.within(
-                f.polygon_position[i],
-                radius(cfg.pl2pl_radius),
-                Some(i as u32),
-                cfg.max_neighbours,
-                &mut hits,
-            );
-            typed.extend(hits.iter().map(|h| (i as u32, h.1, 0u8)));
-        }
-        for (e, &[s, d]) in f.pl2pl_edges.iter().enumerate() {
-            if (s as usize) < polygons && (d as usize) < polygons {
-                typed.push((d, s, f.pl2pl_type.get(e).copied().unwrap_or(0)));
-            }
-        }
-        // Duplicates merged keeping the largest type: a typed relation overrides the radius NONE.
-        typed.sort_unstable();
-        let mut pl2pl_pairs: Vec<(u32, u32)> = Vec::with_capacity(typed.len());
-        let mut pl2pl_type: Vec<u8> = Vec::with_capacity(typed.len());
-        for (d, s, k) in typed {
-            if pl2pl_pairs.last() == Some(&(d, s)) {
-                let last = pl2pl_type.len() - 1;
-                pl2pl_type[last] = pl2pl_type[last].max(k);
-            } else {
-                pl2pl_pairs.push((d, s));
-                pl2pl_type.push(k);
-            }
-        }
-        let pl2pl = edge_set(
-            &pl2pl_pairs,
-            |s, d| (polygon_poses[s as usize], polygon_poses[d as usize]),
-            angles,
-        );
-
-        let pt2pt = match cfg.pt2pt_k {
-            Some(k) if k > 0 && points > 1 => {
-                let grid = Grid::new(&f.point_position, knn_cell(&f.point_position, k));
-                let mut pairs = Vec::with_capacity(points * k);
-                for q in 0..points {
-                    grid.nearest(f.point_position[q], k, Some(q as u32), &mut hits);
-                    pairs.extend(hits.iter().map(|h| (q as u32, h.1)));
-                }
-                edge_set(
-                    &pairs,
-                    |s, d| (point_poses[s as usize], point_poses[d as usize]),
-                    angles,
-                )
-            }
-            _ => EdgeSet {
-                width: 3,
-                ..EdgeSet::default()
-            },
+            point_poses,
+            polygon_poses,
         };
-
+        // Side by side on a rayon pool's thread, as the agents' sets (`SceneInputs::build_on_map`).
+        let (pt2pl, ((pl2pl, pl2pl_type), pt2pt)) =
+            join(|| map.pt2pl(), || join(|| map.pl2pl(), || map.pt2pt()));
         MapInputs {
             pt2pl,
             pl2pl,
@@ -714,6 +760,112 @@ impl MapInputs {
         a.pl2pl_radius == b.pl2pl_radius
             && a.max_neighbours == b.max_neighbours
             && a.pt2pt_k == b.pt2pt_k
+    }
+}
+
+/// What a map's edge sets are built from.
+struct MapSide<'a> {
+    f: &'a SceneFeatures,
+    cfg: &'a GraphConfig,
+    angles: Angles,
+    point_poses: Vec<Pose>,
+    polygon_poses: Vec<Pose>,
+}
+
+/// Points in one block of pt2pt's search and features.
+const POINT_BLOCK: usize = 1024;
+
+impl MapSide<'_> {
+    fn pt2pl(&self) -> EdgeSet {
+        let (f, polygons) = (self.f, self.f.num_polygons());
+        let mut pairs: Vec<(u32, u32)> = (0..f.num_points())
+            .filter(|&q| (f.point_polygon[q] as usize) < polygons)
+            .map(|q| (f.point_polygon[q], q as u32))
+            .collect();
+        pairs.sort_unstable();
+        edge_set(
+            &pairs,
+            |q, p| (self.point_poses[q as usize], self.polygon_poses[p as usize]),
+            self.angles,
+        )
+    }
+
+    fn pl2pl(&self) -> (EdgeSet, Vec<u8>) {
+        let (f, cfg) = (self.f, self.cfg);
+        let polygons = f.num_polygons();
+        let radius = cfg.pl2pl_radius as f64;
+        let mut hits: Vec<Hit> = Vec::new();
+        let polygon_grid = Grid::new(&f.polygon_position, radius);
+        let mut typed: Vec<(u32, u32, u8)> = Vec::new();
+        for i in 0..polygons {
+            polygon_grid.within(
+                f.polygon_position[i],
+                radius,
+                Some(i as u32),
+                cfg.max_neighbours,
+                &mut hits,
+            );
+            typed.extend(hits.iter().map(|h| (i as u32, h.1, 0u8)));
+        }
+        for (e, &[s, d]) in f.pl2pl_edges.iter().enumerate() {
+            if (s as usize) < polygons && (d as usize) < polygons {
+                typed.push((d, s, f.pl2pl_type.get(e).copied().unwrap_or(0)));
+            }
+        }
+        // Duplicates merged keeping the largest type: a typed relation overrides the radius NONE.
+        typed.sort_unstable();
+        let mut pairs: Vec<(u32, u32)> = Vec::with_capacity(typed.len());
+        let mut types: Vec<u8> = Vec::with_capacity(typed.len());
+        for (d, s, k) in typed {
+            if pairs.last() == Some(&(d, s)) {
+                let last = types.len() - 1;
+                types[last] = types[last].max(k);
+            } else {
+                pairs.push((d, s));
+                types.push(k);
+            }
+        }
+        let set = edge_set(
+            &pairs,
+            |s, d| {
+                (
+                    self.polygon_poses[s as usize],
+                    self.polygon_poses[d as usize],
+                )
+            },
+            self.angles,
+        );
+        (set, types)
+    }
+
+    /// The k nearest other points of each point, in blocks of points.
+    fn pt2pt(&self) -> EdgeSet {
+        let f = self.f;
+        let points = f.num_points();
+        let k = match self.cfg.pt2pt_k {
+            Some(k) if k > 0 && points > 1 => k,
+            _ => {
+                return EdgeSet {
+                    width: 3,
+                    ..EdgeSet::default()
+                }
+            }
+        };
+        let grid = Grid::new(&f.point_position, knn_cell(&f.point_position, k));
+        let blocks = in_blocks(points, POINT_BLOCK, |block| {
+            let mut hits: Vec<Hit> = Vec::new();
+            let mut pairs = Vec::with_capacity(block.len() * k);
+            for q in block {
+                grid.nearest(f.point_position[q], k, Some(q as u32), &mut hits);
+                pairs.extend(hits.iter().map(|h| (q as u32, h.1)));
+            }
+            edge_set(
+                &pairs,
+                |s, d| (self.point_poses[s as usize], self.point_poses[d as usize]),
+                self.angles,
+            )
+        });
+        EdgeSet::concat(blocks, 3)
     }
 }
 

@@ -16,6 +16,20 @@ pub struct EdgeSet {
 }
 
 impl EdgeSet {
+    /// The edge sets `parts` one after the other (each `width` features an edge).
+    pub fn concat(parts: Vec<EdgeSet>, width: usize) -> EdgeSet {
+        let mut parts = parts.into_iter();
+        let mut out = parts.next().unwrap_or_default();
+        out.width = width;
+        for part in parts {
+            debug_assert!(part.is_empty() || part.width == width);
+            out.src.extend(part.src);
+            out.dst.extend(part.dst);
+            out.rel.extend(part.rel);
+        }
+        out
+    }
+
     pub fn len(&self) -> usize {
         self.src.len()
     }

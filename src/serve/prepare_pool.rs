@@ -6,8 +6,15 @@
 //! the pages an exited thread's heap kept are reused only slowly, so a server whose load varies
 //! grew in resident memory (BENCHMARKS.md, soak). How many scenes prepare at once is bounded
 //! before this pool, by the service's permits (one per thread).
+//!
+//! Each job runs inside a rayon pool of as many threads (`lanet-graph-{i}`), so that graph building
+//! splits its edge sets across the pool (`graph::build`): a scene prepared while the other threads
+//! have nothing to do (one client, or a lull) takes them too and is ready sooner, while under load
+//! every thread runs its own scene's blocks in sequence, at no extra cost. The dispatching thread
+//! waits meanwhile; it is kept for the idle release, which rayon has no hook for.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
 use std::sync::{Arc, Mutex, PoisonError};
 
@@ -34,16 +41,24 @@ pub enum JobError {
 }
 
 impl PreparePool {
-    /// Starts `threads` threads (at least 1), named `lanet-prepare-{i}`.
-    pub fn new(threads: usize) -> std::io::Result<PreparePool> {
+    /// Starts `threads` threads (at least 1), named `lanet-prepare-{i}`, and the rayon pool their
+    /// jobs run in.
+    pub fn new(threads: usize) -> anyhow::Result<PreparePool> {
         let (tx, rx) = mpsc::channel::<Job>();
         let rx = Arc::new(Mutex::new(rx));
         let threads = threads.max(1);
+        let graph = Arc::new(Graph {
+            pool: rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .thread_name(|i| format!("lanet-graph-{i}"))
+                .build()?,
+            ran: AtomicBool::new(false),
+        });
         for i in 0..threads {
-            let rx = rx.clone();
+            let (rx, graph) = (rx.clone(), graph.clone());
             std::thread::Builder::new()
                 .name(format!("lanet-prepare-{i}"))
-                .spawn(move || run(&rx))?;
+                .spawn(move || run(&rx, &graph))?;
         }
         Ok(PreparePool { jobs: tx, threads })
     }
@@ -74,9 +89,17 @@ impl PreparePool {
     }
 }
 
-/// One thread's loop: the next job, until the pool is dropped; after [`IDLE`] without one, the
-/// thread returns its heap's free pages (`super::idle`).
-fn run(jobs: &Mutex<Receiver<Job>>) {
+/// The rayon pool the jobs run in.
+struct Graph {
+    pool: rayon::ThreadPool,
+    /// Whether a job ran since the pool's threads last returned their memory.
+    ran: AtomicBool,
+}
+
+/// One thread's loop: the next job, run in the graph pool, until the pool is dropped; after
+/// [`IDLE`] without one, the thread returns its heap's free pages (`super::idle`), and has the graph
+/// pool's threads return theirs if a job ran there since they last did.
+fn run(jobs: &Mutex<Receiver<Job>>, graph: &Graph) {
     let mut ran = false;
     loop {
         let next = jobs
@@ -86,12 +109,17 @@ fn run(jobs: &Mutex<Receiver<Job>>) {
         match next {
             // A job catches its own panics (`PreparePool::run`): the thread survives them.
             Ok(job) => {
-                job();
+                graph.ran.store(true, Ordering::Relaxed);
+                graph.pool.install(job);
                 ran = true;
             }
             Err(RecvTimeoutError::Timeout) => {
                 if std::mem::take(&mut ran) {
                     release_free_pages();
+                    if graph.ran.swap(false, Ordering::Relaxed) {
+                        // Queued behind any job still running there; this thread goes on at once.
+                        graph.pool.spawn_broadcast(|_| release_free_pages());
+                    }
                 }
             }
             Err(RecvTimeoutError::Disconnected) => return,
@@ -116,7 +144,7 @@ mod tests {
             names.insert(name.1.unwrap());
         }
         assert!(
-            names.iter().all(|n| n.starts_with("lanet-prepare-")) && names.len() <= 2,
+            names.iter().all(|n| n.starts_with("lanet-graph-")) && names.len() <= 2,
             "{names:?}"
         );
         let failed = pool.run(|| -> u32 { panic!("a bad scene") }).await;

@@ -167,7 +167,7 @@ impl Server {
             Err(e) => {
                 // Stops the workers.
                 queue.close();
-                return Err(anyhow::Error::new(e).context("cannot start the prepare threads"));
+                return Err(e.context("cannot start the prepare threads"));
             }
         };
 
