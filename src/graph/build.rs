@@ -385,8 +385,8 @@ impl SceneInputs {
         };
         // The edge sets are independent of each other, and pl2a and a2a (the largest) are built in
         // blocks of agents: on a thread of a rayon pool, the pool's idle threads take some of them
-        // (a prepare at low load, `serve::prepare_pool`); elsewhere, and on a busy pool, they run
-        // in sequence. Every set is the same either way.
+        // (a prepare at low load, `serve::prepare_pool`); on a busy pool they run in sequence, and
+        // off a pool in sequence and each in one block (`in_blocks`). Every set is the same either way.
         let ((t2t, a2a), (pl2a, (t2m, pl2m, a2m))) = join(
             || join(|| scene.t2t(), || scene.a2a()),
             || join(|| scene.pl2a(), || scene.decoder()),
@@ -436,12 +436,14 @@ fn join<A: Send, B: Send>(a: impl FnOnce() -> A + Send, b: impl FnOnce() -> B + 
 }
 
 /// `f` of each block of `block` items of `0..n`, in order; the blocks side by side when
-/// [`in_pool`].
+/// [`in_pool`], else `0..n` as one block (nothing to gain from splitting it, and one allocation
+/// per edge set instead of one per block and a copy).
 fn in_blocks<T: Send>(
     n: usize,
     block: usize,
     f: impl Fn(std::ops::Range<usize>) -> T + Sync + Send,
 ) -> Vec<T> {
+    let block = if in_pool() { block } else { n.max(1) };
     let range = |b: usize| b * block..((b + 1) * block).min(n);
     let blocks = n.div_ceil(block);
     if in_pool() {

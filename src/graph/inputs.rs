@@ -17,10 +17,20 @@ pub struct EdgeSet {
 
 impl EdgeSet {
     /// The edge sets `parts` one after the other (each `width` features an edge).
-    pub fn concat(parts: Vec<EdgeSet>, width: usize) -> EdgeSet {
-        let mut parts = parts.into_iter();
-        let mut out = parts.next().unwrap_or_default();
-        out.width = width;
+    pub fn concat(mut parts: Vec<EdgeSet>, width: usize) -> EdgeSet {
+        if parts.len() == 1 {
+            let mut out = parts.pop().unwrap_or_default();
+            out.width = width;
+            return out;
+        }
+        // Sized once: growing the first part would reallocate it, and copy it, as it grows.
+        let edges: usize = parts.iter().map(EdgeSet::len).sum();
+        let mut out = EdgeSet {
+            width,
+            src: Vec::with_capacity(edges),
+            dst: Vec::with_capacity(edges),
+            rel: Vec::with_capacity(edges * width),
+        };
         for part in parts {
             debug_assert!(part.is_empty() || part.width == width);
             out.src.extend(part.src);
