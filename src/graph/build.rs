@@ -386,7 +386,7 @@ impl SceneInputs {
         // The edge sets are independent of each other, and pl2a and a2a (the largest) are built in
         // blocks of agents: on a thread of a rayon pool, the pool's idle threads take some of them
         // (a prepare at low load, `serve::prepare_pool`); on a busy pool they run in sequence, and
-        // off a pool in sequence and each in one block (`in_blocks`). Every set is the same either way.
+        // off a pool in sequence, each in one block (`in_blocks`). Every set is the same any way.
         let ((t2t, a2a), (pl2a, (t2m, pl2m, a2m))) = join(
             || join(|| scene.t2t(), || scene.a2a()),
             || join(|| scene.pl2a(), || scene.decoder()),

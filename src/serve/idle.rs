@@ -6,8 +6,8 @@
 //! seconds' batch mix under load, and re-faulting the pages cost page faults on every forward
 //! (BENCHMARKS.md, Soak). Instead `lanet serve` keeps freed pages while it serves (a long purge
 //! delay, `src/main.rs`), and a thread that has had no work for [`IDLE`] hands its free pages back
-//! at once ([`release_free_pages`]): no page faults while busy, small when idle. Busy, each heap
-//! still steps up whenever it meets a heavier batch than before (BENCHMARKS.md, Soak).
+//! at once ([`release_free_pages`]): no page faults while busy, small when idle. Busy, a heap
+//! still steps up when a batch brings tensor sizes it has not met (BENCHMARKS.md, Soak).
 
 use std::time::Duration;
 
