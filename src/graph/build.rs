@@ -435,22 +435,21 @@ fn join<A: Send, B: Send>(a: impl FnOnce() -> A + Send, b: impl FnOnce() -> B + 
     }
 }
 
-/// `f` of each block of `block` items of `0..n`, in order; the blocks side by side when
-/// [`in_pool`], else `0..n` as one block (nothing to gain from splitting it, and one allocation
-/// per edge set instead of one per block and a copy).
+/// `f` of each block of `block` items of `0..n`, in order, side by side, when [`in_pool`]; else
+/// `f(0..n)` alone (nothing to gain from splitting it, and one allocation per edge set instead of
+/// one per block and a copy).
 fn in_blocks<T: Send>(
     n: usize,
     block: usize,
     f: impl Fn(std::ops::Range<usize>) -> T + Sync + Send,
 ) -> Vec<T> {
-    let block = if in_pool() { block } else { n.max(1) };
-    let range = |b: usize| b * block..((b + 1) * block).min(n);
-    let blocks = n.div_ceil(block);
-    if in_pool() {
-        (0..blocks).into_par_iter().map(|b| f(range(b))).collect()
-    } else {
-        (0..blocks).map(|b| f(range(b))).collect()
+    if !in_pool() {
+        return vec![f(0..n)];
     }
+    (0..n.div_ceil(block))
+        .into_par_iter()
+        .map(|b| f(b * block..((b + 1) * block).min(n)))
+        .collect()
 }
 
 /// What the agent encoder's and decoder's edge sets of one scene are built from.
