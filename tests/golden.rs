@@ -89,6 +89,8 @@ fn build_inputs(f: SceneFeatures, cfg: &Config) -> SceneInputs {
             .collect(),
         ..Default::default()
     };
+    // Unique (just made), so this borrows it without a copy.
+    let map = std::sync::Arc::make_mut(&mut x.map);
     for (pt, &pl) in f.point_polygon.iter().enumerate() {
         let pl = pl as usize;
         let r = rel3(
@@ -97,7 +99,7 @@ fn build_inputs(f: SceneFeatures, cfg: &Config) -> SceneInputs {
             f.polygon_position[pl],
             f.polygon_orientation[pl],
         );
-        push(&mut x.pt2pl, pt, pl, &r);
+        push(&mut map.pt2pl, pt, pl, &r);
     }
     // pl2pl: radius ∪ typed, max type on duplicates.
     let mut pl2pl: BTreeMap<(usize, usize), u8> = BTreeMap::new();
@@ -122,8 +124,8 @@ fn build_inputs(f: SceneFeatures, cfg: &Config) -> SceneInputs {
             f.polygon_position[i],
             f.polygon_orientation[i],
         );
-        push(&mut x.pl2pl, j, i, &r);
-        x.pl2pl_type.push(ty);
+        push(&mut map.pl2pl, j, i, &r);
+        map.pl2pl_type.push(ty);
     }
     if let Some(pc) = &cfg.pt2pt {
         for i in 0..q {
@@ -138,7 +140,7 @@ fn build_inputs(f: SceneFeatures, cfg: &Config) -> SceneInputs {
                     f.point_position[i],
                     f.point_orientation[i],
                 );
-                push(&mut x.pt2pt, j, i, &r);
+                push(&mut map.pt2pt, j, i, &r);
             }
         }
     }
@@ -237,9 +239,9 @@ fn build_inputs(f: SceneFeatures, cfg: &Config) -> SceneInputs {
         }
     }
     for set in [
-        &mut x.pt2pl,
-        &mut x.pl2pl,
-        &mut x.pt2pt,
+        &mut map.pt2pl,
+        &mut map.pl2pl,
+        &mut map.pt2pt,
         &mut x.t2t,
         &mut x.pl2a,
         &mut x.a2a,
@@ -294,8 +296,8 @@ fn golden_parity_stage_by_stage() {
     let d = cfg.hidden_dim;
     println!(
         "edges: pt2pl {} pl2pl {} t2t {} pl2a {} a2a {} t2m {} pl2m {} a2m {}; targets {}",
-        inputs.pt2pl.len(),
-        inputs.pl2pl.len(),
+        inputs.map.pt2pl.len(),
+        inputs.map.pl2pl.len(),
         inputs.t2t.len(),
         inputs.pl2a.len(),
         inputs.a2a.len(),
@@ -604,8 +606,8 @@ fn golden_parity_with_crate_graph_builder() {
     let (reference, invariant) = (build(Angles::Reference), build(Angles::Invariant));
     let sets = |x: &SceneInputs| {
         [
-            ("pt2pl", x.pt2pl.clone()),
-            ("pl2pl", x.pl2pl.clone()),
+            ("pt2pl", x.map.pt2pl.clone()),
+            ("pl2pl", x.map.pl2pl.clone()),
             ("t2t", x.t2t.clone()),
             ("pl2a", x.pl2a.clone()),
             ("a2a", x.a2a.clone()),

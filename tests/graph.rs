@@ -5,6 +5,7 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use lanet::graph::{
     Angles, Batch, EdgeSet, GraphConfig, MapGraph, MapStyle, SceneFeatures, SceneInputs,
@@ -235,8 +236,8 @@ fn edge_counts_match_the_reference_on_the_sample_scene() {
     let f = SceneFeatures::from_scene(&scene(SAMPLE), MapStyle::Qcnet);
     let x = SceneInputs::build(f, &GraphConfig::qcnet());
     let counts = [
-        ("pt2pl", x.pt2pl.len(), 1_479),
-        ("pl2pl", x.pl2pl.len(), 6_252),
+        ("pt2pl", x.map.pt2pl.len(), 1_479),
+        ("pl2pl", x.map.pl2pl.len(), 6_252),
         ("t2t", x.t2t.len(), 8_913),
         ("pl2a", x.pl2a.len(), 24_531),
         ("a2a", x.a2a.len(), 10_356),
@@ -249,9 +250,9 @@ fn edge_counts_match_the_reference_on_the_sample_scene() {
         assert_eq!(ours, reference, "{name}");
     }
     assert_eq!(x.targets.len(), 25);
-    assert!(x.pt2pt.is_empty());
+    assert!(x.map.pt2pt.is_empty());
     // Every topology edge survives the merge with its type.
-    assert_eq!(x.pl2pl_type.iter().filter(|&&t| t > 0).count(), 200);
+    assert_eq!(x.map.pl2pl_type.iter().filter(|&&t| t > 0).count(), 200);
     check_well_formed(&x);
 }
 
@@ -262,9 +263,9 @@ fn check_well_formed(x: &SceneInputs) {
     let nodes = a * HISTORY_STEPS;
     let m = x.targets.len();
     let sets: [(&str, &EdgeSet, usize, usize, usize); 9] = [
-        ("pt2pl", &x.pt2pl, q, p, 3),
-        ("pl2pl", &x.pl2pl, p, p, 3),
-        ("pt2pt", &x.pt2pt, q, q, 3),
+        ("pt2pl", &x.map.pt2pl, q, p, 3),
+        ("pl2pl", &x.map.pl2pl, p, p, 3),
+        ("pt2pt", &x.map.pt2pt, q, q, 3),
         ("t2t", &x.t2t, nodes, nodes, 4),
         ("pl2a", &x.pl2a, p, nodes, 3),
         ("a2a", &x.a2a, nodes, nodes, 3),
@@ -294,7 +295,7 @@ fn check_well_formed(x: &SceneInputs) {
             "{name} not strictly sorted by (dst, src)"
         );
     }
-    assert_eq!(x.pl2pl_type.len(), x.pl2pl.len());
+    assert_eq!(x.map.pl2pl_type.len(), x.map.pl2pl.len());
     assert!(f.point_magnitude.iter().all(|v| v.is_finite()));
     assert!(f
         .point_orientation
@@ -342,9 +343,9 @@ fn transform(scene: &Scene, theta: f64, shift: [f64; 2]) -> Scene {
 
 fn edge_sets(x: &SceneInputs) -> [(&'static str, &EdgeSet); 9] {
     [
-        ("pt2pl", &x.pt2pl),
-        ("pl2pl", &x.pl2pl),
-        ("pt2pt", &x.pt2pt),
+        ("pt2pl", &x.map.pt2pl),
+        ("pl2pl", &x.map.pl2pl),
+        ("pt2pt", &x.map.pt2pt),
         ("t2t", &x.t2t),
         ("pl2a", &x.pl2a),
         ("a2a", &x.a2a),
@@ -376,7 +377,7 @@ fn rotating_and_translating_the_scene_changes_no_relative_feature() {
             let moved = transform(&base, theta, shift);
             let x1 = build(&moved);
             assert_eq!(x1.targets, x0.targets);
-            assert_eq!(x1.pl2pl_type, x0.pl2pl_type);
+            assert_eq!(x1.map.pl2pl_type, x0.map.pl2pl_type);
             for ((name, a), (_, b)) in edge_sets(&x0).into_iter().zip(edge_sets(&x1)) {
                 // pt2pt included: kNN ties (evenly resampled vertices) go by index in every frame.
                 assert!(a.src == b.src, "{style:?} {name}: sources differ");
@@ -489,9 +490,9 @@ fn reordering_agents_permutes_the_edges_consistently() {
 
     type IndexMap<'a> = dyn Fn(u32) -> u32 + 'a;
     let cases: [(&str, &EdgeSet, &EdgeSet, &IndexMap, &IndexMap); 9] = [
-        ("pt2pl", &x0.pt2pl, &x1.pt2pl, &same, &same),
-        ("pl2pl", &x0.pl2pl, &x1.pl2pl, &same, &same),
-        ("pt2pt", &x0.pt2pt, &x1.pt2pt, &same, &same),
+        ("pt2pl", &x0.map.pt2pl, &x1.map.pt2pl, &same, &same),
+        ("pl2pl", &x0.map.pl2pl, &x1.map.pl2pl, &same, &same),
+        ("pt2pt", &x0.map.pt2pt, &x1.map.pt2pt, &same, &same),
         ("t2t", &x0.t2t, &x1.t2t, &node, &node),
         ("pl2a", &x0.pl2a, &x1.pl2a, &same, &node),
         ("a2a", &x0.a2a, &x1.a2a, &node, &node),
@@ -567,9 +568,9 @@ fn a_batch_is_its_scenes_side_by_side() {
             x.targets.len(),
         );
         let cases = [
-            ("pt2pl", &x.pt2pl, &b.pt2pl, ranges(q, p, q0, p0)),
-            ("pl2pl", &x.pl2pl, &b.pl2pl, ranges(p, p, p0, p0)),
-            ("pt2pt", &x.pt2pt, &b.pt2pt, ranges(q, q, q0, q0)),
+            ("pt2pl", &x.map.pt2pl, &b.map.pt2pl, ranges(q, p, q0, p0)),
+            ("pl2pl", &x.map.pl2pl, &b.map.pl2pl, ranges(p, p, p0, p0)),
+            ("pt2pt", &x.map.pt2pt, &b.map.pt2pt, ranges(q, q, q0, q0)),
             ("t2t", &x.t2t, &b.t2t, ranges(a * h, a * h, a0 * h, a0 * h)),
             ("pl2a", &x.pl2a, &b.pl2a, ranges(p, a * h, p0, a0 * h)),
             ("a2a", &x.a2a, &b.a2a, ranges(a * h, a * h, a0 * h, a0 * h)),
@@ -647,8 +648,9 @@ fn lanet_style_makes_every_element_a_polygon() {
     // pt2pt: k per point, no self edge.
     let x = SceneInputs::build(f, &GraphConfig::lanet());
     check_well_formed(&x);
-    assert_eq!(x.pt2pt.len(), 16 * x.features.num_points());
-    assert!(x.pt2pt.src.iter().zip(&x.pt2pt.dst).all(|(s, d)| s != d));
+    let pt2pt = &x.map.pt2pt;
+    assert_eq!(pt2pt.len(), 16 * x.features.num_points());
+    assert!(pt2pt.src.iter().zip(&pt2pt.dst).all(|(s, d)| s != d));
 }
 
 // ---- degenerate scenes ----
@@ -1002,7 +1004,7 @@ fn graph_building_speed() {
                 f.num_polygons(),
                 f.num_points(),
                 x.targets.len(),
-                x.pt2pt.len(),
+                x.map.pt2pt.len(),
             );
         }
     }
@@ -1092,13 +1094,13 @@ fn typed_relations_survive_beyond_the_radius_and_the_cap() {
     assert_eq!(f.polygon_is_intersection[0], 0);
     let x = SceneInputs::build(f, &GraphConfig::qcnet());
     check_well_formed(&x);
-    let typed: Vec<(u32, u32, u8)> = (0..x.pl2pl.len())
-        .filter(|&i| x.pl2pl_type[i] > 0)
-        .map(|i| (x.pl2pl.src[i], x.pl2pl.dst[i], x.pl2pl_type[i]))
+    let typed: Vec<(u32, u32, u8)> = (0..x.map.pl2pl.len())
+        .filter(|&i| x.map.pl2pl_type[i] > 0)
+        .map(|i| (x.map.pl2pl.src[i], x.map.pl2pl.dst[i], x.map.pl2pl_type[i]))
         .collect();
     assert_eq!(typed, [(1, 0, 2), (0, 1, 1)]);
     // Lane 0 receives 300 radius edges (the cap) plus the typed one from 400 m away.
-    assert_eq!(x.pl2pl.dst.iter().filter(|&&d| d == 0).count(), 301);
+    assert_eq!(x.map.pl2pl.dst.iter().filter(|&&d| d == 0).count(), 301);
 }
 
 /// The reference's own f32 rounding, re-applied to our features: it works in f32 *city* coordinates, so
@@ -1268,14 +1270,28 @@ fn a_cached_map_graph_builds_what_a_fresh_scene_builds() {
             (MapStyle::Lanet, shipped.clone()),
         ] {
             let graph = MapGraph::new(&s.map, style, &cfg).unwrap();
-            for scene in [&s, &other] {
-                let cached = graph.scene_inputs(scene, style, &cfg);
-                assert!(cached.pt2pt.len() + cached.pl2pl.len() > 0, "{id}");
+            let built: Vec<SceneInputs> = [&s, &other]
+                .into_iter()
+                .map(|scene| graph.scene_inputs(scene, style, &cfg))
+                .collect();
+            for (cached, scene) in built.iter().zip([&s, &other]) {
+                assert!(cached.map.pt2pt.len() + cached.map.pl2pl.len() > 0, "{id}");
                 assert!(
-                    cached == fresh(scene, style, &cfg),
+                    *cached == fresh(scene, style, &cfg),
                     "{id} {style:?}: the cached map graph built other inputs"
                 );
             }
+            // Shared, not copied: both scenes hold the graph's map edge sets, and so does a batch
+            // of one of them; a batch of both holds a copy with offsets
+            // (`a_batch_is_its_scenes_side_by_side`).
+            assert!(Arc::ptr_eq(&built[0].map, &built[1].map), "{id}");
+            assert!(Arc::ptr_eq(
+                &Batch::collate([&built[0]]).inputs.map,
+                &built[0].map
+            ));
+            let both = Batch::collate([&built[0], &built[1]]);
+            assert!(!Arc::ptr_eq(&both.inputs.map, &built[0].map));
+            assert_eq!(both.inputs.map.pt2pl.len(), 2 * built[0].map.pt2pl.len());
         }
         let k8 = GraphConfig {
             pt2pt_k: Some(8),

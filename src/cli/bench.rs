@@ -293,9 +293,9 @@ fn time_case(
     if batch == 1 {
         println!(
             "         edges: pt2pl {} pl2pl {} pt2pt {} t2t {} pl2a {} a2a {} t2m {} pl2m {} a2m {} (targets {})",
-            inputs.pt2pl.len(),
-            inputs.pl2pl.len(),
-            inputs.pt2pt.len(),
+            inputs.map.pt2pl.len(),
+            inputs.map.pl2pl.len(),
+            inputs.map.pt2pt.len(),
             inputs.t2t.len(),
             inputs.pl2a.len(),
             inputs.a2a.len(),

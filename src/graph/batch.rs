@@ -6,8 +6,9 @@
 //! construction as long as the model is a function of the edge sets only.
 
 use std::ops::Range;
+use std::sync::Arc;
 
-use super::{EdgeSet, SceneFeatures, SceneInputs};
+use super::{EdgeSet, MapInputs, SceneFeatures, SceneInputs};
 use crate::scene::HISTORY_STEPS;
 
 /// Where one scene's nodes lie in the batch.
@@ -77,9 +78,19 @@ impl Batch {
     /// Concatenates `scenes`. Each edge set stays sorted by (dst, src) because offsets grow with the
     /// scene index.
     pub fn collate<'a>(scenes: impl IntoIterator<Item = &'a SceneInputs>) -> Batch {
-        let scenes = scenes.into_iter();
+        let scenes: Vec<&SceneInputs> = scenes.into_iter().collect();
         let mut inputs = SceneInputs::default();
-        let mut spans = Vec::with_capacity(scenes.size_hint().0);
+        // A batch of one shares its scene's map edge sets instead of copying them (they need no
+        // offsets): serving's usual batch, whose forward does not even read them when the map's
+        // encoding is cached.
+        let mut map = match scenes.as_slice() {
+            [one] => {
+                inputs.map = one.map.clone();
+                None
+            }
+            _ => Some(MapInputs::default()),
+        };
+        let mut spans = Vec::with_capacity(scenes.len());
         let (mut agents, mut targets, mut polygons, mut points) = (0usize, 0usize, 0usize, 0usize);
         for s in scenes {
             let f = &s.features;
@@ -88,10 +99,12 @@ impl Batch {
             let m = targets as u32;
             append_features(&mut inputs.features, f, p);
             inputs.targets.extend(s.targets.iter().map(|t| t + a));
-            append_edges(&mut inputs.pt2pl, &s.pt2pl, q, p);
-            append_edges(&mut inputs.pl2pl, &s.pl2pl, p, p);
-            inputs.pl2pl_type.extend_from_slice(&s.pl2pl_type);
-            append_edges(&mut inputs.pt2pt, &s.pt2pt, q, q);
+            if let Some(map) = &mut map {
+                append_edges(&mut map.pt2pl, &s.map.pt2pl, q, p);
+                append_edges(&mut map.pl2pl, &s.map.pl2pl, p, p);
+                map.pl2pl_type.extend_from_slice(&s.map.pl2pl_type);
+                append_edges(&mut map.pt2pt, &s.map.pt2pt, q, q);
+            }
             append_edges(&mut inputs.t2t, &s.t2t, node, node);
             append_edges(&mut inputs.pl2a, &s.pl2a, p, node);
             append_edges(&mut inputs.a2a, &s.a2a, node, node);
@@ -110,6 +123,9 @@ impl Batch {
             polygons = span.polygons.end;
             points = span.points.end;
             spans.push(span);
+        }
+        if let Some(map) = map {
+            inputs.map = Arc::new(map);
         }
         Batch {
             inputs,

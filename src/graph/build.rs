@@ -21,6 +21,8 @@
 //!   writes) it is the same, to f32 rounding, wherever the scene lies.
 //! - The features must have the lengths [`SceneFeatures`] documents (as `from_scene` makes them).
 
+use std::sync::Arc;
+
 use rayon::prelude::*;
 
 use super::agents::HeadingRepair;
@@ -342,7 +344,7 @@ impl SceneInputs {
     /// [`build`](Self::build) with a choice of angle convention ([`Angles::Reference`]: the
     /// reference's values bit for bit).
     pub fn build_with(features: SceneFeatures, cfg: &GraphConfig, angles: Angles) -> SceneInputs {
-        let map = MapInputs::build(&features, cfg, angles);
+        let map = Arc::new(MapInputs::build(&features, cfg, angles));
         SceneInputs::build_on_map(features, map, None, cfg, angles)
     }
 
@@ -352,7 +354,7 @@ impl SceneInputs {
     /// [`MapGraph`](super::MapGraph)). The agents' edge sets are built here.
     pub fn build_on_map(
         mut features: SceneFeatures,
-        map: MapInputs,
+        map: Arc<MapInputs>,
         grids: Option<&PolygonGrids>,
         cfg: &GraphConfig,
         angles: Angles,
@@ -391,18 +393,9 @@ impl SceneInputs {
             || join(|| scene.t2t(), || scene.a2a()),
             || join(|| scene.pl2a(), || scene.decoder()),
         );
-        let MapInputs {
-            pt2pl,
-            pl2pl,
-            pl2pl_type,
-            pt2pt,
-        } = map;
         SceneInputs {
             targets,
-            pt2pl,
-            pl2pl,
-            pl2pl_type,
-            pt2pt,
+            map,
             t2t,
             pl2a,
             a2a,
@@ -718,9 +711,12 @@ impl AgentSide<'_> {
 /// [`scene_origin`]: super::scene_origin
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct MapInputs {
+    /// point → its polygon; rel = [distance, angle, orientation difference] (MODEL.md §3.1).
     pub pt2pl: EdgeSet,
+    /// polygon → polygon (radius ∪ typed relations); rel as pt2pl; type per edge in `pl2pl_type`.
     pub pl2pl: EdgeSet,
     pub pl2pl_type: Vec<u8>,
+    /// LANet point → point kNN (MODEL.md §11); rel = [distance, angle, orientation difference].
     pub pt2pt: EdgeSet,
 }
 

@@ -2,7 +2,9 @@
 //! relative geometry, computed on the host (candle has no atan2, and graph building runs outside the
 //! model thread). The model turns these arrays into tensors and never looks at absolute positions.
 
-use super::SceneFeatures;
+use std::sync::Arc;
+
+use super::{MapInputs, SceneFeatures};
 
 /// One directed edge set: edge `e` carries a message from `src[e]` to `dst[e]`, described by
 /// `rel[e * width .. (e + 1) * width]` (distances, angles in the destination's frame, heading
@@ -63,13 +65,10 @@ pub struct SceneInputs {
     pub features: SceneFeatures,
     /// Agents that are decoded (QCNet: any predict-mask step; serving: the requested agents).
     pub targets: Vec<u32>,
-    /// point → its polygon; rel = [distance, angle, orientation difference] (MODEL.md §3.1).
-    pub pt2pl: EdgeSet,
-    /// polygon → polygon (radius ∪ typed relations); rel as pt2pl; type per edge in `pl2pl_type`.
-    pub pl2pl: EdgeSet,
-    pub pl2pl_type: Vec<u8>,
-    /// LANet point → point kNN (MODEL.md §11); rel = [distance, angle, orientation difference].
-    pub pt2pt: EdgeSet,
+    /// The map's edge sets (pt2pl, pl2pl with its types, pt2pt). Shared, not copied: a served map's
+    /// are built once and every scene on it holds the same ones ([`MapGraph`](super::MapGraph)), and a
+    /// batch of one scene holds that scene's.
+    pub map: Arc<MapInputs>,
     /// agent-time → agent-time within one agent; rel = [distance, angle, heading diff, time offset].
     pub t2t: EdgeSet,
     /// polygon → agent-time; rel = [distance, angle, heading diff].
@@ -91,10 +90,7 @@ impl SceneInputs {
         let SceneInputs {
             features,
             targets,
-            pt2pl,
-            pl2pl,
-            pl2pl_type,
-            pt2pt,
+            map,
             t2t,
             pl2a,
             a2a,
@@ -102,10 +98,12 @@ impl SceneInputs {
             pl2m,
             a2m,
         } = self;
+        // The map's share counts in full although a served map's is shared with its cache entry:
+        // the entry may be evicted while the scene waits, and then the scene alone holds it.
         features.heap_bytes()
             + size_of_val(&targets[..])
-            + size_of_val(&pl2pl_type[..])
-            + [pt2pl, pl2pl, pt2pt, t2t, pl2a, a2a, t2m, pl2m, a2m]
+            + map.heap_bytes()
+            + [t2t, pl2a, a2a, t2m, pl2m, a2m]
                 .iter()
                 .map(|e| e.heap_bytes())
                 .sum::<usize>()

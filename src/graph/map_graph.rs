@@ -8,6 +8,8 @@
 //!
 //! [`scene_origin`]: super::scene_origin
 
+use std::sync::Arc;
+
 use super::build::{MapInputs, PolygonGrids};
 use super::geometry::Angles;
 use super::{GraphConfig, MapStyle, SceneFeatures, SceneInputs};
@@ -17,7 +19,8 @@ use crate::scene::{Map, Scene};
 pub struct MapGraph {
     /// Origin and the polygon, point and relation arrays; no agents.
     features: SceneFeatures,
-    inputs: MapInputs,
+    /// Shared with every scene built on it (not copied per scene).
+    inputs: Arc<MapInputs>,
     grids: PolygonGrids,
     style: MapStyle,
     cfg: GraphConfig,
@@ -36,7 +39,7 @@ impl MapGraph {
             MapStyle::Qcnet => super::qcnet_map::fill_map(map, &mut features),
             MapStyle::Lanet => super::lanet_map::fill_map(map, &mut features),
         }
-        let inputs = MapInputs::build(&features, cfg, Angles::Invariant);
+        let inputs = Arc::new(MapInputs::build(&features, cfg, Angles::Invariant));
         let grids = PolygonGrids::new(&features, cfg);
         Some(MapGraph {
             features,

@@ -204,13 +204,13 @@ impl MapEncoder {
         };
 
         // Edge sets and their relative embeddings (computed once, shared by all layers).
-        let (pt2pl, rel) = upload("pt2pl", &inputs.pt2pl, 3, q, p, dev)?;
+        let (pt2pl, rel) = upload("pt2pl", &inputs.map.pt2pl, 3, q, p, dev)?;
         let r_pt2pl = embed_rel(&self.r_pt2pl_emb, &pt2pl, &rel, &[], mode)?;
-        let (pl2pl, rel) = upload("pl2pl", &inputs.pl2pl, 3, p, p, dev)?;
-        if inputs.pl2pl_type.len() != pl2pl.len() {
+        let (pl2pl, rel) = upload("pl2pl", &inputs.map.pl2pl, 3, p, p, dev)?;
+        if inputs.map.pl2pl_type.len() != pl2pl.len() {
             candle_core::bail!(
                 "pl2pl_type: {} types for {} edges",
-                inputs.pl2pl_type.len(),
+                inputs.map.pl2pl_type.len(),
                 pl2pl.len()
             );
         }
@@ -219,7 +219,7 @@ impl MapEncoder {
         } else {
             let ty = self.type_pl2pl_emb.forward(&categories(
                 "pl2pl_type",
-                &inputs.pl2pl_type,
+                &inputs.map.pl2pl_type,
                 self.num_pl2pl_types,
                 dev,
             )?)?;
@@ -227,10 +227,10 @@ impl MapEncoder {
         };
         let pt2pt = match &self.r_pt2pt_emb {
             Some(emb) => {
-                if inputs.pt2pt.is_empty() && q > 1 {
+                if inputs.map.pt2pt.is_empty() && q > 1 {
                     candle_core::bail!("pt2pt: the model uses point-to-point attention but the inputs have no pt2pt edges");
                 }
-                let (e, rel) = upload("pt2pt", &inputs.pt2pt, 3, q, q, dev)?;
+                let (e, rel) = upload("pt2pt", &inputs.map.pt2pt, 3, q, q, dev)?;
                 let r = embed_rel(emb, &e, &rel, &[], mode)?;
                 Some((e, r))
             }
