@@ -83,13 +83,11 @@ impl Batch {
         // A batch of one shares its scene's map edge sets instead of copying them (they need no
         // offsets): serving's usual batch, whose forward does not even read them when the map's
         // encoding is cached.
-        let mut map = match scenes.as_slice() {
-            [one] => {
-                inputs.map = one.map.clone();
-                None
-            }
-            _ => Some(MapInputs::default()),
+        let shared = match scenes.as_slice() {
+            [one] => Some(one.map.clone()),
+            _ => None,
         };
+        let mut map = MapInputs::default();
         let mut spans = Vec::with_capacity(scenes.len());
         let (mut agents, mut targets, mut polygons, mut points) = (0usize, 0usize, 0usize, 0usize);
         for s in scenes {
@@ -99,7 +97,7 @@ impl Batch {
             let m = targets as u32;
             append_features(&mut inputs.features, f, p);
             inputs.targets.extend(s.targets.iter().map(|t| t + a));
-            if let Some(map) = &mut map {
+            if shared.is_none() {
                 append_edges(&mut map.pt2pl, &s.map.pt2pl, q, p);
                 append_edges(&mut map.pl2pl, &s.map.pl2pl, p, p);
                 map.pl2pl_type.extend_from_slice(&s.map.pl2pl_type);
@@ -124,9 +122,7 @@ impl Batch {
             points = span.points.end;
             spans.push(span);
         }
-        if let Some(map) = map {
-            inputs.map = Arc::new(map);
-        }
+        inputs.map = shared.unwrap_or_else(|| Arc::new(map));
         Batch {
             inputs,
             scenes: spans,
